@@ -1,0 +1,380 @@
+"""PPO once (Schulman et al. 2017), for continuous actions: GAE, losses, statistics and the update loop.
+
+Every caller (the proprioceptive experts, plain RL from pixels, Algorithm 1's reward learning) uses this module.
+The losses and statistics are pure functions returning tensors or ``dict[str, float]``; :class:`PPO` runs the
+epochs x minibatches loop on a flat batch of tensors and returns ``ppo/...`` metrics.
+
+Episodic handling (the paper's absorbing terminal states, gymnasium's ``terminated`` / ``truncated``):
+
+- ``terminated[t]``: ``s_{t+1}`` is terminal, hence absorbing with value 0: no bootstrap.
+- ``truncated[t]``: the episode was cut by a time limit at ``s_{t+1}``; the return bootstraps from
+  ``V(s_{t+1})``, computed by the caller on the true final observation (not the reset one) and passed in
+  ``next_values[t]``.
+- Either one ends the episode: the GAE recursion does not run across the boundary.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import torch
+from rm_msgs_py.errors import ConfigError
+from torch import nn
+
+BATCH_KEYS = ("obs", "actions", "old_log_prob", "advantages", "returns", "values")
+"""The keys of the flat batch :meth:`PPO.update` takes, each a tensor with the same leading dimension."""
+
+
+@dataclass
+class PPOConfig:
+    """Hyperparameters of PPO. Defaults: lionelblonde/ppo-gail-pytorch (tasks/train_mujoco_gail.yaml), the first
+    author's public code, unless a field says otherwise."""
+
+    learning_rate: float = 2.5e-4
+    """Adam learning rate of the policy and of the value network (ppo-gail-pytorch: 2.5e-4 for both)."""
+    anneal_lr: bool = True
+    """Decay the learning rate linearly to 0 over training (ppo-gail-pytorch: linear decay); the caller passes
+    the training progress in [0, 1] to :meth:`PPO.update`."""
+    clip_coef: float = 0.2
+    """PPO clipping epsilon of the probability ratio (ppo-gail-pytorch, Schulman 2017: 0.2)."""
+    update_epochs: int = 4
+    """Passes over the batch per update (ppo-gail-pytorch: 4)."""
+    minibatch_size: int = 128
+    """Transitions per minibatch (ppo-gail-pytorch: 128)."""
+    gamma: float = 0.99
+    """Discount factor (ppo-gail-pytorch: 0.99)."""
+    gae_lambda: float = 0.95
+    """GAE lambda (ppo-gail-pytorch, Schulman 2016: 0.95)."""
+    max_grad_norm: float = 0.5
+    """Gradient-norm clip, applied to the policy and the value network separately (ppo-gail-pytorch: 0.5)."""
+    ent_coef: float = 0.0
+    """Entropy bonus weight (ppo-gail-pytorch: 0; its Gaussian log-std is a fixed-init learned parameter)."""
+    vf_coef: float = 1.0
+    """Weight of the value loss in the summed loss. With separate networks and optimisers (the default here and
+    in ppo-gail-pytorch) it only rescales the value gradient before clipping; 1.0 keeps it as is."""
+    clip_value_loss: bool = False
+    """Clip the value prediction around the old value like the ratio (Schulman's baselines). Off: Andrychowicz
+    et al. 2021 ('What matters in on-policy RL') found it does not help and can hurt."""
+    normalize_advantages: bool = True
+    """Normalise the advantages to zero mean, unit std within each minibatch (baselines, ppo-gail-pytorch)."""
+    target_kl: float | None = None
+    """Stop the update early once a minibatch's approx-KL (k3 estimator) exceeds this, before its step
+    (Stable-Baselines3's convention); None: never stop early (ppo-gail-pytorch)."""
+    num_minibatch_updates: int = 0
+    """If > 0: do exactly this many minibatch updates (Algorithm 1's g_max), drawing fresh permutations of the
+    batch as needed, instead of ``update_epochs`` full passes; 0: ``update_epochs`` passes."""
+    autocast_bf16: bool = False
+    """Run the forward passes under ``torch.autocast`` in bfloat16 (losses and optimiser steps stay float32)."""
+
+    def __post_init__(self) -> None:
+        positive = {
+            "learning_rate": self.learning_rate,
+            "clip_coef": self.clip_coef,
+            "update_epochs": self.update_epochs,
+            "minibatch_size": self.minibatch_size,
+            "max_grad_norm": self.max_grad_norm,
+        }
+        for name, value in positive.items():
+            if not value > 0:
+                raise ConfigError(f"PPOConfig.{name}={value!r}: expected a value > 0")
+        for name, value in {"gamma": self.gamma, "gae_lambda": self.gae_lambda}.items():
+            if not 0.0 <= value <= 1.0:
+                raise ConfigError(f"PPOConfig.{name}={value!r}: expected a value in [0, 1]")
+        for name, value in {"ent_coef": self.ent_coef, "vf_coef": self.vf_coef}.items():
+            if value < 0:
+                raise ConfigError(f"PPOConfig.{name}={value!r}: expected a value >= 0")
+        if self.target_kl is not None and not self.target_kl > 0:
+            raise ConfigError(f"PPOConfig.target_kl={self.target_kl!r}: expected None (no early stop) or > 0")
+        if self.num_minibatch_updates < 0:
+            raise ConfigError(
+                f"PPOConfig.num_minibatch_updates={self.num_minibatch_updates!r}: expected 0 "
+                "(update_epochs full passes) or a positive number of minibatch updates"
+            )
+
+
+# ----------------------------------------------------------------------------------------------- GAE
+
+
+def compute_gae(
+    rewards: torch.Tensor,
+    values: torch.Tensor,
+    next_values: torch.Tensor,
+    terminated: torch.Tensor,
+    truncated: torch.Tensor,
+    gamma: float,
+    lam: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Generalised advantage estimation (Schulman 2016) over a rollout of shape (T,) or (T, N envs).
+
+    Row t is the transition ``s_t --a_t--> s_{t+1}`` with reward ``rewards[t]``; ``values[t] = V(s_t)``;
+    ``next_values[t] = V(s_{t+1})`` on the TRUE next observation (the final one of an episode cut by a time
+    limit, not the first one of the next episode); ``terminated[t]`` / ``truncated[t]`` say whether the
+    episode ended at ``s_{t+1}`` by termination (absorbing: no bootstrap) or by a time limit (bootstrap from
+    ``next_values[t]``). Either one cuts the recursion. The last row bootstraps from ``next_values[-1]``.
+
+    Returns ``(advantages, returns)`` with ``returns = advantages + values``, in float32.
+    """
+    rewards = torch.as_tensor(rewards, dtype=torch.float32)
+    shape = rewards.shape
+    names = {"values": values, "next_values": next_values, "terminated": terminated, "truncated": truncated}
+    tensors = {}
+    for name, x in names.items():
+        t = torch.as_tensor(x, device=rewards.device)
+        if t.shape != shape:
+            raise ValueError(
+                f"compute_gae: {name} has shape {tuple(t.shape)} but rewards has {tuple(shape)}; "
+                "pass every input with the same (T,) or (T, N) shape"
+            )
+        tensors[name] = t
+    if rewards.dim() not in (1, 2):
+        raise ValueError(f"compute_gae: rewards has shape {tuple(shape)}; expected (T,) or (T, N)")
+    values = tensors["values"].float()
+    not_terminal = 1.0 - tensors["terminated"].float()
+    not_done = 1.0 - torch.maximum(tensors["terminated"].float(), tensors["truncated"].float())
+    deltas = rewards + gamma * not_terminal * tensors["next_values"].float() - values
+    advantages = torch.zeros_like(rewards)
+    last = torch.zeros_like(rewards[0])
+    for t in range(shape[0] - 1, -1, -1):
+        last = deltas[t] + gamma * lam * not_done[t] * last
+        advantages[t] = last
+    return advantages, advantages + values
+
+
+# ----------------------------------------------------------------------------------------------- losses
+
+
+def approx_kl(new_log_prob: torch.Tensor, old_log_prob: torch.Tensor) -> torch.Tensor:
+    """KL(old || new) by the low-variance unbiased k3 estimator (Schulman's note): E[(r - 1) - log r]."""
+    log_ratio = new_log_prob - old_log_prob
+    return ((log_ratio.exp() - 1.0) - log_ratio).mean()
+
+
+def clip_fraction(new_log_prob: torch.Tensor, old_log_prob: torch.Tensor, clip_coef: float) -> torch.Tensor:
+    """Fraction of samples whose probability ratio is outside [1 - clip, 1 + clip]."""
+    ratio = (new_log_prob - old_log_prob).exp()
+    return ((ratio - 1.0).abs() > clip_coef).float().mean()
+
+
+def explained_variance(values: torch.Tensor, returns: torch.Tensor) -> torch.Tensor:
+    """1 - Var[returns - values] / Var[returns]; nan when the returns have no variance."""
+    var_returns = returns.var(unbiased=False)
+    if var_returns == 0:
+        return torch.tensor(float("nan"))
+    return 1.0 - (returns - values).var(unbiased=False) / var_returns
+
+
+def policy_loss(
+    new_log_prob: torch.Tensor, old_log_prob: torch.Tensor, advantages: torch.Tensor, clip_coef: float
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """The clipped surrogate to MINIMISE: mean(max(-A r, -A clip(r, 1 - eps, 1 + eps))), r = pi_new / pi_old.
+
+    Returns ``(loss, {"approx_kl", "clip_fraction", "ratio_mean"})``.
+    """
+    log_ratio = new_log_prob - old_log_prob
+    ratio = log_ratio.exp()
+    loss = torch.max(-advantages * ratio, -advantages * ratio.clamp(1.0 - clip_coef, 1.0 + clip_coef)).mean()
+    with torch.no_grad():
+        stats = {
+            "approx_kl": float(((ratio - 1.0) - log_ratio).mean()),
+            "clip_fraction": float(((ratio - 1.0).abs() > clip_coef).float().mean()),
+            "ratio_mean": float(ratio.mean()),
+        }
+    return loss, stats
+
+
+def value_loss(
+    new_values: torch.Tensor,
+    returns: torch.Tensor,
+    old_values: torch.Tensor | None = None,
+    clip_coef: float | None = None,
+) -> torch.Tensor:
+    """0.5 * mean((V - R)^2); with ``old_values`` and ``clip_coef``, the clipped form of Schulman's baselines:
+    0.5 * mean(max((V - R)^2, (V_old + clip(V - V_old, -eps, eps) - R)^2))."""
+    unclipped = (new_values - returns).pow(2)
+    if old_values is None or clip_coef is None:
+        return 0.5 * unclipped.mean()
+    clipped_values = old_values + (new_values - old_values).clamp(-clip_coef, clip_coef)
+    return 0.5 * torch.max(unclipped, (clipped_values - returns).pow(2)).mean()
+
+
+def ppo_stats(
+    new_log_prob: torch.Tensor,
+    old_log_prob: torch.Tensor,
+    clip_coef: float,
+    values: torch.Tensor | None = None,
+    returns: torch.Tensor | None = None,
+    entropy: torch.Tensor | None = None,
+) -> dict[str, float]:
+    """approx_kl (k3), clip_fraction, and if given explained_variance(values, returns) and the mean entropy."""
+    with torch.no_grad():
+        stats = {
+            "approx_kl": float(approx_kl(new_log_prob, old_log_prob)),
+            "clip_fraction": float(clip_fraction(new_log_prob, old_log_prob, clip_coef)),
+        }
+        if values is not None and returns is not None:
+            stats["explained_variance"] = float(explained_variance(values, returns))
+        if entropy is not None:
+            stats["entropy"] = float(entropy.mean())
+    return stats
+
+
+def normalize(x: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
+    """(x - mean) / (std + eps), std the population std (a minibatch of 1 gives zeros)."""
+    return (x - x.mean()) / (x.std(unbiased=False) + eps)
+
+
+def linear_lr(initial: float, progress: float) -> float:
+    """Linear learning-rate decay: ``initial * (1 - progress)``, progress in [0, 1] clamped."""
+    return initial * (1.0 - min(max(progress, 0.0), 1.0))
+
+
+def set_learning_rate(optimizers: Sequence[torch.optim.Optimizer], lr: float) -> None:
+    """Set ``lr`` on every parameter group of every optimiser."""
+    for opt in optimizers:
+        for group in opt.param_groups:
+            group["lr"] = lr
+
+
+# ----------------------------------------------------------------------------------------------- update
+
+
+GradHook = Callable[[Sequence[nn.Module]], None]
+"""Called as ``grad_hook([actor, critic])`` after ``backward()`` and before gradient clipping and the optimiser
+steps (gradient averaging across learners lives there, in rm_discriminator.distributed)."""
+
+
+def _log_prob_and_entropy(actor: nn.Module, obs: torch.Tensor, actions: torch.Tensor):
+    """One forward pass of the actor giving (log_prob (B,), entropy (B,))."""
+    dist = actor.dist(obs)
+    return dist.log_prob(actions).sum(-1), dist.entropy().sum(-1)
+
+
+class PPO:
+    """The PPO update loop over a flat batch, for an actor (``dist(obs) -> Normal`` over actions) and a critic
+    (``critic(obs) -> (B,)``), each with its optimiser (they may be one optimiser over both)."""
+
+    def __init__(
+        self,
+        actor: nn.Module,
+        critic: nn.Module,
+        actor_optimizer: torch.optim.Optimizer,
+        critic_optimizer: torch.optim.Optimizer | None,
+        config: PPOConfig,
+    ) -> None:
+        self.actor = actor
+        self.critic = critic
+        self.config = config
+        self.optimizers: list[torch.optim.Optimizer] = [actor_optimizer]
+        if critic_optimizer is not None and critic_optimizer is not actor_optimizer:
+            self.optimizers.append(critic_optimizer)
+
+    @staticmethod
+    def make_optimizers(
+        actor: nn.Module, critic: nn.Module, config: PPOConfig, eps: float = 1e-5
+    ) -> tuple[torch.optim.Optimizer, torch.optim.Optimizer]:
+        """Separate Adam optimisers for the policy and the value network (eps 1e-5 as in baselines' PPO)."""
+        return (
+            torch.optim.Adam(actor.parameters(), lr=config.learning_rate, eps=eps),
+            torch.optim.Adam(critic.parameters(), lr=config.learning_rate, eps=eps),
+        )
+
+    def _autocast(self, device: torch.device):
+        if not self.config.autocast_bf16:
+            return contextlib.nullcontext()
+        return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
+
+    def update(
+        self,
+        batch: dict[str, torch.Tensor],
+        generator: torch.Generator,
+        progress: float | None = None,
+        grad_hook: GradHook | None = None,
+        num_minibatch_updates: int | None = None,
+    ) -> dict[str, float]:
+        """Run the PPO epochs x minibatches on ``batch`` (keys :data:`BATCH_KEYS`); return ``ppo/...`` metrics.
+
+        ``generator`` (a CPU ``torch.Generator``) draws the minibatch permutations. ``progress`` in [0, 1] sets
+        the annealed learning rate when ``config.anneal_lr``. ``num_minibatch_updates`` overrides the config's.
+        """
+        cfg = self.config
+        missing = [k for k in BATCH_KEYS if k not in batch]
+        if missing:
+            raise ValueError(
+                f"PPO.update: batch lacks {missing}; expected a dict with keys {list(BATCH_KEYS)}"
+            )
+        n = batch["obs"].shape[0]
+        for key in BATCH_KEYS:
+            if batch[key].shape[0] != n:
+                raise ValueError(
+                    f"PPO.update: batch[{key!r}] has {batch[key].shape[0]} rows but obs has {n}; "
+                    "every batch tensor must have the same leading dimension"
+                )
+        if n < 2:
+            raise ValueError(f"PPO.update: batch has {n} transitions; expected at least 2")
+        if progress is not None and cfg.anneal_lr:
+            set_learning_rate(self.optimizers, linear_lr(cfg.learning_rate, progress))
+        device = batch["obs"].device
+        mb = min(cfg.minibatch_size, n)
+        per_epoch = n // mb
+        limit = num_minibatch_updates if num_minibatch_updates is not None else cfg.num_minibatch_updates
+        total = limit if limit > 0 else cfg.update_epochs * per_epoch
+
+        sums: dict[str, float] = {}
+        done = 0
+        early_stopped = 0.0
+        modules = [self.actor, self.critic]
+        while done < total and not early_stopped:
+            perm = torch.randperm(n, generator=generator).to(device)
+            for i in range(per_epoch):
+                if done >= total:
+                    break
+                idx = perm[i * mb : (i + 1) * mb]
+                obs = batch["obs"][idx]
+                adv = batch["advantages"][idx]
+                if cfg.normalize_advantages:
+                    adv = normalize(adv)
+                with self._autocast(device):
+                    new_log_prob, entropy = _log_prob_and_entropy(self.actor, obs, batch["actions"][idx])
+                    new_values = self.critic(obs)
+                new_log_prob, entropy, new_values = new_log_prob.float(), entropy.float(), new_values.float()
+                pg_loss, stats = policy_loss(new_log_prob, batch["old_log_prob"][idx], adv, cfg.clip_coef)
+                if cfg.target_kl is not None and stats["approx_kl"] > cfg.target_kl:
+                    early_stopped = 1.0
+                    break
+                v_loss = value_loss(
+                    new_values,
+                    batch["returns"][idx],
+                    batch["values"][idx] if cfg.clip_value_loss else None,
+                    cfg.clip_coef if cfg.clip_value_loss else None,
+                )
+                ent = entropy.mean()
+                loss = pg_loss + cfg.vf_coef * v_loss - cfg.ent_coef * ent
+                for opt in self.optimizers:
+                    opt.zero_grad(set_to_none=True)
+                loss.backward()
+                if grad_hook is not None:
+                    grad_hook(modules)
+                grad_actor = nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.max_grad_norm)
+                grad_critic = nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.max_grad_norm)
+                for opt in self.optimizers:
+                    opt.step()
+                stats.update(
+                    policy_loss=float(pg_loss.detach()),
+                    value_loss=float(v_loss.detach()),
+                    entropy=float(ent.detach()),
+                    grad_norm_actor=float(grad_actor),
+                    grad_norm_critic=float(grad_critic),
+                )
+                for k, v in stats.items():
+                    sums[k] = sums.get(k, 0.0) + v
+                done += 1
+        metrics = {f"ppo/{k}": v / max(done, 1) for k, v in sums.items()}
+        metrics["ppo/num_updates"] = float(done)
+        metrics["ppo/early_stopped"] = early_stopped
+        metrics["ppo/learning_rate"] = float(self.optimizers[0].param_groups[0]["lr"])
+        with torch.no_grad():
+            ev = explained_variance(batch["values"].float(), batch["returns"].float())
+        metrics["ppo/explained_variance"] = float(ev)
+        return metrics
