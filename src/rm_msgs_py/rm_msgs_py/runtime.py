@@ -1,0 +1,117 @@
+"""Process-level helpers shared by every entry point: seeding, device choice, ROS domains, the node ``main``."""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+from collections.abc import Callable, Sequence
+from contextlib import contextmanager
+from typing import Any
+
+import numpy as np
+
+from rm_msgs_py.errors import ConfigError
+
+DEVICES = ("auto", "cpu", "cuda")
+
+
+def set_random_seed(seed: int) -> np.random.Generator:
+    """Seed Python, NumPy and PyTorch (if imported) once per entry point; return the NumPy generator to pass on.
+
+    Like SB3's ``set_random_seed``: call it once at the start of a process and hand the returned
+    ``np.random.Generator`` (or ``torch.Generator(...).manual_seed(seed)``) to whatever needs randomness.
+    """
+    if not isinstance(seed, int) or seed < 0:
+        raise ConfigError(f"invalid seed {seed!r}: expected a non-negative integer")
+    random.seed(seed)
+    np.random.seed(seed % 2**32)  # noqa: NPY002  (legacy global state, for third-party code that uses it)
+    try:
+        import torch
+    except ImportError:  # torch is optional for rm_msgs_py users
+        pass
+    else:
+        torch.manual_seed(seed)
+    return np.random.default_rng(seed)
+
+
+def resolve_device(name: str) -> Any:
+    """``auto`` -> CUDA when present, else CPU; ``cuda`` without a GPU fails with the fix."""
+    import torch
+
+    if name not in DEVICES:
+        raise ConfigError(f"invalid device {name!r}: expected one of {', '.join(DEVICES)}")
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("invalid device 'cuda': no CUDA device is available here; use --device auto or cpu")
+    return torch.device(name)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# ROS domains: each run (and each test) gets its own ROS_DOMAIN_ID, discovery kept on this host.
+# ----------------------------------------------------------------------------------------------------------
+def ros_environment(domain_id: int, base: dict[str, str] | None = None) -> dict[str, str]:
+    """Environment variables for a process on ROS domain ``domain_id``, discovery on localhost only."""
+    env = dict(os.environ if base is None else base)
+    env["ROS_DOMAIN_ID"] = str(domain_id)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+    env.setdefault("MUJOCO_GL", "egl")
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    return env
+
+
+@contextmanager
+def free_domain_id():
+    """Reserve a ROS domain id no other process on this host holds (ros-jazzy-domain-coordinator)."""
+    import domain_coordinator
+
+    with domain_coordinator.domain_id() as domain_id:
+        yield int(domain_id)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# node main
+# ----------------------------------------------------------------------------------------------------------
+def run_node(
+    node_factory: Callable[[], Any],
+    args: Sequence[str] | None = None,
+    *,
+    multithreaded: bool = False,
+    num_threads: int | None = None,
+    on_shutdown: Callable[[Any], None] | None = None,
+) -> int:
+    """The ``main()`` of every node: init, spin, and a clean exit on SIGINT/SIGTERM.
+
+    SIGTERM is turned into KeyboardInterrupt so both take the same path: ``on_shutdown(node)`` (e.g. a final
+    checkpoint), ``destroy_node``, ``rclpy.try_shutdown``. Returns the process exit code (0 on a clean stop,
+    2 on a configuration error, whose message is printed without a traceback).
+    """
+    import rclpy
+    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
+
+    def _sigterm(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _sigterm)
+    rclpy.init(args=args, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    node = None
+    code = 0
+    try:
+        node = node_factory()
+        executor = MultiThreadedExecutor(num_threads=num_threads) if multithreaded else SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except ConfigError as exc:
+        print(f"configuration error: {exc}", flush=True)
+        code = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            if on_shutdown is not None:
+                on_shutdown(node)
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
