@@ -26,9 +26,8 @@ from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
-from torch import nn
-
 from rm_msgs_py.errors import ConfigError
+from torch import nn
 
 HIDDEN_GAIN = math.sqrt(2.0)
 """Orthogonal-init gain of hidden layers."""
@@ -186,3 +185,312 @@ class Critic(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.value(self.encoder(obs)).float().squeeze(-1)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Pixel networks
+# ---------------------------------------------------------------------------------------------------------------
+
+FRAME_SIZE = 84
+"""Height and width of every frame (pixels)."""
+LEAKY_SLOPE = 0.1
+"""Leak coefficient of the reward network's leaky ReLUs (paper, reward table)."""
+
+
+class InputShapeError(ValueError):
+    """A tensor given to a pixel network does not have the shape it was built for."""
+
+
+def check_pixels(x: torch.Tensor, in_channels: int, who: str) -> None:
+    """Raise ``InputShapeError`` unless ``x`` is ``(B, in_channels, 84, 84)``."""
+    if x.dim() != 4 or x.shape[1] != in_channels or x.shape[2] != FRAME_SIZE or x.shape[3] != FRAME_SIZE:
+        raise InputShapeError(
+            f"{who}: input of shape {tuple(x.shape)} but expected (B, {in_channels}, {FRAME_SIZE}, {FRAME_SIZE}) "
+            f"(B, #colors x k, H, W) with values in [0, 255]; build the network with "
+            f"in_channels=#colors x k of the frame stack it is fed"
+        )
+
+
+def scale_pixels(x: torch.Tensor) -> torch.Tensor:
+    """``x / 255`` in float32 (uint8 stacked states, or float interpolates in [0, 255] for the gradient penalty)."""
+    return x.float() / 255.0
+
+
+def maybe_sn(module: nn.Module, spectral_norm: bool) -> nn.Module:
+    """Wrap ``module`` in spectral normalisation (Miyato et al. 2018, one power iteration per step) if asked."""
+    if spectral_norm:
+        return nn.utils.parametrizations.spectral_norm(module)
+    return module
+
+
+def dry_out_shape(stack: nn.Module, in_channels: int) -> torch.Size:
+    """Output shape (without batch) of ``stack`` on one zero 84x84 input: flatten sizes are never typed in."""
+    with torch.no_grad():
+        return stack(torch.zeros(1, in_channels, FRAME_SIZE, FRAME_SIZE)).shape[1:]
+
+
+class ChannelSpacePool(nn.Module):
+    """MaxPool3D over (channels, height, width): the paper's feature pooling (and spatial pooling).
+
+    ``x (B, C, H, W) -> (B, C', H', W')`` with the 3D kernel sliding over the channel axis too.
+    """
+
+    def __init__(
+        self, kernel: tuple[int, int, int], stride: tuple[int, int, int], padding: tuple[int, int, int]
+    ):
+        super().__init__()
+        self.kernel, self.stride, self.padding = kernel, stride, padding
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        # x: (B, C, H, W) -> (B, 1, C, H, W): channels become the pooled depth axis
+        y = F.max_pool3d(x.unsqueeze(1), self.kernel, self.stride, self.padding)
+        return y.squeeze(1)  # (B, C', H', W')
+
+
+class ResidualBlock(nn.Module):
+    """Pre-activation residual block (He et al. 2016): ``x + conv_n(relu(...conv_1(relu(x))))``.
+
+    Default kernels ``(1, 3, 1)``: the paper's bottleneck ``channels -> inner -> inner -> channels``.
+    ``kernel_sizes=(3, 3)`` with ``inner=channels`` is the IMPALA block. Every conv is stride 1 with "same"
+    padding ``k // 2``: the paper's table lists padding 0 for the 3x3 conv, which cannot be added to the skip
+    connection; "same" padding is what reproduces the paper's parameter and FLOP figures exactly.
+    """
+
+    def __init__(self, channels: int, inner: int, kernel_sizes: Sequence[int] = (1, 3, 1)):
+        super().__init__()
+        widths = [channels] + [inner] * (len(kernel_sizes) - 1) + [channels]
+        layers: list[nn.Module] = []
+        for i, k in enumerate(kernel_sizes):
+            layers += [nn.ReLU(), nn.Conv2d(widths[i], widths[i + 1], k, stride=1, padding=k // 2)]
+        self.body = ortho_init(nn.Sequential(*layers), HIDDEN_GAIN)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.body(x)  # (B, C, H, W)
+
+
+class RelationalBlock(nn.Module):
+    """Self-attention relational block (paper eq. 3): ``u_i -> e(sum_j softmax_j(q(u_i)^T k(u_j)) v(u_j)) + u_i``.
+
+    q, k, v, e are 1x1 convolutions; q, k (and v) have ``channels // 2`` channels, e maps back to ``channels``.
+    The softmax is row-wise over all N = H*W positions (no 1/sqrt(d) scaling: the paper has none). No batch
+    norm. With ``spectral_norm=True`` (the reward network) all four convs are spectrally normalised.
+    """
+
+    def __init__(self, channels: int, spectral_norm: bool = False):
+        super().__init__()
+        if channels < 2:
+            raise ConfigError(
+                f"RelationalBlock: channels={channels} must be >= 2 (q and k use channels // 2)"
+            )
+        half = channels // 2
+        self.channels, self.inner = channels, half
+        self.q = maybe_sn(ortho_init(nn.Conv2d(channels, half, 1), 1.0), spectral_norm)
+        self.k = maybe_sn(ortho_init(nn.Conv2d(channels, half, 1), 1.0), spectral_norm)
+        self.v = maybe_sn(ortho_init(nn.Conv2d(channels, half, 1), 1.0), spectral_norm)
+        self.e = maybe_sn(ortho_init(nn.Conv2d(half, channels, 1), 1.0), spectral_norm)
+
+    def attention(self, u: torch.Tensor) -> torch.Tensor:
+        """Attention map ``(B, N, N)``, row i = softmax over positions j of ``q(u_i)^T k(u_j)``."""
+        b, _, h, w = u.shape  # u: (B, C, H, W)
+        q = self.q(u).flatten(2)  # (B, C/2, N)
+        k = self.k(u).flatten(2)  # (B, C/2, N)
+        logits = torch.bmm(q.transpose(1, 2), k)  # (B, N, N): logits[b, i, j] = q_i . k_j
+        return torch.softmax(logits, dim=-1)  # (B, N, N), rows sum to 1
+
+    def forward(self, u: torch.Tensor) -> torch.Tensor:
+        b, c, h, w = u.shape  # u: (B, C, H, W)
+        attn = self.attention(u)  # (B, N, N)
+        v = self.v(u).flatten(2)  # (B, C/2, N)
+        mixed = torch.bmm(v, attn.transpose(1, 2))  # (B, C/2, N): mixed[:, :, i] = sum_j attn[i, j] v_j
+        mixed = mixed.view(b, self.inner, h, w)  # (B, C/2, H, W)
+        return self.e(mixed) + u  # (B, C, H, W)
+
+
+class AgentStack(nn.Module):
+    """The paper's Local (``relational=False``) / Non-Local (``relational=True``) agent perception stack.
+
+    ``(B, C*k, 84, 84) uint8 -> (B, 256)``:
+    x/255 -> Conv 7x7 s2 p3 (``conv_channels``) + ReLU -> MaxPool3D 3x3x3 s2 p1 (channels halve, 42 -> 21) ->
+    Residual(inner ``inner1``) -> [Relational] -> Residual + ReLU -> MaxPool3D (3,1,1) s(2,1,1) p(1,0,0)
+    (channels halve) -> Residual(inner ``inner2``) -> Residual + ReLU -> FC ``features`` + LayerNorm + ReLU.
+    The default widths (16 / 4 / 8) reproduce the paper's parameter and FLOP figures (docs/networks.md).
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        relational: bool,
+        conv_channels: int = 16,
+        inner1: int = 4,
+        inner2: int = 8,
+        features: int = 256,
+    ):
+        super().__init__()
+        if in_channels < 1:
+            raise ConfigError(f"AgentStack: in_channels={in_channels} must be >= 1 (#colors x k)")
+        self.in_channels, self.relational = in_channels, relational
+        c1 = (conv_channels + 2 - 3) // 2 + 1  # channels after the first MaxPool3D
+        c2 = (c1 + 2 - 3) // 2 + 1  # channels after the second MaxPool3D
+        layers: list[nn.Module] = [
+            ortho_init(nn.Conv2d(in_channels, conv_channels, 7, stride=2, padding=3)),
+            nn.ReLU(),
+            ChannelSpacePool((3, 3, 3), (2, 2, 2), (1, 1, 1)),
+            ResidualBlock(c1, inner1),
+        ]
+        if relational:
+            layers.append(RelationalBlock(c1))
+        layers += [
+            ResidualBlock(c1, inner1),
+            nn.ReLU(),
+            ChannelSpacePool((3, 1, 1), (2, 1, 1), (1, 0, 0)),
+            ResidualBlock(c2, inner2),
+            ResidualBlock(c2, inner2),
+            nn.ReLU(),
+            nn.Flatten(),
+        ]
+        self.convs = nn.Sequential(*layers)
+        flat = dry_out_shape(self.convs, in_channels).numel()
+        self.fc = nn.Sequential(ortho_init(nn.Linear(flat, features)), nn.LayerNorm(features), nn.ReLU())
+        self.flat_dim, self.out_dim = flat, features
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        check_pixels(x, self.in_channels, type(self).__name__)
+        return self.fc(self.convs(scale_pixels(x)))  # (B, features)
+
+
+class NatureCNN(nn.Module):
+    """Nature DQN torso (Mnih et al. 2015): 32 8x8 s4, 64 4x4 s2, 64 3x3 s1 (ReLU), FC 512 + LayerNorm + ReLU."""
+
+    def __init__(self, in_channels: int, features: int = 512):
+        super().__init__()
+        if in_channels < 1:
+            raise ConfigError(f"NatureCNN: in_channels={in_channels} must be >= 1 (#colors x k)")
+        self.in_channels = in_channels
+        self.convs = ortho_init(
+            nn.Sequential(
+                nn.Conv2d(in_channels, 32, 8, stride=4),
+                nn.ReLU(),
+                nn.Conv2d(32, 64, 4, stride=2),
+                nn.ReLU(),
+                nn.Conv2d(64, 64, 3, stride=1),
+                nn.ReLU(),
+                nn.Flatten(),
+            )
+        )
+        flat = dry_out_shape(self.convs, in_channels).numel()
+        self.fc = nn.Sequential(ortho_init(nn.Linear(flat, features)), nn.LayerNorm(features), nn.ReLU())
+        self.flat_dim, self.out_dim = flat, features
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        check_pixels(x, self.in_channels, type(self).__name__)
+        return self.fc(self.convs(scale_pixels(x)))  # (B, features)
+
+
+class LargeImpala(nn.Module):
+    """Large IMPALA torso (Espeholt et al. 2018) as in the first author's code (lionelblonde/ppo-gail-pytorch).
+
+    Three stacks of [Conv 3x3 s1 no padding -> MaxPool 3 s2 no padding -> 2 x pre-activation residual block
+    (two 3x3 "same" convs)] with 16 / 32 / 32 channels, then ReLU, FC 256 + LayerNorm + ReLU. 15 conv layers.
+    """
+
+    def __init__(self, in_channels: int, channels: Sequence[int] = (16, 32, 32), features: int = 256):
+        super().__init__()
+        if in_channels < 1:
+            raise ConfigError(f"LargeImpala: in_channels={in_channels} must be >= 1 (#colors x k)")
+        self.in_channels = in_channels
+        layers: list[nn.Module] = []
+        width = in_channels
+        for c in channels:
+            layers += [
+                ortho_init(nn.Conv2d(width, c, 3, stride=1, padding=0)),
+                nn.MaxPool2d(3, stride=2, padding=0),
+                ResidualBlock(c, c, kernel_sizes=(3, 3)),
+                ResidualBlock(c, c, kernel_sizes=(3, 3)),
+            ]
+            width = c
+        layers += [nn.ReLU(), nn.Flatten()]
+        self.convs = nn.Sequential(*layers)
+        flat = dry_out_shape(self.convs, in_channels).numel()
+        self.fc = nn.Sequential(ortho_init(nn.Linear(flat, features)), nn.LayerNorm(features), nn.ReLU())
+        self.flat_dim, self.out_dim = flat, features
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        check_pixels(x, self.in_channels, type(self).__name__)
+        return self.fc(self.convs(scale_pixels(x)))  # (B, features)
+
+
+class Discriminator(nn.Module):
+    """The reward network D_omega (paper, reward table): stacked state ``s^k_{t+1}`` -> one logit.
+
+    x/255 -> 5 x [Conv 4x4 s2 p1 + leaky ReLU 0.1] (84 -> 42 -> 21 -> 10 -> 5 -> 2) with a RelationalBlock after
+    the 3rd and after the 4th conv (``relational=True``; none for the Baseline) -> FC ``features`` + LayerNorm
+    (no affine: every parameterised layer is spectrally normalised) + leaky ReLU -> Linear -> 1 logit.
+    Spectral normalisation on every conv, every relational-block conv and both dense layers. ``forward``
+    returns ``logits_expert_is_high`` ``(B,)``: D = sigmoid(logit) is the probability the input is expert.
+    The paper gives no widths; ``channels`` defaults to (32, 64, 64, 128, 128) (docs/networks.md).
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        relational: bool = True,
+        channels: Sequence[int] = (32, 64, 64, 128, 128),
+        features: int = 256,
+        spectral_norm: bool = True,
+    ):
+        super().__init__()
+        channels = tuple(int(c) for c in channels)
+        if in_channels < 1:
+            raise ConfigError(f"Discriminator: in_channels={in_channels} must be >= 1 (#colors x k)")
+        if len(channels) != 5 or min(channels) < 2:
+            raise ConfigError(f"Discriminator: channels={channels} must be 5 widths >= 2 (one per 4x4 conv)")
+        self.in_channels, self.relational = in_channels, relational
+        gain = math.sqrt(2.0 / (1.0 + LEAKY_SLOPE**2))
+        layers: list[nn.Module] = []
+        width = in_channels
+        for i, c in enumerate(channels):
+            layers += [
+                maybe_sn(ortho_init(nn.Conv2d(width, c, 4, stride=2, padding=1), gain), spectral_norm),
+                nn.LeakyReLU(LEAKY_SLOPE),
+            ]
+            if relational and i in (2, 3):
+                layers.append(RelationalBlock(c, spectral_norm=spectral_norm))
+            width = c
+        layers.append(nn.Flatten())
+        self.convs = nn.Sequential(*layers)
+        flat = dry_out_shape(self.convs, in_channels).numel()
+        self.fc = nn.Sequential(
+            maybe_sn(ortho_init(nn.Linear(flat, features), gain), spectral_norm),
+            nn.LayerNorm(features, elementwise_affine=False),
+            nn.LeakyReLU(LEAKY_SLOPE),
+        )
+        self.logit = maybe_sn(ortho_init(nn.Linear(features, 1), VALUE_GAIN), spectral_norm)
+        self.flat_dim, self.out_dim = flat, 1
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B, C*k, 84, 84)`` in [0, 255] -> ``logits_expert_is_high (B,)`` float32."""
+        check_pixels(x, self.in_channels, type(self).__name__)
+        return self.logit(self.fc(self.convs(scale_pixels(x)))).float().squeeze(-1)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# CPU speed helpers (measured in bench/nets.py; docs/networks.md says what is default and why)
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def configure_speed(module: nn.Module, channels_last: bool = False) -> nn.Module:
+    """Put ``module`` in channels_last memory format if asked (helps the 3x3-conv stacks); returns it."""
+    if channels_last:
+        module.to(memory_format=torch.channels_last)
+    return module
+
+
+def autocast_context(device: torch.device | str, enabled: bool, dtype: torch.dtype = torch.bfloat16):
+    """``torch.autocast(device.type, dtype)`` when ``enabled``, else a no-op context.
+
+    Heads and the discriminator logit return float32 either way.
+    """
+    device_type = torch.device(device).type
+    if not enabled:
+        return contextlib.nullcontext()
+    return torch.autocast(device_type=device_type, dtype=dtype)
