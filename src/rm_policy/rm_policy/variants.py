@@ -1,0 +1,131 @@
+"""The paper's named configurations and the builders that read them (one string selects everything).
+
+Variants (paper, table "Use of relational blocks in the different modules"):
+
+=========== ====== ====== =====
+variant     reward policy value
+=========== ====== ====== =====
+baseline    no     no     no
+rm-l-l      yes    no     no
+rm-l-nl     yes    no     yes
+rm-nl-nl    yes    yes    yes
+=========== ====== ====== =====
+
+"yes" means a relational block: the Non-Local agent stack for the policy / value, the self-attentive reward
+network for the reward. "no" means the Local agent stack / the reward network without relational blocks.
+
+Plain-RL architectures (paper, RL comparison): ``nature``, ``impala``, ``local``, ``nonlocal``.
+``build_actor`` / ``build_critic`` accept either a variant or an architecture name.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from rm_msgs_py.errors import ConfigError
+from torch import nn
+
+from rm_policy.nets import Actor, AgentStack, Critic, Discriminator, LargeImpala, NatureCNN
+
+
+@dataclass(frozen=True)
+class Variant:
+    """Which modules of Relational Mimic use relational (self-attention) blocks."""
+
+    name: str
+    """The variant's name, as selected on the command line / ROS parameter / config file."""
+    reward: bool
+    """Relational blocks in the reward network (discriminator)."""
+    policy: bool
+    """Non-Local (relational) agent stack for the policy; Local otherwise."""
+    value: bool
+    """Non-Local (relational) agent stack for the value network; Local otherwise."""
+
+    @property
+    def policy_arch(self) -> str:
+        """Architecture name of the policy's stack (``local`` / ``nonlocal``)."""
+        return "nonlocal" if self.policy else "local"
+
+    @property
+    def value_arch(self) -> str:
+        """Architecture name of the value network's stack (``local`` / ``nonlocal``)."""
+        return "nonlocal" if self.value else "local"
+
+
+VARIANTS: dict[str, Variant] = {
+    v.name: v
+    for v in (
+        Variant("baseline", reward=False, policy=False, value=False),
+        Variant("rm-l-l", reward=True, policy=False, value=False),
+        Variant("rm-l-nl", reward=True, policy=False, value=True),
+        Variant("rm-nl-nl", reward=True, policy=True, value=True),
+    )
+}
+"""The paper's four named configurations, by name."""
+
+ARCHS: dict[str, str] = {
+    "nature": "Nature CNN (Mnih et al. 2015): 3 convs, FC 512",
+    "impala": "Large IMPALA CNN (Espeholt et al. 2018): 15 convs, FC 256",
+    "local": "Local agent (paper): 13 convs with feature pooling, FC 256",
+    "nonlocal": "Non-Local agent (paper): Local agent + a relational block, FC 256",
+}
+"""Perception stacks for the plain-RL comparison, by name (value: one-line description)."""
+
+
+def get_variant(name: str) -> Variant:
+    """The variant called ``name``; ``ConfigError`` listing the valid names otherwise."""
+    if name not in VARIANTS:
+        raise ConfigError(
+            f"unknown variant {name!r}: expected one of {', '.join(VARIANTS)} "
+            f"(paper table: which of reward / policy / value use relational blocks)"
+        )
+    return VARIANTS[name]
+
+
+def build_encoder(arch: str, in_channels: int) -> nn.Module:
+    """Perception stack ``arch`` (one of ``ARCHS``) for ``(B, in_channels, 84, 84)`` uint8 inputs."""
+    if arch == "nature":
+        return NatureCNN(in_channels)
+    if arch == "impala":
+        return LargeImpala(in_channels)
+    if arch in ("local", "nonlocal"):
+        return AgentStack(in_channels, relational=arch == "nonlocal")
+    raise ConfigError(
+        f"unknown architecture {arch!r}: expected one of {', '.join(ARCHS)} "
+        f"(or a variant name, one of {', '.join(VARIANTS)}, where a policy or value network is built)"
+    )
+
+
+def _arch_for(name: str, module: str) -> str:
+    if name in VARIANTS:
+        v = VARIANTS[name]
+        return v.policy_arch if module == "policy" else v.value_arch
+    if name in ARCHS:
+        return name
+    raise ConfigError(
+        f"unknown variant or architecture {name!r} for the {module} network: expected a variant "
+        f"({', '.join(VARIANTS)}) or an architecture ({', '.join(ARCHS)})"
+    )
+
+
+def build_actor(
+    name: str,
+    in_channels: int,
+    action_dim: int,
+    log_std_init: float = math.log(0.6),
+    state_dependent_std: bool = False,
+) -> Actor:
+    """Gaussian policy for variant or architecture ``name`` (variants pick Local / Non-Local by ``policy``)."""
+    encoder = build_encoder(_arch_for(name, "policy"), in_channels)
+    return Actor(encoder, action_dim, log_std_init=log_std_init, state_dependent_std=state_dependent_std)
+
+
+def build_critic(name: str, in_channels: int) -> Critic:
+    """Value network (its own stack) for variant or architecture ``name`` (variants read ``value``)."""
+    return Critic(build_encoder(_arch_for(name, "value"), in_channels))
+
+
+def build_discriminator(variant: str, in_channels: int, spectral_norm: bool = True) -> Discriminator:
+    """Reward network of ``variant``: relational blocks after the 3rd and 4th conv iff ``reward``."""
+    return Discriminator(in_channels, relational=get_variant(variant).reward, spectral_norm=spectral_norm)
