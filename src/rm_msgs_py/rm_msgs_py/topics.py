@@ -74,3 +74,16 @@ class Topics:
         """Stream name -> topic name, for printing and for the README table test."""
         names = ("frame", "action", "state", "episode", "reset", "policy_weights", "metrics", "clock")
         return {n: getattr(self, n) for n in names}
+
+
+TYPES = {
+    "frame": "sensor_msgs/msg/Image",
+    "action": "sensor_msgs/msg/JointState",
+    "state": "sensor_msgs/msg/JointState",
+    "episode": "diagnostic_msgs/msg/DiagnosticArray",
+    "reset": "std_msgs/msg/Int32",
+    "policy_weights": "std_msgs/msg/UInt8MultiArray",
+    "metrics": "diagnostic_msgs/msg/DiagnosticArray",
+    "clock": "rosgraph_msgs/msg/Clock",
+}
+"""Stream name -> ROS 2 message type (all from common_interfaces / rcl_interfaces: no custom .msg)."""

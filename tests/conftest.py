@@ -1,0 +1,58 @@
+"""Shared fixtures: every test that touches ROS runs on a ROS domain of its own, discovery on localhost only."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+@pytest.fixture
+def ros_env() -> Iterator[dict[str, str]]:
+    """Environment for subprocesses (and this process) on a free ROS_DOMAIN_ID, discovery on LOCALHOST.
+
+    The domain id is reserved with ros-jazzy-domain-coordinator, so tests running in parallel (pytest -n 2)
+    never see each other's traffic. os.environ is updated for in-process rclpy use and restored afterwards.
+    """
+    from rm_msgs_py.runtime import free_domain_id, ros_environment
+
+    saved = dict(os.environ)
+    with free_domain_id() as domain_id:
+        env = ros_environment(domain_id)
+        os.environ.update(env)
+        try:
+            yield env
+        finally:
+            os.environ.clear()
+            os.environ.update(saved)
+
+
+@pytest.fixture
+def spawn(ros_env):
+    """Start Python subprocesses on the test's ROS domain; every one still running at the end is killed."""
+    procs: list[subprocess.Popen] = []
+
+    def _spawn(args: list[str], **kwargs) -> subprocess.Popen:
+        kwargs.setdefault("stdout", subprocess.PIPE)
+        kwargs.setdefault("stderr", subprocess.STDOUT)
+        kwargs.setdefault("text", True)
+        proc = subprocess.Popen([sys.executable, *args], env=kwargs.pop("env", ros_env), cwd=REPO, **kwargs)
+        procs.append(proc)
+        return proc
+
+    yield _spawn
+    for proc in procs:
+        if proc.poll() is None:
+            proc.kill()
+        try:
+            proc.communicate(timeout=10)
+        except (subprocess.TimeoutExpired, ValueError):
+            pass
