@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
 from rm_msgs_py.errors import MessageValidationError
 from rm_policy.framestack import FrameStack
 

@@ -1,0 +1,269 @@
+"""Configuration of a whole run (``python run_system.py``) and its composition into one config per node.
+
+The source of truth for every default and help text is the node's own dataclass:
+
+- ``rm_sim.node.SimNodeConfig`` (simulator), ``rm_policy.node.PolicyNodeConfig`` (policy),
+  ``rm_discriminator.node.LearnerNodeConfig`` (learner/discriminator node);
+- :class:`RunConfig` (below) holds only what the user chooses for the run as a whole (environment, variant,
+  k, demonstrations, budget, seed, ...) and the orchestrator's own settings (supervision, output folder).
+
+:func:`compose` maps the run's choices onto every node config that has a field of that meaning (e.g. ``env``
+-> ``env_id``, ``envs`` -> ``num_envs``), then applies the per-node sections of the YAML file (``sim:``,
+``policy:``, ``learner:``), and builds each dataclass, so that its ``__post_init__`` validates the values
+before any process starts. The composed configs are written to the run folder as ROS parameter files
+(``params/<node>_w<worker>.yaml``), which the node processes read with ``--ros-args --params-file``.
+
+This module imports nothing heavy at import time: ``python run_system.py --help`` must always work.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as _dt
+import importlib
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from rm_msgs_py.config import check_choice, check_range, from_dict, to_dict
+from rm_msgs_py.errors import ConfigError
+
+VARIANTS = ("baseline", "rm-l-l", "rm-l-nl", "rm-nl-nl")
+"""The paper's named configurations (the authoritative list is rm_policy.variants; compose checks both)."""
+
+DEVICES = ("auto", "cpu", "cuda")
+
+NODE_SECTIONS = ("sim", "policy", "learner")
+"""The per-node sections a ``--config`` YAML file may contain, besides RunConfig's own keys."""
+
+NODE_CONFIGS = {
+    "sim": ("rm_sim.node", "SimNodeConfig"),
+    "policy": ("rm_policy.node", "PolicyNodeConfig"),
+    "learner": ("rm_discriminator.node", "LearnerNodeConfig"),
+}
+"""Node -> (module, dataclass) of its configuration (the node's source of truth)."""
+
+
+@dataclass
+class RunConfig:
+    """Train Relational Mimic as a ROS 2 system: simulator, policy and learner nodes in separate processes."""
+
+    env: str = "Hopper-v5"
+    """Environment id (Hopper-v5, Walker2d-v5, InvertedPendulum-v5, Reacher-v5)."""
+    variant: str = "rm-nl-nl"
+    """Named network configuration: baseline, rm-l-l, rm-l-nl or rm-nl-nl (Non-Local policy, value and reward)."""
+    k: int = 4
+    """Number of stacked frames in a state s^k (the paper uses 4 and 8)."""
+    colors: int = 1
+    """Colour channels per frame: 1 (grayscale) or 3 (RGB)."""
+    demos: str = "default"
+    """Demonstration folder (rm_sim.demos format), or 'default' for the shipped expert's demos (made on first use)."""
+    num_demos: int = 8
+    """Number of demonstration episodes to learn from (the first N of the folder; the paper uses 8)."""
+    steps: int = 36_864
+    """Budget in environment steps used for training (the default completes in about 15 minutes on 2 cores)."""
+    seed: int = 0
+    """Random seed of the run (worker w uses seed + 1000 * w)."""
+    envs: int = 1
+    """Environments per simulator process (the policy batches its inference over them)."""
+    learners: int = 1
+    """Number of simulator+policy+learner groups; their learners average gradients with torch.distributed."""
+    device: str = "auto"
+    """Torch device of the policy and learner: auto (CUDA when present), cpu or cuda."""
+    out: str = ""
+    """Run folder (metrics, checkpoints, logs, plots); empty = runs/<env>-<variant>-k<k>-s<seed>-<time>."""
+    resume: str = ""
+    """Run folder of a stopped run to continue at the same step with the same state (other flags are ignored)."""
+    checkpoint_every: int = 5
+    """Write a checkpoint every N learner iterations (and always at the end and on Ctrl-C)."""
+    max_restarts: int = 3
+    """Crash-loop limit: a process that dies more than this many times within restart_window_s stops the run."""
+    restart_window_s: float = 120.0
+    """Window (seconds) in which restarts of the same process are counted for the crash-loop limit."""
+    stop_timeout_s: float = 60.0
+    """Seconds a node may take to stop after SIGINT (the learner writes its final checkpoint) before SIGKILL."""
+    progress: bool = True
+    """Show a progress bar (steps, steps/s, recent true return, discriminator accuracy)."""
+
+    def __post_init__(self) -> None:
+        check_choice("variant", self.variant, VARIANTS)
+        check_choice("device", self.device, DEVICES)
+        check_choice("colors", self.colors, (1, 3))
+        check_range("k", self.k, 1, 64)
+        check_range("num_demos", self.num_demos, 1)
+        check_range("steps", self.steps, 1)
+        check_range("seed", self.seed, 0)
+        check_range("envs", self.envs, 1, 256)
+        check_range("learners", self.learners, 1, 64)
+        check_range("checkpoint_every", self.checkpoint_every, 1)
+        check_range("max_restarts", self.max_restarts, 0)
+        check_range("restart_window_s", self.restart_window_s, 0.0)
+        check_range("stop_timeout_s", self.stop_timeout_s, 1.0)
+        if not self.env:
+            raise ConfigError("invalid env '': expected an environment id such as Hopper-v5")
+        if self.demos != "default" and not Path(self.demos).expanduser().exists():
+            raise ConfigError(
+                f"invalid demos {self.demos!r}: no such folder; expected a demonstration folder written by "
+                "`python -m rm_sim.demos record/import`, or 'default' for the shipped expert's demos"
+            )
+
+    @property
+    def default_name(self) -> str:
+        """Run name used when ``out`` is empty."""
+        stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+        return f"{self.env}-{self.variant}-k{self.k}-s{self.seed}-{stamp}"
+
+    def worker_seed(self, worker: int) -> int:
+        """Seed of worker ``worker``: learners differ only by seed (the paper's gradient-averaging setup)."""
+        return self.seed + 1000 * worker
+
+
+# Run-level meanings -> the field names node configs may use for them (first match wins).
+SHARED_ALIASES: dict[str, tuple[str, ...]] = {
+    "env": ("env_id", "env"),
+    "variant": ("variant",),
+    "k": ("k", "stack"),
+    "colors": ("colors", "num_colors"),
+    "demos": ("demos", "demos_path"),
+    "num_demos": ("num_demos",),
+    "steps": ("steps", "total_steps"),
+    "seed": ("seed",),
+    "envs": ("num_envs", "envs"),
+    "learners": ("world_size", "learners"),
+    "device": ("device",),
+    "checkpoint_every": ("checkpoint_every",),
+    "worker": ("worker",),
+    "run_dir": ("run_dir",),
+}
+
+
+def load_node_class(node: str) -> type:
+    """The config dataclass of ``node`` (imported on demand)."""
+    check_choice("node", node, NODE_CONFIGS)
+    module, name = NODE_CONFIGS[node]
+    return getattr(importlib.import_module(module), name)
+
+
+def shared_values(run: RunConfig, worker: int, run_dir: Path) -> dict[str, Any]:
+    """The run-level values every node may take, for one worker."""
+    values = {k: getattr(run, k) for k in SHARED_ALIASES if hasattr(run, k)}
+    values["seed"] = run.worker_seed(worker)
+    values["worker"] = worker
+    values["run_dir"] = str(run_dir)
+    return values
+
+
+def node_values(cls: type, shared: Mapping[str, Any], section: Mapping[str, Any] | None) -> dict[str, Any]:
+    """Values for dataclass ``cls``: the shared ones it has a field for, then its YAML section on top."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    values: dict[str, Any] = {}
+    for meaning, aliases in SHARED_ALIASES.items():
+        if meaning not in shared:
+            continue
+        for alias in aliases:
+            if alias in names:
+                values[alias] = shared[meaning]
+                break
+    values.update(section or {})
+    return values
+
+
+def compose(
+    run: RunConfig, run_dir: Path, sections: Mapping[str, Mapping[str, Any]] | None = None
+) -> list[dict[str, Any]]:
+    """One ``{"sim": cfg, "policy": cfg, "learner": cfg}`` per worker, every config built (= validated)."""
+    sections = dict(sections or {})
+    unknown = sorted(set(sections) - set(NODE_SECTIONS))
+    if unknown:
+        raise ConfigError(
+            f"unknown section(s) {', '.join(unknown)} in the configuration: expected {', '.join(NODE_SECTIONS)}"
+        )
+    _check_env_and_variant(run)
+    classes = {node: load_node_class(node) for node in NODE_SECTIONS}
+    workers = []
+    for w in range(run.learners):
+        shared = shared_values(run, w, run_dir)
+        group = {}
+        for node, cls in classes.items():
+            values = node_values(cls, shared, sections.get(node))
+            group[node] = from_dict(cls, values, source=f"the {node} configuration")
+        workers.append(group)
+    return workers
+
+
+def _check_env_and_variant(run: RunConfig) -> None:
+    """Check env and variant against the simulator's and the networks' own registries."""
+    try:
+        envs_mod = importlib.import_module("rm_sim.envs")
+    except ImportError:
+        envs_mod = None
+    if envs_mod is not None:
+        ids = _registry_names(envs_mod, ("ENV_IDS", "ENVS", "SPECS", "ENV_SPECS"))
+        if ids:
+            check_choice("env", run.env, ids)
+    try:
+        variants_mod = importlib.import_module("rm_policy.variants")
+    except ImportError:
+        variants_mod = None
+    if variants_mod is not None:
+        names = _registry_names(variants_mod, ("VARIANTS", "VARIANT_NAMES", "NAMES"))
+        if names:
+            check_choice("variant", run.variant, names)
+
+
+def _registry_names(module: Any, candidates: tuple[str, ...]) -> tuple[str, ...]:
+    for name in candidates:
+        reg = getattr(module, name, None)
+        if isinstance(reg, Mapping):
+            return tuple(reg)
+        if isinstance(reg, list | tuple | frozenset | set):
+            return tuple(reg)
+    return ()
+
+
+def read_config_file(path: str | Path) -> tuple[dict[str, Any], dict[str, dict[str, Any]]]:
+    """Split a ``--config`` YAML file into RunConfig keys and per-node sections."""
+    import yaml
+
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"config file {p} does not exist: expected a YAML file of key: value pairs")
+    try:
+        data = yaml.safe_load(p.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"config file {p} is not valid YAML: {exc}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(
+            f"config file {p}: expected a mapping of key: value pairs, got {type(data).__name__}"
+        )
+    sections = {}
+    for node in NODE_SECTIONS:
+        sec = data.pop(node, None) or {}
+        if not isinstance(sec, dict):
+            raise ConfigError(f"config file {p}: section {node!r} must be a mapping of key: value pairs")
+        sections[node] = sec
+    return data, sections
+
+
+def ros_params_yaml(config: Any) -> str:
+    """A ROS 2 parameter file (``/**: ros__parameters: ...``) holding every field of ``config``."""
+    import yaml
+
+    params = {}
+    for key, value in to_dict(config).items():
+        if value is None or value == []:
+            value = ""  # ROS has no null / empty untyped array (rm_msgs_py.config declares them as "")
+        params[key] = value
+    return yaml.safe_dump({"/**": {"ros__parameters": params}}, sort_keys=False)
+
+
+def run_config_yaml(run: RunConfig, sections: Mapping[str, Mapping[str, Any]]) -> str:
+    """The run's full configuration as one YAML file (RunConfig keys + node sections), for --resume."""
+    import yaml
+
+    data: dict[str, Any] = to_dict(run)
+    for node, sec in sections.items():
+        if sec:
+            data[node] = dict(sec)
+    return yaml.safe_dump(data, sort_keys=False)

@@ -1,0 +1,69 @@
+"""The acting side of the policy: one Actor network, versioned weights, batched sampling. No ROS here.
+
+The Actor is built by :func:`rm_policy.variants.build_actor` exactly as the learner builds it, so a state dict
+published by the learner (``Learner.policy_state_dict()``) loads with ``strict=True``. Weights arrive as CPU
+tensors decoded from safetensors bytes (rm_msgs_py.convert.msg_to_weights); nothing is ever unpickled.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+import torch
+
+from rm_msgs_py.errors import MessageValidationError
+from rm_policy.variants import build_actor
+
+NO_VERSION = -1
+"""Version of freshly initialised weights (no weights received yet)."""
+
+
+class Agent:
+    """A Gaussian policy over stacked frames that samples (or takes the mean) for a batch of environments.
+
+    Args:
+        variant: variant or architecture name (rm_policy.variants).
+        in_channels: C * k of a stacked state.
+        action_dim: number of actuators.
+        device: torch device for inference.
+        seed: seed of the sampling generator (reproducible action noise).
+    """
+
+    def __init__(
+        self, variant: str, in_channels: int, action_dim: int, device: torch.device, seed: int
+    ) -> None:
+        self.device = torch.device(device)
+        self.actor = build_actor(variant, in_channels, action_dim).to(self.device).eval()
+        self.action_dim = int(action_dim)
+        self.version = NO_VERSION
+        self.generator = torch.Generator(device=self.device)
+        self.generator.manual_seed(int(seed))
+
+    @property
+    def has_weights(self) -> bool:
+        """True once weights from the learner were loaded."""
+        return self.version != NO_VERSION
+
+    def load(self, state_dict: Mapping[str, torch.Tensor], version: int) -> None:
+        """Replace the weights (all or nothing) and take their version. Raises MessageValidationError on a
+        state dict that does not fit the network (wrong variant, k, colors or action size)."""
+        try:
+            self.actor.load_state_dict(dict(state_dict), strict=True)
+        except RuntimeError as exc:
+            first = str(exc).splitlines()[0]
+            raise MessageValidationError(
+                f"policy weights v={version} do not fit this policy network ({first}); expected a state dict of "
+                "the same variant, k, colors and action size: check that the policy and learner configurations match"
+            ) from None
+        self.version = int(version)
+
+    @torch.no_grad()
+    def act(self, stacks: np.ndarray, deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """``stacks (B, C*k, H, W) uint8 -> (actions (B, A) float64, log pi(a|s) (B,) float64)``.
+
+        ``deterministic`` takes the mean action (evaluation mode); the log-probability is then that of the mean.
+        """
+        obs = torch.from_numpy(np.ascontiguousarray(stacks)).to(self.device)  # (B, C*k, H, W) uint8
+        action, logp = self.actor.act(obs, deterministic=deterministic, generator=self.generator)
+        return action.double().cpu().numpy(), logp.double().cpu().numpy()

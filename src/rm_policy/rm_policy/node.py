@@ -1,0 +1,296 @@
+"""PolicyNode: stacks k frames per environment and answers every frame with an action of the current policy.
+
+Data flow (one worker ``w``, topics of rm_msgs_py.topics):
+
+- ``/rm/w{w}/frame`` (from the simulator): one frame per environment per step, tagged ``env ep t status``.
+  ``t == 0`` starts an episode: that environment's stack is reset (padded with the first frame, see
+  rm_policy.framestack); a frame whose status is ``terminated``/``truncated`` ends it and gets no action.
+  A frame that repeats the last one of its environment (the simulator republishes after an action timeout)
+  is not stacked twice: the action already sent for it is sent again, unchanged.
+- ``/rm/w{w}/action`` (to the simulator and the learner): ``effort`` = the action, tag
+  ``env ep t v logp``: the frame it answers, the policy version that produced it and ``log pi(a|s)``.
+  Frames travel once (simulator -> policy and learner); the learner rebuilds the same stacks from them.
+- ``/rm/w{w}/policy_weights`` (from the learner, latched): safetensors bytes + version. A new version is
+  loaded between two batches only, never during one, and every action carries the version that made it.
+
+Inference runs in its own thread over all frames that are waiting (a batch over environments); callbacks
+only queue messages, so the subscriptions always drain.
+
+Steps per version (``steps_per_version``): Algorithm 1 collects c_max transitions with the current policy, then
+updates. With ``steps_per_version = c_max`` the policy answers ``c_max / num_envs`` frames per environment
+with each version and then waits for the next weights; the simulator waits with it (it steps only on actions),
+so the two cores go to the learner while it trains instead of producing transitions it would discard as stale.
+``0`` = no limit (evaluation, or asynchronous training).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from rm_msgs_py.config import check_choice, check_range, from_ros_parameters
+from rm_msgs_py.errors import ConfigError, MessageValidationError
+
+DEVICES = ("auto", "cpu", "cuda")
+
+
+@dataclass
+class PolicyNodeConfig:
+    """Policy node: k-frame stacks per environment, batched inference, versioned actions."""
+
+    worker: int = 0
+    """Worker index: the node uses the topics under /rm/w{worker}/."""
+    env_id: str = "Hopper-v5"
+    """Environment id (fixes the action size and the actuator names of the action messages)."""
+    variant: str = "rm-nl-nl"
+    """Network variant (rm_policy.variants): baseline, rm-l-l, rm-l-nl or rm-nl-nl."""
+    k: int = 4
+    """Number of stacked frames in a state."""
+    colors: int = 1
+    """Colour channels per frame: 1 (grayscale, mono8) or 3 (RGB, rgb8)."""
+    size: int = 84
+    """Frame height and width in pixels."""
+    num_envs: int = 1
+    """Number of environments of the simulator this policy serves."""
+    seed: int = 0
+    """Seed of the action-sampling noise."""
+    device: str = "auto"
+    """Torch device for inference: auto (CUDA when present), cpu or cuda."""
+    deterministic: bool = False
+    """Evaluation mode: publish the mean action instead of a sample."""
+    steps_per_version: int = 0
+    """Transitions to produce per policy version over all envs (the learner's c_max), then wait for new weights; 0 = no limit."""
+    wait_for_weights: bool = True
+    """Act only after the first weights arrived from the learner; False acts at once with fresh weights (version -1)."""
+    batch_wait_ms: float = 2.0
+    """How long a batch waits for the frames of the other environments once one arrived (milliseconds)."""
+    torch_threads: int = 1
+    """CPU threads for inference (torch.set_num_threads); 0 leaves torch's default."""
+
+    def __post_init__(self) -> None:
+        from rm_policy.variants import get_variant
+        from rm_sim.envs import check_env_id
+
+        check_range("worker", self.worker, 0)
+        check_env_id(self.env_id)
+        get_variant(self.variant)
+        check_range("k", self.k, 1, 64)
+        check_choice("colors", self.colors, (1, 3))
+        check_range("size", self.size, 8, 1024)
+        check_range("num_envs", self.num_envs, 1, 256)
+        check_range("seed", self.seed, 0)
+        check_choice("device", self.device, DEVICES)
+        check_range("steps_per_version", self.steps_per_version, 0)
+        check_range("batch_wait_ms", self.batch_wait_ms, 0.0, 1000.0)
+        check_range("torch_threads", self.torch_threads, 0, 256)
+        if self.steps_per_version % self.num_envs:
+            raise ConfigError(
+                f"invalid steps_per_version {self.steps_per_version}: expected a multiple of num_envs="
+                f"{self.num_envs} (each environment contributes the same number of steps per version)"
+            )
+
+    @property
+    def in_channels(self) -> int:
+        """Channels of a stacked state, C * k."""
+        return self.colors * self.k
+
+    @property
+    def steps_per_env(self) -> int:
+        """Actions per environment per policy version (0 = no limit)."""
+        return self.steps_per_version // self.num_envs
+
+
+try:  # the node class needs rclpy; the config above does not (run_system.py --help, validation)
+    from rclpy.node import Node as _RosNode
+except ImportError:  # pragma: no cover - rclpy is part of the set-up
+    _RosNode = object
+
+
+class PolicyNode(_RosNode):
+    """ROS 2 node serving the policy; see the module docstring for the protocol."""
+
+    def __init__(self, config: PolicyNodeConfig | None = None, **node_kwargs) -> None:
+        super().__init__("rm_policy", **node_kwargs)
+        import torch
+        from sensor_msgs.msg import Image, JointState
+        from std_msgs.msg import UInt8MultiArray
+
+        from rm_msgs_py import qos
+        from rm_msgs_py.runtime import resolve_device, set_random_seed
+        from rm_msgs_py.topics import Topics
+        from rm_policy.agent import Agent
+        from rm_policy.framestack import FrameStack
+        from rm_sim.envs import get_spec
+
+        self.config = cfg = config if config is not None else from_ros_parameters(self, PolicyNodeConfig)
+        set_random_seed(cfg.seed)
+        if cfg.torch_threads:
+            torch.set_num_threads(cfg.torch_threads)
+        spec = get_spec(cfg.env_id)
+        self.action_names = tuple(spec.actuator_names)
+        self.topics = Topics(cfg.worker)
+        self.agent = Agent(
+            cfg.variant, cfg.in_channels, spec.action_dim, resolve_device(cfg.device), cfg.seed
+        )
+        self.stacks = FrameStack(cfg.num_envs, cfg.k, (cfg.colors, cfg.size, cfg.size))
+
+        self._lock = threading.Condition()
+        self._queue: list[tuple[object, object]] = []  # (FrameTag, Image) received, not processed yet
+        self._new_weights: tuple[int, dict] | None = None
+        self._stop = False
+        # per env, touched only by the inference thread:
+        self._last_key: list[tuple[int, int, int] | None] = [None] * cfg.num_envs  # last frame stacked
+        self._waiting: dict[int, tuple[object, int]] = {}  # env -> (tag, stamp_ns) stacked, not answered yet
+        self._answers: dict[int, JointState] = {}  # env -> last action sent (for republished frames)
+        self._acted = np.zeros(cfg.num_envs, dtype=np.int64)  # actions sent with the current version
+        self.counters = {"frames": 0, "actions": 0, "batches": 0, "repeats": 0, "bad": 0, "swaps": 0}
+
+        self._action_pub = self.create_publisher(JointState, self.topics.action, qos.LOCKSTEP)
+        self.create_subscription(Image, self.topics.frame, self._on_frame, qos.LOCKSTEP)
+        self.create_subscription(UInt8MultiArray, self.topics.policy_weights, self._on_weights, qos.LATCHED)
+        self._thread = threading.Thread(target=self._loop, name="policy-inference", daemon=True)
+        self._thread.start()
+        self.get_logger().info(
+            f"policy {cfg.variant} k={cfg.k} colors={cfg.colors} envs={cfg.num_envs} on {self.agent.device}: "
+            f"{self.topics.frame} -> {self.topics.action}, weights from {self.topics.policy_weights}"
+        )
+
+    # ------------------------------------------------------------------ callbacks: queue only
+    def _on_frame(self, msg) -> None:
+        from rm_msgs_py.convert import parse_frame_tag
+
+        try:
+            tag = parse_frame_tag(msg.header.frame_id)
+            if not 0 <= tag.env < self.config.num_envs:
+                raise MessageValidationError(
+                    f"frame for env {tag.env}: expected 0 <= env < num_envs={self.config.num_envs}"
+                )
+        except MessageValidationError as exc:
+            self.counters["bad"] += 1
+            self.get_logger().warning(f"rejected frame: {exc}")
+            return
+        with self._lock:
+            self._queue.append((tag, msg))
+            self._lock.notify_all()
+
+    def _on_weights(self, msg) -> None:
+        from rm_msgs_py.convert import msg_to_weights
+
+        try:
+            version, state_dict, _meta = msg_to_weights(msg)
+        except MessageValidationError as exc:
+            self.counters["bad"] += 1
+            self.get_logger().error(f"rejected policy weights: {exc}")
+            return
+        with self._lock:
+            self._new_weights = (version, state_dict)
+            self._lock.notify_all()
+
+    # ------------------------------------------------------------------ inference thread
+    def _loop(self) -> None:
+        wait_s = self.config.batch_wait_ms / 1000.0
+        while True:
+            with self._lock:
+                while not self._stop and not self._queue and self._new_weights is None:
+                    self._lock.wait(0.5)
+                if self._stop:
+                    return
+                # give the other environments' frames a moment to arrive: one batch for all of them
+                # (environments stacked but not answered yet send no new frame)
+                expected = self.config.num_envs - len(self._waiting)
+                deadline = time.monotonic() + wait_s
+                while (
+                    self._queue
+                    and len({tag.env for tag, _ in self._queue}) < expected
+                    and not self._stop
+                    and time.monotonic() < deadline
+                ):
+                    self._lock.wait(max(0.0, deadline - time.monotonic()))
+                weights, self._new_weights = self._new_weights, None
+                batch, self._queue = self._queue, []
+            try:
+                if weights is not None:  # between batches only
+                    self._swap(*weights)
+                for tag, msg in batch:  # arrival order: an env's frames are stacked in sequence
+                    self._stack(tag, msg)
+                self._answer()
+            except Exception as exc:  # noqa: BLE001 - the node keeps serving; the error is logged
+                self.get_logger().error(f"policy inference failed: {type(exc).__name__}: {exc}")
+
+    def _swap(self, version: int, state_dict: dict) -> None:
+        try:
+            self.agent.load(state_dict, version)
+        except MessageValidationError as exc:
+            self.counters["bad"] += 1
+            self.get_logger().error(str(exc))
+            return
+        self._acted[:] = 0
+        self.counters["swaps"] += 1
+        self.get_logger().info(f"loaded policy weights v={version}")
+
+    def _stack(self, tag, msg) -> None:
+        from rm_msgs_py.convert import image_to_frame, time_to_ns
+
+        e = tag.env
+        if tag.key == self._last_key[e]:
+            self.counters["repeats"] += 1
+            answer = self._answers.get(e)
+            if answer is not None and answer.header.frame_id.startswith(f"env={e} ep={tag.ep} t={tag.t} "):
+                self._action_pub.publish(answer)  # the simulator did not get it: the same action again
+            return
+        try:
+            frame = image_to_frame(msg, colors=self.config.colors, size=self.config.size)
+        except MessageValidationError as exc:
+            self.counters["bad"] += 1
+            self.get_logger().warning(f"rejected frame {tag.encode()}: {exc}")
+            return
+        self.counters["frames"] += 1
+        self._last_key[e] = tag.key
+        self._answers.pop(e, None)
+        self._waiting.pop(e, None)
+        if tag.done:
+            return  # an episode's last frame takes no action; t=0 of the next one follows
+        self.stacks.observe(e, frame, tag.t)
+        self._waiting[e] = (tag, time_to_ns(msg.header.stamp))
+
+    def _answer(self) -> None:
+        from rm_msgs_py.convert import ActionTag, action_to_msg
+
+        cfg = self.config
+        if not self._waiting or (cfg.wait_for_weights and not self.agent.has_weights):
+            return
+        envs = sorted(e for e in self._waiting if not cfg.steps_per_env or self._acted[e] < cfg.steps_per_env)
+        if not envs:
+            return
+        actions, logps = self.agent.act(self.stacks.stacks(envs), deterministic=cfg.deterministic)
+        version = self.agent.version
+        for i, e in enumerate(envs):
+            tag, stamp_ns = self._waiting.pop(e)
+            atag = ActionTag(env=e, ep=tag.ep, t=tag.t, version=version, log_prob=float(logps[i]))
+            msg = action_to_msg(actions[i], atag, stamp_ns, self.action_names)
+            self._action_pub.publish(msg)
+            self._answers[e] = msg
+            self._acted[e] += 1
+        self.counters["actions"] += len(envs)
+        self.counters["batches"] += 1
+
+    def stop(self) -> None:
+        """Stop the inference thread (called on shutdown)."""
+        with self._lock:
+            self._stop = True
+            self._lock.notify_all()
+        self._thread.join(timeout=5.0)
+
+
+def main(args=None) -> int:
+    """Console script ``rm_policy`` / ``python -m rm_policy``: run the node until SIGINT/SIGTERM."""
+    from rm_msgs_py.runtime import run_node
+
+    return run_node(PolicyNode, args, on_shutdown=lambda node: node.stop())
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
