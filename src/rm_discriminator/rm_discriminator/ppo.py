@@ -20,8 +20,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
-from rm_msgs_py.errors import ConfigError
 from torch import nn
+
+from rm_msgs_py.errors import ConfigError
 
 BATCH_KEYS = ("obs", "actions", "old_log_prob", "advantages", "returns", "values")
 """The keys of the flat batch :meth:`PPO.update` takes, each a tensor with the same leading dimension."""
@@ -269,15 +270,18 @@ class PPO:
         self.optimizers: list[torch.optim.Optimizer] = [actor_optimizer]
         if critic_optimizer is not None and critic_optimizer is not actor_optimizer:
             self.optimizers.append(critic_optimizer)
+        self._actor_params = [p for p in actor.parameters() if p.requires_grad]
+        self._critic_params = [p for p in critic.parameters() if p.requires_grad]
 
     @staticmethod
     def make_optimizers(
         actor: nn.Module, critic: nn.Module, config: PPOConfig, eps: float = 1e-5
     ) -> tuple[torch.optim.Optimizer, torch.optim.Optimizer]:
-        """Separate Adam optimisers for the policy and the value network (eps 1e-5 as in baselines' PPO)."""
+        """Separate Adam optimisers for the policy and the value network (eps 1e-5 as in baselines' PPO), with the
+        multi-tensor (foreach) implementation, faster than the per-tensor loop on CPU for small networks."""
         return (
-            torch.optim.Adam(actor.parameters(), lr=config.learning_rate, eps=eps),
-            torch.optim.Adam(critic.parameters(), lr=config.learning_rate, eps=eps),
+            torch.optim.Adam(actor.parameters(), lr=config.learning_rate, eps=eps, foreach=True),
+            torch.optim.Adam(critic.parameters(), lr=config.learning_rate, eps=eps, foreach=True),
         )
 
     def _autocast(self, device: torch.device):
@@ -356,8 +360,8 @@ class PPO:
                 loss.backward()
                 if grad_hook is not None:
                     grad_hook(modules)
-                grad_actor = nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.max_grad_norm)
-                grad_critic = nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.max_grad_norm)
+                grad_actor = nn.utils.clip_grad_norm_(self._actor_params, cfg.max_grad_norm)
+                grad_critic = nn.utils.clip_grad_norm_(self._critic_params, cfg.max_grad_norm)
                 for opt in self.optimizers:
                     opt.step()
                 stats.update(
