@@ -26,8 +26,9 @@ from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
-from rm_msgs_py.errors import ConfigError
 from torch import nn
+
+from rm_msgs_py.errors import ConfigError
 
 HIDDEN_GAIN = math.sqrt(2.0)
 """Orthogonal-init gain of hidden layers."""
@@ -258,6 +259,7 @@ class ResidualBlock(nn.Module):
 
     def __init__(self, channels: int, inner: int, kernel_sizes: Sequence[int] = (1, 3, 1)):
         super().__init__()
+        self.kernel_sizes = tuple(int(k) for k in kernel_sizes)
         widths = [channels] + [inner] * (len(kernel_sizes) - 1) + [channels]
         layers: list[nn.Module] = []
         for i, k in enumerate(kernel_sizes):

@@ -23,9 +23,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from rm_msgs_py.errors import ConfigError
 from torch import nn
 
+from rm_msgs_py.errors import ConfigError
 from rm_policy.nets import Actor, AgentStack, Critic, Discriminator, LargeImpala, NatureCNN
 
 
