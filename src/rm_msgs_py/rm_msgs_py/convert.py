@@ -437,3 +437,35 @@ def _parse_kv(text: str) -> float | int | bool | str:
         return float(text)
     except ValueError:
         return text
+
+
+# ----------------------------------------------------------------------------------------------------------
+# sensor_msgs/CompressedImage -> pixels (demo import: bags recorded from image_transport's compressed topics)
+# ----------------------------------------------------------------------------------------------------------
+def compressed_image_to_array(msg: Any) -> tuple[np.ndarray, str]:
+    """sensor_msgs/CompressedImage (JPEG or PNG bytes) -> (pixels ``(H, W, ch)``, encoding of those pixels).
+
+    The encoding is one of :data:`CHANNELS_BY_ENCODING`: ``mono8``/``bgr8``/``bgra8`` (OpenCV's channel order)
+    or ``mono16`` for a 16-bit grayscale PNG, so :func:`to_agent_pixels` converts the result like any Image.
+    Raises MessageValidationError for empty or undecodable data.
+    """
+    import cv2
+
+    data = np.frombuffer(msg.data, dtype=np.uint8)
+    if data.size == 0:
+        raise MessageValidationError(f"compressed image (format {msg.format!r}) is empty: expected JPEG or PNG bytes")
+    pixels = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    if pixels is None:
+        raise MessageValidationError(
+            f"compressed image (format {msg.format!r}, {data.size} bytes) cannot be decoded: expected JPEG or PNG data"
+        )
+    if pixels.ndim == 2:
+        pixels = pixels[:, :, None]
+    ch = pixels.shape[2]
+    if ch not in (1, 3, 4):
+        raise MessageValidationError(f"compressed image has {ch} channels: expected 1, 3 or 4")
+    if pixels.dtype == np.uint16:
+        if ch == 1:
+            return pixels, "mono16"
+        pixels = (pixels >> 8).astype(np.uint8)
+    return pixels, {1: "mono8", 3: "bgr8", 4: "bgra8"}[ch]
