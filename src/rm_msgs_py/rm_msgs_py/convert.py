@@ -453,11 +453,14 @@ def compressed_image_to_array(msg: Any) -> tuple[np.ndarray, str]:
 
     data = np.frombuffer(msg.data, dtype=np.uint8)
     if data.size == 0:
-        raise MessageValidationError(f"compressed image (format {msg.format!r}) is empty: expected JPEG or PNG bytes")
+        raise MessageValidationError(
+            f"compressed image (format {msg.format!r}) is empty: expected JPEG or PNG bytes"
+        )
     pixels = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
     if pixels is None:
         raise MessageValidationError(
-            f"compressed image (format {msg.format!r}, {data.size} bytes) cannot be decoded: expected JPEG or PNG data"
+            f"compressed image (format {msg.format!r}, {data.size} bytes) cannot be decoded: "
+            "expected JPEG or PNG data"
         )
     if pixels.ndim == 2:
         pixels = pixels[:, :, None]
