@@ -1,0 +1,61 @@
+"""Default demonstrations that just work: made from the shipped expert on first use, then cached.
+
+``default_demos(env_id, colors)`` returns ``$RM_CACHE_DIR/demos/<env_id>-c<colors>-e8-s0`` (``RM_CACHE_DIR``
+defaults to ``~/.cache/relational_mimic``), recording it first with the shipped expert (8 episodes, seed 0) when it
+is missing. A file lock makes concurrent callers (several learners starting together) record it once; the
+atomic writer means an interrupted first use leaves no folder that looks complete. Delete the folder to remake
+it (e.g. after the shipped expert changed).
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+from pathlib import Path
+
+from rm_sim.demos.errors import DemoError
+from rm_sim.demos.storage import read_info
+
+DEFAULT_EPISODES = 8
+DEFAULT_SEED = 0
+CACHE_ENV = "RM_CACHE_DIR"
+
+
+def cache_root() -> Path:
+    """``$RM_CACHE_DIR`` or ``~/.cache/relational_mimic``."""
+    root = os.environ.get(CACHE_ENV)
+    return Path(root).expanduser() if root else Path.home() / ".cache" / "relational_mimic"
+
+
+def default_demos_path(env_id: str, colors: int = 1) -> Path:
+    """Where the default demos of ``env_id`` live (whether or not they exist yet)."""
+    return cache_root() / "demos" / f"{env_id}-c{colors}-e{DEFAULT_EPISODES}-s{DEFAULT_SEED}"
+
+
+def default_demos(env_id: str, colors: int = 1, *, progress: bool = False) -> Path:
+    """The default demo folder of ``env_id``; records it from the shipped expert if it is missing."""
+    from rm_sim.demos.record import RecordConfig, record
+
+    path = default_demos_path(env_id, colors)
+    cfg = RecordConfig(
+        env=env_id,
+        out=str(path),
+        episodes=DEFAULT_EPISODES,
+        seed=DEFAULT_SEED,
+        colors=colors,
+        expert="shipped",
+        progress=progress,
+    )  # validates env_id/colors before anything is made
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.parent / f".{path.name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if path.exists():
+            try:
+                read_info(path)
+                return path
+            except DemoError as exc:
+                raise DemoError(
+                    f"{path}: the cached default demos are unusable ({exc}); delete the folder to remake them"
+                ) from None
+        record(cfg)
+    return path
