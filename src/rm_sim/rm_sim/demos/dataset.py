@@ -141,10 +141,12 @@ class DemoDataset:
         return self.stacks(np.array([i]))[0]
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
-        """A uniform minibatch (with replacement) of stacked states: (B, colors*k, H, W) uint8."""
+        """A uniform minibatch of stacked states, (B, colors*k, H, W) uint8: without replacement when
+        ``batch_size <= len(self)``, else with replacement."""
         if not isinstance(batch_size, int | np.integer) or batch_size < 1:
             raise ConfigError(f"invalid batch_size {batch_size!r}: expected an integer >= 1")
-        return self.stacks(rng.integers(0, len(self), size=int(batch_size)))
+        batch_size = int(batch_size)
+        return self.stacks(rng.choice(len(self), size=batch_size, replace=batch_size > len(self)))
 
 
 def _frames_in_colors(demo: Demo, used: int, colors: int) -> np.ndarray:
