@@ -67,6 +67,13 @@ PPO_EXPERT_DEFAULTS: dict[str, Any] = {
 """PPO hyperparameters of the experts (CleanRL's ppo_continuous_action / Schulman 2017's MuJoCo setting:
 lr 3e-4 annealed, 10 epochs, minibatch 64, 2048 transitions per rollout); flags ``--ppo-...`` override them."""
 
+PPO_PRESETS: dict[str, dict[str, Any]] = {
+    "Hopper-v5": {"minibatch_size": 128},
+    "Walker2d-v5": {"minibatch_size": 128},
+}
+"""Per-environment overrides of :data:`PPO_EXPERT_DEFAULTS`: minibatch 128 (the issue's PPO default) halves the
+update cost of the 3M-step runs on this project's 2 shared CPU cores."""
+
 
 @dataclass
 class TrainConfig:
@@ -148,6 +155,9 @@ class EvaluateConfig:
     """Directory holding <env>.safetensors + <env>.json; empty: the shipped experts."""
     json: bool = False
     """Print one JSON object {env, mean_return, std_return, episodes} instead of a sentence."""
+    record: bool = False
+    """Also write the result (with seed and command) into the expert's JSON as ``independent_evaluation``: the
+    training-time ``evaluation`` is the best of several, hence optimistic; this one is on fresh seeds."""
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -549,7 +559,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         if ns.command == "train":
             env_id = ns.env or TrainConfig.env
             cfg = namespace_to_config(TrainConfig, ns, yaml_values=PRESETS.get(env_id, {}))
-            ppo_cfg = namespace_to_config(PPOConfig, ns, prefix="ppo_", yaml_values=PPO_EXPERT_DEFAULTS)
+            ppo_cfg = namespace_to_config(
+                PPOConfig,
+                ns,
+                prefix="ppo_",
+                yaml_values={**PPO_EXPERT_DEFAULTS, **PPO_PRESETS.get(env_id, {})},
+            )
             command = "python -m rm_discriminator.expert " + shlex.join(argv)
             res = train(cfg, ppo_cfg, command=command, log=lambda s: print(s, file=sys.stderr, flush=True))
             summary = {
@@ -568,6 +583,18 @@ def main(argv: Sequence[str] | None = None) -> int:
             policy = load_expert(cfg.env, cfg.dir or None)
             ev = evaluate_policy(policy, cfg.env, cfg.episodes, cfg.seed)
             out = {k: ev[k] for k in ("env", "mean_return", "std_return", "episodes")}
+            if cfg.record:
+                info = Path(cfg.dir or EXPERTS_DIR) / f"{cfg.env}.json"
+                meta = json.loads(info.read_text())
+                meta["independent_evaluation"] = {
+                    **out,
+                    "returns": ev["returns"],
+                    "seed": cfg.seed,
+                    "command": "python -m rm_discriminator.expert " + shlex.join(argv),
+                }
+                tmp = info.with_suffix(".json.tmp")
+                tmp.write_text(json.dumps(meta, indent=2) + "\n")
+                os.replace(tmp, info)
             if cfg.json:
                 print(json.dumps(out))
             else:
