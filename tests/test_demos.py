@@ -131,6 +131,34 @@ def test_frames_and_metadata_are_readable_by_an_independent_mcap_reader(recorded
         assert description["env_id"] == ENV and len(description["episodes"]) == 3
 
 
+def test_bag_is_readable_by_an_independent_rosbag2_reader(recorded):
+    """rosbags (a pure-Python rosbag2 implementation) reads metadata.yaml v9 and the MCAP as ros2 bag would."""
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    out, expected = recorded
+    flat = np.concatenate(expected)
+    store = get_typestore(Stores.ROS2_JAZZY)
+    with Reader(out) as bag:
+        conns = {c.topic: c for c in bag.connections}
+        assert conns["/rm/w0/frame"].msgtype == "sensor_msgs/msg/Image"
+        assert conns["/rm/w0/frame"].msgcount == len(flat) and conns["/rm/w0/episode"].msgcount == 3
+        assert conns["/rm/w0/frame"].ext.offered_qos_profiles[0].depth == 1000
+        assert bag.start_time == 0
+        frames = []
+        for conn, stamp, raw in bag.messages(connections=[conns["/rm/w0/frame"]]):
+            msg = store.deserialize_cdr(raw, conn.msgtype)
+            assert stamp == msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+            frames.append(np.asarray(msg.data, np.uint8).reshape(1, msg.height, msg.width))
+    np.testing.assert_array_equal(np.stack(frames), flat)
+    with open(
+        out / "ip_0.mcap", "rb"
+    ) as fh:  # rosbag2's own record inside the file, for `ros2 bag info FILE`
+        records = {m.name: m.metadata for m in make_reader(fh).iter_metadata()}
+    inner = yaml.safe_load(records["rosbag2"]["serialized_metadata"])
+    assert inner == yaml.safe_load((out / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+
+
 def test_step_tags_mark_episode_boundaries(recorded):
     out, expected = recorded
     with open(out / "ip_0.mcap", "rb") as fh:
@@ -350,6 +378,41 @@ def test_import_compressed_image_bag_and_topic_choice(tmp_path):
         ImportConfig(sources=(str(bag),), out=str(out), env=ENV, topic="/right/compressed", progress=False)
     )
     np.testing.assert_array_equal(read_demo(out).frames, np.stack([expected_agent_frame(x) for x in rgbs]))
+
+
+def test_import_rosbag2_folder_written_by_another_tool(tmp_path):
+    """A rosbag2 folder (metadata.yaml v9 + MCAP) written by rosbags, as `ros2 bag record -s mcap` would."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    Image, Header, Time = (store.types[n] for n in ("sensor_msgs/msg/Image", "std_msgs/msg/Header",
+                                                    "builtin_interfaces/msg/Time"))  # fmt: skip
+    grays = [cv2.cvtColor(x, cv2.COLOR_RGB2GRAY) for x in _rgb_frames(8, 100, 100)]
+    bag = tmp_path / "recorded_by_ros2"
+    with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        conn = writer.add_connection("/cam/image_mono", "sensor_msgs/msg/Image", typestore=store)
+        for i, g in enumerate(grays):
+            stamp = 5 * 10**9 + i * 20_000_000  # 50 Hz: twice InvertedPendulum's control rate
+            header = Header(stamp=Time(sec=stamp // 10**9, nanosec=stamp % 10**9), frame_id="cam")
+            msg = Image(
+                header=header,
+                height=100,
+                width=100,
+                encoding="mono8",
+                is_bigendian=0,
+                step=100,
+                data=g.ravel(),
+            )
+            writer.write(conn, stamp, store.serialize_cdr(msg, conn.msgtype))
+    out = tmp_path / "imported"
+    info = import_demos(ImportConfig(sources=(str(bag),), out=str(out), env=ENV, progress=False))
+    np.testing.assert_array_equal(
+        read_demo(out).frames, np.stack([expected_agent_frame(g) for g in grays[::2]])
+    )
+    assert info.source["sources"][0]["keep_every"] == 2 and info.source["sources"][0]["fps"] == pytest.approx(
+        50
+    )
 
 
 def test_import_our_own_bag_keeps_its_episodes(tmp_path, recorded):

@@ -149,21 +149,20 @@ class TopicRecord:
     """offered QoS profiles (version-9 YAML form)"""
 
 
-def write_metadata(
-    folder: Path,
+def bag_information(
     *,
     files: Sequence[tuple[str, int, int, int]],
     topics: Sequence[TopicRecord],
     custom_data: dict[str, str] | None = None,
-) -> Path:
-    """Write ``folder/metadata.yaml`` as ``ros2 bag record`` (Jazzy) would.
+) -> dict:
+    """The ``rosbag2_bagfile_information`` mapping that ``ros2 bag record`` (Jazzy) writes.
 
     ``files``: (relative path, start ns, duration ns, message count) per storage file.
     """
     start = min((f[1] for f in files), default=0)
     end = max((f[1] + f[2] for f in files), default=0)
     count = sum(f[3] for f in files)
-    info = {
+    return {
         "version": METADATA_VERSION,
         "storage_identifier": STORAGE_ID,
         "duration": {"nanoseconds": end - start},
@@ -197,8 +196,19 @@ def write_metadata(
         "custom_data": dict(custom_data or {}),
         "ros_distro": ROS_DISTRO,
     }
+
+
+def mcap_metadata_record(information: dict) -> tuple[str, dict[str, str]]:
+    """The ``rosbag2`` metadata record rosbag2's MCAP plugin writes into the file itself (name, key/values):
+    the bag information as YAML, so that ``ros2 bag info FILE.mcap`` works without ``metadata.yaml``."""
+    text = yaml.safe_dump(information, sort_keys=False).rstrip("\n")
+    return "rosbag2", {"serialized_metadata": text, "ROS_DISTRO": ROS_DISTRO}
+
+
+def write_metadata(folder: Path, information: dict) -> Path:
+    """Write ``folder/metadata.yaml`` (fsynced) from :func:`bag_information`'s mapping."""
     path = folder / METADATA_FILE
-    text = yaml.safe_dump({"rosbag2_bagfile_information": info}, sort_keys=False)
+    text = yaml.safe_dump({"rosbag2_bagfile_information": information}, sort_keys=False)
     with open(path, "w") as fh:
         fh.write(text)
         fh.flush()

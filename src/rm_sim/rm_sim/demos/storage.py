@@ -377,12 +377,14 @@ class DemoWriter:
                     f"{self.out}: no episode was written: expected at least one episode with frames"
                 )
             info = self.info
+            information = self._bag_information(info)
             self._mcap.add_metadata(METADATA_RECORD, {"format": FORMAT, "demo": json.dumps(info.to_json())})
+            self._mcap.add_metadata(*bag_layout.mcap_metadata_record(information))
             self._mcap.finish()
             self._fh.flush()
             os.fsync(self._fh.fileno())
             self._fh.close()
-            self._write_rosbag_metadata(info)
+            bag_layout.write_metadata(self.tmp, information)
             _fsync_dir(self.tmp)
             self._publish()
         except BaseException:
@@ -391,7 +393,7 @@ class DemoWriter:
         self._finished = True
         return info
 
-    def _write_rosbag_metadata(self, info: DemoInfo) -> None:
+    def _bag_information(self, info: DemoInfo) -> dict:
         n = self.num_frames
         end = self.stamp_ns(n - 1) if n else 0
         topics = [
@@ -406,8 +408,8 @@ class DemoWriter:
             "relational_mimic.frame_rate_hz": repr(info.frame_rate_hz),
             "relational_mimic.frame_format": f"{info.encoding} {info.size}x{info.size}",
         }
-        bag_layout.write_metadata(
-            self.tmp, files=[(self.file_name, 0, end, total)], topics=topics, custom_data=custom
+        return bag_layout.bag_information(
+            files=[(self.file_name, 0, end, total)], topics=topics, custom_data=custom
         )
 
     def _publish(self) -> None:
