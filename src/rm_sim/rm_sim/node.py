@@ -1,0 +1,333 @@
+"""``SimNode``: the simulator as a ROS 2 node, a thin lockstep wrapper around N ``PixelEnv``s.
+
+The simulator is the time master. Environment ``e`` steps exactly once per action whose tag ``(env, ep, t)``
+equals its current frame's; anything else is ignored and counted: a *duplicate* (the action just applied, e.g.
+sent twice or answering a republished frame) or *out of date* (an older frame, or one that does not exist yet).
+Nothing is driven by ROS-time timers: a step happens when its action arrives. One steady-clock watchdog
+publishes each environment's first frame once a subscriber is there, and republishes a frame whose action has
+not arrived within ``action_timeout_s`` (counted; recovers from a lost message).
+
+At an episode end the frame carries ``status=terminated`` or ``status=truncated`` and takes no action: the node
+publishes the episode statistics, resets the environment and publishes ``t=0`` of the next episode. A reset
+request (``std_msgs/Int32`` on ``/rm/w{w}/reset``: an index, or -1 for all) does the same at once.
+
+Bad input never crashes the node and never steps an environment: a malformed action message (bad tag, wrong
+size, NaN/inf, unknown env index) or reset request is logged with what was wrong and counted in
+``actions_rejected``. In-range actions are clipped to the action space (``PixelEnv.check_action``).
+
+Stamps: ``header.stamp`` of a frame/state is that environment's simulation time since the node started
+(``steps * dt`` over all its episodes, so stamps never go back); ``/clock`` is the latest of them.
+
+Run: ``rm_sim --env Hopper-v5 --num-envs 4`` or ``python -m rm_sim --ros-args -p env:=Walker2d-v5``.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock as ClockMsg
+from sensor_msgs.msg import Image, JointState
+from std_msgs.msg import Int32
+
+from rm_msgs_py import qos
+from rm_msgs_py.config import from_ros_parameters, parse_args, to_dict
+from rm_msgs_py.convert import (
+    NS_PER_S,
+    FrameTag,
+    clock_msg,
+    frame_to_image,
+    msg_to_action,
+    state_to_msg,
+    stats_to_diagnostic,
+)
+from rm_msgs_py.errors import MessageValidationError
+from rm_msgs_py.runtime import run_node
+from rm_msgs_py.topics import Topics
+from rm_sim.config import SimConfig
+from rm_sim.env import ActionError, PixelEnv
+
+__all__ = ["SimConfig", "SimNode", "main"]
+
+COUNTERS = (
+    "actions_applied",
+    "actions_duplicate",
+    "actions_out_of_date",
+    "actions_rejected",
+    "frames_republished",
+    "resets_requested",
+    "episodes",
+)
+"""Counters kept by the node (attribute ``counters``, logged at shutdown, copied into every episode message)."""
+
+EPISODE_STATUS_NAME = "rm_sim/episode"
+"""``DiagnosticStatus.name`` of the episode statistics messages."""
+
+
+@dataclass
+class _Slot:
+    """Lockstep bookkeeping of one environment."""
+
+    env: PixelEnv
+    ep: int = 0
+    t: int = 0
+    steps_total: int = 0
+    last_applied: tuple[int, int] | None = None
+    frame_msg: Image | None = None
+    published_at: float | None = None  # monotonic time of the last publish of frame_msg; None = never
+
+
+class SimNode(Node):
+    """N MuJoCo environments in lockstep on ``/rm/w{worker}/action``; frames on ``/rm/w{worker}/frame``."""
+
+    def __init__(self, config: SimConfig | None = None, *, node_name: str = "rm_sim") -> None:
+        super().__init__(node_name)
+        overrides = to_dict(config) if config is not None else None
+        self.config = cfg = from_ros_parameters(self, SimConfig, overrides=overrides)
+        self.topics = Topics(cfg.worker)
+        self.counters: dict[str, int] = dict.fromkeys(COUNTERS, 0)
+        first = PixelEnv(
+            cfg.env,
+            seed=cfg.env_seed(0),
+            colors=cfg.colors,
+            size=cfg.size,
+            backend=cfg.render_backend,
+            occlusion=cfg.occlusion,
+        )
+        envs = [first] + [
+            PixelEnv(
+                cfg.env,
+                seed=cfg.env_seed(i),
+                colors=cfg.colors,
+                size=cfg.size,
+                occlusion=cfg.occlusion,
+                share_renderer_with=first,
+            )
+            for i in range(1, cfg.num_envs)
+        ]
+        self.spec = first.spec
+        self._dt_ns = self.spec.dt * NS_PER_S
+        self._slots = [_Slot(env=e) for e in envs]
+        self._clock_ns = 0
+
+        t = self.topics
+        self._frame_pub = self.create_publisher(Image, t.frame, qos.LOCKSTEP)
+        self._state_pub = (
+            self.create_publisher(JointState, t.state, qos.MONITOR) if cfg.publish_state else None
+        )
+        self._episode_pub = self.create_publisher(DiagnosticArray, t.episode, qos.MONITOR)
+        self._clock_pub = None
+        if cfg.clock_enabled:
+            self._clock_pub = self.create_publisher(ClockMsg, t.clock, qos.CLOCK)
+        self.create_subscription(JointState, t.action, self._on_action, qos.LOCKSTEP)
+        self.create_subscription(Int32, t.reset, self._on_reset, qos.MONITOR)
+
+        for index, slot in enumerate(self._slots):
+            frame, _ = slot.env.reset()
+            slot.frame_msg = self._frame_message_at(index, slot, frame, "running")
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        period = 0.05 if cfg.action_timeout_s == 0 else min(0.05, cfg.action_timeout_s / 4)
+        self._watchdog = self.create_timer(period, self._on_watchdog, clock=steady)
+        self.get_logger().info(
+            f"{cfg.env} x{cfg.num_envs} on {t.ns}: {cfg.colors}x{cfg.size}x{cfg.size} frames, "
+            f"backend {first._renderer.backend}, {self.spec.camera.description}; dt {self.spec.dt} s, "
+            f"time limit {self.spec.max_episode_steps} steps, seeds {cfg.seed}..{cfg.env_seed(cfg.num_envs - 1)}"
+        )
+
+    # ------------------------------------------------------------------------------------------------------
+    # public read-only views (tests, benchmarks)
+    # ------------------------------------------------------------------------------------------------------
+    @property
+    def envs(self) -> list[PixelEnv]:
+        """The environments, by index."""
+        return [s.env for s in self._slots]
+
+    def current_tag(self, env: int) -> FrameTag:
+        """The tag of environment ``env``'s current frame (the one waiting for an action)."""
+        s = self._slots[env]
+        return FrameTag(env=env, ep=s.ep, t=s.t)
+
+    def summary(self) -> str:
+        """One line with every counter."""
+        return ", ".join(f"{k}={v}" for k, v in self.counters.items())
+
+    # ------------------------------------------------------------------------------------------------------
+    # messages
+    # ------------------------------------------------------------------------------------------------------
+    def _stamp_ns(self, slot: _Slot) -> int:
+        return round(slot.steps_total * self._dt_ns)
+
+    def _publish_frame(self, slot: _Slot, msg: Image) -> None:
+        slot.frame_msg = msg
+        self._frame_pub.publish(msg)
+        slot.published_at = time.monotonic()
+
+    def _publish_state(self, index: int, slot: _Slot, status: str, reward: float | None) -> None:
+        env = slot.env
+        tag = FrameTag(env=index, ep=slot.ep, t=slot.t, status=status, reward=reward)
+        applied = env.action if slot.t > 0 else None
+        msg = state_to_msg(
+            env.data.qpos, env.data.qvel, applied, tag, self._stamp_ns(slot), self.spec.joint_names
+        )
+        self._state_pub.publish(msg)
+
+    def _publish_clock(self, slot: _Slot) -> None:
+        ns = self._stamp_ns(slot)
+        if ns > self._clock_ns:
+            self._clock_ns = ns
+            self._clock_pub.publish(clock_msg(ns))
+
+    def _publish_episode(self, index: int, slot: _Slot, ended_by: str) -> None:
+        env = slot.env
+        self.counters["episodes"] += 1
+        values = {
+            "env": index,
+            "ep": slot.ep,
+            "return": float(env.episode_return),
+            "length": int(env.elapsed_steps),
+            "terminated": bool(env.terminated),
+            "truncated": bool(env.truncated),
+            "ended_by": ended_by,
+            "env_id": self.spec.env_id,
+            "sim_time_s": self._stamp_ns(slot) / NS_PER_S,
+            **self.counters,
+        }
+        self._episode_pub.publish(
+            stats_to_diagnostic(EPISODE_STATUS_NAME, values, self._stamp_ns(slot), self.spec.env_id)
+        )
+
+    def _start_episode(self, index: int, slot: _Slot) -> None:
+        frame, _ = slot.env.reset()
+        slot.ep += 1
+        slot.t = 0
+        slot.last_applied = None
+        self._publish_frame(slot, self._frame_message_at(index, slot, frame, "running"))
+        if self._state_pub is not None:
+            self._publish_state(index, slot, "running", None)
+
+    def _frame_message_at(self, index: int, slot: _Slot, frame: np.ndarray, status: str) -> Image:
+        tag = FrameTag(env=index, ep=slot.ep, t=slot.t, status=status)
+        return frame_to_image(frame, self._stamp_ns(slot), tag.encode())
+
+    # ------------------------------------------------------------------------------------------------------
+    # callbacks
+    # ------------------------------------------------------------------------------------------------------
+    def _reject(self, what: str) -> None:
+        self.counters["actions_rejected"] += 1
+        self.get_logger().error(
+            f"rejected action ({self.counters['actions_rejected']} so far): {what}; no step taken"
+        )
+
+    def _on_action(self, msg: JointState) -> None:
+        try:
+            tag, action = msg_to_action(msg, self.spec.action_dim)
+        except MessageValidationError as exc:
+            self._reject(str(exc))
+            return
+        index = tag.env
+        if index >= len(self._slots):
+            self._reject(
+                f"action tag {msg.header.frame_id!r} names env {index}: expected 0..{len(self._slots) - 1}"
+            )
+            return
+        slot = self._slots[index]
+        key = (tag.ep, tag.t)
+        if key != (slot.ep, slot.t):
+            self._ignore(index, slot, key)
+            return
+        try:
+            frame, reward, terminated, truncated, _ = slot.env.step(action)
+        except ActionError as exc:
+            self._reject(str(exc))
+            return
+        self.counters["actions_applied"] += 1
+        slot.last_applied = key
+        slot.t += 1
+        slot.steps_total += 1
+        status = "terminated" if terminated else "truncated" if truncated else "running"
+        self._publish_frame(slot, self._frame_message_at(index, slot, frame, status))
+        if self._state_pub is not None:
+            self._publish_state(index, slot, status, reward)
+        if self._clock_pub is not None:
+            self._publish_clock(slot)
+        if terminated or truncated:
+            self._publish_episode(index, slot, status)
+            self._start_episode(index, slot)
+
+    def _ignore(self, index: int, slot: _Slot, key: tuple[int, int]) -> None:
+        current = (slot.ep, slot.t)
+        if key == slot.last_applied:
+            name, why = "actions_duplicate", "the action for this frame was already applied"
+        elif key < current:
+            name, why = (
+                "actions_out_of_date",
+                f"the frame is older than the current one ep={current[0]} t={current[1]}",
+            )
+        else:
+            name, why = "actions_out_of_date", f"no such frame yet (current ep={current[0]} t={current[1]})"
+        self.counters[name] += 1
+        self.get_logger().warning(
+            f"ignored action env={index} ep={key[0]} t={key[1]}: {why} ({name}={self.counters[name]})",
+            throttle_duration_sec=1.0,
+        )
+
+    def _on_reset(self, msg: Int32) -> None:
+        n = len(self._slots)
+        which = int(msg.data)
+        if which != -1 and not (0 <= which < n):
+            self.counters["actions_rejected"] += 1
+            self.get_logger().error(
+                f"rejected reset request {which}: expected an env index 0..{n - 1} or -1 for all; nothing reset"
+            )
+            return
+        for index in range(n) if which == -1 else (which,):
+            slot = self._slots[index]
+            self.counters["resets_requested"] += 1
+            if slot.env.elapsed_steps > 0:
+                self._publish_episode(index, slot, "reset")
+            self._start_episode(index, slot)
+
+    def _on_watchdog(self) -> None:
+        now = time.monotonic()
+        timeout = self.config.action_timeout_s
+        for slot in self._slots:
+            if slot.published_at is None:
+                if self._frame_pub.get_subscription_count() > 0:
+                    self._publish_frame(slot, slot.frame_msg)
+            elif timeout > 0 and now - slot.published_at > timeout:
+                self.counters["frames_republished"] += 1
+                self._publish_frame(slot, slot.frame_msg)
+
+    def destroy_node(self) -> None:
+        self.get_logger().info(f"stopping: {self.summary()}")
+        for slot in reversed(self._slots):
+            slot.env.close()
+        super().destroy_node()
+
+
+def split_ros_args(argv: Sequence[str]) -> tuple[list[str], list[str]]:
+    """(our ``--flags``, everything from ``--ros-args`` on) of a command line (without the program name)."""
+    argv = list(argv)
+    if "--ros-args" in argv:
+        i = argv.index("--ros-args")
+        return argv[:i], argv[i:]
+    return argv, []
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``rm_sim [--env ID --num-envs N ...] [--ros-args -p name:=value ...]``: flags set defaults, ROS parameters
+    override them."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    flags, ros_args = split_ros_args(argv)
+    config = parse_args(SimConfig, flags, prog="rm_sim") if flags else None
+    return run_node(lambda: SimNode(config), ["rm_sim", *ros_args])
+
+
+if __name__ == "__main__":
+    sys.exit(main())
