@@ -2,14 +2,14 @@
 
 The source of truth for every default and help text is the node's own dataclass:
 
-- ``rm_sim.node.SimNodeConfig`` (simulator), ``rm_policy.node.PolicyNodeConfig`` (policy),
+- ``rm_sim.config.SimConfig`` (simulator), ``rm_policy.node.PolicyNodeConfig`` (policy),
   ``rm_discriminator.node.LearnerNodeConfig`` (learner/discriminator node);
 - :class:`RunConfig` (below) holds only what the user chooses for the run as a whole (environment, variant,
   k, demonstrations, budget, seed, ...) and the orchestrator's own settings (supervision, output folder).
 
 :func:`compose` maps the run's choices onto every node config that has a field of that meaning (e.g. ``env``
 -> ``env_id``, ``envs`` -> ``num_envs``), then applies the per-node sections of the YAML file (``sim:``,
-``policy:``, ``learner:``), and builds each dataclass, so that its ``__post_init__`` validates the values
+``policy:``, ``learner:``; ``algo:`` and ``ppo:`` for the learner's hyperparameters), and builds each dataclass, so that its ``__post_init__`` validates the values
 before any process starts. The composed configs are written to the run folder as ROS parameter files
 (``params/<node>_w<worker>.yaml``), which the node processes read with ``--ros-args --params-file``.
 
@@ -36,9 +36,13 @@ DEVICES = ("auto", "cpu", "cuda")
 
 NODE_SECTIONS = ("sim", "policy", "learner")
 """The per-node sections a ``--config`` YAML file may contain, besides RunConfig's own keys."""
+ALGO_SECTIONS = ("algo", "ppo")
+"""Sections for the learner's algorithm: ``algo:`` = rm_discriminator.learner.LearnerConfig keys, ``ppo:`` =
+rm_discriminator.ppo.PPOConfig keys (written to ``params/algo.yaml``, the learner node's ``algo_file``)."""
+SECTIONS = NODE_SECTIONS + ALGO_SECTIONS
 
 NODE_CONFIGS = {
-    "sim": ("rm_sim.node", "SimNodeConfig"),
+    "sim": ("rm_sim.config", "SimConfig"),
     "policy": ("rm_policy.node", "PolicyNodeConfig"),
     "learner": ("rm_discriminator.node", "LearnerNodeConfig"),
 }
@@ -172,24 +176,49 @@ def node_values(cls: type, shared: Mapping[str, Any], section: Mapping[str, Any]
 def compose(
     run: RunConfig, run_dir: Path, sections: Mapping[str, Mapping[str, Any]] | None = None
 ) -> list[dict[str, Any]]:
-    """One ``{"sim": cfg, "policy": cfg, "learner": cfg}`` per worker, every config built (= validated)."""
+    """One ``{"sim": cfg, "policy": cfg, "learner": cfg}`` per worker, every config built (= validated).
+
+    The ``algo:`` / ``ppo:`` sections are validated here too (against each learner's config) and are passed to
+    the learner as ``algo_file = <run_dir>/params/algo.yaml`` (written by run_system before the nodes start).
+    """
     sections = dict(sections or {})
-    unknown = sorted(set(sections) - set(NODE_SECTIONS))
+    unknown = sorted(set(sections) - set(SECTIONS))
     if unknown:
         raise ConfigError(
-            f"unknown section(s) {', '.join(unknown)} in the configuration: expected {', '.join(NODE_SECTIONS)}"
+            f"unknown section(s) {', '.join(unknown)} in the configuration: expected {', '.join(SECTIONS)}"
         )
     _check_env_and_variant(run)
     classes = {node: load_node_class(node) for node in NODE_SECTIONS}
+    has_algo = any(sections.get(s) for s in ALGO_SECTIONS)
     workers = []
     for w in range(run.learners):
         shared = shared_values(run, w, run_dir)
         group = {}
         for node, cls in classes.items():
             values = node_values(cls, shared, sections.get(node))
+            if node == "learner" and has_algo:
+                values.setdefault("algo_file", str(algo_file_path(run_dir)))
             group[node] = from_dict(cls, values, source=f"the {node} configuration")
+        if has_algo:
+            from rm_discriminator.node import algo_configs_from
+
+            algo_configs_from(group["learner"], sections.get("algo") or {}, sections.get("ppo") or {})
         workers.append(group)
     return workers
+
+
+def algo_file_path(run_dir: Path) -> Path:
+    """Where the learner's algorithm sections are written for the learner node."""
+    return Path(run_dir) / "params" / "algo.yaml"
+
+
+def algo_yaml(sections: Mapping[str, Mapping[str, Any]]) -> str:
+    """The learner's ``algo_file``: sections ``learner:`` (from ``algo:``) and ``ppo:``."""
+    import yaml
+
+    return yaml.safe_dump(
+        {"learner": dict(sections.get("algo") or {}), "ppo": dict(sections.get("ppo") or {})}, sort_keys=False
+    )
 
 
 def _check_env_and_variant(run: RunConfig) -> None:
@@ -238,7 +267,7 @@ def read_config_file(path: str | Path) -> tuple[dict[str, Any], dict[str, dict[s
             f"config file {p}: expected a mapping of key: value pairs, got {type(data).__name__}"
         )
     sections = {}
-    for node in NODE_SECTIONS:
+    for node in SECTIONS:
         sec = data.pop(node, None) or {}
         if not isinstance(sec, dict):
             raise ConfigError(f"config file {p}: section {node!r} must be a mapping of key: value pairs")

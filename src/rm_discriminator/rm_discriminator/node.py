@@ -1,0 +1,629 @@
+"""LearnerNode: Algorithm 1 (rm_discriminator.learner) behind ROS topics.
+
+Subscribes (worker ``w``): ``/rm/w{w}/frame`` (simulator), ``/rm/w{w}/action`` (policy: action, version, log-prob),
+``/rm/w{w}/episode`` (true returns, for monitoring only). Publishes: ``/rm/w{w}/policy_weights`` (safetensors +
+version, reliable + transient local depth 1: a policy that starts late gets the current weights) and
+``/rm/w{w}/metrics`` (DiagnosticArray, namespaced keys ``charts/ losses/ disc/ ppo/ reward/``), and reset
+requests on ``/rm/w{w}/reset`` for environments whose episode start it has not seen.
+
+Threads: the ROS callbacks only validate messages and hand them to the :class:`RolloutBuffer` (under a lock).
+The Algorithm-1 update runs in a training thread; the executor keeps draining the subscriptions meanwhile.
+Iteration ``i``: the buffer fills with ``c_max`` transitions made by policy version ``i`` (stale ones are
+discarded, see rm_discriminator.rollout_buffer), the training thread runs ``Learner.update``, then publishes
+version ``i + 1``. When the policy node's per-version quota is spent and a transition went missing (a restarted
+simulator, a late action), the same weights are published again after ``regrant_s`` seconds without progress,
+which gives the policy a new quota.
+
+Files in ``run_dir`` (worker 0; worker w > 0 under ``workers/w{w}/``): ``metrics.jsonl`` and ``metrics.csv`` (one
+row per iteration), ``tensorboard/``, ``checkpoints/`` (every ``checkpoint_every`` iterations and on
+shutdown), ``status.json`` (progress; ``done: true`` when the budget is spent). At start-up the node resumes
+from the latest checkpoint in its folder, if any (metrics rows after it are dropped: the run continues from
+exactly that state).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rm_msgs_py.config import check_choice, check_range, from_ros_parameters
+from rm_msgs_py.errors import ConfigError, MessageValidationError
+
+DEVICES = ("auto", "cpu", "cuda")
+
+
+@dataclass
+class LearnerNodeConfig:
+    """Learner/discriminator node: rollouts from the topics, Algorithm 1, versioned weights and metrics."""
+
+    worker: int = 0
+    """Worker index: the node uses the topics under /rm/w{worker}/ and is learner rank {worker}."""
+    world_size: int = 1
+    """Number of learners averaging gradients (torch.distributed, env:// rendezvous: MASTER_ADDR/MASTER_PORT)."""
+    env_id: str = "Hopper-v5"
+    """Environment id (action size; the default demonstrations)."""
+    variant: str = "rm-nl-nl"
+    """Network variant: baseline, rm-l-l, rm-l-nl or rm-nl-nl."""
+    k: int = 4
+    """Frames per stacked state."""
+    colors: int = 1
+    """Colour channels per frame: 1 grayscale or 3 RGB."""
+    size: int = 84
+    """Frame height and width in pixels."""
+    num_envs: int = 1
+    """Environments of this worker's simulator."""
+    demos: str = "default"
+    """Demonstration folder, or 'default' for the shipped expert's demos of env_id (generated on first use)."""
+    num_demos: int = 8
+    """Demonstration episodes used (the first N)."""
+    steps: int = 36_864
+    """Training budget in environment steps, all learners together; the node exits when it is spent."""
+    c_max: int = 1024
+    """Transitions per rollout (Algorithm 1's c_max), all environments of this worker together."""
+    reward_mode: str = "gail"
+    """gail (learned reward, Algorithm 1), env (plain RL: needs true rewards, not sent over ROS) or constant."""
+    algo_file: str = ""
+    """YAML file with sections learner: (rm_discriminator.learner.LearnerConfig) and ppo: (PPOConfig) for the
+    remaining hyperparameters; empty = their defaults."""
+    seed: int = 0
+    """Seed of the networks and the learner's random draws."""
+    device: str = "auto"
+    """Torch device: auto (CUDA when present), cpu or cuda."""
+    run_dir: str = ""
+    """Run folder for metrics, TensorBoard, checkpoints and status; empty = write nothing (tests, monitoring)."""
+    checkpoint_every: int = 5
+    """Checkpoint every N iterations (and on shutdown)."""
+    regrant_s: float = 5.0
+    """Seconds without a new transition (not training, rollout incomplete) before the weights are re-sent."""
+    torch_threads: int = 0
+    """CPU threads of the learner (torch.set_num_threads); 0 = torch's default."""
+
+    def __post_init__(self) -> None:
+        from rm_policy.variants import get_variant
+        from rm_sim.envs import check_env_id
+
+        check_range("worker", self.worker, 0)
+        check_range("world_size", self.world_size, 1)
+        if self.worker >= self.world_size:
+            raise ConfigError(
+                f"invalid worker {self.worker}: expected 0 <= worker < world_size={self.world_size}"
+            )
+        check_env_id(self.env_id)
+        get_variant(self.variant)
+        check_range("k", self.k, 1, 64)
+        check_choice("colors", self.colors, (1, 3))
+        check_range("size", self.size, 8, 1024)
+        check_range("num_envs", self.num_envs, 1, 256)
+        check_range("num_demos", self.num_demos, 1)
+        check_range("steps", self.steps, 1)
+        check_range("c_max", self.c_max, 1)
+        check_choice("reward_mode", self.reward_mode, ("gail", "env", "constant"))
+        if self.reward_mode == "env":
+            raise ConfigError(
+                "invalid reward_mode 'env' for the learner node: the true reward is not sent to the learner over "
+                "ROS (imitation never sees it); expected gail or constant"
+            )
+        check_range("seed", self.seed, 0)
+        check_choice("device", self.device, DEVICES)
+        check_range("checkpoint_every", self.checkpoint_every, 1)
+        check_range("regrant_s", self.regrant_s, 0.1)
+        check_range("torch_threads", self.torch_threads, 0, 256)
+        if self.c_max % self.num_envs:
+            raise ConfigError(
+                f"invalid c_max {self.c_max}: expected a multiple of num_envs={self.num_envs} (a rollout holds "
+                "the same number of steps of every environment)"
+            )
+        if self.demos != "default" and not Path(self.demos).expanduser().exists():
+            raise ConfigError(
+                f"invalid demos {self.demos!r}: no such folder; expected a demo folder or 'default'"
+            )
+
+    @property
+    def steps_per_env(self) -> int:
+        """Steps of each environment in one rollout, T = c_max / num_envs."""
+        return self.c_max // self.num_envs
+
+    @property
+    def rollout_steps(self) -> int:
+        """Transitions per policy version: the policy node's steps_per_version."""
+        return self.c_max
+
+    @property
+    def out_dir(self) -> Path | None:
+        """This worker's folder inside run_dir (worker 0: run_dir itself), or None."""
+        if not self.run_dir:
+            return None
+        root = Path(self.run_dir)
+        return root if self.worker == 0 else root / "workers" / f"w{self.worker}"
+
+
+def algo_configs(cfg: LearnerNodeConfig):
+    """(LearnerConfig, PPOConfig) from the node config and its algo_file."""
+    learner_values: dict[str, Any] = {}
+    ppo_values: dict[str, Any] = {}
+    if cfg.algo_file:
+        import yaml
+
+        path = Path(cfg.algo_file)
+        if not path.is_file():
+            raise ConfigError(
+                f"invalid algo_file {cfg.algo_file!r}: no such file; expected a YAML file with sections learner: "
+                "and ppo:, or empty"
+            )
+        data = yaml.safe_load(path.read_text()) or {}
+        unknown = sorted(set(data) - {"learner", "ppo"})
+        if unknown:
+            raise ConfigError(
+                f"algo_file {cfg.algo_file}: unknown section(s) {', '.join(unknown)}; expected learner: and ppo:"
+            )
+        learner_values = dict(data.get("learner") or {})
+        ppo_values = dict(data.get("ppo") or {})
+    return algo_configs_from(cfg, learner_values, ppo_values)
+
+
+OWNED_BY_NODE = ("variant", "k", "colors", "c_max", "reward_mode", "total_steps", "device", "seed")
+"""LearnerConfig keys that come from the node (run) configuration, not from the algo section."""
+
+
+def algo_configs_from(cfg: LearnerNodeConfig, learner_values: dict[str, Any], ppo_values: dict[str, Any]):
+    """(LearnerConfig, PPOConfig): the node's values for OWNED_BY_NODE, the given sections for the rest."""
+    from rm_discriminator.learner import LearnerConfig
+    from rm_discriminator.ppo import PPOConfig
+    from rm_msgs_py.config import from_dict
+
+    clash = sorted(set(OWNED_BY_NODE) & set(learner_values))
+    if clash:
+        raise ConfigError(
+            f"algo keys {', '.join(clash)} are set by the run configuration (run_system.py flags or the learner: "
+            "section: steps, c_max, reward_mode, ...); remove them from the algo: section"
+        )
+    values = dict(learner_values)
+    values.update(
+        variant=cfg.variant,
+        k=cfg.k,
+        colors=cfg.colors,
+        c_max=cfg.c_max,
+        reward_mode=cfg.reward_mode,
+        total_steps=max(1, cfg.steps // cfg.world_size),
+        device=cfg.device,
+        seed=cfg.seed,
+    )
+    return (
+        from_dict(LearnerConfig, values, source="the algo: section (LearnerConfig)"),
+        from_dict(PPOConfig, dict(ppo_values), source="the ppo: section (PPOConfig)"),
+    )
+
+
+# ----------------------------------------------------------------------------------------------------------
+# checkpoint files: checkpoints/iter_<iteration>.safetensors (rm_discriminator.checkpoint format)
+# ----------------------------------------------------------------------------------------------------------
+CHECKPOINT_GLOB = "iter_*.safetensors"
+KEEP_CHECKPOINTS = 3
+
+
+def checkpoint_path(folder: Path, iteration: int) -> Path:
+    """The checkpoint file of ``iteration`` in ``folder``."""
+    return Path(folder) / f"iter_{int(iteration):07d}.safetensors"
+
+
+def latest_checkpoint(folder: Path) -> Path | None:
+    """The checkpoint of the highest iteration in ``folder``, or None."""
+    files = sorted(Path(folder).glob(CHECKPOINT_GLOB)) if Path(folder).is_dir() else []
+    return files[-1] if files else None
+
+
+# ----------------------------------------------------------------------------------------------------------
+# metrics files
+# ----------------------------------------------------------------------------------------------------------
+class MetricsLog:
+    """metrics.jsonl (append, one row per iteration), metrics.csv (rewritten from it), TensorBoard."""
+
+    def __init__(self, folder: Path, keep_until_iteration: int) -> None:
+        self.folder = folder
+        folder.mkdir(parents=True, exist_ok=True)
+        self.jsonl = folder / "metrics.jsonl"
+        self.csv = folder / "metrics.csv"
+        self.rows = [
+            r for r in _read_jsonl(self.jsonl) if r.get("charts/iteration", 0) <= keep_until_iteration
+        ]
+        _atomic_write(self.jsonl, "".join(json.dumps(r) + "\n" for r in self.rows))
+        self._write_csv()
+        from torch.utils.tensorboard import SummaryWriter
+
+        step = int(self.rows[-1]["charts/global_step"]) if self.rows else 0
+        self.tb = SummaryWriter(str(folder / "tensorboard"), purge_step=step + 1 if self.rows else None)
+
+    def append(self, row: dict[str, Any]) -> None:
+        self.rows.append(row)
+        with open(self.jsonl, "a") as f:
+            f.write(json.dumps(row) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        self._write_csv()
+        step = int(row["charts/global_step"])
+        for key, value in row.items():
+            if isinstance(value, int | float) and not isinstance(value, bool) and "/" in key:
+                self.tb.add_scalar(key, value, step)
+        self.tb.flush()
+
+    def _write_csv(self) -> None:
+        keys: list[str] = []
+        for r in self.rows:
+            keys.extend(k for k in r if k not in keys)
+        tmp = self.csv.with_name(self.csv.name + ".tmp")
+        with open(tmp, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=keys)
+            writer.writeheader()
+            writer.writerows(self.rows)
+        os.replace(tmp, self.csv)
+
+    def close(self) -> None:
+        self.tb.close()
+
+
+def _read_jsonl(path: Path) -> list[dict[str, Any]]:
+    if not path.is_file():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except ValueError:
+            continue  # a torn last line from a killed process
+    return rows
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# the node
+# ----------------------------------------------------------------------------------------------------------
+try:
+    from rclpy.node import Node as _RosNode
+except ImportError:  # pragma: no cover
+    _RosNode = object
+
+
+class LearnerNode(_RosNode):
+    """ROS 2 node running Algorithm 1 on the transitions of one simulator/policy worker."""
+
+    def __init__(self, config: LearnerNodeConfig | None = None, **node_kwargs) -> None:
+        super().__init__("rm_learner", **node_kwargs)
+        from diagnostic_msgs.msg import DiagnosticArray
+        from sensor_msgs.msg import Image, JointState
+        from std_msgs.msg import Int32, UInt8MultiArray
+
+        from rm_msgs_py import qos
+        from rm_msgs_py.topics import Topics
+
+        self.config = cfg = config if config is not None else from_ros_parameters(self, LearnerNodeConfig)
+        self.topics = t = Topics(cfg.worker)
+        self._lock = threading.Lock()
+        self._wake = threading.Condition(self._lock)
+        self._stop = False
+        self._training = False
+        self._ready_to_learn = False
+        self.returns: deque[float] = deque(maxlen=10)
+        self.lengths: deque[int] = deque(maxlen=10)
+        self.episodes_seen = 0
+        self.bad_messages = 0
+        # subscriptions first: frames that arrive while the networks are built wait in the reader queues
+        self.create_subscription(Image, t.frame, self._on_frame, qos.LOCKSTEP)
+        self.create_subscription(JointState, t.action, self._on_action, qos.LOCKSTEP)
+        self.create_subscription(DiagnosticArray, t.episode, self._on_episode, qos.MONITOR)
+        self._weights_pub = self.create_publisher(UInt8MultiArray, t.policy_weights, qos.LATCHED)
+        self._metrics_pub = self.create_publisher(DiagnosticArray, t.metrics, qos.MONITOR)
+        self._reset_pub = self.create_publisher(Int32, t.reset, qos.MONITOR)
+
+        self._build()
+        self.publish_weights()
+        self._thread = threading.Thread(target=self._train_loop, name="learner-training", daemon=True)
+        self._thread.start()
+        self.create_timer(1.0, self._on_timer)
+        self.get_logger().info(
+            f"learner {cfg.variant} k={cfg.k} c_max={cfg.c_max} on {self.learner.device}: version {self.version}, "
+            f"step {self.global_step}/{cfg.steps}; demos {self.demo_path} ({len(self.demos)} stacked states)"
+        )
+
+    # ------------------------------------------------------------------ construction
+    def _build(self) -> None:
+        import torch
+
+        from rm_discriminator import distributed
+        from rm_discriminator.learner import Learner
+        from rm_discriminator.rollout_buffer import RolloutBuffer
+        from rm_msgs_py.runtime import resolve_device, set_random_seed
+        from rm_sim.envs import get_spec
+
+        cfg = self.config
+        set_random_seed(cfg.seed)
+        if cfg.torch_threads:
+            torch.set_num_threads(cfg.torch_threads)
+        spec = get_spec(cfg.env_id)
+        self.action_dim = spec.action_dim
+        device = resolve_device(cfg.device)
+        self.group = distributed.init_learners(cfg.worker, cfg.world_size, device=device)
+        learner_cfg, ppo_cfg = algo_configs(cfg)
+        self.learner = Learner(learner_cfg, self.action_dim, ppo=ppo_cfg, group=self.group)
+        self.demos = self._load_demos()
+        self.version = 0
+        self.global_step = 0
+        self.started = time.monotonic()
+        self.last_checkpoint_iteration = -1
+        out = cfg.out_dir
+        self.checkpoint_dir = out / "checkpoints" if out else None
+        resumed = self._resume()
+        self.metrics_log = MetricsLog(out, self.learner.iteration) if out else None
+        self.buffer = RolloutBuffer(
+            cfg.num_envs, cfg.k, (cfg.colors, cfg.size, cfg.size), self.action_dim, cfg.steps_per_env
+        )
+        self.buffer.set_version(self.version)
+        self._last_progress = time.monotonic()
+        self._last_regrant = time.monotonic()
+        self._reset_sent: dict[int, float] = {}
+        self._steps_at_start = self.global_step
+        if resumed:
+            self.get_logger().info(
+                f"resumed from {resumed} at iteration {self.version}, step {self.global_step}"
+            )
+
+    def _load_demos(self):
+        from rm_sim.demos import DemoDataset, default_demos
+
+        cfg = self.config
+        path = (
+            default_demos(cfg.env_id, cfg.colors) if cfg.demos == "default" else Path(cfg.demos).expanduser()
+        )
+        self.demo_path = path
+        return DemoDataset(path, cfg.k, cfg.num_demos, colors=cfg.colors)
+
+    # ------------------------------------------------------------------ checkpoints
+    def _resume(self) -> str | None:
+        from rm_discriminator.checkpoint import restore_learner
+
+        path = latest_checkpoint(self.checkpoint_dir) if self.checkpoint_dir else None
+        if path is None:
+            return None
+        extra = restore_learner(path, self.learner)
+        self.version = int(extra.get("version", self.learner.iteration))
+        self.global_step = int(extra.get("global_step", self.learner.env_steps * self.config.world_size))
+        self.last_checkpoint_iteration = self.learner.iteration
+        return str(path)
+
+    def save_checkpoint(self) -> Path | None:
+        """Checkpoint the learner's state (atomic write; rm_discriminator.checkpoint), keep the last 3."""
+        from rm_discriminator.checkpoint import save_learner
+
+        if self.checkpoint_dir is None or self.learner.iteration == self.last_checkpoint_iteration:
+            return None
+        self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
+        extra = {"version": self.version, "global_step": self.global_step, "env_id": self.config.env_id}
+        path = save_learner(
+            checkpoint_path(self.checkpoint_dir, self.learner.iteration), self.learner, extra=extra
+        )
+        self.last_checkpoint_iteration = self.learner.iteration
+        for old in sorted(self.checkpoint_dir.glob(CHECKPOINT_GLOB))[:-KEEP_CHECKPOINTS]:
+            old.unlink(missing_ok=True)
+        self._write_status(done=self.global_step >= self.config.steps)
+        return path
+
+    def _write_status(self, done: bool) -> None:
+        out = self.config.out_dir
+        if out is None:
+            return
+        status = {
+            "done": bool(done),
+            "global_step": self.global_step,
+            "iteration": self.learner.iteration,
+            "version": self.version,
+            "checkpoint_iteration": self.last_checkpoint_iteration,
+            "time": time.time(),
+        }
+        _atomic_write(out / "status.json", json.dumps(status, indent=1))
+
+    # ------------------------------------------------------------------ publishing
+    def publish_weights(self) -> None:
+        from rm_msgs_py.convert import weights_to_msg
+
+        msg = weights_to_msg(self.learner.policy_state_dict(), self.version, {"variant": self.config.variant})
+        self._weights_pub.publish(msg)
+        self._last_regrant = time.monotonic()
+
+    def _publish_metrics(self, name: str, values: dict[str, Any]) -> None:
+        from rm_msgs_py.convert import stats_to_diagnostic
+
+        self._metrics_pub.publish(
+            stats_to_diagnostic(
+                name, values, self.get_clock().now().nanoseconds, f"learner-w{self.config.worker}"
+            )
+        )
+
+    # ------------------------------------------------------------------ callbacks (no heavy work)
+    def _on_frame(self, msg) -> None:
+        from rm_msgs_py.convert import image_to_frame, parse_frame_tag
+
+        cfg = self.config
+        try:
+            tag = parse_frame_tag(msg.header.frame_id)
+            if not 0 <= tag.env < cfg.num_envs:
+                raise MessageValidationError(f"frame for env {tag.env}: expected 0 <= env < {cfg.num_envs}")
+            frame = image_to_frame(msg, colors=cfg.colors, size=cfg.size)
+        except MessageValidationError as exc:
+            self.bad_messages += 1
+            self.get_logger().warning(f"rejected frame: {exc}", throttle_duration_sec=5.0)
+            return
+        with self._wake:
+            before = self.buffer.ready_counts()
+            self.buffer.add_frame(tag.env, tag.ep, tag.t, tag.status, frame)
+            self._after_input(before)
+
+    def _on_action(self, msg) -> None:
+        from rm_msgs_py.convert import msg_to_action
+
+        try:
+            tag, action = msg_to_action(msg, self.action_dim)
+            if not 0 <= tag.env < self.config.num_envs:
+                raise MessageValidationError(
+                    f"action for env {tag.env}: expected 0 <= env < {self.config.num_envs}"
+                )
+        except MessageValidationError as exc:
+            self.bad_messages += 1
+            self.get_logger().warning(f"rejected action: {exc}", throttle_duration_sec=5.0)
+            return
+        with self._wake:
+            before = self.buffer.ready_counts()
+            self.buffer.add_action(tag.env, tag.ep, tag.t, tag.version, tag.log_prob, action)
+            self._after_input(before)
+
+    def _after_input(self, before: list[int]) -> None:
+        if self.buffer.ready_counts() != before:
+            self._last_progress = time.monotonic()
+        if self.buffer.ready:
+            self._wake.notify_all()
+
+    def _on_episode(self, msg) -> None:
+        from rm_msgs_py.convert import diagnostic_to_stats
+
+        try:
+            _name, values = diagnostic_to_stats(msg)
+        except MessageValidationError:
+            self.bad_messages += 1
+            return
+        if values.get("ended_by") == "reset":
+            return  # cut short by a reset request: not a return of the policy
+        if "return" in values:
+            self.returns.append(float(values["return"]))
+            self.lengths.append(int(values.get("length", 0)))
+            self.episodes_seen += 1
+
+    def _on_timer(self) -> None:
+        from std_msgs.msg import Int32
+
+        now = time.monotonic()
+        with self._lock:
+            training = self._training
+            unsynced = self.buffer.unsynced_envs()
+            stalled = (
+                not training and not self.buffer.ready and now - self._last_progress > self.config.regrant_s
+            )
+            counts = self.buffer.ready_counts()
+        # environments whose episode start this learner did not see: ask the simulator to restart them
+        for e in unsynced:
+            if now - self._reset_sent.get(e, 0.0) > 3.0:
+                self._reset_pub.publish(Int32(data=e))
+                self._reset_sent[e] = now
+        if stalled and now - self._last_regrant > self.config.regrant_s:
+            self.get_logger().info(
+                f"no new transition for {self.config.regrant_s:g} s ({sum(counts)}/{self.config.c_max} collected): "
+                f"re-sending weights v={self.version}"
+            )
+            self.publish_weights()
+            self._last_progress = now
+        self._publish_metrics("progress", self._chart_values())
+
+    def _chart_values(self) -> dict[str, Any]:
+        elapsed = max(time.monotonic() - self.started, 1e-9)
+        values: dict[str, Any] = {
+            "charts/global_step": self.global_step,
+            "charts/iteration": self.learner.iteration,
+            "charts/policy_version": self.version,
+            "charts/steps_per_s": (self.global_step - self._steps_at_start) / elapsed,
+            "charts/episodes": self.episodes_seen,
+            "charts/stale_transitions": self.buffer.counters["stale"],
+            "charts/unsynced_frames": self.buffer.counters["unsynced"],
+            "charts/bad_messages": self.bad_messages,
+        }
+        if self.returns:
+            values["charts/episode_return"] = float(np.mean(self.returns))
+            values["charts/episode_length"] = float(np.mean(self.lengths))
+        if self._last_metrics:
+            for key in ("disc/accuracy", "disc/accuracy_expert", "disc/accuracy_agent"):
+                if key in self._last_metrics:
+                    values[key] = self._last_metrics[key]
+        return values
+
+    _last_metrics: dict[str, float] = {}
+
+    # ------------------------------------------------------------------ training thread
+    def _train_loop(self) -> None:
+        from rm_discriminator import distributed
+
+        cfg = self.config
+        while True:
+            with self._wake:
+                while not self._stop and not self.buffer.ready:
+                    self._wake.wait(0.5)
+                if self._stop:
+                    return
+                rollout = self.buffer.pop_rollout()
+                self._training = True
+            try:
+                metrics = self.learner.update(rollout, self.demos)
+                metrics = distributed.mean_metrics(metrics)
+            except Exception as exc:  # a broken update must not leave a silently idle learner
+                self.get_logger().fatal(f"learner update failed: {type(exc).__name__}: {exc}")
+                self._training = False
+                os._exit(1)  # the supervisor restarts the learner from its last checkpoint
+            with self._wake:
+                self.version = self.learner.iteration
+                self.global_step = self.learner.env_steps * cfg.world_size
+                self.buffer.set_version(self.version)
+                self._training = False
+                self._last_progress = time.monotonic()
+            self.publish_weights()
+            self._last_metrics = dict(metrics)
+            row = {**metrics, **self._chart_values(), "charts/wall_time_s": time.time()}
+            self._publish_metrics("learner", row)
+            if self.metrics_log is not None:  # each worker in its own folder
+                self.metrics_log.append(row)
+            done = self.global_step >= cfg.steps
+            if self.learner.iteration % cfg.checkpoint_every == 0 or done:
+                self.save_checkpoint()
+            else:
+                self._write_status(done=False)
+            if done:
+                self.get_logger().info(f"budget of {cfg.steps} steps spent: stopping")
+                with self._wake:
+                    self._stop = True
+                self.context.try_shutdown()
+                return
+
+    def shutdown(self) -> None:
+        """Stop training (the update in progress completes), write the final checkpoint, close the files."""
+        with self._wake:
+            self._stop = True
+            self._wake.notify_all()
+        if threading.current_thread() is not self._thread:
+            self._thread.join(timeout=600)
+        try:
+            self.save_checkpoint()
+        finally:
+            if self.metrics_log is not None:
+                self.metrics_log.close()
+            from rm_discriminator import distributed
+
+            distributed.shutdown_learners()
+
+
+def main(args=None) -> int:
+    """Console script ``rm_discriminator`` / ``python -m rm_discriminator``: run the learner node."""
+    from rm_msgs_py.runtime import run_node
+
+    return run_node(LearnerNode, args, on_shutdown=lambda node: node.shutdown())
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,609 @@
+"""The orchestrator behind ``python run_system.py``: configuration, processes, supervision, progress.
+
+One *worker* ``w`` is a simulator + policy + learner group on the topics ``/rm/w{w}/...``; ``--learners N``
+starts N workers whose learners average gradients through ``torch.distributed`` (env:// rendezvous on
+localhost: ``MASTER_ADDR``, ``MASTER_PORT``, ``RANK``, ``WORLD_SIZE``).
+
+Life of a run:
+
+1. The configuration is read (flags > ``--config`` YAML > dataclass defaults) and composed into one config per
+   node (rm_discriminator.system_config). Every config is built before any process starts, so a bad value
+   exits with status 2 and the valid choices, leaving nothing running.
+2. The run folder gets ``run_config.yaml`` (what ``--resume`` reads back), ``params/*.yaml`` (the ROS parameter
+   file of each node) and ``logs/`` (one log per node process).
+3. A free ROS_DOMAIN_ID is reserved (domain_coordinator) and printed with the topic names.
+4. The nodes start as separate processes. The supervisor polls them: a dead simulator or policy is restarted;
+   a dead learner is restarted and resumes from its last checkpoint (with several learners, all of them are
+   restarted together, since the survivors would wait forever in the gradient all-reduce); a process that dies
+   more than ``max_restarts`` times within ``restart_window_s`` stops the run with a crash-loop message that
+   names its log.
+5. The learner exits by itself (status 0, ``status.json`` ``done: true``) when the step budget is spent, after
+   its final checkpoint. Ctrl-C (SIGINT) or SIGTERM stops the learner first (it finishes the update in progress
+   and writes a checkpoint), then the policy and the simulator.
+6. At the end the orchestrator writes a learning-curve plot and prints where metrics, checkpoint and plots are.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import ctypes
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from rm_discriminator.system_config import (
+    ALGO_SECTIONS,
+    NODE_SECTIONS,
+    RunConfig,
+    algo_file_path,
+    algo_yaml,
+    compose,
+    read_config_file,
+    ros_params_yaml,
+    run_config_yaml,
+)
+from rm_msgs_py.config import add_arguments, namespace_to_config, to_dict
+from rm_msgs_py.errors import ConfigError
+
+NODE_MODULES = {"sim": "rm_sim.node", "policy": "rm_policy.node", "learner": "rm_discriminator.node"}
+"""Role -> module whose ``main()`` runs that node."""
+START_ORDER = ("learner", "sim", "policy")
+"""The learner first (it publishes the latched initial weights), then the simulator, then the policy."""
+STOP_ORDER = ("learner", "policy", "sim")
+"""The learner first (final checkpoint while the others still run), then the policy, then the simulator."""
+
+EXIT_OK, EXIT_CONFIG, EXIT_CRASH_LOOP, EXIT_INTERRUPTED = 0, 2, 3, 130
+
+
+# ----------------------------------------------------------------------------------------------------------
+# configuration
+# ----------------------------------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    """The command line: RunConfig's fields as flags (help = field docstrings), plus --config/--show-config."""
+    parser = argparse.ArgumentParser(
+        prog="run_system.py",
+        description=(RunConfig.__doc__ or "").strip()
+        + " Node-specific settings go in the sections sim:, policy:, learner: of the --config YAML file "
+        "(see --show-config for every key, its value and where it comes from).",
+    )
+    parser.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="YAML file: RunConfig keys and sections sim:, policy:, learner:",
+    )
+    parser.add_argument(
+        "--show-config", action="store_true", help="print the composed configuration of every node and exit"
+    )
+    add_arguments(parser, RunConfig)
+    return parser
+
+
+@dataclass
+class Plan:
+    """Everything decided before a process starts."""
+
+    run: RunConfig
+    sections: dict[str, dict[str, Any]]
+    run_dir: Path
+    workers: list[dict[str, Any]]
+    """Per worker: role -> composed node config (a dataclass instance)."""
+
+    @property
+    def resuming(self) -> bool:
+        return bool(self.run.resume)
+
+
+def make_plan(argv: list[str] | None = None) -> tuple[Plan, argparse.Namespace]:
+    """Parse, compose and validate; raises ConfigError (the caller prints it and exits 2)."""
+    parser = build_parser()
+    ns = parser.parse_args(argv)
+    if ns.resume:
+        run_dir = Path(ns.resume).expanduser()
+        saved = run_dir / "run_config.yaml"
+        if not saved.is_file():
+            raise ConfigError(
+                f"invalid resume {str(run_dir)!r}: {saved} does not exist; expected the folder of a run started by "
+                "run_system.py (it holds run_config.yaml, checkpoints/ and metrics.jsonl)"
+            )
+        keys, sections = read_config_file(saved)
+        if ns.steps is not None:  # the only value a resumed run may change: a larger budget
+            keys["steps"] = ns.steps
+        keys["resume"] = str(run_dir)
+        keys["out"] = str(run_dir)
+        run = namespace_to_config(RunConfig, argparse.Namespace(), yaml_values=keys)
+    else:
+        keys, sections = read_config_file(ns.config) if ns.config is not None else ({}, {})
+        run = namespace_to_config(RunConfig, ns, yaml_values=keys)
+        run_dir = Path(run.out).expanduser() if run.out else Path("runs") / run.default_name
+        if (run_dir / "run_config.yaml").exists():
+            raise ConfigError(
+                f"invalid out {str(run_dir)!r}: this folder already holds a run; expected a new folder, "
+                f"or continue that run with --resume {run_dir}"
+            )
+    workers = compose(run, run_dir.resolve(), sections)
+    for group in workers:
+        link_configs(group)
+    return Plan(run=run, sections=sections, run_dir=run_dir.resolve(), workers=workers), ns
+
+
+def link_configs(group: dict[str, Any]) -> None:
+    """Values one node needs from another's config: the policy acts c_max steps per learner version."""
+    import dataclasses
+
+    learner, policy = group["learner"], group["policy"]
+    per_version = getattr(learner, "rollout_steps", 0)
+    if per_version and policy.steps_per_version != per_version:
+        group["policy"] = dataclasses.replace(policy, steps_per_version=int(per_version))
+
+
+def write_run_files(plan: Plan) -> dict[tuple[str, int], Path]:
+    """run_config.yaml, params/<role>_w<w>.yaml, logs/; returns the parameter file of each (role, worker)."""
+    plan.run_dir.mkdir(parents=True, exist_ok=True)
+    (plan.run_dir / "logs").mkdir(exist_ok=True)
+    (plan.run_dir / "params").mkdir(exist_ok=True)
+    if not plan.resuming:
+        saved = RunConfig(**{**to_dict(plan.run), "out": str(plan.run_dir), "resume": ""})
+        _atomic_write(plan.run_dir / "run_config.yaml", run_config_yaml(saved, plan.sections))
+    if any(plan.sections.get(s) for s in ALGO_SECTIONS):
+        _atomic_write(algo_file_path(plan.run_dir), algo_yaml(plan.sections))
+    params = {}
+    for w, group in enumerate(plan.workers):
+        for role in NODE_SECTIONS:
+            path = plan.run_dir / "params" / f"{role}_w{w}.yaml"
+            _atomic_write(path, ros_params_yaml(group[role]))
+            params[(role, w)] = path
+    return params
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def show_config(plan: Plan) -> str:
+    """Every node's composed configuration, as YAML."""
+    import yaml
+
+    data: dict[str, Any] = {"run": to_dict(plan.run), "run_dir": str(plan.run_dir)}
+    for w, group in enumerate(plan.workers):
+        data[f"w{w}"] = {role: to_dict(cfg) for role, cfg in group.items()}
+    return yaml.safe_dump(data, sort_keys=False)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# processes
+# ----------------------------------------------------------------------------------------------------------
+_PR_SET_PDEATHSIG = 1
+try:
+    _prctl = ctypes.CDLL("libc.so.6", use_errno=True).prctl
+except OSError:  # not glibc/Linux: children are still stopped by the supervisor on a normal exit
+    _prctl = None
+
+
+def _child_setup() -> None:
+    """In the child before exec: die with the orchestrator (SIGTERM) even if it is killed with -9."""
+    if _prctl is not None:
+        _prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+@dataclass
+class NodeProcess:
+    """One supervised node process."""
+
+    role: str
+    worker: int
+    cmd: list[str]
+    env: dict[str, str]
+    log_path: Path
+    popen: subprocess.Popen | None = None
+    deaths: collections.deque = field(default_factory=collections.deque)
+    starts: int = 0
+
+    @property
+    def label(self) -> str:
+        return f"{self.role}[w{self.worker}]"
+
+    def start(self) -> None:
+        self.starts += 1
+        with open(self.log_path, "ab") as log:
+            log.write(
+                f"\n===== run_system: start #{self.starts} of {self.label} at {time.ctime()} =====\n".encode()
+            )
+            log.flush()
+            self.popen = subprocess.Popen(
+                self.cmd,
+                env=self.env,
+                stdin=subprocess.DEVNULL,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,  # Ctrl-C reaches the orchestrator only; it stops the nodes in order
+                preexec_fn=_child_setup,
+            )
+
+    def poll(self) -> int | None:
+        return None if self.popen is None else self.popen.poll()
+
+    @property
+    def alive(self) -> bool:
+        return self.popen is not None and self.popen.poll() is None
+
+    def signal(self, sig: int) -> None:
+        if self.alive:
+            try:
+                self.popen.send_signal(sig)
+            except ProcessLookupError:
+                pass
+
+    def stop(self, timeout_s: float) -> int | None:
+        """SIGINT, wait up to ``timeout_s``, then SIGKILL. Returns the exit code."""
+        if self.popen is None:
+            return None
+        self.signal(signal.SIGINT)
+        try:
+            return self.popen.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.popen.kill()
+            return self.popen.wait(timeout=10)
+
+    def log_tail(self, lines: int = 25) -> str:
+        try:
+            text = self.log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join(text[-lines:])
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def make_processes(
+    plan: Plan, params: dict[tuple[str, int], Path], base_env: dict[str, str]
+) -> list[NodeProcess]:
+    """One NodeProcess per (worker, role), with its command line, environment and log file."""
+    procs = []
+    port = _free_port()
+    for w in range(len(plan.workers)):
+        for role in START_ORDER:
+            env = dict(base_env)
+            if role == "learner":
+                env.update(
+                    MASTER_ADDR="127.0.0.1",
+                    MASTER_PORT=str(port),
+                    RANK=str(w),
+                    WORLD_SIZE=str(len(plan.workers)),
+                )
+            cmd = [
+                sys.executable,
+                "-c",
+                f"from {NODE_MODULES[role]} import main; raise SystemExit(main())",
+                "--ros-args",
+                "--params-file",
+                str(params[(role, w)]),
+            ]
+            procs.append(NodeProcess(role, w, cmd, env, plan.run_dir / "logs" / f"{role}_w{w}.log"))
+    return procs
+
+
+class CrashLoop(RuntimeError):
+    """A node died too often: the text says which, how often, and where its log is."""
+
+
+class Supervisor:
+    """Starts the node processes, restarts dead ones, detects crash loops and stops everything in order."""
+
+    def __init__(self, plan: Plan, procs: list[NodeProcess], status_path: Path) -> None:
+        self.plan = plan
+        self.procs = procs
+        self.status_path = status_path
+        self.restarts = collections.Counter()
+
+    def start_all(self) -> None:
+        for role in START_ORDER:
+            for p in self.procs:
+                if p.role == role:
+                    p.start()
+
+    def learner_done(self) -> bool:
+        try:
+            return bool(json.loads(self.status_path.read_text()).get("done"))
+        except (OSError, ValueError):
+            return False
+
+    def check(self) -> bool:
+        """One supervision pass. True when the run has finished (the learner of worker 0 spent the budget)."""
+        now = time.monotonic()
+        learners = [p for p in self.procs if p.role == "learner"]
+        if all(p.poll() == 0 for p in learners) and self.learner_done():
+            return True
+        dead = [p for p in self.procs if p.popen is not None and p.poll() is not None]
+        for p in dead:
+            if p.role == "learner" and p.poll() == 0 and self.learner_done():
+                continue  # finished its budget; waiting for the other learners
+            self._record_death(p, now)
+        restart_learners = any(
+            p.role == "learner" for p in dead if not (p.poll() == 0 and self.learner_done())
+        )
+        for p in dead:
+            if p.role != "learner":
+                print(f"\nrun_system: {p.label} exited with code {p.poll()}; restarting it", flush=True)
+                self.restarts[p.role] += 1
+                p.start()
+        if restart_learners:
+            if (
+                len(learners) > 1
+            ):  # the survivors block in all-reduce: restart the whole group from checkpoint
+                for p in learners:
+                    if p.alive:
+                        p.stop(self.plan.run.stop_timeout_s)
+            for p in learners:
+                if p.popen is not None and p.poll() is not None:
+                    print(
+                        f"\nrun_system: {p.label} exited with code {p.poll()}; restarting it from its last checkpoint",
+                        flush=True,
+                    )
+                    self.restarts["learner"] += 1
+                    p.start()
+        return False
+
+    def _record_death(self, p: NodeProcess, now: float) -> None:
+        window = self.plan.run.restart_window_s
+        p.deaths.append(now)
+        while p.deaths and now - p.deaths[0] > window:
+            p.deaths.popleft()
+        if len(p.deaths) > self.plan.run.max_restarts:
+            raise CrashLoop(
+                f"crash loop: {p.label} died {len(p.deaths)} times within {window:g} s (last exit code "
+                f"{p.poll()}), more than max_restarts={self.plan.run.max_restarts}; the run is stopped. "
+                f"Its log is {p.log_path}; last lines:\n{p.log_tail()}\n"
+                f"Fix the cause, then continue with: python run_system.py --resume {self.plan.run_dir}"
+            )
+
+    def stop_all(self) -> None:
+        for role in STOP_ORDER:
+            group = [p for p in self.procs if p.role == role and p.alive]
+            for p in group:
+                p.signal(signal.SIGINT)
+            timeout = self.plan.run.stop_timeout_s if role == "learner" else 15.0
+            for p in group:
+                p.stop(timeout)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# progress: a small rclpy node that listens to worker 0's metrics
+# ----------------------------------------------------------------------------------------------------------
+class Monitor:
+    """Subscribes to ``/rm/w0/metrics`` and keeps the latest values (for the progress bar)."""
+
+    def __init__(self) -> None:
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.executors import SingleThreadedExecutor
+
+        from rm_msgs_py import qos
+        from rm_msgs_py.topics import Topics
+
+        self.latest: dict[str, Any] = {}
+        self._lock = threading.Lock()
+        self._context = rclpy.Context()
+        rclpy.init(context=self._context, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+        self._node = rclpy.create_node("rm_run_system", context=self._context)
+        self._node.create_subscription(DiagnosticArray, Topics(0).metrics, self._on_metrics, qos.MONITOR)
+        self._executor = SingleThreadedExecutor(context=self._context)
+        self._executor.add_node(self._node)
+        self._thread = threading.Thread(target=self._spin, name="monitor", daemon=True)
+        self._thread.start()
+
+    def _spin(self) -> None:
+        try:
+            self._executor.spin()
+        except Exception:  # noqa: BLE001 - shutdown races end the monitor quietly
+            pass
+
+    def _on_metrics(self, msg) -> None:
+        from rm_msgs_py.convert import diagnostic_to_stats
+
+        try:
+            _name, values = diagnostic_to_stats(msg)
+        except ValueError:
+            return
+        with self._lock:
+            self.latest.update(values)
+
+    def snapshot(self) -> dict[str, Any]:
+        with self._lock:
+            return dict(self.latest)
+
+    def close(self) -> None:
+        try:
+            self._executor.shutdown(timeout_sec=1.0)
+            self._node.destroy_node()
+            self._context.try_shutdown()
+        except Exception:  # noqa: BLE001
+            pass
+
+
+class Progress:
+    """tqdm bar over environment steps; postfix: steps/s, recent true return, discriminator accuracy."""
+
+    def __init__(self, total: int, enabled: bool, initial: int = 0) -> None:
+        self.enabled = enabled
+        self.bar = None
+        if enabled:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, initial=initial, unit="step", dynamic_ncols=True, smoothing=0.1)
+
+    def update(self, values: dict[str, Any]) -> None:
+        if self.bar is None or "charts/global_step" not in values:
+            return
+        step = int(values["charts/global_step"])
+        if step > self.bar.n:
+            self.bar.update(step - self.bar.n)
+        post = {}
+        for key, short, fmt in (
+            ("charts/steps_per_s", "sps", "{:.0f}"),
+            ("charts/episode_return", "return", "{:.1f}"),
+            ("disc/accuracy", "disc_acc", "{:.2f}"),
+        ):
+            if key in values:
+                post[short] = fmt.format(float(values[key]))
+        if post:
+            self.bar.set_postfix(post, refresh=False)
+        self.bar.refresh()
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+# ----------------------------------------------------------------------------------------------------------
+# plots and the closing summary
+# ----------------------------------------------------------------------------------------------------------
+def read_metrics(path: Path) -> list[dict[str, Any]]:
+    """Rows of a metrics JSONL file (a torn last line is skipped)."""
+    rows = []
+    if not path.is_file():
+        return rows
+    for line in path.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except ValueError:
+            continue
+    return rows
+
+
+def plot_run(run_dir: Path) -> Path | None:
+    """``plots/learning_curve.png``: true return and discriminator accuracy against environment steps."""
+    rows = read_metrics(run_dir / "metrics.jsonl")
+    if not rows:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = run_dir / "plots"
+    out.mkdir(exist_ok=True)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
+    for ax, key, label in (
+        (axes[0], "charts/episode_return", "true return (monitoring only)"),
+        (axes[1], "disc/accuracy", "discriminator accuracy"),
+    ):
+        pts = [(r["charts/global_step"], r[key]) for r in rows if key in r and "charts/global_step" in r]
+        if pts:
+            xs, ys = zip(*pts)
+            ax.plot(xs, ys)
+        ax.set_xlabel("environment steps")
+        ax.set_title(label)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path = out / "learning_curve.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def summary(plan: Plan, plot: Path | None) -> str:
+    d = plan.run_dir
+    ckpt = d / "checkpoints"
+    lines = [
+        "run_system: done.",
+        f"  run folder : {d}",
+        f"  metrics    : {d / 'metrics.jsonl'} and {d / 'metrics.csv'}",
+        f"  tensorboard: tensorboard --logdir {d / 'tensorboard'}",
+        f"  checkpoint : {ckpt}",
+        f"  plots      : {plot if plot else '(no metrics yet, no plot)'}",
+        f"  logs       : {d / 'logs'}",
+        f"  continue   : python run_system.py --resume {d} --steps N",
+    ]
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# main
+# ----------------------------------------------------------------------------------------------------------
+def main(argv: list[str] | None = None) -> int:
+    try:
+        plan, ns = make_plan(argv)
+    except ConfigError as exc:
+        print(f"run_system.py: error: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    if ns.show_config:
+        print(show_config(plan))
+        return EXIT_OK
+    params = write_run_files(plan)
+
+    from rm_msgs_py.runtime import free_domain_id, ros_environment
+    from rm_msgs_py.topics import Topics
+
+    stop_requested = threading.Event()
+
+    def _on_signal(signum, frame):
+        stop_requested.set()
+
+    old_int = signal.signal(signal.SIGINT, _on_signal)
+    old_term = signal.signal(signal.SIGTERM, _on_signal)
+    code = EXIT_OK
+    try:
+        with free_domain_id() as domain_id:
+            env = ros_environment(domain_id)
+            os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
+            print(f"run_system: run folder {plan.run_dir}", flush=True)
+            print(
+                f"run_system: ROS_DOMAIN_ID={domain_id} (inspect with: ROS_DOMAIN_ID={domain_id} "
+                "ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ros2 topic list / echo / hz)",
+                flush=True,
+            )
+            for w in range(len(plan.workers)):
+                topics = Topics(w).all()
+                print(f"run_system: worker {w} topics: " + ", ".join(topics.values()), flush=True)
+            procs = make_processes(plan, params, env)
+            sup = Supervisor(plan, procs, plan.run_dir / "status.json")
+            initial = _status_step(plan.run_dir / "status.json")
+            monitor = Monitor()
+            progress = Progress(plan.run.steps, plan.run.progress, initial=min(initial, plan.run.steps))
+            sup.start_all()
+            try:
+                while not stop_requested.is_set():
+                    if sup.check():
+                        break
+                    progress.update(monitor.snapshot())
+                    stop_requested.wait(0.25)
+                else:
+                    print("\nrun_system: stopping (final checkpoint) ...", flush=True)
+                    code = EXIT_INTERRUPTED
+            except CrashLoop as exc:
+                print(f"\nrun_system: {exc}", file=sys.stderr, flush=True)
+                code = EXIT_CRASH_LOOP
+            finally:
+                progress.update(monitor.snapshot())
+                progress.close()
+                sup.stop_all()
+                monitor.close()
+    finally:
+        signal.signal(signal.SIGINT, old_int)
+        signal.signal(signal.SIGTERM, old_term)
+    plot = plot_run(plan.run_dir)
+    print(summary(plan, plot), flush=True)
+    return code
+
+
+def _status_step(path: Path) -> int:
+    try:
+        return int(json.loads(path.read_text()).get("global_step", 0))
+    except (OSError, ValueError):
+        return 0

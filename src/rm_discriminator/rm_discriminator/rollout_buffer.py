@@ -1,0 +1,211 @@
+"""Assembles on-policy transitions from the frame and action streams into :class:`~rm_discriminator.learner.Rollout`s.
+
+Inputs (from the learner node's callbacks, in any interleaving of the two topics):
+
+- frames ``(env, ep, t, status)`` from the simulator; ``t == 0`` starts an episode;
+- actions ``(env, ep, t, version, log pi(a|s))`` from the policy, each answering the frame ``(env, ep, t)``.
+
+A transition ``(s^k_t, a_t, log pi, s^k_{t+1}, terminated, truncated)`` of environment e is complete when the
+frame ``t``, its action and the frame ``t + 1`` of the same episode have all arrived; the status of frame
+``t + 1`` gives the episode flags. Nothing relies on the order in which the two topics are delivered.
+
+Frames are stored once, in a ring buffer; a stacked state is k indices into it (oldest first, padded with the
+episode's first frame at an episode start, exactly as rm_policy.framestack does for the policy). The Rollout
+arrays are gathered from the ring only when a rollout is handed to the learner.
+
+Stale transitions: a transition is kept only if its action was made by the learner's *current* policy version
+(``version == current_version``). Older ones (made before the latest weights reached the policy, or before a
+learner restart) are discarded and counted, never importance-corrected: PPO's ratio is computed against the
+behaviour policy's log-probability, so slightly-off-policy data would be valid for the clipped objective, but
+Algorithm 1 specifies on-policy rollouts of the current policy and the policy node's per-version step quota
+(``steps_per_version``) makes stale transitions rare (only around restarts).
+
+An environment whose episode start was not seen (the learner joined mid-episode) contributes nothing until its
+next ``t = 0`` frame: its stacks could not be built faithfully. :meth:`unsynced_envs` tells the node which
+environments to reset.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class _Transition:
+    obs_ids: np.ndarray  # (k,) absolute frame ids of s^k_t
+    next_ids: np.ndarray  # (k,) absolute frame ids of s^k_{t+1}
+    action: np.ndarray  # (A,)
+    log_prob: float
+    terminated: bool
+    truncated: bool
+
+
+class _EnvState:
+    """Per-environment history: the frame ids of recent stacks, and actions waiting for their frames."""
+
+    def __init__(self, k: int) -> None:
+        self.k = k
+        self.synced = False
+        self.episode: int | None = None
+        self.last_t = -1
+        self.ids = np.zeros(k, dtype=np.int64)  # frame ids of the current stack, oldest first
+        self.stacks: dict[int, tuple[np.ndarray, str]] = {}  # t -> (ids (k,), status) of this episode
+        self.actions: dict[tuple[int, int], tuple[np.ndarray, float, int]] = {}  # (ep, t) -> (a, logp, v)
+        self.done: deque[_Transition] = deque()
+
+
+class RolloutBuffer:
+    """Transitions of ``num_envs`` environments, gathered into Rollouts of ``steps_per_env`` steps per env.
+
+    Args:
+        num_envs: environments of the simulator.
+        k: frames per stacked state.
+        frame_shape: ``(C, H, W)`` of one frame.
+        action_dim: actuators.
+        steps_per_env: T of a rollout (c_max = T * num_envs).
+        capacity: frames held in the ring (default: enough for two rollouts and the stack histories).
+    """
+
+    def __init__(
+        self,
+        num_envs: int,
+        k: int,
+        frame_shape: tuple[int, int, int],
+        action_dim: int,
+        steps_per_env: int,
+        capacity: int | None = None,
+    ) -> None:
+        self.num_envs = int(num_envs)
+        self.k = int(k)
+        self.frame_shape = tuple(int(s) for s in frame_shape)
+        self.action_dim = int(action_dim)
+        self.steps_per_env = int(steps_per_env)
+        self.capacity = int(capacity or 2 * (self.steps_per_env + self.k + 4) * self.num_envs + 64)
+        self._frames = np.zeros((self.capacity, *self.frame_shape), dtype=np.uint8)  # (F, C, H, W) ring
+        self._next_id = 0
+        self._envs = [_EnvState(self.k) for _ in range(self.num_envs)]
+        self.current_version = 0
+        self.counters = {"frames": 0, "repeated_frames": 0, "stale": 0, "unsynced": 0, "orphans": 0}
+
+    # ------------------------------------------------------------------ inputs
+    def set_version(self, version: int) -> None:
+        """The learner's current policy version: completed transitions of other versions are dropped."""
+        self.current_version = int(version)
+        for st in self._envs:  # completed transitions were made by another version: discard them
+            self.counters["stale"] += len(st.done)
+            st.done.clear()
+
+    def add_frame(self, env: int, ep: int, t: int, status: str, frame: np.ndarray) -> None:
+        """A frame from the simulator (already validated to ``frame_shape`` uint8)."""
+        st = self._envs[env]
+        if st.episode == ep and t == st.last_t:
+            self.counters["repeated_frames"] += 1  # republished after an action timeout
+            return
+        if t == 0:
+            fid = self._store(frame)
+            st.synced, st.episode, st.last_t = True, ep, 0
+            st.ids[:] = fid
+            st.stacks = {0: (st.ids.copy(), status)}
+            st.actions = {key: v for key, v in st.actions.items() if key[0] >= ep}
+            return
+        if not st.synced or st.episode != ep or t != st.last_t + 1:
+            # joined mid-episode, or a frame was lost: no faithful stack until the next episode starts
+            self.counters["unsynced"] += 1
+            st.synced = False
+            st.episode, st.last_t = ep, t
+            st.stacks.clear()
+            return
+        fid = self._store(frame)
+        st.ids[:-1] = st.ids[1:]
+        st.ids[-1] = fid
+        st.last_t = t
+        st.stacks[t] = (st.ids.copy(), status)
+        self._complete(env, ep, t - 1)
+        # keep the last few stacks only (an action may still arrive late for t - 1 or t)
+        for old in [s for s in st.stacks if s < t - 2]:
+            del st.stacks[old]
+
+    def add_action(
+        self, env: int, ep: int, t: int, version: int, log_prob: float, action: np.ndarray
+    ) -> None:
+        """An action from the policy, answering frame ``(env, ep, t)``."""
+        st = self._envs[env]
+        st.actions[(ep, t)] = (np.asarray(action, dtype=np.float32), float(log_prob), int(version))
+        if len(st.actions) > 16:  # actions whose frames never came (a restarted simulator): forget them
+            for key in sorted(st.actions)[:-8]:
+                del st.actions[key]
+                self.counters["orphans"] += 1
+        if st.episode == ep:
+            self._complete(env, ep, t)
+
+    # ------------------------------------------------------------------ assembly
+    def _store(self, frame: np.ndarray) -> int:
+        fid = self._next_id
+        self._frames[fid % self.capacity] = frame
+        self._next_id += 1
+        self.counters["frames"] += 1
+        return fid
+
+    def _complete(self, env: int, ep: int, t: int) -> None:
+        st = self._envs[env]
+        if st.episode != ep or t not in st.stacks or (t + 1) not in st.stacks or (ep, t) not in st.actions:
+            return
+        action, logp, version = st.actions.pop((ep, t))
+        obs_ids, _ = st.stacks[t]
+        next_ids, status = st.stacks[t + 1]
+        if version != self.current_version:
+            self.counters["stale"] += 1
+            return
+        st.done.append(
+            _Transition(
+                obs_ids=obs_ids,
+                next_ids=next_ids,
+                action=action,
+                log_prob=logp,
+                terminated=status == "terminated",
+                truncated=status == "truncated",
+            )
+        )
+
+    def unsynced_envs(self) -> list[int]:
+        """Environments waiting for an episode start (candidates for a reset request)."""
+        return [e for e, st in enumerate(self._envs) if not st.synced]
+
+    def ready_counts(self) -> list[int]:
+        """Completed current-version transitions per environment."""
+        return [len(st.done) for st in self._envs]
+
+    @property
+    def ready(self) -> bool:
+        """True when every environment has ``steps_per_env`` completed transitions."""
+        return all(len(st.done) >= self.steps_per_env for st in self._envs)
+
+    def pop_rollout(self):
+        """The next Rollout (T = steps_per_env per env), gathered from the ring; None when not ready."""
+        from rm_discriminator.learner import Rollout
+
+        if not self.ready:
+            return None
+        t_len, n = self.steps_per_env, self.num_envs
+        trs = [[st.done.popleft() for _ in range(t_len)] for st in self._envs]  # [env][t]
+        oldest = self._next_id - self.capacity
+        obs_ids = np.array([[tr.obs_ids for tr in row] for row in trs]).transpose(1, 0, 2)  # (T, N, k)
+        next_ids = np.array([[tr.next_ids for tr in row] for row in trs]).transpose(1, 0, 2)  # (T, N, k)
+        if obs_ids.min() < oldest:
+            raise RuntimeError(
+                f"RolloutBuffer: frame ring of {self.capacity} frames overwritten before the rollout was taken; "
+                "raise capacity"
+            )
+        c, h, w = self.frame_shape
+        obs = self._frames[obs_ids % self.capacity].reshape(t_len, n, self.k * c, h, w)  # (T, N, C*k, H, W)
+        next_obs = self._frames[next_ids % self.capacity].reshape(t_len, n, self.k * c, h, w)
+        actions = np.array([[tr.action for tr in row] for row in trs], dtype=np.float32).transpose(1, 0, 2)
+        log_probs = np.array([[tr.log_prob for tr in row] for row in trs], dtype=np.float32).T
+        terminated = np.array([[tr.terminated for tr in row] for row in trs], dtype=bool).T
+        truncated = np.array([[tr.truncated for tr in row] for row in trs], dtype=bool).T
+        env_rewards = np.zeros((t_len, n), dtype=np.float32)  # the imitation learner never sees true rewards
+        arrays = [obs, next_obs, actions, log_probs, terminated, truncated, env_rewards]
+        return Rollout(*(np.ascontiguousarray(a) for a in arrays))
