@@ -136,7 +136,7 @@ def test_cli_errors_are_clear(capsys, tmp_path):
         main(["train", "--env", "NoSuchEnv-v9", "--steps", "10", "--out", str(tmp_path), "--no-progress"])
         == 2
     )
-    assert "invalid env 'NoSuchEnv-v9': gymnasium cannot make it" in capsys.readouterr().err
+    assert "unknown environment 'NoSuchEnv-v9': expected one of" in capsys.readouterr().err
 
 
 def test_config_validation():

@@ -36,6 +36,7 @@ from rm_msgs_py.config import add_arguments, check_choice, namespace_to_config, 
 from rm_msgs_py.errors import ConfigError
 from rm_msgs_py.runtime import DEVICES, resolve_device, set_random_seed
 from rm_policy.nets import Actor, Critic, MLPEncoder
+from rm_sim.env import PixelEnv
 
 EXPERTS_DIR = Path(__file__).resolve().parent / "experts"
 """Where the shipped experts live: ``<env_id>.safetensors`` (weights, normaliser) + ``<env_id>.json``."""
@@ -167,17 +168,31 @@ class EvaluateConfig:
 # ----------------------------------------------------------------------------------------------- environments
 
 
-def make_env(env_id: str):
-    """One proprioceptive gymnasium environment (with its time limit) for ``env_id``."""
-    import gymnasium as gym
+class ProprioEnv:
+    """The project's environment core (``rm_sim.env.PixelEnv``, render=False) seen through its proprioceptive
+    observation: ``reset(seed) -> obs``, ``step(action) -> (obs, reward, terminated, truncated)``, float32 obs.
+    PixelEnv reproduces gymnasium's -v5 dynamics, rewards, terminations, time limits and reset noise exactly."""
 
-    try:
-        return gym.make(env_id, disable_env_checker=True)
-    except gym.error.Error as exc:
-        raise ConfigError(
-            f"invalid env {env_id!r}: gymnasium cannot make it ({exc}); expected a MuJoCo id such as "
-            f"{', '.join(ENV_IDS)}"
-        ) from exc
+    def __init__(self, env_id: str):
+        self.env = PixelEnv(env_id, render=False)
+        spec = self.env.spec
+        self.action_low = np.asarray(spec.action_low, np.float32)
+        self.action_high = np.asarray(spec.action_high, np.float32)
+        self.obs_dim = int(spec.obs_dim)
+        self.action_dim = int(spec.action_dim)
+
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        self.env.reset(seed=seed)
+        return self.env.proprio_obs().astype(np.float32)
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool]:
+        _, reward, terminated, truncated, _ = self.env.step(action)
+        return self.env.proprio_obs().astype(np.float32), float(reward), bool(terminated), bool(truncated)
+
+
+def make_env(env_id: str) -> ProprioEnv:
+    """One proprioceptive environment for ``env_id`` (ConfigError listing the valid ids if unknown)."""
+    return ProprioEnv(env_id)
 
 
 class VecEnv:
@@ -189,19 +204,16 @@ class VecEnv:
 
     def __init__(self, env_id: str, num_envs: int, seed: int):
         self.envs = [make_env(env_id) for _ in range(num_envs)]
-        space = self.envs[0].action_space
-        self.action_low = space.low.astype(np.float32)
-        self.action_high = space.high.astype(np.float32)
-        self.obs_dim = int(np.prod(self.envs[0].observation_space.shape))
-        self.action_dim = int(np.prod(space.shape))
+        self.action_low = self.envs[0].action_low
+        self.action_high = self.envs[0].action_high
+        self.obs_dim = self.envs[0].obs_dim
+        self.action_dim = self.envs[0].action_dim
         self.seed = seed
         self.ep_return = np.zeros(num_envs)
         self.ep_length = np.zeros(num_envs, dtype=np.int64)
 
     def reset(self) -> np.ndarray:
-        return np.stack([env.reset(seed=self.seed + i)[0] for i, env in enumerate(self.envs)]).astype(
-            np.float32
-        )
+        return np.stack([env.reset(seed=self.seed + i) for i, env in enumerate(self.envs)]).astype(np.float32)
 
     def step(self, actions: np.ndarray):
         """-> (obs, rewards, terminated, truncated, next_obs_true, finished [(return, length), ...])."""
@@ -214,7 +226,7 @@ class VecEnv:
         finished = []
         clipped = np.clip(actions, self.action_low, self.action_high)
         for i, env in enumerate(self.envs):
-            o, r, term, trunc, _ = env.step(clipped[i])
+            o, r, term, trunc = env.step(clipped[i])
             rewards[i] = r
             true_next[i] = o
             self.ep_return[i] += r
@@ -223,7 +235,7 @@ class VecEnv:
                 terminated[i], truncated[i] = term, trunc and not term
                 finished.append((float(self.ep_return[i]), int(self.ep_length[i])))
                 self.ep_return[i], self.ep_length[i] = 0.0, 0
-                o, _ = env.reset()
+                o = env.reset()
             obs[i] = o
         return obs, rewards, terminated, truncated, true_next, finished
 
@@ -339,14 +351,14 @@ def evaluate_policy(policy, env_id: str, episodes: int, seed: int) -> dict[str, 
     """Run ``episodes`` episodes of ``policy(obs batch) -> actions`` in parallel environments (episode i reset
     with seed + i); return {env, mean_return, std_return, episodes, returns, lengths}."""
     envs = [make_env(env_id) for _ in range(episodes)]
-    obs = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(envs)]).astype(np.float32)
+    obs = np.stack([env.reset(seed=seed + i) for i, env in enumerate(envs)]).astype(np.float32)
     returns, lengths = np.zeros(episodes), np.zeros(episodes, dtype=np.int64)
     alive = np.ones(episodes, bool)
     while alive.any():
         idx = np.flatnonzero(alive)
         actions = policy(obs[idx])
         for j, i in enumerate(idx):
-            o, r, term, trunc, _ = envs[i].step(actions[j])
+            o, r, term, trunc = envs[i].step(actions[j])
             obs[i] = o
             returns[i] += r
             lengths[i] += 1
