@@ -224,12 +224,13 @@ def test_an_error_while_writing_leaves_nothing(tmp_path):
     assert no_leftovers(out)
 
 
-def test_a_killed_recording_leaves_no_folder_that_looks_complete(tmp_path, ros_env):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL], ids=["sigint", "sigkill"])
+def test_an_interrupted_recording_leaves_no_folder_that_looks_complete(tmp_path, ros_env, sig):
     out = tmp_path / "killed"
     proc = subprocess.Popen(
         [sys.executable, "-m", "rm_sim.demos", "record", "--env", ENV, "--episodes", "8", "--out", str(out),
          "--no-progress"],
-        env=ros_env, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        env=ros_env, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:
         deadline = time.monotonic() + 240
@@ -240,12 +241,16 @@ def test_a_killed_recording_leaves_no_folder_that_looks_complete(tmp_path, ros_e
                 break
             time.sleep(0.05)
         assert partial, "the recording never started writing"
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=30)
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
     assert not out.exists()
+    if sig == signal.SIGINT:  # Ctrl-C: the writer removes its partial folder and says so
+        assert proc.returncode == 130 and "interrupted; nothing was written" in err
+        assert not list(tmp_path.glob(".killed.partial-*"))
+        return
     with pytest.raises(DemoError, match="no metadata.yaml"):
         read_demo(partial[0].parent)
     record(RecordConfig(env=ENV, out=str(out), episodes=1, expert="random", progress=False))

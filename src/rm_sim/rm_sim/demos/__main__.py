@@ -79,6 +79,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"{prog}: interrupted; nothing was written", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # `... info DIR | head`: the reader left; not an error
+        sys.stdout = None
+        return 0
     return 0
 
 
