@@ -584,6 +584,7 @@ class LearnerNode(_RosNode):
                 self._training = False
                 self._last_progress = time.monotonic()
             self.publish_weights()
+            metrics.pop("charts/env_reward_mean", None)  # true rewards are not sent to the learner: always 0
             self._last_metrics = dict(metrics)
             row = {**metrics, **self._chart_values(), "charts/wall_time_s": time.time()}
             self._publish_metrics("learner", row)

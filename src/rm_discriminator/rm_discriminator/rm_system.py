@@ -61,6 +61,9 @@ START_ORDER = ("learner", "sim", "policy")
 STOP_ORDER = ("learner", "policy", "sim")
 """The learner first (final checkpoint while the others still run), then the policy, then the simulator."""
 
+RESUME_OVERRIDES = ("steps", "max_restarts", "restart_window_s", "stop_timeout_s", "progress")
+"""Flags a resumed run takes from the command line; everything else comes from the run's run_config.yaml."""
+
 EXIT_OK, EXIT_CONFIG, EXIT_CRASH_LOOP, EXIT_INTERRUPTED = 0, 2, 3, 130
 
 
@@ -116,8 +119,9 @@ def make_plan(argv: list[str] | None = None) -> tuple[Plan, argparse.Namespace]:
                 "run_system.py (it holds run_config.yaml, checkpoints/ and metrics.jsonl)"
             )
         keys, sections = read_config_file(saved)
-        if ns.steps is not None:  # the only value a resumed run may change: a larger budget
-            keys["steps"] = ns.steps
+        for name in RESUME_OVERRIDES:  # a larger budget and the orchestrator's own settings may change
+            if getattr(ns, name, None) is not None:
+                keys[name] = getattr(ns, name)
         keys["resume"] = str(run_dir)
         keys["out"] = str(run_dir)
         run = namespace_to_config(RunConfig, argparse.Namespace(), yaml_values=keys)
@@ -316,6 +320,12 @@ class Supervisor:
             for p in self.procs:
                 if p.role == role:
                     p.start()
+        self.write_pids()
+
+    def write_pids(self) -> None:
+        """``pids.json``: the process id of every node (``kill -9`` one to see the supervision at work)."""
+        pids = {p.label: p.popen.pid for p in self.procs if p.popen is not None}
+        _atomic_write(self.plan.run_dir / "pids.json", json.dumps(pids, indent=1))
 
     def learner_done(self) -> bool:
         try:
@@ -357,6 +367,8 @@ class Supervisor:
                     )
                     self.restarts["learner"] += 1
                     p.start()
+        if dead:
+            self.write_pids()
         return False
 
     def _record_death(self, p: NodeProcess, now: float) -> None:
