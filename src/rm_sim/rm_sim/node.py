@@ -262,20 +262,29 @@ class SimNode(Node):
 
     def _ignore(self, index: int, slot: _Slot, key: tuple[int, int]) -> None:
         current = (slot.ep, slot.t)
+        log = self.get_logger()
+        what = f"ignored action env={index} ep={key[0]} t={key[1]}"
+        # one call site per kind: rclpy throttles per call site (at most one line per second of each kind)
         if key == slot.last_applied:
-            name, why = "actions_duplicate", "the action for this frame was already applied"
+            n = self.counters["actions_duplicate"] = self.counters["actions_duplicate"] + 1
+            log.warning(
+                f"{what}: the action for this frame was already applied (actions_duplicate={n})",
+                throttle_duration_sec=1.0,
+            )
         elif key < current:
-            name, why = (
-                "actions_out_of_date",
-                f"the frame is older than the current one ep={current[0]} t={current[1]}",
+            n = self.counters["actions_out_of_date"] = self.counters["actions_out_of_date"] + 1
+            log.warning(
+                f"{what}: the frame is older than the current one ep={current[0]} t={current[1]} "
+                f"(actions_out_of_date={n})",
+                throttle_duration_sec=1.0,
             )
         else:
-            name, why = "actions_out_of_date", f"no such frame yet (current ep={current[0]} t={current[1]})"
-        self.counters[name] += 1
-        self.get_logger().warning(
-            f"ignored action env={index} ep={key[0]} t={key[1]}: {why} ({name}={self.counters[name]})",
-            throttle_duration_sec=1.0,
-        )
+            n = self.counters["actions_out_of_date"] = self.counters["actions_out_of_date"] + 1
+            log.warning(
+                f"{what}: no such frame yet (current ep={current[0]} t={current[1]}) "
+                f"(actions_out_of_date={n})",
+                throttle_duration_sec=1.0,
+            )
 
     def _on_reset(self, msg: Int32) -> None:
         n = len(self._slots)
