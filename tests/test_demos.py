@@ -472,6 +472,9 @@ def test_cli_import_positional_sources(tmp_path):
 
     assert main(["import", str(v1), str(v2), str(out), "--env", ENV, "--no-progress"]) == 0
     assert [e.length for e in read_info(out).episodes] == [3, 5]
+    out2 = tmp_path / "flags_first"
+    assert main(["import", "--env", ENV, "--no-progress", str(v2), "--colors", "3", str(out2)]) == 0
+    assert read_info(out2).num_frames == 5 and read_info(out2).colors == 3
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -10,7 +10,9 @@ Each sub-command's flags come from its config dataclass (``--help`` lists them w
 
 from __future__ import annotations
 
+import dataclasses
 import sys
+import typing
 from collections.abc import Sequence
 
 from rm_msgs_py.config import parse_args
@@ -21,14 +23,44 @@ COMMANDS = ("record", "import", "info")
 USAGE = "usage: python -m rm_sim.demos {record,import,info} [--help] ..."
 
 
-def _leading_positionals(argv: Sequence[str]) -> tuple[list[str], list[str]]:
-    """Split ``argv`` into its leading non-flag arguments and the rest."""
-    pos = []
-    for i, a in enumerate(argv):
-        if a.startswith("-"):
-            return pos, list(argv[i:])
-        pos.append(a)
-    return pos, []
+def split_positionals(argv: Sequence[str], cls: type) -> tuple[list[str], list[str]]:
+    """(positional arguments, flags with their values) of ``argv`` for the config dataclass ``cls``.
+
+    A flag of a bool field takes no value, one of a tuple field takes the values up to the next ``--flag``,
+    any other flag one value (as the argparse parser of ``rm_msgs_py.config`` reads them).
+    """
+    hints = typing.get_type_hints(cls)
+    takes: dict[str, int | str] = {"config": 1, "help": 0, "h": 0}
+    for f in dataclasses.fields(cls):
+        name, tp = f.name.replace("_", "-"), hints[f.name]
+        if tp is bool:
+            takes[name] = takes["no-" + name] = 0
+        elif typing.get_origin(tp) is tuple:
+            takes[name] = "+"
+        else:
+            takes[name] = 1
+    pos: list[str] = []
+    flags: list[str] = []
+    i = 0
+    while i < len(argv):
+        arg = argv[i]
+        i += 1
+        if not arg.startswith("-") or arg == "-":
+            pos.append(arg)
+            continue
+        flags.append(arg)
+        name = arg.lstrip("-")
+        if "=" in name:
+            continue
+        n = takes.get(name, 1)
+        if n == 1 and i < len(argv):
+            flags.append(argv[i])
+            i += 1
+        elif n == "+":
+            while i < len(argv) and not argv[i].startswith("--"):
+                flags.append(argv[i])
+                i += 1
+    return pos, flags
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -50,7 +82,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         elif command == "import":
             from rm_sim.demos.importer import ImportConfig, import_demos
 
-            pos, flags = _leading_positionals(rest)
+            pos, flags = split_positionals(rest, ImportConfig)
             if len(pos) >= 2:
                 flags = ["--sources", *pos[:-1], "--out", pos[-1], *flags]
             elif pos:
@@ -63,9 +95,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         elif command == "info":
             from rm_sim.demos.info import InfoConfig, run_info
 
-            pos, flags = _leading_positionals(rest)
+            pos, flags = split_positionals(rest, InfoConfig)
             if pos:
-                flags = ["--path", pos[0], *pos[1:], *flags]
+                flags = ["--path", *pos, *flags]
             print(run_info(parse_args(InfoConfig, flags, prog=prog)))
         else:
             print(

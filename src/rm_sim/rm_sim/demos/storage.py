@@ -478,7 +478,8 @@ def resolve_mcap(path: str | Path) -> Path:
         )
         raise DemoError(
             f"{path} is not a rosbag2 folder: it has no {bag_layout.METADATA_FILE}{partial}; expected a folder "
-            "written by `python -m rm_sim.demos record|import` or `ros2 bag record -s mcap`"
+            "written by `python -m rm_sim.demos record|import` or `ros2 bag record -s mcap` (a bag whose "
+            "metadata.yaml was lost can be repaired with `ros2 bag reindex`)"
         )
     try:
         meta = bag_layout.read_metadata(path)
