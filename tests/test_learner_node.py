@@ -1,0 +1,132 @@
+"""RolloutBuffer (the learner node's transition assembly) and LearnerNodeConfig validation, without ROS.
+
+The learner node itself runs in real processes in tests/test_system.py.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rm_discriminator.rollout_buffer import RolloutBuffer
+from rm_msgs_py.errors import ConfigError
+
+SHAPE = (1, 2, 2)
+
+
+def frame(value: int) -> np.ndarray:
+    return np.full(SHAPE, value, dtype=np.uint8)
+
+
+def stack_values(stack: np.ndarray) -> list[int]:
+    return [int(v) for v in stack[:, 0, 0]]
+
+
+def test_transitions_across_an_episode_end_with_out_of_order_delivery():
+    buf = RolloutBuffer(num_envs=1, k=3, frame_shape=SHAPE, action_dim=1, steps_per_env=4)
+    # episode 0: frames t=0..2 (t=2 terminated); episode 1: t=0..2. Actions sometimes arrive after the next frame.
+    buf.add_frame(0, 0, 0, "running", frame(10))
+    buf.add_frame(0, 0, 1, "running", frame(11))  # frame t=1 before the action for t=0
+    buf.add_action(0, 0, 0, 0, -1.0, np.array([0.5]))
+    buf.add_action(0, 0, 1, 0, -1.1, np.array([0.6]))
+    buf.add_frame(0, 0, 2, "terminated", frame(12))
+    buf.add_frame(0, 1, 0, "running", frame(20))
+    buf.add_action(0, 1, 0, 0, -2.0, np.array([0.7]))
+    buf.add_frame(0, 1, 0, "running", frame(20))  # republished by the simulator: ignored
+    buf.add_frame(0, 1, 1, "running", frame(21))
+    buf.add_action(0, 1, 1, 0, -2.1, np.array([0.8]))
+    assert not buf.ready
+    buf.add_frame(0, 1, 2, "truncated", frame(22))
+    assert buf.ready
+    r = buf.pop_rollout()
+    assert r.obs.shape == (4, 1, 3, 2, 2) and r.obs.flags.c_contiguous
+    assert [stack_values(r.obs[t, 0]) for t in range(4)] == [
+        [10, 10, 10],
+        [10, 10, 11],
+        [20, 20, 20],
+        [20, 20, 21],
+    ]
+    assert [stack_values(r.next_obs[t, 0]) for t in range(4)] == [
+        [10, 10, 11],
+        [10, 11, 12],  # the true final frame of episode 0, not the first of episode 1
+        [20, 20, 21],
+        [20, 21, 22],
+    ]
+    assert r.terminated[:, 0].tolist() == [False, True, False, False]
+    assert r.truncated[:, 0].tolist() == [False, False, False, True]
+    np.testing.assert_allclose(r.actions[:, 0, 0], [0.5, 0.6, 0.7, 0.8])
+    np.testing.assert_allclose(r.log_probs[:, 0], [-1.0, -1.1, -2.0, -2.1])
+    assert buf.counters["repeated_frames"] == 1
+    assert not buf.ready and buf.pop_rollout() is None
+
+
+def test_stale_versions_are_discarded_and_counted():
+    buf = RolloutBuffer(num_envs=1, k=2, frame_shape=SHAPE, action_dim=1, steps_per_env=1)
+    buf.set_version(3)
+    buf.add_frame(0, 0, 0, "running", frame(1))
+    buf.add_action(0, 0, 0, 2, -1.0, np.array([0.1]))  # made by version 2: stale
+    buf.add_frame(0, 0, 1, "running", frame(2))
+    assert not buf.ready and buf.counters["stale"] == 1
+    buf.add_action(0, 0, 1, 3, -1.0, np.array([0.1]))
+    buf.add_frame(0, 0, 2, "running", frame(3))
+    assert buf.ready
+    buf.set_version(4)  # a completed transition of version 3 is stale once version 4 is current
+    assert not buf.ready and buf.counters["stale"] == 2
+
+
+def test_env_joined_mid_episode_waits_for_the_next_start():
+    buf = RolloutBuffer(num_envs=2, k=2, frame_shape=SHAPE, action_dim=1, steps_per_env=1)
+    assert buf.unsynced_envs() == [0, 1]
+    buf.add_frame(0, 0, 0, "running", frame(1))
+    buf.add_frame(1, 5, 17, "running", frame(50))  # the learner never saw env 1's episode start
+    buf.add_action(1, 5, 17, 0, -1.0, np.array([0.0]))
+    buf.add_frame(1, 5, 18, "running", frame(51))
+    assert buf.unsynced_envs() == [1] and buf.ready_counts() == [0, 0]
+    buf.add_frame(1, 6, 0, "running", frame(60))  # after a reset request
+    buf.add_action(1, 6, 0, 0, -1.0, np.array([0.0]))
+    buf.add_frame(1, 6, 1, "running", frame(61))
+    buf.add_action(0, 0, 0, 0, -1.0, np.array([0.0]))
+    buf.add_frame(0, 0, 1, "running", frame(2))
+    assert buf.unsynced_envs() == [] and buf.ready
+    r = buf.pop_rollout()
+    assert stack_values(r.obs[0, 1]) == [60, 60] and stack_values(r.next_obs[0, 1]) == [60, 61]
+
+
+def test_lost_frame_desynchronises_until_next_episode():
+    buf = RolloutBuffer(num_envs=1, k=2, frame_shape=SHAPE, action_dim=1, steps_per_env=1)
+    buf.add_frame(0, 0, 0, "running", frame(1))
+    buf.add_frame(0, 0, 2, "running", frame(3))  # t=1 never arrived: no faithful stack any more
+    assert buf.unsynced_envs() == [0] and buf.counters["unsynced"] == 1
+
+
+def test_learner_node_config_errors_name_the_field_and_the_fix():
+    from rm_discriminator.node import LearnerNodeConfig
+
+    with pytest.raises(ConfigError, match=r"invalid c_max 100: expected a multiple of num_envs=3"):
+        LearnerNodeConfig(env_id="InvertedPendulum-v5", num_envs=3, c_max=100)
+    with pytest.raises(ConfigError, match=r"reward_mode 'env' .* expected gail or constant"):
+        LearnerNodeConfig(reward_mode="env")
+    with pytest.raises(ConfigError, match=r"unknown variant 'x'"):
+        LearnerNodeConfig(variant="x")
+    with pytest.raises(ConfigError, match=r"invalid worker 2: expected 0 <= worker < world_size=2"):
+        LearnerNodeConfig(worker=2, world_size=2)
+    cfg = LearnerNodeConfig(num_envs=4, c_max=64)
+    assert cfg.steps_per_env == 16 and cfg.rollout_steps == 64
+
+
+def test_algo_sections_cannot_override_run_level_values(tmp_path):
+    from rm_discriminator.node import LearnerNodeConfig, algo_configs_from
+
+    cfg = LearnerNodeConfig(env_id="InvertedPendulum-v5", c_max=64, steps=640, seed=3)
+    learner_cfg, ppo_cfg = algo_configs_from(cfg, {"t_max": 2}, {"minibatch_size": 16})
+    assert (learner_cfg.c_max, learner_cfg.total_steps, learner_cfg.seed, learner_cfg.t_max) == (
+        64,
+        640,
+        3,
+        2,
+    )
+    assert ppo_cfg.minibatch_size == 16
+    with pytest.raises(ConfigError, match=r"algo keys c_max are set by the run configuration"):
+        algo_configs_from(cfg, {"c_max": 8}, {})
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) nope"):
+        algo_configs_from(cfg, {}, {"nope": 1})
