@@ -7,6 +7,8 @@ import math
 import pytest
 import torch
 import torch.nn.functional as F
+from torch import nn
+
 from rm_discriminator.gail import (
     bernoulli_entropy,
     discriminator_loss,
@@ -14,7 +16,6 @@ from rm_discriminator.gail import (
     reward_stats,
     surrogate_reward,
 )
-from torch import nn
 
 
 class LinearDisc(nn.Module):

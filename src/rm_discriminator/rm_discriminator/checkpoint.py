@@ -1,0 +1,283 @@
+"""Checkpoints of the whole learner state: written atomically, loaded without unpickling.
+
+One checkpoint is ONE safetensors file: every tensor (policy, value and reward networks with their spectral-norm
+vectors, optimiser moments, torch RNG states) as a safetensors tensor, and everything else (configuration,
+counters, optimiser hyperparameters, Python / NumPy RNG states, caller's extra state such as normalisation
+statistics) as JSON in the file's header metadata under the key ``rm_checkpoint``. One file means one
+``os.replace``: a reader sees the old checkpoint or the new one, never a mix. Writing goes to a temporary file in
+the same folder, which is flushed and ``fsync``-ed, then renamed over the target (and the folder is fsync-ed).
+
+Loading uses ``safetensors`` (no pickle anywhere); a truncated or corrupt file raises :class:`CheckpointError`
+naming the file and the problem. ``python -m json.tool`` is not needed to inspect one: :func:`read_meta` returns
+the JSON part without reading the tensors.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import struct
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from rm_msgs_py.config import from_dict, to_dict
+
+__all__ = [
+    "FORMAT",
+    "CheckpointError",
+    "capture_rng_state",
+    "load_checkpoint",
+    "load_learner",
+    "read_meta",
+    "restore_learner",
+    "restore_rng_state",
+    "save_checkpoint",
+    "save_learner",
+]
+
+FORMAT = "relational-mimic-learner/1"
+"""Format tag stored in every checkpoint; a file with another tag is refused."""
+META_KEY = "rm_checkpoint"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be read or does not fit the learner it is loaded into."""
+
+
+# ------------------------------------------------------------------------------------------------ raw file
+
+
+def save_checkpoint(path: str | Path, tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> Path:
+    """Write ``tensors`` + JSON-serialisable ``meta`` to ``path`` atomically; returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    flat = {k: v.detach().to("cpu").contiguous() for k, v in tensors.items()}
+    header = {META_KEY: json.dumps({"format": FORMAT, **meta}, sort_keys=True)}
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        save_file(flat, tmp, metadata=header)
+        with open(tmp, "rb+") as f:
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    try:
+        dir_fd = os.open(path.parent, os.O_RDONLY)
+    except OSError:
+        return path
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+    return path
+
+
+def read_meta(path: str | Path) -> dict[str, Any]:
+    """The JSON part of the checkpoint at ``path`` (reads only the header)."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} does not exist: expected a file written by save_learner")
+    size = path.stat().st_size
+    try:
+        with open(path, "rb") as f:
+            raw = f.read(8)
+            if len(raw) < 8:
+                raise ValueError(f"only {size} bytes, shorter than the 8-byte safetensors header length")
+            (n,) = struct.unpack("<Q", raw)
+            if n > size - 8:
+                raise ValueError(f"header of {n} bytes announced but the file has {size} bytes")
+            header = json.loads(f.read(n))
+        meta = json.loads(header["__metadata__"][META_KEY])
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
+        raise CheckpointError(
+            f"checkpoint {path} is corrupt or truncated ({exc}); expected a safetensors file written by "
+            "save_learner: use an older checkpoint or start a new run"
+        ) from None
+    if meta.get("format") != FORMAT:
+        raise CheckpointError(
+            f"checkpoint {path} has format {meta.get('format')!r}; expected {FORMAT!r} (written by this version "
+            "of rm_discriminator.checkpoint)"
+        )
+    return meta
+
+
+def load_checkpoint(
+    path: str | Path, device: torch.device | str = "cpu"
+) -> tuple[dict[str, torch.Tensor], dict]:
+    """``(tensors, meta)`` of the checkpoint at ``path``; :class:`CheckpointError` if it is unreadable."""
+    path = Path(path)
+    meta = read_meta(path)
+    try:
+        tensors = load_file(str(path), device=str(device))
+    except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
+        raise CheckpointError(
+            f"checkpoint {path} is corrupt or truncated ({exc}); expected a safetensors file written by "
+            "save_learner: use an older checkpoint or start a new run"
+        ) from None
+    return tensors, meta
+
+
+# ------------------------------------------------------------------------------------------------ pieces
+
+
+def _flatten_optimizer(prefix: str, opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict]:
+    """Optimiser state as tensors ``{prefix}.{param_index}.{name}`` plus JSON (param groups, scalar states)."""
+    sd = opt.state_dict()
+    tensors: dict[str, torch.Tensor] = {}
+    scalars: dict[str, dict[str, Any]] = {}
+    for idx, state in sd["state"].items():
+        for name, value in state.items():
+            if isinstance(value, torch.Tensor):
+                tensors[f"{prefix}.{idx}.{name}"] = value
+            else:
+                scalars.setdefault(str(idx), {})[name] = value
+    return tensors, {"param_groups": sd["param_groups"], "scalars": scalars}
+
+
+def _unflatten_optimizer(prefix: str, tensors: dict[str, torch.Tensor], meta: dict) -> dict:
+    state: dict[int, dict[str, Any]] = {}
+    head = prefix + "."
+    for key, value in tensors.items():
+        if key.startswith(head):
+            idx, name = key[len(head) :].split(".", 1)
+            state.setdefault(int(idx), {})[name] = value
+    for idx, values in meta["scalars"].items():
+        state.setdefault(int(idx), {}).update(values)
+    return {"state": state, "param_groups": meta["param_groups"]}
+
+
+def capture_rng_state(
+    np_rng: np.random.Generator | None = None, generators: dict[str, torch.Generator] | None = None
+) -> tuple[dict[str, torch.Tensor], dict]:
+    """Python, NumPy (global and ``np_rng``) and torch (global, CUDA, ``generators``) RNG states."""
+    tensors = {"rng.torch": torch.get_rng_state()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        for i, s in enumerate(torch.cuda.get_rng_state_all()):
+            tensors[f"rng.cuda.{i}"] = s
+    for name, g in (generators or {}).items():
+        tensors[f"rng.gen.{name}"] = g.get_state()
+    py_version, py_state, py_gauss = random.getstate()
+    np_global = np.random.get_state()  # noqa: NPY002  (the legacy global state third-party code uses)
+    meta = {
+        "python": [py_version, list(py_state), py_gauss],
+        "numpy_global": [np_global[0], np_global[1].tolist(), *np_global[2:]],
+        "numpy_generator": np_rng.bit_generator.state if np_rng is not None else None,
+    }
+    return tensors, meta
+
+
+def restore_rng_state(
+    tensors: dict[str, torch.Tensor],
+    meta: dict,
+    np_rng: np.random.Generator | None = None,
+    generators: dict[str, torch.Generator] | None = None,
+) -> None:
+    """Inverse of :func:`capture_rng_state`."""
+    torch.set_rng_state(tensors["rng.torch"].cpu())
+    cuda = [tensors[k].cpu() for k in sorted(k for k in tensors if k.startswith("rng.cuda."))]
+    if cuda and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(cuda[: torch.cuda.device_count()])
+    for name, g in (generators or {}).items():
+        g.set_state(tensors[f"rng.gen.{name}"].cpu())
+    version, state, gauss = meta["python"]
+    random.setstate((version, tuple(state), gauss))
+    g0, keys, *rest = meta["numpy_global"]
+    np.random.set_state((g0, np.asarray(keys, dtype=np.uint32), *rest))  # noqa: NPY002
+    if np_rng is not None and meta["numpy_generator"] is not None:
+        np_rng.bit_generator.state = meta["numpy_generator"]
+
+
+# ------------------------------------------------------------------------------------------------ learner
+
+
+def save_learner(path: str | Path, learner, extra: dict[str, Any] | None = None) -> Path:
+    """Checkpoint everything of a :class:`~rm_discriminator.learner.Learner` (+ JSON ``extra``) to ``path``."""
+    tensors: dict[str, torch.Tensor] = {}
+    meta: dict[str, Any] = {
+        "learner_config": to_dict(learner.config),
+        "ppo_config": to_dict(learner.ppo_config),
+        "action_dim": learner.action_dim,
+        "counters": learner.counters(),
+        "optimizers": {},
+        "extra": extra or {},
+    }
+    for name, module in (("actor", learner.actor), ("critic", learner.critic), ("disc", learner.disc)):
+        if module is not None:
+            tensors.update({f"{name}.{k}": v for k, v in module.state_dict().items()})
+    for name, opt in learner.optimizers.items():
+        t, m = _flatten_optimizer(f"opt.{name}", opt)
+        tensors.update(t)
+        meta["optimizers"][name] = m
+    rng_t, rng_m = capture_rng_state(learner.rng, _learner_generators(learner))
+    tensors.update(rng_t)
+    meta["rng"] = rng_m
+    return save_checkpoint(path, tensors, meta)
+
+
+def _learner_generators(learner) -> dict[str, torch.Generator]:
+    return {"torch": learner.torch_generator, "device": learner.device_generator}
+
+
+def restore_learner(path: str | Path, learner) -> dict[str, Any]:
+    """Load the checkpoint at ``path`` into ``learner`` (built with the same configuration); returns ``extra``."""
+    tensors, meta = load_checkpoint(path, device="cpu")
+    from rm_discriminator.learner import LearnerConfig
+
+    saved = from_dict(LearnerConfig, meta["learner_config"], source=str(path))
+    for key in ("variant", "arch", "reward_mode", "k", "colors", "disc_spectral_norm"):
+        if getattr(saved, key) != getattr(learner.config, key):
+            raise CheckpointError(
+                f"checkpoint {path} was written with {key}={getattr(saved, key)!r} but the learner has "
+                f"{key}={getattr(learner.config, key)!r}; build the learner from the checkpoint's configuration "
+                "(load_learner) or start a new run"
+            )
+    if int(meta["action_dim"]) != learner.action_dim:
+        raise CheckpointError(
+            f"checkpoint {path} has action_dim {meta['action_dim']} but the learner has {learner.action_dim}"
+        )
+    try:
+        for name, module in (("actor", learner.actor), ("critic", learner.critic), ("disc", learner.disc)):
+            if module is None:
+                continue
+            head = name + "."
+            sd = {k[len(head) :]: v for k, v in tensors.items() if k.startswith(head)}
+            module.load_state_dict(sd, strict=True)
+        for name, opt in learner.optimizers.items():
+            opt.load_state_dict(_unflatten_optimizer(f"opt.{name}", tensors, meta["optimizers"][name]))
+        restore_rng_state(tensors, meta["rng"], learner.rng, _learner_generators(learner))
+    except (KeyError, RuntimeError, ValueError) as exc:
+        raise CheckpointError(
+            f"checkpoint {path} does not match the learner ({exc}); build the learner from the checkpoint's "
+            "configuration (load_learner) or start a new run"
+        ) from None
+    learner.set_counters(meta["counters"])
+    return meta["extra"]
+
+
+def load_learner(path: str | Path, device: str | None = None, group=None):
+    """A new :class:`~rm_discriminator.learner.Learner` built from the checkpoint's configuration and state.
+
+    ``device`` overrides the saved device (e.g. resume a GPU run on CPU). Returns ``(learner, extra)``.
+    """
+    from rm_discriminator.learner import Learner, LearnerConfig
+    from rm_discriminator.ppo import PPOConfig
+
+    meta = read_meta(path)
+    values = dict(meta["learner_config"])
+    if device is not None:
+        values["device"] = device
+    config = from_dict(LearnerConfig, values, source=str(path))
+    ppo = from_dict(PPOConfig, meta["ppo_config"], source=str(path))
+    learner = Learner(config, int(meta["action_dim"]), ppo=ppo, group=group)
+    extra = restore_learner(path, learner)
+    return learner, extra

@@ -1,0 +1,621 @@
+"""Algorithm 1 of the paper (Relational Mimic) on a rollout, without ROS: reward learning + PPO.
+
+One iteration (:meth:`Learner.update`), given a rollout ``C`` of ``c_max`` transitions collected with the current
+policy and an expert sampler over the video demonstrations:
+
+    for t in 1..t_max:
+        for d in 1..d_max:   # reward learning
+            B^c  <- uniform minibatch of the agent's stacked states s^k_{t+1} from C
+            B^c_e <- equal-sized uniform minibatch of expert stacked states (same k, same frame rate)
+            omega <- Adam step on  BCE(B^c, agent=0) + BCE(B^c_e, expert=1) - ent * H + nu * GP
+        r_t <- softplus(logit_omega(s^k_{t+1})) = -log(1 - D_omega(s^k_{t+1}))  for every transition of C
+        advantages, returns <- GAE(r, V(s_t), V(s_{t+1}), terminated, truncated)
+        for g in 1..g_max:   # policy and value
+            PPO minibatch update of theta, phi (rm_discriminator.ppo)
+
+The paper's Algorithm 1 writes the reward into ``C`` at collection time; here it is recomputed from the current
+discriminator after each round of D updates (the same ``r_omega(s^k_{t+1})`` with a fresher omega, and the
+collection side then needs no discriminator). The expert demonstrations carry no actions and no reward: only
+their stacked states are used. ``reward_mode="env"`` is plain RL on the environment's reward (the paper's RL
+comparison) and ``reward_mode="constant"`` replaces the reward by a constant (the survival-bias control of
+Kostrikov et al. 2019); neither trains a discriminator.
+
+Episode ends follow gymnasium and the paper: ``terminated`` is absorbing (no bootstrap), ``truncated`` (time
+limit) bootstraps from ``V(s^k_{t+1})`` of the true final stacked state (``Rollout.next_obs``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from rm_discriminator import distributed
+from rm_discriminator.gail import discriminator_loss, gradient_penalty, reward_stats, surrogate_reward
+from rm_discriminator.ppo import PPO, PPOConfig, compute_gae
+from rm_msgs_py.config import check_choice, to_dict
+from rm_msgs_py.errors import ConfigError
+from rm_msgs_py.runtime import resolve_device
+from rm_policy.nets import autocast_context, configure_speed
+from rm_policy.variants import ARCHS, VARIANTS, build_actor, build_critic, build_discriminator
+
+__all__ = [
+    "REWARD_MODES",
+    "Collector",
+    "ExpertSampler",
+    "Learner",
+    "LearnerConfig",
+    "Rollout",
+    "StackSampler",
+    "collect_rollout",
+]
+
+REWARD_MODES = ("gail", "env", "constant")
+"""``gail``: Algorithm 1's learned reward; ``env``: the environment's reward (plain RL); ``constant``: a constant
+reward (survival-bias control)."""
+
+
+@dataclass
+class LearnerConfig:
+    """Algorithm 1's hyperparameters and the learner's networks. PPO's own hyperparameters are a separate
+    :class:`~rm_discriminator.ppo.PPOConfig` (its ``update_epochs`` / ``num_minibatch_updates`` are replaced here
+    by ``t_max`` rounds of ``g_max`` minibatch updates)."""
+
+    variant: str = "rm-nl-nl"
+    """Which networks use relational blocks (paper's table): baseline, rm-l-l, rm-l-nl, rm-nl-nl."""
+    arch: str = ""
+    """Plain RL only (reward_mode=env): the policy and value stack, one of nature, impala, local, nonlocal (the
+    paper's RL comparison); empty: the variant's policy/value stacks."""
+    reward_mode: str = "gail"
+    """gail (Algorithm 1, learned reward), env (plain RL on the environment's reward), constant (the reward is
+    replaced by constant_reward: the survival-bias control of issue 8)."""
+    constant_reward: float = 1.0
+    """The reward of every transition when reward_mode=constant (any positive constant rewards survival)."""
+    k: int = 4
+    """Frames per stacked state (paper: k=4 in most experiments)."""
+    colors: int = 1
+    """Channels per frame: 1 grayscale (paper), 3 RGB."""
+    c_max: int = 1024
+    """Transitions per rollout, all environments together (ppo-gail-pytorch rollout_len: 1024)."""
+    t_max: int = 4
+    """Rounds of (d_max discriminator updates, then g_max PPO updates) per rollout. 4 so that with the default
+    g_max each transition is used by PPO 4 times, as ppo-gail-pytorch's optim_epochs_per_iter: 4."""
+    d_max: int = 3
+    """Discriminator minibatch updates per round. ppo-gail-pytorch takes 3 generator steps per discriminator
+    step (g_steps: 3, d_steps: 1); at minibatch granularity that is ~g_max / 3 = 3 with g_max = 8."""
+    g_max: int = 0
+    """PPO minibatch updates per round; 0: one pass over the rollout, c_max // minibatch_size (= 8 with the
+    defaults: ppo-gail-pytorch's 1024 / 128)."""
+    disc_lr: float = 5e-4
+    """Adam learning rate of the reward network, constant (ppo-gail-pytorch d_lr: 5e-4)."""
+    disc_batch_size: int = 128
+    """Agent stacked states per discriminator minibatch, and as many expert ones (ppo-gail-pytorch uses its
+    batch_size 128 for both sides)."""
+    nu: float = 10.0
+    """Weight of the gradient penalty (Gulrajani et al. 2017: 10; ppo-gail-pytorch: 10)."""
+    disc_entropy_coef: float = 0.001
+    """Weight of the Bernoulli-entropy bonus of the discriminator (ppo-gail-pytorch d_ent_reg_scale: 0.001)."""
+    disc_spectral_norm: bool = True
+    """Spectral normalisation on every layer of the reward network (paper; Miyato et al. 2018)."""
+    total_steps: int = 1_000_000
+    """Environment steps of the whole training run: PPO's learning rates decay linearly to 0 over it
+    (ppo-gail-pytorch lr_schedule: linear); also the budget of the run_system default."""
+    eval_batch_size: int = 256
+    """Chunk size of the no-grad passes over a rollout (values, rewards): memory only, no effect on results."""
+    autocast_bf16: bool = False
+    """bfloat16 autocast for the policy/value passes (PPO and acting). Off by default: bench/learner.py
+    measures what it buys; the discriminator and its gradient penalty always run in float32."""
+    channels_last: bool = False
+    """channels_last memory format for the networks (bench/learner.py measures it)."""
+    device: str = "auto"
+    """auto (CUDA when present), cpu or cuda."""
+    seed: int = 0
+    """Seed of the networks' initialisation and of the learner's minibatch / interpolation / action RNGs."""
+
+    def __post_init__(self) -> None:
+        check_choice("variant", self.variant, VARIANTS)
+        check_choice("reward_mode", self.reward_mode, REWARD_MODES)
+        if self.arch:
+            check_choice("arch", self.arch, ARCHS)
+            if self.reward_mode == "gail":
+                raise ConfigError(
+                    f"invalid arch {self.arch!r} with reward_mode gail: arch selects the plain-RL stacks "
+                    "(reward_mode env or constant); for imitation choose the networks with variant"
+                )
+        check_choice("colors", self.colors, (1, 3))
+        check_choice("device", self.device, ("auto", "cpu", "cuda"))
+        for name in ("k", "c_max", "t_max", "disc_batch_size", "total_steps", "eval_batch_size"):
+            if int(getattr(self, name)) < 1:
+                raise ConfigError(f"invalid {name} {getattr(self, name)!r}: expected an integer >= 1")
+        for name in ("d_max", "g_max", "seed"):
+            if int(getattr(self, name)) < 0:
+                raise ConfigError(f"invalid {name} {getattr(self, name)!r}: expected an integer >= 0")
+        for name in ("disc_lr",):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"invalid {name} {getattr(self, name)!r}: expected a value > 0")
+        for name in ("nu", "disc_entropy_coef"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"invalid {name} {getattr(self, name)!r}: expected a value >= 0")
+        if not math.isfinite(self.constant_reward):
+            raise ConfigError(f"invalid constant_reward {self.constant_reward!r}: expected a finite value")
+
+    @property
+    def in_channels(self) -> int:
+        """Input channels of every network: colors x k."""
+        return self.colors * self.k
+
+    @property
+    def policy_arch(self) -> str:
+        """Name given to the policy/value builders: the plain-RL arch, or the variant."""
+        return self.arch or self.variant
+
+    @property
+    def learns_reward(self) -> bool:
+        """Whether a discriminator is trained (reward_mode gail)."""
+        return self.reward_mode == "gail"
+
+
+class ExpertSampler(Protocol):
+    """Anything that samples expert stacked states (``rm_sim.demos.DemoDataset``, :class:`StackSampler`)."""
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
+        """``(batch_size, C*k, 84, 84)`` uint8 expert stacked states, drawn uniformly."""
+        ...
+
+
+class StackSampler:
+    """An expert sampler over stacked states already in memory, ``(M, C*k, H, W)`` uint8 (tests, benchmarks)."""
+
+    def __init__(self, stacks: np.ndarray) -> None:
+        stacks = np.asarray(stacks)
+        if stacks.dtype != np.uint8 or stacks.ndim != 4 or len(stacks) == 0:
+            raise ValueError(
+                f"StackSampler: got {stacks.dtype} array of shape {stacks.shape}; expected a non-empty uint8 "
+                "array of stacked states (M, C*k, H, W)"
+            )
+        self.stacks = np.ascontiguousarray(stacks)
+
+    def __len__(self) -> int:
+        return len(self.stacks)
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
+        """Uniform draw (without replacement when possible) of ``batch_size`` stacked states."""
+        idx = rng.choice(len(self.stacks), size=batch_size, replace=batch_size > len(self.stacks))
+        return self.stacks[idx]
+
+
+@dataclass
+class Rollout:
+    """On-policy transitions of N environments over T steps (T x N transitions), all numpy.
+
+    Row ``(t, n)`` is ``s^k_t --a_t--> s^k_{t+1}`` of environment n. ``next_obs`` is the TRUE next stacked state,
+    also when the episode ended there (the final frame, not the first one of the next episode); within an
+    episode ``next_obs[t] == obs[t + 1]``.
+    """
+
+    obs: np.ndarray
+    """``(T, N, C*k, 84, 84)`` uint8 stacked states ``s^k_t``."""
+    next_obs: np.ndarray
+    """``(T, N, C*k, 84, 84)`` uint8 stacked states ``s^k_{t+1}`` (the discriminator's input)."""
+    actions: np.ndarray
+    """``(T, N, A)`` float32 actions as sampled (before the simulator's clipping)."""
+    log_probs: np.ndarray
+    """``(T, N)`` float32 log-probabilities of the actions under the policy that acted."""
+    terminated: np.ndarray
+    """``(T, N)`` bool: ``s_{t+1}`` is terminal (absorbing, no bootstrap)."""
+    truncated: np.ndarray
+    """``(T, N)`` bool: the episode was cut by the time limit at ``s_{t+1}`` (bootstrap from its value)."""
+    env_rewards: np.ndarray
+    """``(T, N)`` float32 true rewards: monitoring only, except in reward_mode env."""
+
+    def __post_init__(self) -> None:
+        if self.obs.ndim != 5 or self.obs.dtype != np.uint8:
+            raise ValueError(
+                f"Rollout.obs: got {self.obs.dtype} array of shape {self.obs.shape}; expected uint8 "
+                "(T, N, C*k, 84, 84) stacked states"
+            )
+        t, n = self.obs.shape[:2]
+        expected = {
+            "next_obs": (self.obs.shape, np.uint8),
+            "actions": ((t, n, self.actions.shape[-1] if self.actions.ndim == 3 else -1), None),
+            "log_probs": ((t, n), None),
+            "terminated": ((t, n), None),
+            "truncated": ((t, n), None),
+            "env_rewards": ((t, n), None),
+        }
+        for name, (shape, dtype) in expected.items():
+            arr = getattr(self, name)
+            if tuple(arr.shape) != tuple(shape) or (dtype is not None and arr.dtype != dtype):
+                raise ValueError(
+                    f"Rollout.{name}: got {arr.dtype} array of shape {arr.shape}; expected shape {shape} "
+                    f"(T={t} steps x N={n} envs{', ' + np.dtype(dtype).name if dtype else ''}) matching obs"
+                )
+
+    @property
+    def num_steps(self) -> int:
+        """Steps per environment, T."""
+        return int(self.obs.shape[0])
+
+    @property
+    def num_envs(self) -> int:
+        """Environments, N."""
+        return int(self.obs.shape[1])
+
+    @property
+    def num_transitions(self) -> int:
+        """T x N."""
+        return self.num_steps * self.num_envs
+
+
+# ------------------------------------------------------------------------------------------------- learner
+
+
+def _seeded_generator(seed: int, device: torch.device) -> torch.Generator:
+    g = torch.Generator(device=device)
+    g.manual_seed(int(seed))
+    return g
+
+
+class Learner:
+    """The actor, critic and discriminator, their optimisers and Algorithm 1's update.
+
+    Args:
+        config: Algorithm 1's configuration.
+        action_dim: number of actuators.
+        ppo: PPO's hyperparameters (defaults: :class:`PPOConfig`'s).
+        group: the learner group for gradient averaging (None: a single learner).
+    """
+
+    def __init__(
+        self,
+        config: LearnerConfig,
+        action_dim: int,
+        ppo: PPOConfig | None = None,
+        group: distributed.LearnerGroup | None = None,
+    ) -> None:
+        if int(action_dim) < 1:
+            raise ConfigError(f"invalid action_dim {action_dim!r}: expected the number of actuators (>= 1)")
+        self.config = config
+        self.ppo_config = ppo if ppo is not None else PPOConfig()
+        self.action_dim = int(action_dim)
+        self.group = group if group is not None else distributed.LearnerGroup(0, 1, None)
+        self.device = resolve_device(config.device)
+        cin = config.in_channels
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(config.seed)
+            self.actor = build_actor(config.policy_arch, cin, self.action_dim)
+            self.critic = build_critic(config.policy_arch, cin)
+            self.disc = (
+                build_discriminator(config.variant, cin, spectral_norm=config.disc_spectral_norm)
+                if config.learns_reward
+                else None
+            )
+        for m in self.modules:
+            m.to(self.device)
+            configure_speed(m, channels_last=config.channels_last)
+        distributed.broadcast_parameters(self.modules)  # identical start on every learner (no-op for one)
+        self.actor_optimizer, self.critic_optimizer = PPO.make_optimizers(
+            self.actor, self.critic, self.ppo_config
+        )
+        self.disc_optimizer = (
+            torch.optim.Adam(self.disc.parameters(), lr=config.disc_lr) if self.disc else None
+        )
+        self.ppo_config = PPOConfig(**{**to_dict(self.ppo_config), "autocast_bf16": config.autocast_bf16})
+        self.ppo = PPO(self.actor, self.critic, self.actor_optimizer, self.critic_optimizer, self.ppo_config)
+        # explicit RNGs: numpy for minibatch / expert sampling, torch (CPU) for PPO permutations, torch (device)
+        # for the interpolation coefficients of the gradient penalty and for action sampling
+        self.rng = np.random.default_rng(config.seed)
+        self.torch_generator = _seeded_generator(config.seed, torch.device("cpu"))
+        self.device_generator = _seeded_generator(config.seed + 1, self.device)
+        self.iteration = 0
+        """Algorithm-1 iterations done."""
+        self.env_steps = 0
+        """Environment transitions learned from (all rollouts together, this learner only)."""
+
+    # ---------------------------------------------------------------------------------------- properties
+    @property
+    def modules(self) -> list[torch.nn.Module]:
+        """The networks: actor, critic and (reward_mode gail) discriminator."""
+        return [m for m in (self.actor, self.critic, self.disc) if m is not None]
+
+    @property
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        """The optimisers by name."""
+        opts = {"actor": self.actor_optimizer, "critic": self.critic_optimizer}
+        if self.disc_optimizer is not None:
+            opts["disc"] = self.disc_optimizer
+        return opts
+
+    def g_max_for(self, num_transitions: int) -> int:
+        """PPO minibatch updates per round for a rollout of ``num_transitions``."""
+        if self.config.g_max > 0:
+            return self.config.g_max
+        return max(1, num_transitions // min(self.ppo_config.minibatch_size, num_transitions))
+
+    # ---------------------------------------------------------------------------------------- acting
+    def _autocast(self):
+        return autocast_context(self.device, self.config.autocast_bf16)
+
+    def _to_device(self, stacks: np.ndarray) -> torch.Tensor:
+        x = torch.from_numpy(np.ascontiguousarray(stacks)).to(self.device, non_blocking=True)
+        if self.config.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        return x
+
+    @torch.no_grad()
+    def act(self, stacks: np.ndarray, deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Actions for ``(N, C*k, 84, 84)`` uint8 stacked states: ``(actions (N, A) float32, log_probs (N,))``."""
+        obs = self._to_device(stacks)
+        self.actor.eval()
+        with self._autocast():
+            action, logp = self.actor.act(obs, deterministic=deterministic, generator=self.device_generator)
+        self.actor.train()
+        return action.float().cpu().numpy(), logp.float().cpu().numpy()
+
+    def policy_state_dict(self) -> dict[str, torch.Tensor]:
+        """The actor's parameters and buffers as contiguous CPU tensors (for publishing weights)."""
+        return {k: v.detach().to("cpu").contiguous().clone() for k, v in self.actor.state_dict().items()}
+
+    # ---------------------------------------------------------------------------------------- no-grad passes
+    @torch.no_grad()
+    def _chunked(self, module: torch.nn.Module, x: torch.Tensor, autocast: bool) -> torch.Tensor:
+        was_training = module.training
+        module.eval()  # spectral norm: no power iteration outside the discriminator's own updates
+        out = []
+        ctx = self._autocast if autocast else _nullcontext
+        for i in range(0, x.shape[0], self.config.eval_batch_size):
+            with ctx():
+                out.append(module(x[i : i + self.config.eval_batch_size]).float())
+        module.train(was_training)
+        return torch.cat(out)
+
+    def values(self, obs: torch.Tensor) -> torch.Tensor:
+        """``V(obs)`` for a flat ``(M, C*k, 84, 84)`` tensor, no grad: ``(M,)``."""
+        return self._chunked(self.critic, obs, autocast=True)
+
+    def rewards(self, next_obs: torch.Tensor) -> torch.Tensor:
+        """The surrogate reward ``softplus(logit(s^k_{t+1}))`` for a flat tensor of stacked states, no grad."""
+        if self.disc is None:
+            raise ConfigError(f"rewards(): reward_mode {self.config.reward_mode!r} has no discriminator")
+        return surrogate_reward(self._chunked(self.disc, next_obs, autocast=False))
+
+    # ---------------------------------------------------------------------------------------- updates
+    def discriminator_update(self, agent: torch.Tensor, expert: torch.Tensor) -> dict[str, float]:
+        """One Adam step of the reward network on an equal mixture of agent and expert stacked states."""
+        assert self.disc is not None and self.disc_optimizer is not None
+        cfg = self.config
+        b = agent.shape[0]
+        self.disc.train()
+        logits = self.disc(torch.cat([agent, expert]))  # (2B,) one pass: one power iteration per update
+        loss, stats = discriminator_loss(logits[:b], logits[b:], entropy_coef=cfg.disc_entropy_coef)
+        if cfg.nu > 0:
+            gp, gp_stats = gradient_penalty(self.disc, expert, agent, generator=self.device_generator)
+            loss = loss + cfg.nu * gp
+            stats.update(gp_stats)
+        self.disc_optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        distributed.average_gradients([self.disc])
+        self.disc_optimizer.step()
+        stats["losses/disc_total"] = float(loss.detach())
+        return stats
+
+    def update(self, rollout: Rollout, expert_sampler: ExpertSampler | None = None) -> dict[str, float]:
+        """One Algorithm-1 iteration on ``rollout``; returns namespaced metrics (``disc/``, ``losses/``,
+        ``reward/``, ``ppo/``, ``charts/``)."""
+        cfg = self.config
+        if rollout.obs.shape[2] != cfg.in_channels:
+            raise ValueError(
+                f"Learner.update: rollout stacks have {rollout.obs.shape[2]} channels but the learner was built "
+                f"for colors x k = {cfg.colors} x {cfg.k} = {cfg.in_channels}; collect with the same k and colors"
+            )
+        if rollout.actions.shape[-1] != self.action_dim:
+            raise ValueError(
+                f"Learner.update: rollout actions have {rollout.actions.shape[-1]} dims but the learner was built "
+                f"for action_dim {self.action_dim}"
+            )
+        if cfg.learns_reward and expert_sampler is None:
+            raise ValueError(
+                "Learner.update: reward_mode gail needs an expert_sampler (e.g. rm_sim.demos.DemoDataset) "
+                "giving expert stacked states; pass one, or use reward_mode env / constant"
+            )
+        start = time.perf_counter()
+        t_len, n_envs = rollout.num_steps, rollout.num_envs
+        m = rollout.num_transitions
+        stack_shape = rollout.obs.shape[2:]
+        obs = self._to_device(rollout.obs.reshape(m, *stack_shape))  # (M, C*k, 84, 84) uint8
+        next_obs = self._to_device(rollout.next_obs.reshape(m, *stack_shape))  # (M, C*k, 84, 84) uint8
+        actions = torch.as_tensor(rollout.actions.reshape(m, -1), dtype=torch.float32, device=self.device)
+        old_log_prob = torch.as_tensor(rollout.log_probs.reshape(m), dtype=torch.float32, device=self.device)
+        terminated = torch.as_tensor(rollout.terminated, dtype=torch.bool, device=self.device)  # (T, N)
+        truncated = torch.as_tensor(rollout.truncated, dtype=torch.bool, device=self.device)  # (T, N)
+
+        # V(s_t), and V(s_{t+1}): equal to V(s_{t+1} = obs[t+1]) inside an episode, so the critic only runs on
+        # next_obs where the episode was truncated or at the last step of the rollout (terminal: no bootstrap)
+        values = self.values(obs).view(t_len, n_envs)
+        next_values = torch.zeros_like(values)
+        next_values[:-1] = values[1:]
+        need = truncated.clone()
+        need[-1] |= ~terminated[-1]
+        flat_need = need.view(-1).nonzero().squeeze(-1)
+        if flat_need.numel():
+            next_values.view(-1)[flat_need] = self.values(next_obs[flat_need])
+        next_values = torch.where(terminated, torch.zeros_like(next_values), next_values)
+
+        g_max = self.g_max_for(m)
+        progress = min(1.0, (self.env_steps + m) / cfg.total_steps)
+        grad_hook = distributed.average_gradients if distributed.is_distributed() else None
+        sums: dict[str, float] = {}
+        n_disc = 0
+        metrics: dict[str, float] = {}
+        for _ in range(cfg.t_max):
+            if cfg.learns_reward:
+                for _ in range(cfg.d_max):
+                    b = min(cfg.disc_batch_size, m)
+                    idx = torch.from_numpy(self.rng.choice(m, size=b, replace=False)).to(self.device)
+                    expert = self._to_device(
+                        _check_expert(expert_sampler.sample(b, self.rng), b, stack_shape)
+                    )
+                    for k_, v_ in self.discriminator_update(next_obs[idx], expert).items():
+                        sums[k_] = sums.get(k_, 0.0) + v_
+                    n_disc += 1
+                rewards = self.rewards(next_obs).view(t_len, n_envs)
+            elif cfg.reward_mode == "env":
+                rewards = torch.as_tensor(rollout.env_rewards, dtype=torch.float32, device=self.device)
+            else:
+                rewards = torch.full((t_len, n_envs), cfg.constant_reward, device=self.device)
+            advantages, returns = compute_gae(
+                rewards,
+                values,
+                next_values,
+                terminated,
+                truncated,
+                self.ppo_config.gamma,
+                self.ppo_config.gae_lambda,
+            )
+            batch = {
+                "obs": obs,
+                "actions": actions,
+                "old_log_prob": old_log_prob,
+                "advantages": advantages.reshape(m),
+                "returns": returns.reshape(m),
+                "values": values.reshape(m),
+            }
+            ppo_metrics = self.ppo.update(
+                batch,
+                generator=self.torch_generator,
+                progress=progress,
+                grad_hook=grad_hook,
+                num_minibatch_updates=g_max,
+            )
+            for k_, v_ in ppo_metrics.items():
+                sums[k_] = sums.get(k_, 0.0) + v_
+        for k_, v_ in sums.items():
+            denom = cfg.t_max if k_.startswith("ppo/") else max(n_disc, 1)
+            metrics[k_] = v_ / denom
+        metrics["ppo/num_updates"] = float(cfg.t_max * g_max)
+        metrics.update(reward_stats(rewards))
+        env_r = torch.as_tensor(rollout.env_rewards, dtype=torch.float32)
+        metrics["charts/env_reward_mean"] = float(env_r.mean())
+        self.iteration += 1
+        self.env_steps += m
+        elapsed = time.perf_counter() - start
+        metrics["charts/iteration"] = float(self.iteration)
+        metrics["charts/env_steps"] = float(self.env_steps)
+        metrics["charts/learner_seconds"] = elapsed
+        metrics["charts/learner_steps_per_s"] = m / elapsed if elapsed > 0 else float("inf")
+        if cfg.learns_reward:
+            metrics["disc/num_updates"] = float(n_disc)
+        return metrics
+
+    # ---------------------------------------------------------------------------------------- state
+    def counters(self) -> dict[str, int]:
+        """The learner's counters (checkpointed)."""
+        return {"iteration": self.iteration, "env_steps": self.env_steps}
+
+    def set_counters(self, counters: dict[str, int]) -> None:
+        """Restore :meth:`counters`."""
+        self.iteration = int(counters["iteration"])
+        self.env_steps = int(counters["env_steps"])
+
+
+def _nullcontext():
+    import contextlib
+
+    return contextlib.nullcontext()
+
+
+def _check_expert(stacks: np.ndarray, batch: int, stack_shape: Sequence[int]) -> np.ndarray:
+    arr = np.asarray(stacks)
+    if arr.dtype != np.uint8 or tuple(arr.shape) != (batch, *stack_shape):
+        raise ValueError(
+            f"expert sampler returned {arr.dtype} array of shape {arr.shape}; expected uint8 "
+            f"{(batch, *tuple(stack_shape))}: demonstrations with the learner's k and colors"
+        )
+    return arr
+
+
+# ------------------------------------------------------------------------------------------------- collector
+
+
+@dataclass
+class EpisodeRecord:
+    """One finished episode seen by the collector."""
+
+    env: int
+    """Environment index."""
+    ret: float
+    """True (environment) return."""
+    length: int
+    """Steps."""
+    terminated: bool
+    """Ended by termination (else by the time limit)."""
+
+
+@dataclass
+class Collector:
+    """Drives N :class:`rm_sim.env.PixelEnv` in-process (no ROS) with reset-aware frame stacks
+    (:class:`rm_policy.framestack.FrameStack`) and gathers :class:`Rollout` s; episodes continue across calls."""
+
+    envs: Sequence
+    """The environments (``rm_sim.env.PixelEnv`` with render=True), all of the same env id and colours."""
+    k: int
+    """Frames per stacked state."""
+    seed: int = 0
+    """Environment e's first reset uses seed + e."""
+    episodes: list[EpisodeRecord] = field(default_factory=list)
+    """Every finished episode so far."""
+
+    def __post_init__(self) -> None:
+        from rm_policy.framestack import FrameStack
+
+        if len(self.envs) == 0:
+            raise ValueError("Collector: no environments; pass a list of rm_sim.env.PixelEnv")
+        first = [env.reset(seed=self.seed + e)[0] for e, env in enumerate(self.envs)]
+        if first[0] is None:
+            raise ValueError("Collector: the environments were made with render=False; pixels are needed")
+        self.frame_stack = FrameStack(len(self.envs), self.k, first[0].shape)
+        for e, frame in enumerate(first):
+            self.frame_stack.reset(e, frame)
+        spec = self.envs[0].spec
+        self.action_low = np.asarray(spec.action_low, dtype=np.float32)
+        self.action_high = np.asarray(spec.action_high, dtype=np.float32)
+
+    @property
+    def num_envs(self) -> int:
+        """N."""
+        return len(self.envs)
+
+    def collect(self, learner: Learner, num_transitions: int) -> Rollout:
+        """``ceil(num_transitions / N)`` lockstep steps of every environment with the learner's policy."""
+        n = self.num_envs
+        t_len = max(1, math.ceil(num_transitions / n))
+        shape = self.frame_stack.stack_shape
+        obs = np.empty((t_len, n, *shape), np.uint8)
+        next_obs = np.empty((t_len, n, *shape), np.uint8)
+        actions = np.empty((t_len, n, learner.action_dim), np.float32)
+        log_probs = np.empty((t_len, n), np.float32)
+        terminated = np.zeros((t_len, n), bool)
+        truncated = np.zeros((t_len, n), bool)
+        env_rewards = np.empty((t_len, n), np.float32)
+        for t in range(t_len):
+            obs[t] = self.frame_stack.stacks()
+            a, logp = learner.act(obs[t])
+            actions[t], log_probs[t] = a, logp
+            for e, env in enumerate(self.envs):
+                frame, reward, term, trunc, _ = env.step(np.clip(a[e], self.action_low, self.action_high))
+                next_obs[t, e] = self.frame_stack.push(e, frame)
+                env_rewards[t, e], terminated[t, e], truncated[t, e] = reward, term, trunc
+                if term or trunc:
+                    self.episodes.append(EpisodeRecord(e, float(env.episode_return), env.elapsed_steps, term))
+                    self.frame_stack.reset(e, env.reset()[0])
+        return Rollout(obs, next_obs, actions, log_probs, terminated, truncated, env_rewards)
+
+
+def collect_rollout(collector: Collector, learner: Learner, num_transitions: int | None = None) -> Rollout:
+    """One rollout of ``num_transitions`` (default: the learner's c_max) from an in-process collector."""
+    return collector.collect(learner, learner.config.c_max if num_transitions is None else num_transitions)
