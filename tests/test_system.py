@@ -1,0 +1,190 @@
+"""run_system.py end to end: real node processes on an isolated ROS domain, supervision, resume, bad configuration.
+
+One short InvertedPendulum-v5 run (tiny rollouts) is killed into: the simulator gets ``kill -9`` mid-run and the
+learner too; the run must recover and finish with metrics and a checkpoint. Then ``--resume`` continues it at
+the same step, and a corrupted checkpoint makes the learner crash-loop, which must stop the run with a clear
+message.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+RUN_SYSTEM = REPO / "run_system.py"
+
+pytestmark = pytest.mark.ros
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory) -> Path:
+    """Short demonstrations (a random policy: 4 short episodes) so that the learner starts fast."""
+    out = tmp_path_factory.mktemp("demos") / "pendulum"
+    subprocess.run(
+        [sys.executable, "-m", "rm_sim.demos", "record", "--env", "InvertedPendulum-v5", "--episodes", "4",
+         "--expert", "random", "--out", str(out), "--no-progress"],
+        check=True, cwd=REPO, capture_output=True, timeout=300,
+    )  # fmt: skip
+    return out
+
+
+def small_config(path: Path, demos: Path, steps: int) -> Path:
+    cfg = {
+        "env": "InvertedPendulum-v5",
+        "variant": "baseline",
+        "demos": str(demos),
+        "num_demos": 4,
+        "steps": steps,
+        "envs": 2,
+        "checkpoint_every": 1,
+        "progress": False,
+        "device": "cpu",
+        "sim": {"action_timeout_s": 0.5},
+        "learner": {"c_max": 32, "regrant_s": 3.0, "torch_threads": 1},
+        "algo": {"t_max": 1, "d_max": 1, "disc_batch_size": 16},
+        "ppo": {"minibatch_size": 16},
+    }
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+def run(args: list[str], env: dict[str, str], timeout: float = 400) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, str(RUN_SYSTEM), *args],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def rows(run_dir: Path) -> list[dict]:
+    return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
+
+
+def wait_for(predicate, timeout: float, what: str, proc: subprocess.Popen | None = None) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        if proc is not None and proc.poll() is not None:
+            out = proc.stdout.read() if proc.stdout else ""
+            pytest.fail(f"run_system exited ({proc.returncode}) while waiting for {what}:\n{out}")
+        time.sleep(0.2)
+    pytest.fail(f"timed out after {timeout} s waiting for {what}")
+
+
+def children_alive(pids: dict[str, int]) -> list[str]:
+    alive = []
+    for label, pid in pids.items():
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            continue
+        # a zombie is not running; /proc tells
+        try:
+            state = Path(f"/proc/{pid}/stat").read_text().split()[2]
+        except OSError:
+            continue
+        if state != "Z":
+            alive.append(label)
+    return alive
+
+
+def test_invalid_configuration_fails_before_any_process(tmp_path, ros_env):
+    bad_yaml = tmp_path / "bad.yaml"
+    bad_yaml.write_text(yaml.safe_dump({"env": "InvertedPendulum-v5", "policy": {"no_such_key": 1}}))
+    cases = [
+        (
+            ["--variant", "rm-xx"],
+            "invalid variant 'rm-xx': expected one of baseline, rm-l-l, rm-l-nl, rm-nl-nl",
+        ),
+        (
+            ["--env", "Pong-v5"],
+            "invalid env 'Pong-v5': expected one of Hopper-v5, Walker2d-v5, InvertedPendulum-v5, Reacher-v5",
+        ),
+        (["--config", str(bad_yaml)], "unknown key(s) no_such_key in the policy configuration"),
+        (["--resume", str(tmp_path / "nothing")], "run_config.yaml does not exist"),
+    ]
+    for args, message in cases:
+        out = tmp_path / f"run{len(args)}"
+        res = run([*args, "--out", str(out)], ros_env, timeout=120)
+        assert res.returncode == 2, (args, res.stdout, res.stderr)
+        assert message in res.stderr, (args, res.stderr)
+        assert not out.exists(), f"{args}: a run folder was made for an invalid configuration"
+    # --help always works, and lists the flags the issue asks for
+    res = run(["--help"], ros_env, timeout=60)
+    assert res.returncode == 0
+    for flag in ("--env", "--variant", "--k", "--demos", "--steps", "--seed", "--envs", "--learners", "--device",
+                 "--out", "--resume", "--config"):  # fmt: skip
+        assert flag in res.stdout
+
+
+def test_run_recovers_from_kill9_then_resumes_at_the_same_step(tmp_path, ros_env, demos):
+    run_dir = tmp_path / "run"
+    cfg = small_config(tmp_path / "small.yaml", demos, steps=256)  # 8 iterations of 32 transitions
+    proc = subprocess.Popen(
+        [sys.executable, str(RUN_SYSTEM), "--config", str(cfg), "--out", str(run_dir)],
+        cwd=REPO, env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    try:
+        metrics = run_dir / "metrics.jsonl"
+        wait_for(lambda: metrics.is_file() and len(rows(run_dir)) >= 2, 300, "two learner iterations", proc)
+        pids = json.loads((run_dir / "pids.json").read_text())
+        os.kill(pids["sim[w0]"], signal.SIGKILL)  # the simulator dies mid-run
+        n_before = len(rows(run_dir))
+        wait_for(
+            lambda: len(rows(run_dir)) >= n_before + 2, 300, "iterations after the simulator's restart", proc
+        )
+        pids = json.loads((run_dir / "pids.json").read_text())
+        os.kill(pids["learner[w0]"], signal.SIGKILL)  # then the learner: it resumes from its last checkpoint
+        out, _ = proc.communicate(timeout=400)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, out
+    assert "sim[w0] exited with code -9; restarting it" in out
+    assert "learner[w0] exited with code -9; restarting it from its last checkpoint" in out
+    status = json.loads((run_dir / "status.json").read_text())
+    assert status["done"] and status["global_step"] == 256
+    got = rows(run_dir)
+    # nothing lost, nothing twice: one row per iteration, in order, up to the budget
+    assert [r["charts/iteration"] for r in got] == list(range(1, 9))
+    assert [r["charts/global_step"] for r in got] == [32 * i for i in range(1, 9)]
+    for key in ("disc/accuracy", "losses/disc_bce", "ppo/policy_loss", "reward/mean", "charts/steps_per_s"):
+        assert key in got[-1]
+    assert (run_dir / "metrics.csv").read_text().count("\n") == 9
+    assert list((run_dir / "checkpoints").glob("iter_0000008.safetensors"))
+    assert list((run_dir / "tensorboard").iterdir())
+    assert (run_dir / "plots" / "learning_curve.png").stat().st_size > 0
+    assert "start #2" in (run_dir / "logs" / "sim_w0.log").read_text()
+    assert not children_alive(json.loads((run_dir / "pids.json").read_text()))
+
+    # --resume with a larger budget continues at step 256 with the checkpointed state
+    res = run(["--resume", str(run_dir), "--steps", "320"], ros_env)
+    assert res.returncode == 0, res.stdout + res.stderr
+    got = rows(run_dir)
+    assert [r["charts/iteration"] for r in got] == list(range(1, 11))
+    assert got[8]["charts/global_step"] == 288 and got[-1]["charts/global_step"] == 320
+    learner_log = (run_dir / "logs" / "learner_w0.log").read_text()
+    assert "resumed from" in learner_log and "at iteration 8, step 256" in learner_log
+    assert not children_alive(json.loads((run_dir / "pids.json").read_text()))
+
+    # a corrupted last checkpoint: the learner dies at every start -> crash loop, clear message, exit 3
+    (run_dir / "checkpoints" / "iter_9999999.safetensors").write_bytes(b"not a checkpoint")
+    res = run(["--resume", str(run_dir), "--steps", "400", "--max-restarts", "1"], ros_env)
+    assert res.returncode == 3, res.stdout + res.stderr
+    assert "crash loop: learner[w0] died 2 times" in res.stderr
+    assert "learner_w0.log" in res.stderr and "iter_9999999.safetensors" in res.stderr
+    assert not children_alive(json.loads((run_dir / "pids.json").read_text()))
