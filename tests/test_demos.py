@@ -101,7 +101,9 @@ def test_frames_and_metadata_are_readable_by_an_independent_mcap_reader(recorded
     assert topics["/rm/w0/episode"]["message_count"] == 3
     assert topics["/rm/w0/frame"]["topic_metadata"]["type_description_hash"].startswith("RIHS01_")
     assert meta["message_count"] == len(flat) + 3
-    assert meta["duration"]["nanoseconds"] == round((len(flat) - 1) * DT * 1e9)
+    assert meta["duration"]["nanoseconds"] == round(
+        (len(flat) - 3) * DT * 1e9
+    )  # steps taken: frames - episodes
 
     with open(out / "ip_0.mcap", "rb") as fh:
         reader = make_reader(fh, validate_crcs=True, decoder_factories=[DecoderFactory()])
@@ -120,9 +122,9 @@ def test_frames_and_metadata_are_readable_by_an_independent_mcap_reader(recorded
             stamps.append(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
             assert message.log_time == stamps[-1]
         np.testing.assert_array_equal(np.stack(images), flat)
-        assert stamps == [
-            round(n * DT * 1e9) for n in range(len(flat))
-        ]  # simulation time at the control rate
+        episode_of = np.repeat(np.arange(3), [len(f) for f in expected])
+        # simulation time as the simulator node stamps it: steps taken so far (a reset takes no time) * dt
+        assert stamps == [round((n - episode_of[n]) * DT * 1e9) for n in range(len(flat))]
         episodes = [m for _s, _c, _m, m in reader.iter_decoded_messages(topics=["/rm/w0/episode"])]
         values = [{kv.key: kv.value for kv in m.status[0].values} for m in episodes]
         assert [int(v["frames"]) for v in values] == [len(f) for f in expected]
@@ -418,6 +420,48 @@ def test_import_rosbag2_folder_written_by_another_tool(tmp_path):
     assert info.source["sources"][0]["keep_every"] == 2 and info.source["sources"][0]["fps"] == pytest.approx(
         50
     )
+
+
+def _write_sim_bag(path: Path, entries: list[tuple[int, int, int, str, int]]) -> list[np.ndarray]:
+    """A bag like `ros2 bag record /rm/w0/frame` of a running 2-env simulator: (env, ep, t, status, step)
+    per message, 84x84 mono8 frames whose pixel [0, 0] is env, [0, 1] ep and [0, 2] t."""
+    frames = []
+    with open(path, "wb") as fh:
+        writer = Ros2Writer(fh)
+        schema = writer.register_msgdef("sensor_msgs/msg/Image", message_definition("sensor_msgs/msg/Image"))
+        for env, ep, t, status, step in entries:
+            f = np.full((84, 84), 50, np.uint8)
+            f[0, :3] = env, ep, t
+            frames.append(f)
+            stamp = round(step * DT * 1e9)
+            msg = _image_dict(f, "mono8", stamp, frame_id=f"env={env} ep={ep} t={t} status={status}")
+            writer.write_message("/rm/w0/frame", schema, msg, log_time=stamp)
+        writer.finish()
+    return frames
+
+
+def test_import_bag_of_a_running_simulator_splits_its_episodes(tmp_path):
+    entries = [  # two envs interleaved; env 1's t=1 frame published twice (action timeout); env 0 resets
+        (0, 1, 0, "running", 0), (1, 1, 0, "running", 0), (0, 1, 1, "running", 1), (1, 1, 1, "running", 1),
+        (1, 1, 1, "running", 1), (0, 1, 2, "terminated", 2), (1, 1, 2, "running", 2), (0, 2, 0, "running", 2),
+        (1, 1, 3, "truncated", 3), (0, 2, 1, "running", 3),
+    ]  # fmt: skip
+    bag = tmp_path / "live.mcap"
+    _write_sim_bag(bag, entries)
+    out = tmp_path / "imported"
+    info = import_demos(ImportConfig(sources=(str(bag),), out=str(out), env=ENV, progress=False))
+    demo = read_demo(out)
+    got = [[tuple(f[0, 0, :3]) for f in demo.episode_frames(i)] for i in range(len(info.episodes))]
+    assert got == [
+        [(0, 1, 0), (0, 1, 1), (0, 1, 2)],
+        [(1, 1, 0), (1, 1, 1), (1, 1, 2), (1, 1, 3)],
+        [(0, 2, 0), (0, 2, 1)],
+    ]
+    assert [e.status for e in info.episodes] == ["terminated", "truncated", "truncated"]
+    gap = tmp_path / "gap.mcap"
+    _write_sim_bag(gap, [(0, 0, 0, "running", 0), (0, 0, 1, "running", 1), (0, 0, 3, "running", 3)])
+    err = _import(tmp_path, gap)
+    assert "misses frames (t jumps from 1 to 3)" in str(err.value)
 
 
 def test_import_our_own_bag_keeps_its_episodes(tmp_path, recorded):

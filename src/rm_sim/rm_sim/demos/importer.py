@@ -6,8 +6,9 @@ Sources:
   ``sensor_msgs/msg/CompressedImage`` topic (``--topic``, or the only image topic of the bag). Image encodings
   mono8, mono16 (scaled to 8 bits: ``>> 8``), rgb8, bgr8, rgba8, bgra8; CompressedImage JPEG or PNG. The frame
   rate is measured from the header stamps (the median interval; the log times when the stamps are all zero).
-  A bag whose frames carry this project's step tags (``env=0 ep=E t=T ...``) is split into its episodes, any
-  other bag is one episode;
+  A bag whose frames carry this project's step tags (``env=0 ep=E t=T ...``, e.g. ``ros2 bag record`` of a
+  running simulator's frame topic) is split into its episodes (one per env and episode, republished frames
+  once), any other bag is one episode;
 - a video file OpenCV reads (mp4, avi, mkv, ...): one episode; its frame rate is the container's.
 
 Every frame is converted to the agent's format: optional crop ``x y w h`` (source pixels), resize of the RGB (or
@@ -167,20 +168,35 @@ def _bag_image_channel(path: Path, summary: Any, topic: str) -> Any:
     return images[0]
 
 
-def _split_tags(tags: list[str]) -> list[tuple[int, int, str]] | None:
-    """Episode (start, stop, status) from this project's step tags, or None when the frames are not tagged."""
+def split_by_tags(path: Path, tags: list[str]) -> list[tuple[np.ndarray, str]] | None:
+    """Episodes (frame indices in order, end status) from this project's step tags; None if not tagged.
+
+    Frames are grouped by (env, ep) in order of first appearance, so a bag recorded from a simulator with
+    several environments gives one episode per environment episode; a frame published again (same env, ep, t:
+    the simulator's action timeout) is kept once. A gap in ``t`` means frames were dropped: DemoError.
+    """
     try:
         parsed = [convert.parse_frame_tag(t) for t in tags]
     except MessageValidationError:
         return None
-    starts = [i for i, p in enumerate(parsed) if p.t == 0]
-    if not starts or starts[0] != 0:
-        return None
-    bounds = [*starts, len(parsed)]
+    groups: dict[tuple[int, int], list[int]] = {}
+    seen: set[tuple[int, int, int]] = set()
+    for i, tag in enumerate(parsed):
+        if tag.key in seen:
+            continue
+        seen.add(tag.key)
+        groups.setdefault((tag.env, tag.ep), []).append(i)
     out = []
-    for a, b in zip(bounds, bounds[1:]):
-        status = parsed[b - 1].status if parsed[b - 1].status != "running" else "truncated"
-        out.append((a, b, status))
+    for (env, ep), idx in groups.items():
+        ts = [parsed[i].t for i in idx]
+        if ts != list(range(ts[0], ts[0] + len(ts))):
+            gap = next(j for j in range(1, len(ts)) if ts[j] != ts[j - 1] + 1)
+            raise DemoError(
+                f"{path}: episode env={env} ep={ep} misses frames (t jumps from {ts[gap - 1]} to {ts[gap]}): "
+                "expected every step's frame; the recording dropped messages (record with reliable QoS)"
+            )
+        last = parsed[idx[-1]].status
+        out.append((np.asarray(idx, dtype=np.int64), last if last != "running" else "truncated"))
     return out
 
 
@@ -254,14 +270,14 @@ def read_bag(path: Path, cfg: ImportConfig) -> SourceEpisodes:
             f"{mcap_path}: image topic {channel.topic} has no messages: expected at least one frame"
         )
     times = np.asarray(stamps if any(stamps) else log_times, dtype=np.int64)
-    split = _split_tags(tags) or [(0, len(frames), "truncated")]
+    split = split_by_tags(mcap_path, tags) or [(np.arange(len(frames)), "truncated")]
     fps = cfg.source_fps or _measured_fps(mcap_path, times, split)
     stack = np.stack(frames)
     return SourceEpisodes(
         path=mcap_path,
         kind="bag",
         fps=fps,
-        episodes=[(stack[a:b], status) for a, b, status in split],
+        episodes=[(stack[idx], status) for idx, status in split],
         details={
             "topic": channel.topic,
             "type": kind,
@@ -271,8 +287,8 @@ def read_bag(path: Path, cfg: ImportConfig) -> SourceEpisodes:
     )
 
 
-def _measured_fps(path: Path, times: np.ndarray, split: list[tuple[int, int, str]]) -> float:
-    diffs = np.concatenate([np.diff(times[a:b]) for a, b, _ in split]) if len(times) > 1 else np.array([])
+def _measured_fps(path: Path, times: np.ndarray, split: list[tuple[np.ndarray, str]]) -> float:
+    diffs = np.concatenate([np.diff(times[idx]) for idx, _ in split])
     diffs = diffs[diffs > 0]
     if diffs.size == 0:
         raise DemoError(

@@ -7,8 +7,9 @@ Layout of a demo folder ``DIR`` (what ``ros2 bag record -s mcap`` would write):
   - ``/rm/w0/frame`` (``sensor_msgs/msg/Image``): every frame, in order, ``mono8`` (colors=1) or ``rgb8``
     (colors=3), 84x84; ``header.frame_id`` is the step tag ``env=0 ep=E t=T status=S`` of
     ``rm_msgs_py.convert``; ``header.stamp`` (= the MCAP log and publish time) is simulation time: frame n of
-    the bag, counting across episodes, is at ``n * dt`` seconds, so ``ros2 bag play --clock`` replays the
-    expert at the control rate;
+    the bag is at ``(n - e) * dt`` seconds, e being its episode's index: the environment steps taken before it,
+    as the simulator node stamps its frames (a reset takes no simulation time), so ``ros2 bag play --clock``
+    replays the expert at the control rate;
   - ``/rm/w0/episode`` (``diagnostic_msgs/msg/DiagnosticArray``): one message per episode, stamped with its
     last frame: episode index, first frame, frames, steps, true return, status, reset seed;
   - an MCAP metadata record ``relational_mimic/demo`` whose ``demo`` key holds the JSON description
@@ -51,8 +52,8 @@ METADATA_RECORD = "relational_mimic/demo"
 """Name of the MCAP metadata record that holds the JSON description."""
 IMAGE_TYPE = "sensor_msgs/msg/Image"
 EPISODE_TYPE = "diagnostic_msgs/msg/DiagnosticArray"
-EPISODE_STATUS_NAME = "demo_episode"
-"""``DiagnosticStatus.name`` of the per-episode messages."""
+EPISODE_STATUS_NAME = "rm_sim/episode"
+"""``DiagnosticStatus.name`` of the per-episode messages (the simulator node's, so monitors read both)."""
 END_STATUSES = ("terminated", "truncated")
 DEMO_TOPICS = Topics(worker=0)
 
@@ -290,9 +291,10 @@ class DemoWriter:
         """Episodes completed so far."""
         return tuple(self._episodes)
 
-    def stamp_ns(self, frame_index: int) -> int:
-        """Simulation time of frame ``frame_index`` of the bag: ``frame_index * dt``."""
-        return round(frame_index * self.info_fields["dt"] * 1e9)
+    def stamp_ns(self, frame_index: int, episode_index: int) -> int:
+        """Simulation time of frame ``frame_index`` (of episode ``episode_index``): environment steps taken
+        before it in the whole recording times dt, the simulator node's clock (a reset takes no time)."""
+        return round((frame_index - episode_index) * self.info_fields["dt"] * 1e9)
 
     def begin_episode(self, seed: int | None = None) -> None:
         if self._open is not None:
@@ -311,7 +313,7 @@ class DemoWriter:
                 f"{getattr(frame, 'shape', '')}: expected uint8 {expected} like every frame of this demo"
             )
         tag = convert.FrameTag(env=0, ep=len(self._episodes), t=self._open["t"], status=status)
-        stamp = self.stamp_ns(self.num_frames)
+        stamp = self.stamp_ns(self.num_frames, len(self._episodes))
         msg = convert.frame_to_image(frame, stamp, tag.encode())
         self._write(DEMO_TOPICS.frame, serialize_message(msg), stamp)
         self._open["t"] += 1
@@ -331,17 +333,19 @@ class DemoWriter:
             status=status,
             seed=self._open["seed"],
         )
-        stats = {
+        stats = {  # the simulator node's episode statistics, plus where the episode lies in the demo
             "env": 0,
             "ep": ep.index,
+            "return": "nan" if ret is None else ret,
+            "length": ep.steps,
+            "terminated": ep.status == "terminated",
+            "truncated": ep.status == "truncated",
+            "env_id": self.info_fields["env_id"],
             "start_frame": ep.start,
             "frames": ep.length,
-            "length": ep.steps,
-            "return": "nan" if ret is None else ret,
-            "status": ep.status,
             "seed": "" if ep.seed is None else ep.seed,
         }
-        stamp = self.stamp_ns(ep.stop - 1)
+        stamp = self.stamp_ns(ep.stop - 1, ep.index)
         msg = convert.stats_to_diagnostic(
             EPISODE_STATUS_NAME, stats, stamp, hardware_id=self.info_fields["env_id"]
         )
@@ -395,7 +399,7 @@ class DemoWriter:
 
     def _bag_information(self, info: DemoInfo) -> dict:
         n = self.num_frames
-        end = self.stamp_ns(n - 1) if n else 0
+        end = self.stamp_ns(n - 1, len(info.episodes) - 1) if n else 0
         topics = [
             bag_layout.TopicRecord(t, ty, self._counts[t], tuple(self._qos[t]))
             for t, ty in ((DEMO_TOPICS.frame, IMAGE_TYPE), (DEMO_TOPICS.episode, EPISODE_TYPE))
