@@ -25,7 +25,7 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 def write_run(folder: Path, steps, returns, key="charts/eval_return", extra_rows=()) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
-    rows = [{"charts/env_steps": s, key: r, "losses/disc": 0.5} for s, r in zip(steps, returns)]
+    rows = [{"charts/global_step": s, key: r, "losses/disc": 0.5} for s, r in zip(steps, returns)]
     rows = list(extra_rows) + rows
     (folder / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     return folder
@@ -107,7 +107,7 @@ def test_identity_from_config_file_and_run_name(tmp_path: Path):
     run = write_run(tmp_path / "InvertedPendulum-v5-rm-l-nl-k8-s3-20261214-010203", [1], [1.0])
     assert read_run_identity(run) == {"env": "InvertedPendulum-v5", "method": "rm-l-nl", "k": 8, "seed": 3}
     cfg = write_run(tmp_path / "custom", [1], [1.0])
-    (cfg / "config.yaml").write_text("env: Reacher-v5\nvariant: baseline\nk: 4\nseed: 7\ntag: offset2\n")
+    (cfg / "run_config.yaml").write_text("env: Reacher-v5\nvariant: baseline\nk: 4\nseed: 7\ntag: offset2\n")
     assert read_run_identity(cfg) == {"env": "Reacher-v5", "method": "baseline+offset2", "k": 4, "seed": 7}
 
 

@@ -46,14 +46,17 @@ RETURN_KEYS = (
     "charts/episode_return",
     "charts/true_return",
 )
-"""Metric keys of the true return, in order of preference: the evaluation return (mean action, fresh envs)
-when the run logged one, else the true return of the training episodes."""
+"""Metric keys of the true return, in order of preference: the evaluation return (mean action, fresh envs,
+``rm_discriminator.evaluate.eval_metrics``) when the run logged one, else the mean true return of the recent
+training episodes (``charts/episode_return``, what the learner node logs every iteration)."""
 
-STEP_KEYS = ("charts/env_steps", "env_steps", "global_step", "step", "steps")
-"""Keys of the environment step of a metrics row, in order of preference."""
+STEP_KEYS = ("charts/global_step", "charts/env_steps", "env_steps", "global_step", "step", "steps")
+"""Keys of the environment step of a metrics row, in order of preference (``charts/global_step``: all learners
+of the run together, as the learner node writes it)."""
 
-CONFIG_FILES = ("config.yaml", "run.yaml", "config.json", "run.json", "params/run.yaml")
-"""Files of a run folder that may hold the run's configuration (env, variant, k, seed, tag)."""
+CONFIG_FILES = ("sweep_run.json", "run_config.yaml", "config.yaml", "run.yaml", "config.json", "run.json")
+"""Files of a run folder that may hold the run's identity (env, variant, k, seed, tag), first found wins:
+``sweep_run.json`` (written by rm_discriminator.sweep, has the study tag), ``run_config.yaml`` (run_system.py)."""
 
 METHOD_ORDER = ("baseline", "rm-l-l", "rm-l-nl", "rm-nl-nl")
 """Row order of the tables (the paper's); other methods follow alphabetically."""
@@ -174,7 +177,7 @@ def learning_curve(
             return steps, np.array([points[s] for s in steps]), key
     raise ReportError(
         f"no return metric {' / '.join(keys)} with a step ({' / '.join(STEP_KEYS)}) in the metrics: expected rows "
-        'such as {"charts/env_steps": 2048, "charts/eval_return": 512.3}; pass --metric KEY for another key'
+        'such as {"charts/global_step": 2048, "charts/eval_return": 512.3}; pass --metric KEY for another key'
     )
 
 
