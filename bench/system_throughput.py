@@ -1,0 +1,257 @@
+#!/usr/bin/env python3
+"""Throughput of the whole ROS system during training vs the same learner driven in-process, in one run.
+
+Measured on the same machine, one after the other, with the same configuration:
+
+- ``ros``: ``run_system.py`` (simulator, policy and learner processes over ROS topics); environment steps per
+  second of training from the learner's metrics rows (wall time between the end of the first iteration and
+  the end of the last, so start-up and the first iteration's warm-up are excluded);
+- ``inproc``: the same :class:`~rm_discriminator.learner.Learner` (same LearnerConfig/PPOConfig) with the
+  in-process :class:`~rm_discriminator.learner.Collector` over the same PixelEnvs (no ROS), timed the same way;
+- ``round trip``: sim -> policy -> sim latency: the interval between frame t and frame t+1 of one environment
+  seen by a listener on the frame topic while a policy node answers every frame (no learner, no quota), minus
+  nothing: it includes the simulator's step + render and the policy's inference, which the in-process
+  collector pays too; the in-process cost of one step (render + act) is printed beside it.
+
+The demonstrations are recorded on the fly with a random policy (throughput does not depend on their content).
+Target: ros / inproc >= 0.9. Prints a table, and JSON with ``--json``.
+
+    python bench/system_throughput.py                       # InvertedPendulum-v5, baseline, small rollouts
+    python bench/system_throughput.py --env Hopper-v5 --variant rm-nl-nl --c-max 1024 --iterations 4
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def parse() -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter
+    )
+    p.add_argument("--env", default="InvertedPendulum-v5", help="environment id")
+    p.add_argument("--variant", default="baseline", help="network variant")
+    p.add_argument("--k", type=int, default=4, help="stacked frames")
+    p.add_argument("--envs", type=int, default=1, help="environments per simulator")
+    p.add_argument("--c-max", type=int, default=256, help="transitions per rollout")
+    p.add_argument(
+        "--iterations", type=int, default=5, help="learner iterations per measurement (first is warm-up)"
+    )
+    p.add_argument("--t-max", type=int, default=1, help="Algorithm 1 rounds per iteration")
+    p.add_argument("--round-trip-steps", type=int, default=300, help="steps timed for the round-trip latency")
+    p.add_argument("--device", default="cpu", help="auto, cpu or cuda")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    return p.parse_args()
+
+
+def record_demos(env: str, out: Path) -> Path:
+    subprocess.run(
+        [sys.executable, "-m", "rm_sim.demos", "record", "--env", env, "--episodes", "4", "--expert", "random",
+         "--out", str(out), "--no-progress"],
+        check=True, cwd=REPO, capture_output=True,
+    )  # fmt: skip
+    return out
+
+
+def run_config(args, demos: Path, steps: int) -> dict:
+    return {
+        "env": args.env,
+        "variant": args.variant,
+        "k": args.k,
+        "demos": str(demos),
+        "num_demos": 4,
+        "steps": steps,
+        "envs": args.envs,
+        "device": args.device,
+        "checkpoint_every": 10_000,
+        "progress": False,
+        "learner": {"c_max": args.c_max},
+        "algo": {"t_max": args.t_max},
+    }
+
+
+def steps_per_s(rows: list[dict]) -> float:
+    """Env steps/s between the end of the first iteration and the end of the last."""
+    first, last = rows[0], rows[-1]
+    return (last["charts/global_step"] - first["charts/global_step"]) / (
+        last["charts/wall_time_s"] - first["charts/wall_time_s"]
+    )
+
+
+def bench_ros(args, demos: Path, tmp: Path) -> dict:
+    import yaml
+
+    cfg_path = tmp / "ros.yaml"
+    steps = args.c_max * args.iterations
+    cfg_path.write_text(yaml.safe_dump(run_config(args, demos, steps)))
+    run_dir = tmp / "ros_run"
+    start = time.perf_counter()
+    res = subprocess.run(
+        [sys.executable, str(REPO / "run_system.py"), "--config", str(cfg_path), "--out", str(run_dir)],
+        cwd=REPO, capture_output=True, text=True,
+    )  # fmt: skip
+    wall = time.perf_counter() - start
+    if res.returncode != 0:
+        raise SystemExit(f"run_system failed ({res.returncode}):\n{res.stdout}\n{res.stderr}")
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    return {
+        "steps_per_s": steps_per_s(rows),
+        "learner_s_per_iter": statistics.mean(r["charts/learner_seconds"] for r in rows[1:]),
+        "wall_s_including_startup": wall,
+    }
+
+
+def bench_inproc(args, demos: Path) -> dict:
+    import torch
+
+    from rm_discriminator.learner import Collector, Learner, collect_rollout
+    from rm_discriminator.node import LearnerNodeConfig, algo_configs_from
+    from rm_msgs_py.runtime import set_random_seed
+    from rm_sim.demos import DemoDataset
+    from rm_sim.env import PixelEnv
+    from rm_sim.envs import get_spec
+
+    set_random_seed(0)
+    node_cfg = LearnerNodeConfig(
+        env_id=args.env, variant=args.variant, k=args.k, num_envs=args.envs, c_max=args.c_max,
+        steps=args.c_max * args.iterations, device=args.device,
+    )  # fmt: skip
+    learner_cfg, ppo_cfg = algo_configs_from(node_cfg, {"t_max": args.t_max}, {})
+    learner = Learner(learner_cfg, get_spec(args.env).action_dim, ppo=ppo_cfg)
+    dataset = DemoDataset(demos, args.k, 4)
+    envs = [PixelEnv(args.env, seed=e) for e in range(args.envs)]
+    collector = Collector(envs, k=args.k, seed=0)
+    ends, steps = [], []
+    collect_s, step_costs = 0.0, []
+    for _ in range(args.iterations):
+        t0 = time.perf_counter()
+        rollout = collect_rollout(collector, learner)
+        t1 = time.perf_counter()
+        learner.update(rollout, dataset)
+        ends.append(time.perf_counter())
+        steps.append(learner.env_steps)
+        collect_s += t1 - t0
+        step_costs.append((t1 - t0) / rollout.num_transitions)
+    for env in envs:
+        env.close()
+    del torch
+    return {
+        "steps_per_s": (steps[-1] - steps[0]) / (ends[-1] - ends[0]),
+        "collect_ms_per_step": 1000 * statistics.mean(step_costs[1:]),
+    }
+
+
+def bench_round_trip(args) -> dict:
+    """Frame-to-frame interval of env 0 with a policy node answering every frame (no learner)."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from sensor_msgs.msg import Image
+
+    from rm_msgs_py import qos
+    from rm_msgs_py.convert import parse_frame_tag
+    from rm_msgs_py.runtime import free_domain_id, ros_environment
+    from rm_msgs_py.topics import Topics
+
+    with free_domain_id() as domain:
+        env = ros_environment(domain)
+        os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
+        procs = [
+            subprocess.Popen(
+                [sys.executable, "-m", "rm_sim", "--ros-args", "-p", f"env:={args.env}", "-p", "publish_state:=false"],
+                env=env, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            ),
+            subprocess.Popen(
+                [sys.executable, "-m", "rm_policy", "--ros-args", "-p", f"env_id:={args.env}", "-p",
+                 f"variant:={args.variant}", "-p", f"k:={args.k}", "-p", "wait_for_weights:=false", "-p",
+                 f"device:={args.device}"],
+                env=env, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            ),
+        ]  # fmt: skip
+        rclpy.init()
+        node = rclpy.create_node("round_trip_probe")
+        stamps: list[tuple[int, float]] = []  # (running index, arrival time) of env 0's frames
+        done = threading.Event()
+
+        def on_frame(msg):
+            tag = parse_frame_tag(msg.header.frame_id)
+            if tag.env == 0:
+                stamps.append((tag.t, time.perf_counter()))
+                if len(stamps) >= args.round_trip_steps + 50:
+                    done.set()
+
+        node.create_subscription(Image, Topics(0).frame, on_frame, qos.LOCKSTEP)
+        ex = SingleThreadedExecutor()
+        ex.add_node(node)
+        thread = threading.Thread(target=ex.spin, daemon=True)
+        thread.start()
+        ok = done.wait(timeout=300)
+        ex.shutdown(timeout_sec=1)
+        node.destroy_node()
+        rclpy.try_shutdown()
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            p.wait(timeout=30)
+    if not ok:
+        raise SystemExit("round trip: not enough frames within 300 s")
+    stamps = stamps[50:]  # warm-up
+    gaps = [b[1] - a[1] for a, b in zip(stamps, stamps[1:]) if b[0] == a[0] + 1]
+    gaps.sort()
+    return {
+        "round_trip_ms_median": 1000 * statistics.median(gaps),
+        "round_trip_ms_p95": 1000 * gaps[int(0.95 * (len(gaps) - 1))],
+        "round_trip_samples": len(gaps),
+    }
+
+
+def main() -> int:
+    args = parse()
+    with tempfile.TemporaryDirectory(prefix="rm_bench_") as tmp_name:
+        tmp = Path(tmp_name)
+        demos = record_demos(args.env, tmp / "demos")
+        ros = bench_ros(args, demos, tmp)
+        inproc = bench_inproc(args, demos)
+        rt = bench_round_trip(args)
+    result = {
+        "env": args.env,
+        "variant": args.variant,
+        "k": args.k,
+        "envs": args.envs,
+        "c_max": args.c_max,
+        "iterations": args.iterations,
+        "ros_steps_per_s": ros["steps_per_s"],
+        "inproc_steps_per_s": inproc["steps_per_s"],
+        "ratio_ros_over_inproc": ros["steps_per_s"] / inproc["steps_per_s"],
+        "ros_learner_s_per_iteration": ros["learner_s_per_iter"],
+        "inproc_collect_ms_per_step": inproc["collect_ms_per_step"],
+        **rt,
+        "cpu_count": os.cpu_count(),
+    }
+    if args.json:
+        print(json.dumps(result, indent=1))
+    else:
+        print(f"system throughput: {args.env} {args.variant} k={args.k} envs={args.envs} c_max={args.c_max}")
+        print(f"  ROS system (run_system.py) : {result['ros_steps_per_s']:8.1f} env-steps/s of training")
+        print(f"  in-process (no ROS)        : {result['inproc_steps_per_s']:8.1f} env-steps/s of training")
+        print(f"  ratio ROS / in-process     : {result['ratio_ros_over_inproc']:8.3f}   (target >= 0.9)")
+        print(
+            f"  sim->policy->sim round trip: median {result['round_trip_ms_median']:.2f} ms, "
+            f"p95 {result['round_trip_ms_p95']:.2f} ms ({result['round_trip_samples']} steps); "
+            f"in-process step (render + act): {result['inproc_collect_ms_per_step']:.2f} ms"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
