@@ -265,9 +265,8 @@ def parse_args(
     parser = argparse.ArgumentParser(
         prog=prog,
         description=description or (cls.__doc__ or "").strip(),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    parser.add_argument("--config", type=Path, default=None, help="YAML file of key: value pairs for these options")
+    parser.add_argument("--config", type=Path, default=None, help="YAML file of key: value pairs for these options; flags override it")
     add_arguments(parser, cls)
     ns = parser.parse_args(argv)
     try:
