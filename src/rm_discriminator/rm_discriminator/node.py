@@ -215,6 +215,13 @@ def checkpoint_path(folder: Path, iteration: int) -> Path:
     return Path(folder) / f"iter_{int(iteration):07d}.safetensors"
 
 
+def checkpoint_iterations(folder: Path) -> list[int]:
+    """Iterations of the checkpoints in ``folder``, ascending."""
+    if not Path(folder).is_dir():
+        return []
+    return sorted(int(p.stem.split("_")[1]) for p in Path(folder).glob(CHECKPOINT_GLOB))
+
+
 def latest_checkpoint(folder: Path) -> Path | None:
     """The checkpoint of the highest iteration in ``folder``, or None."""
     files = sorted(Path(folder).glob(CHECKPOINT_GLOB)) if Path(folder).is_dir() else []
@@ -394,7 +401,19 @@ class LearnerNode(_RosNode):
     def _resume(self) -> str | None:
         from rm_discriminator.checkpoint import restore_learner
 
-        path = latest_checkpoint(self.checkpoint_dir) if self.checkpoint_dir else None
+        if self.checkpoint_dir is None:
+            return None
+        if self.config.world_size > 1:
+            # learners must resume from the same iteration: the latest one every worker has a checkpoint of
+            # (a Ctrl-C can stop one learner an iteration after another)
+            root = Path(self.config.run_dir)
+            folders = [root / "checkpoints"] + [
+                root / "workers" / f"w{w}" / "checkpoints" for w in range(1, self.config.world_size)
+            ]
+            common = set.intersection(*(set(checkpoint_iterations(f)) for f in folders))
+            path = checkpoint_path(self.checkpoint_dir, max(common)) if common else None
+        else:
+            path = latest_checkpoint(self.checkpoint_dir)
         if path is None:
             return None
         extra = restore_learner(path, self.learner)

@@ -150,6 +150,34 @@ def link_configs(group: dict[str, Any]) -> None:
         group["policy"] = dataclasses.replace(policy, steps_per_version=int(per_version))
 
 
+def resolve_demos(plan: Plan) -> None:
+    """Make the default demonstrations now (with a progress bar), not inside the learner, and check the folder.
+
+    ``demos: default`` becomes the cached folder of the shipped expert's demos (recorded on first use by
+    rm_sim.demos.default_demos); every learner config then names that folder. A folder that is not a valid demo
+    fails here, before any process starts.
+    """
+    import dataclasses
+
+    from rm_sim.demos import default_demos, read_info
+
+    run = plan.run
+    if run.demos == "default":
+        print(
+            f"run_system: default demonstrations of {run.env} (recorded from the shipped expert on first use)"
+        )
+        path = default_demos(run.env, run.colors, progress=run.progress)
+    else:
+        path = Path(run.demos).expanduser().resolve()
+    info = read_info(path)
+    if len(info.episodes) < run.num_demos:
+        raise ConfigError(
+            f"invalid num_demos {run.num_demos}: {path} holds {len(info.episodes)} episode(s); expected at most that"
+        )
+    for group in plan.workers:
+        group["learner"] = dataclasses.replace(group["learner"], demos=str(path))
+
+
 def write_run_files(plan: Plan) -> dict[tuple[str, int], Path]:
     """run_config.yaml, params/<role>_w<w>.yaml, logs/; returns the parameter file of each (role, worker)."""
     plan.run_dir.mkdir(parents=True, exist_ok=True)
@@ -557,6 +585,11 @@ def main(argv: list[str] | None = None) -> int:
     if ns.show_config:
         print(show_config(plan))
         return EXIT_OK
+    try:
+        resolve_demos(plan)
+    except (ConfigError, ValueError) as exc:  # DemoError is a ValueError
+        print(f"run_system.py: error: demonstrations: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
     params = write_run_files(plan)
 
     from rm_msgs_py.runtime import free_domain_id, ros_environment
