@@ -1,0 +1,289 @@
+#!/usr/bin/env python3
+"""Learning check on a CPU: train through the full ROS system from pixels, then evaluate what was learned.
+
+Each run is a normal ``run_system.py`` run (simulator, policy and learner processes over ROS, the shipped
+expert's 8 demonstrations, k=4) with a wall-clock budget: when it is spent the run is stopped with SIGINT (its
+final checkpoint is written), unless its step budget ends it first. The final checkpoint is then evaluated from
+pixels with ``rm_discriminator.evaluate`` (mean action, fresh environments, their own seeds). Printed per run:
+the true evaluation return reached, the environment steps, the wall-clock, and the verdict against the target.
+
+Parts (``--parts``, default all, in this order):
+
+- ``pendulum``: InvertedPendulum-v5, ``rm-nl-nl`` and ``baseline`` (target: rm-nl-nl mean evaluation return
+  >= 800, expert 1000, within 60 minutes on a 2-core CPU), and the survival-bias control: ``rm-nl-nl`` with the
+  surrogate reward replaced by a constant (``learner reward_mode: constant``; -log(1 - D) > 0 rewards survival
+  on a task that ends when the pole falls, Kostrikov et al. 2019), reported beside them.
+- ``reacher``: Reacher-v5 (no early termination, so survival earns nothing): ``rm-nl-nl`` must close at least
+  half of the gap between the random policy and the expert, the constant-reward control must not.
+- ``hopper``: a longer Hopper-v5 run of the default configuration (``python run_system.py`` defaults), its
+  curve in ``OUT/hopper/plots`` and in the report.
+
+At the end: ``OUT/learning_check.json`` (every number) and ``python -m rm_discriminator.report OUT`` is run
+into ``OUT/report`` (learning curves of the true return, CCDF table).
+
+    nice -n 10 python bench/learning_check.py --parts pendulum --minutes 60 --out runs/learning_check \\
+        > runs/learning_check.log 2>&1 &
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+PARTS = ("pendulum", "reacher", "hopper")
+
+RUNS = {
+    "pendulum": [
+        {"name": "pendulum-rm-nl-nl", "env": "InvertedPendulum-v5", "variant": "rm-nl-nl", "reward": "gail"},
+        {"name": "pendulum-baseline", "env": "InvertedPendulum-v5", "variant": "baseline", "reward": "gail"},
+        {
+            "name": "pendulum-constant",
+            "env": "InvertedPendulum-v5",
+            "variant": "rm-nl-nl",
+            "reward": "constant",
+        },
+    ],
+    "reacher": [
+        {"name": "reacher-rm-nl-nl", "env": "Reacher-v5", "variant": "rm-nl-nl", "reward": "gail"},
+        {"name": "reacher-constant", "env": "Reacher-v5", "variant": "rm-nl-nl", "reward": "constant"},
+    ],
+    "hopper": [{"name": "hopper-default", "env": "Hopper-v5", "variant": "rm-nl-nl", "reward": "gail"}],
+}
+"""The runs of each part (name = folder under --out)."""
+
+TARGETS = {"InvertedPendulum-v5": 800.0}
+"""Absolute evaluation-return targets of the imitation runs (rm-nl-nl)."""
+
+
+def parse() -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--parts", nargs="+", default=list(PARTS), choices=PARTS, help="which parts to run")
+    p.add_argument("--only", nargs="*", default=[], help="run only these run names (e.g. pendulum-rm-nl-nl)")
+    p.add_argument("--minutes", type=float, default=60.0, help="wall-clock budget of each run (minutes)")
+    p.add_argument("--hopper-minutes", type=float, default=120.0, help="wall-clock budget of the Hopper run")
+    p.add_argument(
+        "--steps", type=int, default=200_000, help="step budget of each run (the clock usually ends it)"
+    )
+    p.add_argument(
+        "--hopper-steps", type=int, default=0, help="step budget of the Hopper run (0 = run_system default)"
+    )
+    p.add_argument("--envs", type=int, default=4, help="environments per simulator")
+    p.add_argument("--seed", type=int, default=0, help="seed of every run")
+    p.add_argument(
+        "--eval-episodes", type=int, default=10, help="evaluation episodes of each final checkpoint"
+    )
+    p.add_argument("--out", type=Path, default=REPO / "runs" / "learning_check", help="folder of the runs")
+    p.add_argument(
+        "--run-config", type=Path, default=None, help="extra YAML for every run (run_system --config)"
+    )
+    return p.parse_args()
+
+
+def run_config_file(out: Path, spec: dict, extra: Path | None) -> Path | None:
+    """The --config YAML of a run: the user's file plus ``learner: {reward_mode: constant}`` for the control."""
+    import yaml
+
+    data = yaml.safe_load(extra.read_text()) if extra else {}
+    data = dict(data or {})
+    if spec["reward"] != "gail":
+        data["learner"] = {**(data.get("learner") or {}), "reward_mode": spec["reward"]}
+    if not data:
+        return None
+    path = out / f"{spec['name']}.config.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+def train(args: argparse.Namespace, spec: dict, minutes: float, steps: int) -> dict:
+    """One run_system.py run under a wall-clock budget; returns steps and wall-clock."""
+    folder = args.out / spec["name"]
+    log = args.out / f"{spec['name']}.log"
+    if (folder / "run_config.yaml").is_file():
+        cmd = [sys.executable, str(REPO / "run_system.py"), "--resume", str(folder), "--no-progress"]
+        if steps:
+            cmd += ["--steps", str(steps)]
+    else:
+        cmd = [
+            sys.executable,
+            str(REPO / "run_system.py"),
+            "--env",
+            spec["env"],
+            "--variant",
+            spec["variant"],
+            "--seed",
+            str(args.seed),
+            "--envs",
+            str(args.envs),
+            "--out",
+            str(folder),
+            "--no-progress",
+        ]
+        if steps:
+            cmd += ["--steps", str(steps)]
+        cfg = run_config_file(args.out, spec, args.run_config)
+        if cfg is not None:
+            cmd += ["--config", str(cfg)]
+    print(f"[{spec['name']}] $ {' '.join(cmd)}", flush=True)
+    start = time.monotonic()
+    with log.open("a") as fh:
+        proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, cwd=REPO, start_new_session=True)
+        stopped = False
+        try:
+            proc.wait(timeout=minutes * 60.0)
+        except subprocess.TimeoutExpired:
+            stopped = True
+            os.killpg(proc.pid, signal.SIGINT)  # final checkpoint
+            try:
+                proc.wait(timeout=300)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+    wall = time.monotonic() - start
+    status = {}
+    if (folder / "status.json").is_file():
+        status = json.loads((folder / "status.json").read_text())
+    return {
+        "folder": str(folder),
+        "exit": proc.returncode,
+        "stopped_by_clock": stopped,
+        "wall_s": wall,
+        "steps": int(status.get("global_step", 0)),
+        "log": str(log),
+    }
+
+
+def evaluate(folder: Path, episodes: int) -> dict:
+    """Evaluate the run's latest checkpoint from pixels (mean action)."""
+    cmd = [
+        sys.executable,
+        "-m",
+        "rm_discriminator.evaluate",
+        str(folder),
+        "--episodes",
+        str(episodes),
+        "--json",
+        "--record",
+        "auto",
+        "--device",
+        "cpu",
+        "--torch-threads",
+        "2",
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO)
+    if proc.returncode != 0:
+        return {
+            "error": proc.stderr.strip().splitlines()[-1]
+            if proc.stderr.strip()
+            else f"exit {proc.returncode}"
+        }
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def reference_returns(env_id: str, episodes: int) -> dict:
+    """Return of the random policy (uniform actions, from pixels' evaluation loop) and of the shipped expert."""
+    import numpy as np
+
+    from rm_discriminator.evaluate import DEFAULT_EVAL_SEED, evaluate_policy
+    from rm_discriminator.expert import evaluate_policy as evaluate_expert
+    from rm_discriminator.expert import load_expert
+    from rm_sim.envs import get_spec
+
+    spec = get_spec(env_id)
+    rng = np.random.default_rng(0)
+    rand = evaluate_policy(
+        lambda s: rng.uniform(spec.action_low, spec.action_high, size=(len(s), spec.action_dim)),
+        env_id,
+        episodes,
+        DEFAULT_EVAL_SEED,
+        k=1,
+    )
+    out = {"random": rand["mean_return"]}
+    try:
+        out["expert"] = evaluate_expert(load_expert(env_id), env_id, episodes, DEFAULT_EVAL_SEED)[
+            "mean_return"
+        ]
+    except FileNotFoundError as exc:
+        out["expert_error"] = str(exc)
+    return out
+
+
+def verdict(spec: dict, ev: dict, refs: dict) -> str:
+    """Pass/fail text of one run against the issue's targets."""
+    if "error" in ev:
+        return f"no evaluation ({ev['error']})"
+    r = ev["mean_return"]
+    env = spec["env"]
+    if env in TARGETS and spec["reward"] == "gail" and spec["variant"] == "rm-nl-nl":
+        return f"{'PASS' if r >= TARGETS[env] else 'FAIL'} (target >= {TARGETS[env]:.0f})"
+    if env == "Reacher-v5" and "expert" in refs:
+        closed = (r - refs["random"]) / (refs["expert"] - refs["random"])
+        want = spec["reward"] == "gail"
+        ok = closed >= 0.5 if want else closed < 0.5
+        return f"{'PASS' if ok else 'FAIL'} (gap closed {closed:.0%}; target {'>=' if want else '<'} 50%)"
+    return "reported"
+
+
+def main() -> int:
+    args = parse()
+    args.out.mkdir(parents=True, exist_ok=True)
+    results = []
+    summary_path = args.out / "learning_check.json"
+    if summary_path.is_file():
+        results = json.loads(summary_path.read_text()).get("runs", [])
+    refs_cache: dict[str, dict] = {}
+    for part in args.parts:
+        for spec in RUNS[part]:
+            if args.only and spec["name"] not in args.only:
+                continue
+            hopper = part == "hopper"
+            minutes = args.hopper_minutes if hopper else args.minutes
+            steps = args.hopper_steps if hopper else args.steps
+            tr = train(args, spec, minutes, steps)
+            ev = evaluate(Path(tr["folder"]), args.eval_episodes)
+            if spec["env"] not in refs_cache and spec["env"] == "Reacher-v5":
+                refs_cache[spec["env"]] = reference_returns(spec["env"], args.eval_episodes)
+            refs = refs_cache.get(spec["env"], {})
+            row = {
+                **spec,
+                **tr,
+                "eval": {k: v for k, v in ev.items() if k not in ("returns", "lengths")},
+                "refs": refs,
+                "verdict": verdict(spec, ev, refs),
+            }
+            results = [r for r in results if r["name"] != spec["name"]] + [row]
+            summary_path.write_text(json.dumps({"runs": results}, indent=1) + "\n")
+            ret = ev.get("mean_return", float("nan"))
+            print(
+                f"[{spec['name']}] eval return {ret:.1f} +/- {ev.get('std_return', float('nan')):.1f} "
+                f"({args.eval_episodes} episodes) after {tr['steps']} steps, {tr['wall_s'] / 60:.1f} min wall-clock"
+                f"{' (stopped by the clock)' if tr['stopped_by_clock'] else ''}: {row['verdict']}",
+                flush=True,
+            )
+    print("\nrun                     env                   steps   wall (min)  eval return      verdict")
+    for r in results:
+        ev = r["eval"]
+        ret = (
+            f"{ev['mean_return']:8.1f} +/- {ev['std_return']:6.1f}"
+            if "mean_return" in ev
+            else "     n/a         "
+        )
+        print(
+            f"{r['name']:23s} {r['env']:20s} {r['steps']:7d}   {r['wall_s'] / 60:8.1f}  {ret}  {r['verdict']}"
+        )
+    subprocess.run(
+        [sys.executable, "-m", "rm_discriminator.report", str(args.out), "--out", str(args.out / "report")],
+        cwd=REPO,
+        check=False,
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
