@@ -190,3 +190,38 @@ def test_dry_run_cli_prints_the_plan(tree: Path):
         timeout=120,
     )
     assert bad.returncode == 2 and "invalid seeds 'x'" in bad.stderr
+
+
+def test_execute_starts_nothing_when_every_run_is_complete(tmp_path: Path, capsys):
+    from rm_discriminator.sweep import execute
+
+    out = tmp_path / "sweep"
+    for seed in (0, 1):
+        make_run(
+            out / f"InvertedPendulum-v5/baseline/k4/seed{seed}", status={"done": True, "global_step": 1024}
+        )
+    rc = execute(cfg(out, variants=("baseline",)))
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "2 complete, 0 to resume, 0 to start" in text and "2/2 runs complete" in text
+    assert f"python -m rm_discriminator.report {out} --out {out}/report" in text
+    assert not list(out.rglob("sweep.log"))
+
+
+def test_pool_runs_real_processes_with_logs(tmp_path: Path):
+    from rm_discriminator.sweep import Pool
+
+    pool = Pool(2)
+    code = "import sys; print('hello', sys.argv[1]); raise SystemExit(int(sys.argv[1]))"
+    statuses: dict[int, int] = {}
+    for i in range(3):
+        pool.start([sys.executable, "-c", code, str(i)], tmp_path / f"r{i}" / "sweep.log", i)
+        assert len(pool.running) <= 2
+        if len(pool.running) == 2:
+            statuses.update(pool.wait_slot())
+            assert len(pool.running) < 2
+    statuses.update(pool.drain())
+    assert not pool.running
+    assert statuses == {0: 0, 1: 1, 2: 2}  # every run's exit status comes back with its tag
+    assert "hello 2" in (tmp_path / "r2" / "sweep.log").read_text()
+    assert (tmp_path / "r0" / "sweep.log").read_text().startswith("\n$ ")
