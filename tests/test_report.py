@@ -152,3 +152,16 @@ def test_cli_no_runs_is_a_clear_error(tmp_path: Path):
     )
     assert proc.returncode == 2
     assert "no run folder under" in proc.stderr and "metrics.jsonl or metrics.csv" in proc.stderr
+
+
+def test_metrics_csv_is_read_like_jsonl(tmp_path: Path):
+    run = tmp_path / "Hopper-v5/rm-l-nl/k8/seed2"
+    run.mkdir(parents=True)
+    (run / "metrics.csv").write_text(
+        "charts/global_step,charts/episode_return,disc/accuracy\n1024,12.5,0.6\n2048,30.0,0.7\n"
+    )
+    rec = load_run(run)
+    assert (rec.env, rec.method, rec.k, rec.seed) == ("Hopper-v5", "rm-l-nl", 8, 2)
+    assert rec.metric == "charts/episode_return"
+    assert rec.steps.tolist() == [1024.0, 2048.0] and rec.returns.tolist() == [12.5, 30.0]
+    assert load_run(run, metric="disc/accuracy").returns.tolist() == [0.6, 0.7]
