@@ -156,7 +156,14 @@ class FrameRenderer:
         self.backend = resolve_backend(backend)
         self.settings = settings
         prepare_model(model, size, settings, floor_grid_spacing)
-        self._ctx = gl_context_class(self.backend)(size, size)
+        try:
+            self._ctx = gl_context_class(self.backend)(size, size)
+        except (AttributeError, ImportError, OSError, RuntimeError) as exc:  # PyOpenGL found no such library
+            other = "osmesa" if self.backend == "egl" else "egl"
+            raise ConfigError(
+                f"invalid backend {self.backend!r}: no {self.backend.upper()} OpenGL library could be loaded here "
+                f"({type(exc).__name__}: {exc}); install it (apt: libegl1 / libosmesa6) or use backend {other!r}"
+            ) from None
         self._make_current()
         self._con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._con)

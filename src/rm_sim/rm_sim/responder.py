@@ -2,7 +2,9 @@
 
 Not a policy: it answers each non-terminal frame at once with a fixed or random action, echoing the frame's tag,
 so that the simulator's lockstep, reset and statistics paths can be exercised and timed without a network.
-It stops after ``max_frames`` frames (0 = never) and prints one JSON line with what it saw.
+It stops after ``max_frames`` frames (0 = never) and prints one JSON line with what it saw: frames, terminal
+frames, and the wall-clock seconds of the frames after ``warmup_frames`` (``timed_frames`` / ``seconds`` = the
+round-trip frame rate).
 
 ``python -m rm_sim.responder --env Hopper-v5 --action zeros --max-frames 2000``
 """
@@ -22,6 +24,7 @@ from sensor_msgs.msg import Image, JointState
 from rm_msgs_py import qos
 from rm_msgs_py.config import check_choice, check_range, parse_args
 from rm_msgs_py.convert import ActionTag, action_to_msg, parse_frame_tag, time_to_ns
+from rm_msgs_py.errors import ConfigError
 from rm_msgs_py.runtime import run_node
 from rm_msgs_py.topics import Topics
 from rm_sim.envs import check_env_id, get_spec
@@ -43,12 +46,19 @@ class ResponderConfig:
     """Seed of the random actions."""
     max_frames: int = 0
     """Stop after this many frames (0 = run until interrupted)."""
+    warmup_frames: int = 0
+    """Frames answered before the clock of the reported frames/s starts (discovery, first-frame latency)."""
 
     def __post_init__(self) -> None:
         check_env_id(self.env)
         check_range("worker", self.worker, 0)
         check_choice("action", self.action, ACTIONS)
         check_range("max_frames", self.max_frames, 0)
+        check_range("warmup_frames", self.warmup_frames, 0)
+        if self.max_frames and self.warmup_frames >= self.max_frames:
+            raise ConfigError(
+                f"invalid warmup_frames {self.warmup_frames}: expected fewer than max_frames={self.max_frames}"
+            )
 
 
 class Responder(Node):
@@ -79,9 +89,9 @@ class Responder(Node):
     def _on_frame(self, msg: Image) -> None:
         if self.done:
             return
-        if self.first_frame_at is None:
-            self.first_frame_at = time.perf_counter()
         self.frames += 1
+        if self.frames == self.config.warmup_frames + 1:
+            self.first_frame_at = time.perf_counter()
         tag = parse_frame_tag(msg.header.frame_id)
         if tag.done:
             self.terminal += 1
@@ -91,9 +101,14 @@ class Responder(Node):
         if self.config.max_frames and self.frames >= self.config.max_frames:
             self.done = True
             elapsed = time.perf_counter() - self.first_frame_at
-            print(
-                json.dumps({"frames": self.frames, "terminal": self.terminal, "seconds": elapsed}), flush=True
-            )
+            timed = self.frames - self.config.warmup_frames
+            report = {
+                "frames": self.frames,
+                "terminal": self.terminal,
+                "timed_frames": timed,
+                "seconds": elapsed,
+            }
+            print(json.dumps(report), flush=True)
             raise KeyboardInterrupt  # leaves spin(); run_node shuts down cleanly
 
 

@@ -1,0 +1,290 @@
+"""Simulator throughput, all measured in one run on this machine (Hopper-v5, 84x84 grayscale by default):
+
+  (a) raw floor: ``mj_step`` x frame_skip + render (the same renderer and settings) in a bare loop;
+  (b) ``PixelEnv`` in-process (reward, termination, resets, frame per step);
+  (c) the ``rm_sim`` node over ROS topics, the minimal responder (``rm_sim.responder``) in another process,
+      for N = 1 and N = 4 environments (frames of all environments together).
+
+``--breakdown`` also times the renderer alone under each setting of ``rm_sim.render`` (one child process per
+setting, since LP_NUM_THREADS and the GL backend are fixed per process), from gymnasium's ``env.render()`` to
+the settings in use, so docs/sim.md can say what each choice costs or saves per frame.
+
+    python bench/sim_throughput.py [--env Hopper-v5] [--frames 3000] [--breakdown] [--json]
+
+Targets (issue 3, 2-core CPU): raw >= 1,200 frames/s, env/raw >= 0.95, node/env >= 0.8.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def bench_raw(env_id: str, frames: int, colors: int) -> float:
+    """(a) frames/s of mj_step x frame_skip + render + grayscale, nothing else."""
+    import mujoco
+
+    from rm_sim.envs import get_spec, load_model
+    from rm_sim.render import FrameRenderer
+
+    spec = get_spec(env_id)
+    model = load_model(env_id)
+    data = mujoco.MjData(model)
+    renderer = FrameRenderer(model, spec.camera, colors=colors, floor_grid_spacing=spec.floor_grid_spacing)
+    mujoco.mj_forward(model, data)
+    for _ in range(50):  # warm-up
+        mujoco.mj_step(model, data, nstep=spec.frame_skip)
+        renderer.render(data)
+    t0 = time.perf_counter()
+    for i in range(frames):
+        if i % 1000 == 0:
+            mujoco.mj_resetData(model, data)
+        mujoco.mj_step(model, data, nstep=spec.frame_skip)
+        renderer.render(data)
+    fps = frames / (time.perf_counter() - t0)
+    renderer.close()
+    return fps
+
+
+def bench_env(env_id: str, frames: int, colors: int) -> float:
+    """(b) frames/s of PixelEnv.step (zero actions, automatic reset at episode end)."""
+    from rm_sim.env import PixelEnv
+
+    env = PixelEnv(env_id, seed=0, colors=colors)
+    action = np.zeros(env.spec.action_dim)
+    env.reset()
+    for _ in range(50):
+        if env.step(action)[2]:
+            env.reset()
+    t0 = time.perf_counter()
+    for _ in range(frames):
+        _, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            env.reset()
+    fps = frames / (time.perf_counter() - t0)
+    env.close()
+    return fps
+
+
+def bench_node(env_id: str, frames: int, colors: int, num_envs: int, domain_id: int) -> dict:
+    """(c) frames/s through the node: the responder answers every frame; timed after a warm-up."""
+    from rm_msgs_py.runtime import ros_environment
+
+    env = ros_environment(domain_id)
+    sim = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "rm_sim",
+            "--env",
+            env_id,
+            "--num-envs",
+            str(num_envs),
+            "--colors",
+            str(colors),
+        ],
+        env=env,
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    warmup = max(200, frames // 10)
+    try:
+        out = subprocess.run(
+            [
+                sys.executable, "-m", "rm_sim.responder", "--env", env_id, "--action", "zeros",
+                "--max-frames", str(frames + warmup), "--warmup-frames", str(warmup),
+            ],
+            env=env, cwd=REPO, capture_output=True, text=True, timeout=600, check=True,
+        ).stdout  # fmt: skip
+    finally:
+        sim.terminate()
+        sim_out, _ = sim.communicate(timeout=60)
+    report = json.loads(out.strip().splitlines()[-1])
+    report["fps"] = (report["timed_frames"] - 1) / report["seconds"]
+    report["sim_summary"] = sim_out.strip().splitlines()[-1] if sim_out.strip() else ""
+    return report
+
+
+# ----------------------------------------------------------------------------------------------------------
+# renderer breakdown: one child process per setting
+# ----------------------------------------------------------------------------------------------------------
+BREAKDOWN = [
+    # name, description, LP_NUM_THREADS, backend, settings kwargs (None = gymnasium's env.render())
+    ("gymnasium", "gymnasium env.render() (480x480 rgb_array, then resized by the caller)", None, "egl", None),
+    ("gym_84", "gymnasium's scene at 84x84: shadows, reflection, skybox, 4x multisampling", "ncpu", "egl",
+     dict(shadows=True, reflection=True, skybox=True, offsamples=4, numslices=None, numstacks=None, floor_grid=False)),
+    ("flags_off", "+ shadows/reflection/skybox off, offsamples 0", "ncpu", "egl",
+     dict(numslices=None, numstacks=None, floor_grid=False)),
+    ("floor_grid", "+ floor render-grid spacing 0.125 -> 1", "ncpu", "egl", dict(numslices=None, numstacks=None)),
+    ("lp_threads_0", "+ LP_NUM_THREADS=0 (render in the calling thread)", "0", "egl",
+     dict(numslices=None, numstacks=None)),
+    ("slices", "+ numslices 8 / numstacks 4 (the settings in use)", "0", "egl", dict()),
+    ("osmesa", "the settings in use on OSMesa instead of EGL", "0", "osmesa", dict()),
+]  # fmt: skip
+
+
+def probe_render(name: str, env_id: str, frames: int) -> float:
+    """Child process: ms per rendered frame (update scene + render + read + grayscale) for setting ``name``."""
+    import mujoco
+
+    _, _, _, backend, kwargs = next(b for b in BREAKDOWN if b[0] == name)
+    if kwargs is None:
+        import gymnasium as gym
+
+        env = gym.make(env_id, render_mode="rgb_array")
+        env.reset(seed=0)
+        env.render()
+        frames = max(20, frames // 20)
+        t0 = time.perf_counter()
+        for _ in range(frames):
+            env.unwrapped.do_simulation(np.zeros(env.action_space.shape), 4)
+            env.render()
+        return (time.perf_counter() - t0) / frames * 1e3
+    from rm_sim.envs import get_spec, load_model
+    from rm_sim.render import FrameRenderer, RenderSettings
+
+    spec = get_spec(env_id)
+    model = load_model(env_id)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    r = FrameRenderer(
+        model,
+        spec.camera,
+        backend=backend,
+        settings=RenderSettings(**kwargs),
+        floor_grid_spacing=spec.floor_grid_spacing,
+    )
+    for _ in range(30):
+        r.render(data)
+    total = 0.0
+    for _ in range(frames):
+        mujoco.mj_step(model, data, nstep=spec.frame_skip)
+        t0 = time.perf_counter()
+        r.render(data)
+        total += time.perf_counter() - t0
+    return total / frames * 1e3
+
+
+def bench_breakdown(env_id: str, frames: int) -> list[dict]:
+    rows = []
+    for name, desc, lp, backend, _ in BREAKDOWN:
+        env = dict(os.environ)
+        env.pop("PYOPENGL_PLATFORM", None)
+        env["MUJOCO_GL"] = backend
+        if lp is None:
+            env.pop("LP_NUM_THREADS", None)
+        else:
+            env["LP_NUM_THREADS"] = str(os.cpu_count()) if lp == "ncpu" else lp
+        out = subprocess.run(
+            [sys.executable, __file__, "--probe", name, "--env", env_id, "--frames", str(frames)],
+            env=env, cwd=REPO, capture_output=True, text=True, timeout=600,
+        )  # fmt: skip
+        if out.returncode != 0:
+            rows.append(
+                {"setting": name, "description": desc, "ms_per_frame": None, "error": out.stderr[-500:]}
+            )
+            continue
+        rows.append(
+            {"setting": name, "description": desc, "ms_per_frame": float(out.stdout.strip().splitlines()[-1])}
+        )
+    return rows
+
+
+def save_frames(folder: Path, steps: int = 20, scale: int = 4) -> list[Path]:
+    """One grayscale frame per environment (after ``steps`` zero-action steps), upscaled, for the README."""
+    import cv2
+
+    from rm_sim.env import PixelEnv
+    from rm_sim.envs import ENV_IDS
+
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for env_id in ENV_IDS:
+        env = PixelEnv(env_id, seed=0)
+        frame, _ = env.reset()
+        for _ in range(steps):
+            frame, _, terminated, truncated, _ = env.step(np.zeros(env.spec.action_dim))
+            if terminated or truncated:
+                break
+        big = cv2.resize(frame[0], None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+        path = folder / f"frame_{env_id.split('-')[0].lower()}.png"
+        cv2.imwrite(str(path), big)
+        paths.append(path)
+        env.close()
+    return paths
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", default="Hopper-v5", help="environment id (default Hopper-v5)")
+    p.add_argument("--frames", type=int, default=3000, help="timed frames per measurement (default 3000)")
+    p.add_argument("--colors", type=int, default=1, choices=(1, 3), help="1 grayscale (default), 3 RGB")
+    p.add_argument("--breakdown", action="store_true", help="also time the renderer under each setting")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    p.add_argument("--save-frames", type=Path, help="write one upscaled frame per environment here and exit")
+    p.add_argument("--probe", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.save_frames:
+        for path in save_frames(args.save_frames):
+            print(path)
+        return 0
+    if args.probe:
+        print(probe_render(args.probe, args.env, args.frames))
+        return 0
+
+    from rm_msgs_py.runtime import free_domain_id
+
+    raw = bench_raw(args.env, args.frames, args.colors)
+    env = bench_env(args.env, args.frames, args.colors)
+    with free_domain_id() as dom:
+        node1 = bench_node(args.env, args.frames, args.colors, 1, dom)
+    with free_domain_id() as dom:
+        node4 = bench_node(args.env, args.frames, args.colors, 4, dom)
+    result = {
+        "env": args.env,
+        "colors": args.colors,
+        "frames": args.frames,
+        "cpus": os.cpu_count(),
+        "load_avg_1m": os.getloadavg()[0],
+        "raw_fps": raw,
+        "env_fps": env,
+        "node_fps": node1["fps"],
+        "node_fps_n4": node4["fps"],
+        "env_over_raw": env / raw,
+        "node_over_env": node1["fps"] / env,
+        "node_n4_over_env": node4["fps"] / env,
+        "node_n1": node1,
+        "node_n4": node4,
+    }
+    if args.breakdown:
+        result["render_breakdown"] = bench_breakdown(args.env, max(300, args.frames // 3))
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    print(f"{args.env}, {args.colors}x84x84, {args.frames} frames each, {os.cpu_count()} CPUs, "
+          f"load average {result['load_avg_1m']:.1f}")  # fmt: skip
+    print(f"{'measurement':<48} {'frames/s':>10} {'ratio':>22}")
+    print(f"{'(a) raw: mj_step + render':<48} {raw:>10.0f} {'target >= 1200':>22}")
+    print(f"{'(b) PixelEnv':<48} {env:>10.0f} {f'(b)/(a) = {env / raw:.3f}':>22}")
+    n1, n4 = node1["fps"], node4["fps"]
+    print(f"{'(c) node + responder, N=1':<48} {n1:>10.0f} {f'(c)/(b) = {n1 / env:.3f}':>22}")
+    print(f"{'(c) node + responder, N=4 (all envs)':<48} {n4:>10.0f} {f'/(b) = {n4 / env:.3f}':>22}")
+    for row in result.get("render_breakdown", []):
+        ms = "error" if row["ms_per_frame"] is None else f"{row['ms_per_frame']:.3f} ms"
+        print(f"  render {row['setting']:<13} {ms:>10}  {row['description']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
