@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import subprocess
 import sys
 
@@ -35,6 +36,19 @@ from rm_policy.variants import (
     build_encoder,
     get_variant,
 )
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """One intra-op thread per test process (pytest -n 2 on 2 cores): two OpenMP threads per worker on a
+    loaded machine make small ops (spectral norm's power iteration, QR) up to 60x slower here."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+ONE_THREAD_ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
 
 
 def pixels(batch: int, channels: int, seed: int = 0) -> torch.Tensor:
@@ -393,12 +407,14 @@ def test_conv_depth_counts_the_longest_chain() -> None:
 
 def test_arch_table_cli_json() -> None:
     out = subprocess.run(
-        [sys.executable, "-m", "rm_policy.arch_table", "--json"], capture_output=True, text=True, check=True
+        [sys.executable, "-m", "rm_policy.arch_table", "--json"],
+        capture_output=True,
+        text=True,
+        check=True,
+        env=ONE_THREAD_ENV,
     ).stdout
     rows = json.loads(out)
     assert isinstance(rows, list) and {"name", "params", "flops", "conv_layers"} <= set(rows[0])
     assert [r["name"] for r in rows][:4] == ["nature", "impala", "local", "nonlocal"]
-    text = subprocess.run(
-        [sys.executable, "-m", "rm_policy.arch_table"], capture_output=True, text=True, check=True
-    ).stdout
+    text = arch_table.render(arch_table.table())
     assert "Non-Local agent" in text and "paper convention" in text and "13.84M" in text

@@ -43,13 +43,29 @@ ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU}
 """Activations accepted by ``MLPEncoder``."""
 
 
+@contextlib.contextmanager
+def single_thread():
+    """Run torch on one intra-op thread inside the block (restored after).
+
+    Measured here: the QR of a tall 1764x256 matrix (the orthogonal init of the agents' FC layer) takes 6 s of
+    CPU on 2 threads and 0.02 s on 1 (LAPACK threading pathology), so initialisation runs single-threaded.
+    """
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
 def ortho_init(module: nn.Module, gain: float = HIDDEN_GAIN) -> nn.Module:
     """Orthogonal weights with ``gain`` and zero biases for every Linear/Conv in ``module``; returns it."""
-    for m in module.modules():
-        if isinstance(m, nn.Linear | nn.Conv2d):
-            nn.init.orthogonal_(m.weight, gain=gain)
-            if m.bias is not None:
-                nn.init.zeros_(m.bias)
+    with single_thread():
+        for m in module.modules():
+            if isinstance(m, nn.Linear | nn.Conv2d):
+                nn.init.orthogonal_(m.weight, gain=gain)
+                if m.bias is not None:
+                    nn.init.zeros_(m.bias)
     return module
 
 
