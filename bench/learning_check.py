@@ -257,6 +257,8 @@ def main() -> int:
                 "refs": refs,
                 "verdict": verdict(spec, ev, refs),
             }
+            if summary_path.is_file():  # re-read: another learning_check may have written meanwhile
+                results = json.loads(summary_path.read_text()).get("runs", [])
             results = [r for r in results if r["name"] != spec["name"]] + [row]
             summary_path.write_text(json.dumps({"runs": results}, indent=1) + "\n")
             ret = ev.get("mean_return", float("nan"))
