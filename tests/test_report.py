@@ -95,6 +95,15 @@ def test_report_cli_writes_plots_and_paper_table(sweep: Path, tmp_path: Path):
     assert row["step_budget"] == 2000 and row["evaluation_points"] == 4 and row["area_normalized"] == 61 / 4
 
 
+def test_step_budget_option_truncates_the_table(sweep: Path, tmp_path: Path):
+    from rm_discriminator.report import write_summary
+
+    runs = [load_run(d) for d in find_run_dirs([sweep])]
+    summary = write_summary(runs, tmp_path / "r", step_budget=1000)
+    row = next(r for r in summary["table"] if r["env"] == "Walker2d-v5" and r["method"] == "rm-nl-nl")
+    assert row["step_budget"] == 1000 and row["area_under_ccdf"] == 100.0  # 50 + 50 at step 1000
+
+
 def test_mean_std_envelope(sweep: Path):
     runs = [load_run(d) for d in find_run_dirs([sweep / "Walker2d-v5/rm-nl-nl"])]
     x, mean, std = mean_std_curve(runs, budget=3000)

@@ -284,11 +284,14 @@ def mean_std_curve(runs: Sequence[RunRecord], budget: float) -> tuple[np.ndarray
     return grid, ys.mean(axis=0), ys.std(axis=0)
 
 
-def summarize(groups: dict[tuple[str, int], dict[str, list[RunRecord]]]) -> list[dict[str, Any]]:
+def summarize(
+    groups: dict[tuple[str, int], dict[str, list[RunRecord]]], step_budget: float = 0.0
+) -> list[dict[str, Any]]:
     """One row per (env, k, method): seeds, budget, area under the CCDF, final return mean/std."""
     rows = []
     for (env, k), methods in groups.items():
-        budget = common_step_budget([r.steps for rs in methods.values() for r in rs])
+        common = common_step_budget([r.steps for rs in methods.values() for r in rs])
+        budget = min(common, step_budget) if step_budget > 0 else common
         for method, rs in methods.items():
             pooled = pool_returns([(r.steps, r.returns) for r in rs], step_budget=budget)
             area = area_under_ccdf(pooled)
@@ -428,14 +431,14 @@ def area_table(rows: Sequence[dict[str, Any]], k: int) -> list[str]:
     return lines
 
 
-def write_summary(runs: Sequence[RunRecord], out: Path) -> dict[str, Any]:
+def write_summary(runs: Sequence[RunRecord], out: Path, step_budget: float = 0.0) -> dict[str, Any]:
     """Plots + summary.md + summary.json into ``out``; returns the summary dict."""
     import matplotlib
 
     matplotlib.use("Agg")
     out.mkdir(parents=True, exist_ok=True)
     groups = group_runs(runs)
-    rows = summarize(groups)
+    rows = summarize(groups, step_budget)
     plots = []
     for (env, k), methods in groups.items():
         budget = next(r["step_budget"] for r in rows if r["env"] == env and r["k"] == k)
@@ -498,6 +501,9 @@ class ReportConfig:
     """Output folder for the PNG plots, summary.md and summary.json."""
     metric: str = ""
     """Metrics key of the true return to report; empty = the first of RETURN_KEYS each run logged."""
+    step_budget: int = 0
+    """Step budget B of the tables and plots; 0 (or more than every run reached) = the largest step every run of
+    the table reached."""
     min_points: int = 1
     """Ignore runs with fewer evaluation points than this (e.g. a run that just started)."""
 
@@ -505,6 +511,7 @@ class ReportConfig:
         if not self.runs:
             raise ConfigError("invalid runs (): expected at least one run folder or folder of runs")
         check_range("min_points", self.min_points, 1)
+        check_range("step_budget", self.step_budget, 0)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -528,7 +535,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         runs = [r for r in runs if r.steps.size >= cfg.min_points]
         if not runs:
             raise ReportError(f"no run has at least --min-points {cfg.min_points} evaluation points yet")
-        summary = write_summary(runs, Path(cfg.out))
+        summary = write_summary(runs, Path(cfg.out), cfg.step_budget)
     except (ReportError, ValueError) as exc:
         print(f"report: error: {exc}", file=sys.stderr)
         return 2
