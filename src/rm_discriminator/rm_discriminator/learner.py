@@ -82,15 +82,20 @@ class LearnerConfig:
     """Channels per frame: 1 grayscale (paper), 3 RGB."""
     c_max: int = 1024
     """Transitions per rollout, all environments together (ppo-gail-pytorch rollout_len: 1024)."""
-    t_max: int = 4
-    """Rounds of (d_max discriminator updates, then g_max PPO updates) per rollout. 4 so that with the default
-    g_max each transition is used by PPO 4 times, as ppo-gail-pytorch's optim_epochs_per_iter: 4."""
-    d_max: int = 3
-    """Discriminator minibatch updates per round. ppo-gail-pytorch takes 3 generator steps per discriminator
-    step (g_steps: 3, d_steps: 1); at minibatch granularity that is ~g_max / 3 = 3 with g_max = 8."""
+    t_max: int = 1
+    """Rounds of (d_max discriminator updates, then g_max PPO updates) per rollout (Algorithm 1's t loop; the
+    paper gives no value). 1: every PPO update of the iteration uses the rewards of the freshly updated
+    discriminator, and the rewards are computed once per rollout (each round costs a discriminator pass over
+    the whole rollout: docs/learning.md)."""
+    d_max: int = 4
+    """Discriminator minibatch updates per round (the paper gives no value). 4 x 128 agent stacks = half the
+    rollout seen once per iteration while PPO sees it 4 times: 8 agent samples for PPO per discriminator sample,
+    about ppo-gail-pytorch's ratio (g_steps 3 rollouts x 4 epochs per discriminator pass, d_steps 1). The
+    discriminator with its gradient penalty is the most expensive network of an iteration (docs/learning.md)."""
     g_max: int = 0
-    """PPO minibatch updates per round; 0: one pass over the rollout, c_max // minibatch_size (= 8 with the
-    defaults: ppo-gail-pytorch's 1024 / 128)."""
+    """PPO minibatch updates per round; 0: PPOConfig.update_epochs passes over the rollout spread over the t_max
+    rounds, i.e. ceil(update_epochs x (c_max // minibatch_size) / t_max) (= 4 x 1024 / 128 = 32 with the
+    defaults: ppo-gail-pytorch's 4 epochs of minibatches of 128)."""
     disc_lr: float = 5e-4
     """Adam learning rate of the reward network, constant (ppo-gail-pytorch d_lr: 5e-4)."""
     disc_batch_size: int = 128
@@ -335,7 +340,8 @@ class Learner:
         """PPO minibatch updates per round for a rollout of ``num_transitions``."""
         if self.config.g_max > 0:
             return self.config.g_max
-        return max(1, num_transitions // min(self.ppo_config.minibatch_size, num_transitions))
+        per_epoch = max(1, num_transitions // min(self.ppo_config.minibatch_size, num_transitions))
+        return max(1, math.ceil(self.ppo_config.update_epochs * per_epoch / self.config.t_max))
 
     # ---------------------------------------------------------------------------------------- acting
     def _autocast(self):
