@@ -1,0 +1,45 @@
+"""python -m rm_discriminator.rl (plain RL from pixels, in-process): a tiny run writes metrics and a checkpoint,
+--resume continues at the same step, and a bad option fails with the valid choices."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+from rm_discriminator.checkpoint import read_meta
+
+
+def run_rl(*args: str, timeout: float = 400) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "rm_discriminator.rl", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def test_tiny_rl_run_writes_metrics_and_checkpoint_and_resumes(tmp_path):
+    out = tmp_path / "rl"
+    common = ["--env", "InvertedPendulum-v5", "--arch", "nature", "--k", "2", "--c-max", "16", "--envs", "2"]
+    common += ["--device", "cpu", "--threads", "1", "--no-progress", "--out", str(out)]
+    proc = run_rl(*common, "--steps", "32")
+    assert proc.returncode == 0, proc.stderr
+    lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [m["charts/env_steps"] for m in lines] == [16.0, 32.0]
+    assert all("ppo/policy_loss" in m and "disc/accuracy" not in m for m in lines)
+    meta = read_meta(out / "checkpoint.safetensors")
+    assert meta["counters"] == {"iteration": 2, "env_steps": 32}
+    assert meta["learner_config"]["reward_mode"] == "env" and meta["learner_config"]["arch"] == "nature"
+    proc = run_rl(*common, "--steps", "48", "--resume")
+    assert proc.returncode == 0, proc.stderr
+    lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [m["charts/env_steps"] for m in lines] == [16.0, 32.0, 48.0]
+    assert read_meta(out / "checkpoint.safetensors")["counters"]["iteration"] == 3
+
+
+def test_bad_arch_fails_with_the_valid_choices(tmp_path):
+    proc = run_rl("--arch", "resnet", "--out", str(tmp_path / "x"), timeout=120)
+    assert proc.returncode == 2
+    assert "invalid arch 'resnet': expected one of nature, impala, local, nonlocal" in proc.stderr
+    assert not (tmp_path / "x").exists()
