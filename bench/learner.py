@@ -106,6 +106,41 @@ def iteration_flops(learner: Learner, rollout: Rollout, sampler: StackSampler) -
     return total
 
 
+def bf16_gradient_agreement(variant: str, k: int, batch: int = 64) -> dict[str, float]:
+    """Cosine similarity and relative norm difference of the PPO loss gradients, bf16 autocast vs fp32, on one
+    minibatch (same weights, same data): how much bf16 changes what PPO would learn from it."""
+    from rm_discriminator.ppo import policy_loss, value_loss
+    from rm_policy.nets import autocast_context
+
+    learner = Learner(LearnerConfig(variant=variant, k=k, device="cpu"), ACTION_DIM, PPOConfig())
+    rollout = make_rollout(batch, k, seed=3)
+    obs = torch.from_numpy(rollout.obs[:, 0])
+    actions = torch.from_numpy(rollout.actions[:, 0])
+    adv = torch.randn(batch, generator=torch.Generator().manual_seed(0))
+    ret = torch.randn(batch, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        old = learner.actor.dist(obs).log_prob(actions).sum(-1) + 0.05
+    grads = {}
+    for bf16 in (False, True):
+        learner.actor.zero_grad(set_to_none=True)
+        learner.critic.zero_grad(set_to_none=True)
+        with autocast_context("cpu", bf16):
+            logp = learner.actor.dist(obs).log_prob(actions).sum(-1)
+            v = learner.critic(obs)
+        loss = policy_loss(logp.float(), old, adv, 0.2)[0] + value_loss(v.float(), ret)
+        loss.backward()
+        grads[bf16] = {
+            name: torch.cat([p.grad.flatten() for p in mod.parameters() if p.grad is not None])
+            for name, mod in (("actor", learner.actor), ("critic", learner.critic))
+        }
+    out = {}
+    for name in ("actor", "critic"):
+        g32, g16 = grads[False][name], grads[True][name]
+        out[f"{name}_cosine"] = float(torch.nn.functional.cosine_similarity(g32, g16, dim=0))
+        out[f"{name}_rel_norm_diff"] = float((g16 - g32).norm() / g32.norm())
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -117,6 +152,7 @@ def main() -> None:
     parser.add_argument("--k", type=int, default=4)
     parser.add_argument("--repeats", type=int, default=1, help="timed iterations per variant and mode")
     parser.add_argument("--json", action="store_true", help="print the rows as JSON")
+    parser.add_argument("--no-bf16-check", action="store_true", help="skip the bf16 vs fp32 gradient check")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     modes = [m for m in args.modes.split(",") if m]
@@ -165,10 +201,20 @@ def main() -> None:
                     "target_env_steps_per_s": TARGETS.get(variant),
                 }
             )
+    agreement = {}
+    if not args.no_bf16_check:
+        agreement = {
+            v: bf16_gradient_agreement(v, args.k) for v in [v for v in args.variants.split(",") if v]
+        }
     if args.json:
         print(
             json.dumps(
-                {"peak_fp32_gflop_s": peak_fp32 / 1e9, "peak_bf16_gflop_s": peak_bf16 / 1e9, "rows": rows}
+                {
+                    "peak_fp32_gflop_s": peak_fp32 / 1e9,
+                    "peak_bf16_gflop_s": peak_bf16 / 1e9,
+                    "rows": rows,
+                    "bf16_gradient_agreement": agreement,
+                }
             )
         )
         return
@@ -189,6 +235,12 @@ def main() -> None:
             f"{r['variant']:10} {r['mode']:8} {r['seconds_per_iteration']:8.2f} {r['env_steps_per_s']:8.1f} "
             f"{r['gflop_per_iteration']:9.1f} {r['gflop_per_s']:8.1f} {100 * r['fraction_of_fp32_peak']:7.1f}% "
             f"{r['speedup_vs_first_mode']:5.2f} {verdict}"
+        )
+    for variant, a in agreement.items():
+        print(
+            f"bf16 vs fp32 PPO gradients ({variant}, one minibatch of 64): actor cosine {a['actor_cosine']:.4f} "
+            f"(rel. diff {a['actor_rel_norm_diff']:.3f}), critic cosine {a['critic_cosine']:.4f} "
+            f"(rel. diff {a['critic_rel_norm_diff']:.3f})"
         )
 
 
