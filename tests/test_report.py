@@ -118,6 +118,11 @@ def test_identity_from_config_file_and_run_name(tmp_path: Path):
     cfg = write_run(tmp_path / "custom", [1], [1.0])
     (cfg / "run_config.yaml").write_text("env: Reacher-v5\nvariant: baseline\nk: 4\nseed: 7\ntag: offset2\n")
     assert read_run_identity(cfg) == {"env": "Reacher-v5", "method": "baseline+offset2", "k": 4, "seed": 7}
+    control = write_run(tmp_path / "Reacher-v5-rm-nl-nl-k4-s0-x", [1], [1.0])
+    (control / "run_config.yaml").write_text(
+        "env: Reacher-v5\nvariant: rm-nl-nl\nk: 4\nseed: 0\nlearner:\n  reward_mode: constant\n"
+    )
+    assert read_run_identity(control)["method"] == "rm-nl-nl+constant-reward"
 
 
 def test_learning_curve_falls_back_to_training_returns(tmp_path: Path):

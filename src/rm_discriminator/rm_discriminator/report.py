@@ -209,9 +209,26 @@ def read_run_identity(run_dir: Path) -> dict[str, Any]:
         )
     method = str(ident["variant"])
     tag = str(ident.get("tag", "") or "")
+    reward = _reward_mode(run_dir)
+    if reward != "gail" and f"{reward}-reward" not in tag:
+        tag = "-".join(t for t in (tag, f"{reward}-reward") if t)
     if tag and not method.endswith("+" + tag):
         method = f"{method}+{tag}"
     return {"env": str(ident["env"]), "method": method, "k": int(ident["k"]), "seed": int(ident["seed"])}
+
+
+def _reward_mode(run_dir: Path) -> str:
+    """The learner's reward mode of a run_system.py run (``learner: {reward_mode: ...}``); gail by default.
+
+    Runs with another reward (the constant-reward survival-bias control) are their own method in the report.
+    """
+    f = run_dir / "run_config.yaml"
+    if not f.is_file():
+        return "gail"
+    data = _yaml(f)
+    learner = data.get("learner") if isinstance(data, dict) else None
+    mode = learner.get("reward_mode") if isinstance(learner, dict) else None
+    return str(mode) if mode else "gail"
 
 
 def _yaml(path: Path) -> Any:
