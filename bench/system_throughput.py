@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import statistics
 import subprocess
 import sys
@@ -152,7 +153,7 @@ def bench_inproc(args, demos: Path) -> dict:
     }
 
 
-def bench_round_trip(args) -> dict:
+def bench_round_trip(args, tmp: Path) -> dict:
     """Frame-to-frame interval of env 0 with a policy node answering every frame (no learner)."""
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
@@ -169,13 +170,13 @@ def bench_round_trip(args) -> dict:
         procs = [
             subprocess.Popen(
                 [sys.executable, "-m", "rm_sim", "--ros-args", "-p", f"env:={args.env}", "-p", "publish_state:=false"],
-                env=env, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                env=env, cwd=REPO, stdout=open(tmp / "rt_sim.log", "w"), stderr=subprocess.STDOUT,
             ),
             subprocess.Popen(
                 [sys.executable, "-m", "rm_policy", "--ros-args", "-p", f"env_id:={args.env}", "-p",
                  f"variant:={args.variant}", "-p", f"k:={args.k}", "-p", "wait_for_weights:=false", "-p",
                  f"device:={args.device}"],
-                env=env, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                env=env, cwd=REPO, stdout=open(tmp / "rt_policy.log", "w"), stderr=subprocess.STDOUT,
             ),
         ]  # fmt: skip
         rclpy.init()
@@ -200,11 +201,16 @@ def bench_round_trip(args) -> dict:
         node.destroy_node()
         rclpy.try_shutdown()
         for p in procs:
-            p.terminate()
+            p.send_signal(signal.SIGINT)
         for p in procs:
-            p.wait(timeout=30)
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
     if not ok:
-        raise SystemExit("round trip: not enough frames within 300 s")
+        logs = "\n".join((tmp / n).read_text()[-3000:] for n in ("rt_sim.log", "rt_policy.log"))
+        raise SystemExit(f"round trip: only {len(stamps)} frames within 300 s; node logs:\n{logs}")
     stamps = stamps[50:]  # warm-up
     gaps = [b[1] - a[1] for a, b in zip(stamps, stamps[1:]) if b[0] == a[0] + 1]
     gaps.sort()
@@ -220,9 +226,12 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="rm_bench_") as tmp_name:
         tmp = Path(tmp_name)
         demos = record_demos(args.env, tmp / "demos")
+        rt = bench_round_trip(args, tmp)
+        print(f"round trip: {rt}", file=sys.stderr, flush=True)
         ros = bench_ros(args, demos, tmp)
+        print(f"ros: {ros}", file=sys.stderr, flush=True)
         inproc = bench_inproc(args, demos)
-        rt = bench_round_trip(args)
+        print(f"in-process: {inproc}", file=sys.stderr, flush=True)
     result = {
         "env": args.env,
         "variant": args.variant,

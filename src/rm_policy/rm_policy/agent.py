@@ -15,8 +15,9 @@ import torch
 from rm_msgs_py.errors import MessageValidationError
 from rm_policy.variants import build_actor
 
-NO_VERSION = -1
-"""Version of freshly initialised weights (no weights received yet)."""
+INITIAL_VERSION = 0
+"""Version tagged on actions of freshly initialised weights (``wait_for_weights=False``): the contract's first
+version; the learner's initial weights are version 0 too."""
 
 
 class Agent:
@@ -36,14 +37,11 @@ class Agent:
         self.device = torch.device(device)
         self.actor = build_actor(variant, in_channels, action_dim).to(self.device).eval()
         self.action_dim = int(action_dim)
-        self.version = NO_VERSION
+        self.version = INITIAL_VERSION
+        self.has_weights = False
+        """True once weights from the learner were loaded."""
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(int(seed))
-
-    @property
-    def has_weights(self) -> bool:
-        """True once weights from the learner were loaded."""
-        return self.version != NO_VERSION
 
     def load(self, state_dict: Mapping[str, torch.Tensor], version: int) -> None:
         """Replace the weights (all or nothing) and take their version. Raises MessageValidationError on a
@@ -57,6 +55,7 @@ class Agent:
                 "the same variant, k, colors and action size: check that the policy and learner configurations match"
             ) from None
         self.version = int(version)
+        self.has_weights = True
 
     @torch.no_grad()
     def act(self, stacks: np.ndarray, deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:

@@ -64,7 +64,7 @@ class PolicyNodeConfig:
     steps_per_version: int = 0
     """Transitions to produce per policy version over all envs (the learner's c_max), then wait for new weights; 0 = no limit."""
     wait_for_weights: bool = True
-    """Act only after the first weights arrived from the learner; False acts at once with fresh weights (version -1)."""
+    """Act only after the first weights arrived from the learner; False acts at once with fresh weights (version 0)."""
     batch_wait_ms: float = 2.0
     """How long a batch waits for the frames of the other environments once one arrived (milliseconds)."""
     torch_threads: int = 1
