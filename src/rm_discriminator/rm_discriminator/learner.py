@@ -34,6 +34,7 @@ from typing import Protocol
 
 import numpy as np
 import torch
+from torch.nn.utils import parametrize
 
 from rm_discriminator import distributed
 from rm_discriminator.gail import discriminator_loss, gradient_penalty, reward_stats, surrogate_reward
@@ -289,6 +290,11 @@ class Learner:
         self.ppo_config = ppo if ppo is not None else PPOConfig()
         self.action_dim = int(action_dim)
         self.group = group if group is not None else distributed.LearnerGroup(0, 1, None)
+        if self.group.world_size > 1 and self.ppo_config.target_kl is not None:
+            raise ConfigError(
+                f"invalid target_kl {self.ppo_config.target_kl!r} with {self.group.world_size} learners: an early "
+                "stop on one learner would leave the others waiting in the gradient all_reduce; use target_kl None"
+            )
         self.device = resolve_device(config.device)
         cin = config.in_channels
         with torch.random.fork_rng(devices=[]):
@@ -397,12 +403,14 @@ class Learner:
         cfg = self.config
         b = agent.shape[0]
         self.disc.train()
-        logits = self.disc(torch.cat([agent, expert]))  # (2B,) one pass: one power iteration per update
-        loss, stats = discriminator_loss(logits[:b], logits[b:], entropy_coef=cfg.disc_entropy_coef)
-        if cfg.nu > 0:
-            gp, gp_stats = gradient_penalty(self.disc, expert, agent, generator=self.device_generator)
-            loss = loss + cfg.nu * gp
-            stats.update(gp_stats)
+        # the spectrally normalised weights are computed once (one power iteration) for both passes
+        with parametrize.cached():
+            logits = self.disc(torch.cat([agent, expert]))  # (2B,) agent then expert
+            loss, stats = discriminator_loss(logits[:b], logits[b:], entropy_coef=cfg.disc_entropy_coef)
+            if cfg.nu > 0:
+                gp, gp_stats = gradient_penalty(self.disc, expert, agent, generator=self.device_generator)
+                loss = loss + cfg.nu * gp
+                stats.update(gp_stats)
         self.disc_optimizer.zero_grad(set_to_none=True)
         loss.backward()
         distributed.average_gradients([self.disc])
