@@ -24,6 +24,7 @@ def test_dynamics_equal_gymnasium_bit_for_bit(env_id):
     """Same seed + actions -> the same observation, reward and termination as gymnasium's own environment."""
     ref = gym.make(env_id).unwrapped
     env = PixelEnv(env_id, render=False)
+    rendering = PixelEnv(env_id)  # the renderer's model edits (floor grid, ...) must not touch the physics
     assert env.spec.obs_dim == ref.observation_space.shape[0]
     assert env.spec.dt == ref.dt
     assert np.array_equal(env.spec.action_low, ref.action_space.low)
@@ -34,6 +35,7 @@ def test_dynamics_equal_gymnasium_bit_for_bit(env_id):
         obs_ref, _ = ref.reset(seed=seed)
         frame, _ = env.reset(seed=seed)
         assert frame is None  # render=False
+        rendering.reset(seed=seed)
         assert np.array_equal(env.proprio_obs(), obs_ref)
         for action in random_actions(env_id, 60, seed=episode):
             obs_ref, r_ref, term_ref, _, _ = ref.step(action)
@@ -42,6 +44,7 @@ def test_dynamics_equal_gymnasium_bit_for_bit(env_id):
                 f"{env_id} obs differs at step {env.elapsed_steps}"
             )
             assert reward == r_ref and terminated == term_ref
+            assert rendering.step(action)[1] == reward and np.array_equal(rendering.proprio_obs(), obs_ref)
             steps += 1
             if terminated or truncated:
                 break
