@@ -225,6 +225,42 @@ def save_frames(folder: Path, steps: int = 20, scale: int = 4) -> list[Path]:
     return paths
 
 
+def markdown(result: dict) -> str:
+    """The measured tables as Markdown (for docs/sim.md)."""
+    env = result["env_fps"]
+    lines = [
+        f"{result['env']}, {result['colors']}x84x84, {result['frames']} timed frames per row, {result['cpus']} CPUs, "
+        f"1-minute load average {result['load_avg_1m']:.1f} at the end of the run.",
+        "",
+        "| measurement | frames/s | ratio | target |",
+        "| --- | ---: | ---: | --- |",
+        f"| (a) raw: `mj_step` x frame_skip + render + grayscale | {result['raw_fps']:.0f} | | >= 1,200 |",
+        f"| (b) `PixelEnv.step` in-process | {env:.0f} | (b)/(a) = {result['env_over_raw']:.3f} | >= 0.95 |",
+        f"| (c) node + responder process, N=1 | {result['node_fps']:.0f} | (c)/(b) = {result['node_over_env']:.3f} "
+        "| >= 0.8 |",
+        f"| (c) node + responder process, N=4 (all envs) | {result['node_fps_n4']:.0f} "
+        f"| (c4)/(b) = {result['node_n4_over_env']:.3f} | |",
+    ]
+    rows = result.get("render_breakdown")
+    if rows:
+        lines += [
+            "",
+            "| renderer setting (Hopper, render only) | ms/frame | saves vs previous row |",
+            "| --- | ---: | ---: |",
+        ]
+        prev = None
+        for row in rows:
+            ms = row["ms_per_frame"]
+            if ms is None:
+                lines.append(f"| {row['description']} | unavailable here | |")
+                continue
+            saved = "" if prev is None or row["setting"] == "osmesa" else f"{prev - ms:.3f} ms"
+            lines.append(f"| {row['description']} | {ms:.3f} | {saved} |")
+            if row["setting"] != "osmesa":
+                prev = ms
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="Hopper-v5", help="environment id (default Hopper-v5)")
@@ -232,6 +268,7 @@ def main(argv=None) -> int:
     p.add_argument("--colors", type=int, default=1, choices=(1, 3), help="1 grayscale (default), 3 RGB")
     p.add_argument("--breakdown", action="store_true", help="also time the renderer under each setting")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    p.add_argument("--markdown", action="store_true", help="print the tables as Markdown (docs/sim.md)")
     p.add_argument("--save-frames", type=Path, help="write one upscaled frame per environment here and exit")
     p.add_argument("--probe", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -271,6 +308,9 @@ def main(argv=None) -> int:
         result["render_breakdown"] = bench_breakdown(args.env, max(300, args.frames // 3))
     if args.json:
         print(json.dumps(result, indent=2))
+        return 0
+    if args.markdown:
+        print(markdown(result))
         return 0
     print(f"{args.env}, {args.colors}x84x84, {args.frames} frames each, {os.cpu_count()} CPUs, "
           f"load average {result['load_avg_1m']:.1f}")  # fmt: skip
