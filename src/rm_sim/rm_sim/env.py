@@ -245,7 +245,7 @@ class PixelEnv:
                 f"action for {self.spec.env_id} contains NaN/inf {a.tolist()}: expected finite values in "
                 f"[{self._low.tolist()}, {self._high.tolist()}]"
             )
-        return np.clip(a, self._low, self._high)
+        return np.minimum(np.maximum(a, self._low), self._high)  # = np.clip, without its wrapper overhead
 
     def step(self, action) -> tuple[np.ndarray | None, float, bool, bool, dict]:
         """Apply ``action`` (clipped to the action space) for ``frame_skip`` MuJoCo steps."""

@@ -221,9 +221,9 @@ class HopperTask(_Locomotion):
     )
 
     def is_healthy(self, data) -> bool:
-        state = np.concatenate([data.qpos.flat, data.qvel.flat])[2:]
+        # gymnasium: all(lo < state_vector()[2:] < hi); the same test on Python floats (NaN fails it too)
         lo, hi = self.healthy_state_range
-        healthy_state = bool(np.all(np.logical_and(lo < state, state < hi)))
+        healthy_state = all(lo < x < hi for x in data.qpos[2:].tolist() + data.qvel.tolist())
         return healthy_state and super().is_healthy(data)
 
 
