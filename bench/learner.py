@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 
 import numpy as np
@@ -149,6 +150,12 @@ def main() -> None:
     parser.add_argument("--modes", default="fp32,bf16,cl+bf16")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--c-max", type=int, default=1024, help="rollout length (paper default 1024)")
+    parser.add_argument(
+        "--d-max",
+        type=int,
+        default=LearnerConfig.d_max,
+        help="discriminator updates per round; --c-max 256 --d-max 1 does the same work per env step as the defaults",
+    )
     parser.add_argument("--k", type=int, default=4)
     parser.add_argument("--repeats", type=int, default=1, help="timed iterations per variant and mode")
     parser.add_argument("--json", action="store_true", help="print the rows as JSON")
@@ -173,6 +180,7 @@ def main() -> None:
                 variant=variant,
                 k=args.k,
                 c_max=args.c_max,
+                d_max=args.d_max,
                 device="cpu",
                 channels_last=cl,
                 autocast_bf16=bf16,
@@ -185,6 +193,7 @@ def main() -> None:
                 t0 = time.perf_counter()
                 learners[mode].update(rollout, sampler)
                 times[mode].append(time.perf_counter() - t0)
+                print(f"  {variant} {mode}: {times[mode][-1]:.1f} s/iteration", file=sys.stderr, flush=True)
         for mode in modes:
             best = min(times[mode])
             rows.append(
@@ -219,7 +228,7 @@ def main() -> None:
         )
         return
     print(
-        f"threads={args.threads} c_max={args.c_max} k={args.k}  matmul peak: fp32 {peak_fp32 / 1e9:.1f} GFLOP/s, "
+        f"threads={args.threads} c_max={args.c_max} d_max={args.d_max} k={args.k}  matmul peak: fp32 {peak_fp32 / 1e9:.1f} GFLOP/s, "
         f"bf16 {peak_bf16 / 1e9:.1f} GFLOP/s"
     )
     head = f"{'variant':10} {'mode':8} {'s/iter':>8} {'steps/s':>8} {'GFLOP/it':>9} {'GFLOP/s':>8} {'%fp32pk':>8} {'x':>5} target"
