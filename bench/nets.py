@@ -99,7 +99,7 @@ def gp_check(in_channels: int, batch: int = 32) -> None:
             gp, stats = gradient_penalty(disc, expert, agent, generator=torch.Generator().manual_seed(1))
         gp.backward()
         grads = torch.cat([p.grad.flatten() for p in disc.parameters() if p.grad is not None])
-        out[bf16] = (float(gp), stats["disc/grad_norm"], grads)
+        out[bf16] = (float(gp.detach()), stats["disc/grad_norm"], grads.double())
     (gp32, n32, g32), (gp16, n16, g16) = out[False], out[True]
     cos = float(torch.nn.functional.cosine_similarity(g32, g16, dim=0))
     rel = float((g16 - g32).norm() / g32.norm())

@@ -212,32 +212,33 @@ def _sigma(layer: nn.Module) -> float:
     return torch.linalg.matrix_norm(layer.weight.detach().flatten(1), ord=2).item()
 
 
-def _train_discriminator(disc: Discriminator, steps: int) -> None:
-    opt = torch.optim.Adam(disc.parameters(), lr=3e-3)
-    expert, agent = pixels(8, 4, seed=10), pixels(8, 4, seed=11)
-    for _ in range(steps):
+def _train_discriminator(disc: Discriminator, steps: int, lr: float) -> None:
+    opt = torch.optim.Adam(disc.parameters(), lr=lr)
+    labels_expert_is_one = torch.cat([torch.ones(8), torch.zeros(8)])
+    for step in range(steps):  # fresh expert / agent minibatches every step, as in training
+        expert, agent = pixels(8, 4, seed=2 * step), pixels(8, 4, seed=2 * step + 1)
         logits = disc(torch.cat([expert, agent]))  # logits_expert_is_high
-        labels_expert_is_one = torch.cat([torch.ones(8), torch.zeros(8)])
         loss = nn.functional.binary_cross_entropy_with_logits(logits, labels_expert_is_one)
         opt.zero_grad()
         loss.backward()
         opt.step()
 
 
-def test_every_reward_network_layer_stays_spectrally_normalised_after_optimiser_steps() -> None:
+@pytest.mark.parametrize("lr", [3e-4])
+def test_every_reward_network_layer_stays_spectrally_normalised_after_optimiser_steps(lr: float) -> None:
     torch.manual_seed(4)
     disc = Discriminator(4, relational=True)
     layers = _layers(disc)
     assert len(layers) == 5 + 2 * 4 + 2  # 5 convs, q/k/v/e in two relational blocks, FC and logit
     assert all(nn.utils.parametrize.is_parametrized(m, "weight") for m in layers)
-    _train_discriminator(disc, steps=15)
+    _train_discriminator(disc, steps=40, lr=lr)
     disc.eval()
     sigmas = [_sigma(m) for m in layers]
-    assert max(sigmas) <= 1.0 + 0.05, sigmas
-    assert min(sigmas) >= 0.9, sigmas  # normalised to 1, not collapsed
+    assert max(sigmas) <= 1.0 + 0.03, sigmas
+    assert min(sigmas) >= 0.97, sigmas  # normalised to 1, not collapsed
     # the same training without spectral normalisation leaves layers with norm > 1: the check can fail
     raw = Discriminator(4, relational=True, spectral_norm=False)
-    _train_discriminator(raw, steps=15)
+    _train_discriminator(raw, steps=5, lr=lr)
     assert max(_sigma(m) for m in _layers(raw)) > 1.05
 
 

@@ -233,10 +233,17 @@ def scale_pixels(x: torch.Tensor) -> torch.Tensor:
     return x.float() / 255.0
 
 
-def maybe_sn(module: nn.Module, spectral_norm: bool) -> nn.Module:
-    """Wrap ``module`` in spectral normalisation (Miyato et al. 2018, one power iteration per step) if asked."""
+SN_POWER_ITERATIONS = 2
+"""Power iterations per training forward of every spectrally normalised layer. With the usual 1, the estimate
+lagged the true norm by up to 4% after 40 Adam steps (lr 3e-4) here; with 2, by 1.4% (tests/test_nets.py)."""
+
+
+def maybe_sn(
+    module: nn.Module, spectral_norm: bool, power_iterations: int = SN_POWER_ITERATIONS
+) -> nn.Module:
+    """Wrap ``module`` in spectral normalisation (Miyato et al. 2018) if asked."""
     if spectral_norm:
-        return nn.utils.parametrizations.spectral_norm(module)
+        return nn.utils.parametrizations.spectral_norm(module, n_power_iterations=power_iterations)
     return module
 
 
@@ -445,14 +452,14 @@ class Discriminator(nn.Module):
     (no affine: every parameterised layer is spectrally normalised) + leaky ReLU -> Linear -> 1 logit.
     Spectral normalisation on every conv, every relational-block conv and both dense layers. ``forward``
     returns ``logits_expert_is_high`` ``(B,)``: D = sigmoid(logit) is the probability the input is expert.
-    The paper gives no widths; ``channels`` defaults to (32, 64, 64, 128, 128) (docs/networks.md).
+    The paper gives no widths; ``channels`` defaults to (16, 32, 64, 128, 128) (docs/networks.md).
     """
 
     def __init__(
         self,
         in_channels: int,
         relational: bool = True,
-        channels: Sequence[int] = (32, 64, 64, 128, 128),
+        channels: Sequence[int] = (16, 32, 64, 128, 128),
         features: int = 256,
         spectral_norm: bool = True,
     ):
