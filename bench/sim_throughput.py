@@ -5,7 +5,8 @@
   (c) the ``rm_sim`` node over ROS topics, the minimal responder (``rm_sim.responder``) in another process,
       for N = 1 and N = 4 environments (frames of all environments together).
 
-``--breakdown`` also times the renderer alone under each setting of ``rm_sim.render`` (one child process per
+Each of (a), (b), (c) is run ``--repeats`` times, interleaved, and the best is reported (the load of a shared
+machine changes during a run; all trials are in the JSON). ``--breakdown`` also times the renderer alone under each setting of ``rm_sim.render`` (one child process per
 setting, since LP_NUM_THREADS and the GL backend are fixed per process), from gymnasium's ``env.render()`` to
 the settings in use, so docs/sim.md can say what each choice costs or saves per frame.
 
@@ -229,7 +230,8 @@ def markdown(result: dict) -> str:
     """The measured tables as Markdown (for docs/sim.md)."""
     env = result["env_fps"]
     lines = [
-        f"{result['env']}, {result['colors']}x84x84, {result['frames']} timed frames per row, {result['cpus']} CPUs, "
+        f"{result['env']}, {result['colors']}x84x84, best of {result['repeats']} interleaved trials of {result['frames']} "
+        f"timed frames, {result['cpus']} CPUs, "
         f"1-minute load average {result['load_avg_1m']:.1f} at the end of the run.",
         "",
         "| measurement | frames/s | ratio | target |",
@@ -265,6 +267,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="Hopper-v5", help="environment id (default Hopper-v5)")
     p.add_argument("--frames", type=int, default=3000, help="timed frames per measurement (default 3000)")
+    p.add_argument("--repeats", type=int, default=3, help="interleaved repeats; the best of each is reported")
     p.add_argument("--colors", type=int, default=1, choices=(1, 3), help="1 grayscale (default), 3 RGB")
     p.add_argument("--breakdown", action="store_true", help="also time the renderer under each setting")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
@@ -282,12 +285,19 @@ def main(argv=None) -> int:
 
     from rm_msgs_py.runtime import free_domain_id
 
-    raw = bench_raw(args.env, args.frames, args.colors)
-    env = bench_env(args.env, args.frames, args.colors)
-    with free_domain_id() as dom:
-        node1 = bench_node(args.env, args.frames, args.colors, 1, dom)
-    with free_domain_id() as dom:
-        node4 = bench_node(args.env, args.frames, args.colors, 4, dom)
+    # interleaved repeats, best of each: on a shared machine the load changes during a run, and the best of
+    # several short interleaved trials compares the layers under the most similar conditions
+    raws, envs, n1s, n4s = [], [], [], []
+    for _ in range(args.repeats):
+        raws.append(bench_raw(args.env, args.frames, args.colors))
+        envs.append(bench_env(args.env, args.frames, args.colors))
+        with free_domain_id() as dom:
+            n1s.append(bench_node(args.env, args.frames, args.colors, 1, dom))
+        with free_domain_id() as dom:
+            n4s.append(bench_node(args.env, args.frames, args.colors, 4, dom))
+    raw, env = max(raws), max(envs)
+    node1 = max(n1s, key=lambda r: r["fps"])
+    node4 = max(n4s, key=lambda r: r["fps"])
     result = {
         "env": args.env,
         "colors": args.colors,
@@ -303,6 +313,13 @@ def main(argv=None) -> int:
         "node_n4_over_env": node4["fps"] / env,
         "node_n1": node1,
         "node_n4": node4,
+        "repeats": args.repeats,
+        "all_fps": {
+            "raw": raws,
+            "env": envs,
+            "node_n1": [r["fps"] for r in n1s],
+            "node_n4": [r["fps"] for r in n4s],
+        },
     }
     if args.breakdown:
         result["render_breakdown"] = bench_breakdown(args.env, max(300, args.frames // 3))
