@@ -1,10 +1,11 @@
 """CPU speed of every network: forward and forward+backward+Adam samples/s, fp32 vs channels_last vs bf16.
 
     python bench/nets.py [--archs nature,impala,local,nonlocal,reward-rm,reward-baseline] [--batches 1,64]
-                         [--threads 2] [--seconds 1.0] [--k 4] [--colors 1] [--skip-gp]
+                         [--threads 2] [--seconds 0.5] [--rounds 3] [--k 4] [--colors 1] [--skip-gp]
 
-Every configuration is measured in the same run (interleaved, same process), so the printed ratios against
-fp32 are comparable even on a loaded machine; absolute samples/s are not. A second part checks that bf16
+Every configuration is measured in the same run, the four modes alternating within each of ``--rounds`` rounds
+and the best round kept, so the printed ratios against fp32 hold up on a loaded machine; absolute samples/s
+depend on the load. A second part checks that bf16
 autocast does not distort the discriminator's gradient penalty (rm_discriminator.gail.gradient_penalty):
 GP value, gradient norm at the interpolates and the GP's parameter gradients, fp32 vs bf16, on one batch.
 """
@@ -46,25 +47,26 @@ def loss_of(module: nn.Module, x: torch.Tensor) -> torch.Tensor:
 
 
 def rate(fn, batch: int, seconds: float) -> float:
-    """Samples/s of ``fn`` (one call = one batch), after 2 warm-up calls."""
-    for _ in range(2):
-        fn()
+    """Samples/s of ``fn`` (one call = one batch) over at least ``seconds`` and 2 calls."""
     n, t0 = 0, time.perf_counter()
     while True:
         fn()
         n += 1
         dt = time.perf_counter() - t0
-        if dt >= seconds and n >= 3:
+        if dt >= seconds and n >= 2:
             return n * batch / dt
 
 
-def bench_arch(name: str, in_channels: int, batches: list[int], seconds: float) -> dict:
-    results = {}
-    for mode, (cl, bf16) in MODES.items():
-        torch.manual_seed(0)
-        module = configure_speed(build(name, in_channels), channels_last=cl)
-        opt = torch.optim.Adam(module.parameters(), lr=1e-4)
-        for batch in batches:
+def bench_arch(name: str, in_channels: int, batches: list[int], seconds: float, rounds: int) -> dict:
+    """Best-of-``rounds`` samples/s per (mode, batch, pass); modes alternate within each round, so that a
+    change of machine load hits every mode alike."""
+    results: dict = {}
+    for batch in batches:
+        fns = {}
+        for mode, (cl, bf16) in MODES.items():
+            torch.manual_seed(0)
+            module = configure_speed(build(name, in_channels), channels_last=cl)
+            opt = torch.optim.Adam(module.parameters(), lr=1e-4)
             x = torch.randint(0, 256, (batch, in_channels, 84, 84), dtype=torch.uint8)
             if cl:
                 x = x.contiguous(memory_format=torch.channels_last)
@@ -80,8 +82,12 @@ def bench_arch(name: str, in_channels: int, batches: list[int], seconds: float) 
                 loss.backward()
                 opt.step()
 
-            results[(mode, batch, "fwd")] = rate(forward, batch, seconds)
-            results[(mode, batch, "train")] = rate(train, batch, seconds)
+            fns[(mode, "fwd")], fns[(mode, "train")] = forward, train
+            forward(), train()  # warm-up (allocations, oneDNN primitive cache)
+        for _ in range(rounds):
+            for (mode, kind), fn in fns.items():
+                r = rate(fn, batch, seconds)
+                results[(mode, batch, kind)] = max(r, results.get((mode, batch, kind), 0.0))
     return results
 
 
@@ -93,20 +99,26 @@ def gp_check(in_channels: int, batch: int = 32) -> None:
     expert = torch.randint(0, 256, (batch, in_channels, 84, 84), dtype=torch.uint8)
     agent = torch.randint(0, 256, (batch, in_channels, 84, 84), dtype=torch.uint8)
     out = {}
-    for bf16 in (False, True):
+    for key, bf16, seed in (("fp32", False, 1), ("bf16", True, 1), ("fp32-other-eps", False, 2)):
         disc.zero_grad(set_to_none=True)
         with autocast_context("cpu", bf16):
-            gp, stats = gradient_penalty(disc, expert, agent, generator=torch.Generator().manual_seed(1))
+            gp, stats = gradient_penalty(disc, expert, agent, generator=torch.Generator().manual_seed(seed))
         gp.backward()
         grads = torch.cat([p.grad.flatten() for p in disc.parameters() if p.grad is not None])
-        out[bf16] = (float(gp.detach()), stats["disc/grad_norm"], grads.double())
-    (gp32, n32, g32), (gp16, n16, g16) = out[False], out[True]
+        out[key] = (float(gp.detach()), stats["disc/grad_norm"], grads.double())
+    (gp32, n32, g32), (gp16, n16, g16) = out["fp32"], out["bf16"]
     cos = float(torch.nn.functional.cosine_similarity(g32, g16, dim=0))
     rel = float((g16 - g32).norm() / g32.norm())
+    gpo, no, go = out["fp32-other-eps"]
+    rel_noise = float((go - g32).norm() / g32.norm())
     print(f"\ngradient penalty, reward net (RM), batch {batch}, fp32 vs bf16 autocast:")
     print(f"  GP            fp32 {gp32:.6f}   bf16 {gp16:.6f}   rel diff {gp16 / gp32 - 1:+.2%}")
     print(f"  grad norm     fp32 {n32:.6f}   bf16 {n16:.6f}   rel diff {n16 / n32 - 1:+.2%}")
     print(f"  d GP / d omega: cosine(fp32, bf16) {cos:.4f}, relative error {rel:.2%}")
+    print(
+        f"  for scale, fp32 with other interpolation eps: GP {gpo / gp32 - 1:+.2%}, grad norm {no / n32 - 1:+.2%},"
+        f" d GP / d omega relative difference {rel_noise:.2%}"
+    )
 
 
 def main() -> None:
@@ -114,7 +126,8 @@ def main() -> None:
     p.add_argument("--archs", default="nature,impala,local,nonlocal,reward-rm,reward-baseline")
     p.add_argument("--batches", default="1,64")
     p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--seconds", type=float, default=1.0, help="minimum timing per measurement")
+    p.add_argument("--seconds", type=float, default=0.5, help="minimum timing per measurement")
+    p.add_argument("--rounds", type=int, default=3, help="interleaved rounds; the best round is kept")
     p.add_argument("--k", type=int, default=4)
     p.add_argument("--colors", type=int, default=1)
     p.add_argument("--skip-gp", action="store_true")
@@ -130,7 +143,7 @@ def main() -> None:
     print(head)
     print("-" * len(head))
     for name in args.archs.split(","):
-        res = bench_arch(name, in_channels, batches, args.seconds)
+        res = bench_arch(name, in_channels, batches, args.seconds, args.rounds)
         for batch in batches:
             for kind in ("fwd", "train"):
                 base = res[("fp32", batch, kind)]
