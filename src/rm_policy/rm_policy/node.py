@@ -6,7 +6,9 @@ Data flow (one worker ``w``, topics of rm_msgs_py.topics):
   ``t == 0`` starts an episode: that environment's stack is reset (padded with the first frame, see
   rm_policy.framestack); a frame whose status is ``terminated``/``truncated`` ends it and gets no action.
   A frame that repeats the last one of its environment (the simulator republishes after an action timeout)
-  is not stacked twice: the action already sent for it is sent again, unchanged.
+  is not stacked twice: the action already sent for it is sent again, unchanged. A frame of an episode whose
+  start this node did not see (it was restarted mid-episode) is not answered: the node requests a reset of that
+  environment on ``/rm/w{w}/reset`` instead, so that no action is computed from an incomplete stack.
 - ``/rm/w{w}/action`` (to the simulator and the learner): ``effort`` = the action, tag
   ``env ep t v logp``: the frame it answers, the policy version that produced it and ``log pi(a|s)``.
   Frames travel once (simulator -> policy and learner); the learner rebuilds the same stacks from them.
@@ -116,7 +118,7 @@ class PolicyNode(_RosNode):
         super().__init__("rm_policy", **node_kwargs)
         import torch
         from sensor_msgs.msg import Image, JointState
-        from std_msgs.msg import UInt8MultiArray
+        from std_msgs.msg import Int32, UInt8MultiArray
 
         from rm_msgs_py import qos
         from rm_msgs_py.runtime import resolve_device, set_random_seed
@@ -146,9 +148,20 @@ class PolicyNode(_RosNode):
         self._waiting: dict[int, tuple[object, int]] = {}  # env -> (tag, stamp_ns) stacked, not answered yet
         self._answers: dict[int, JointState] = {}  # env -> last action sent (for republished frames)
         self._acted = np.zeros(cfg.num_envs, dtype=np.int64)  # actions sent with the current version
-        self.counters = {"frames": 0, "actions": 0, "batches": 0, "repeats": 0, "bad": 0, "swaps": 0}
+        self.counters = {
+            "frames": 0,
+            "actions": 0,
+            "batches": 0,
+            "repeats": 0,
+            "bad": 0,
+            "swaps": 0,
+            "resets_asked": 0,
+        }
 
         self._action_pub = self.create_publisher(JointState, self.topics.action, qos.LOCKSTEP)
+        self._reset_pub = self.create_publisher(Int32, self.topics.reset, qos.MONITOR)
+        self._episode: list[int | None] = [None] * cfg.num_envs  # episode whose start this node stacked
+        self._reset_asked: list[float] = [0.0] * cfg.num_envs
         self.create_subscription(Image, self.topics.frame, self._on_frame, qos.LOCKSTEP)
         self.create_subscription(UInt8MultiArray, self.topics.policy_weights, self._on_weights, qos.LATCHED)
         self._thread = threading.Thread(target=self._loop, name="policy-inference", daemon=True)
@@ -240,6 +253,8 @@ class PolicyNode(_RosNode):
             answer = self._answers.get(e)
             if answer is not None and answer.header.frame_id.startswith(f"env={e} ep={tag.ep} t={tag.t} "):
                 self._action_pub.publish(answer)  # the simulator did not get it: the same action again
+            elif not tag.done and tag.t > 0 and self._episode[e] != tag.ep:
+                self._ask_reset(e)  # the reset request may have been lost (e.g. sent before discovery)
             return
         try:
             frame = image_to_frame(msg, colors=self.config.colors, size=self.config.size)
@@ -253,8 +268,24 @@ class PolicyNode(_RosNode):
         self._waiting.pop(e, None)
         if tag.done:
             return  # an episode's last frame takes no action; t=0 of the next one follows
+        if tag.t == 0:
+            self._episode[e] = tag.ep
+        elif self._episode[e] != tag.ep:
+            # joined mid-episode (this node restarted): no faithful stack; ask the simulator for a new episode
+            self._ask_reset(e)
+            return
         self.stacks.observe(e, frame, tag.t)
         self._waiting[e] = (tag, time_to_ns(msg.header.stamp))
+
+    def _ask_reset(self, env: int) -> None:
+        from std_msgs.msg import Int32
+
+        now = time.monotonic()
+        if now - self._reset_asked[env] > 2.0:
+            self._reset_asked[env] = now
+            self.counters["resets_asked"] += 1
+            self._reset_pub.publish(Int32(data=env))
+            self.get_logger().info(f"env {env}: episode start not seen (joined mid-episode): reset requested")
 
     def _answer(self) -> None:
         from rm_msgs_py.convert import ActionTag, action_to_msg
