@@ -13,6 +13,17 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+# pytest -n 2 runs two workers on a 2-core machine: one intra-op thread per process (inherited by the node
+# subprocesses the tests start). Two threads per process over-subscribe the cores, and oversubscribed OpenMP
+# spin-waits made small torch ops ~50x slower here.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+
+
+def pytest_configure(config):
+    import torch
+
+    torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
 
 
 @pytest.fixture
