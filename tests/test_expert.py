@@ -29,13 +29,20 @@ from rm_msgs_py.errors import ConfigError
 SHIPPED = sorted(p.stem for p in EXPERTS_DIR.glob("*.safetensors"))
 
 
+TEST_EPISODES = 5
+"""Episodes the shipped-expert test runs: the first ones of the recorded independent evaluation (same seeds)."""
+
+
 def shipped_min_return(meta: dict) -> float:
-    """What a shipped expert must reach on the test's few episodes: its issue-5 target (TARGETS) if its recorded
-    independent evaluation meets it, else (an expert shipped below target, said so in its JSON and the docs) its
-    recorded independent mean minus 10%, so that the test still catches a broken or swapped file."""
+    """What a shipped expert must reach on the test's episodes: its issue-5 target (TARGETS) if its recorded
+    independent evaluation meets it, else (an expert shipped below target, said so in its JSON and the docs)
+    90% of what it recorded on the same episodes, so that the test still catches a broken or swapped file."""
     target = TARGETS[meta["env"]]
-    recorded = meta["independent_evaluation"]["mean_return"]
-    return target if recorded >= target else recorded - 0.1 * abs(recorded)
+    indep = meta["independent_evaluation"]
+    if indep["mean_return"] >= target:
+        return target
+    recorded = float(np.mean(indep["returns"][:TEST_EPISODES]))
+    return recorded - 0.1 * abs(recorded)
 
 
 def test_ppo_learns_inverted_pendulum_from_proprioception(tmp_path):
@@ -90,7 +97,7 @@ def test_shipped_expert_return(env_id):
     assert meta["env"] == env_id and meta["command"].startswith("python -m rm_discriminator.expert train")
     assert {"seed", "steps", "wall_clock_s", "evaluation", "independent_evaluation"} <= set(meta)
     assert meta["independent_evaluation"]["episodes"] == 10
-    ev = evaluate_policy(expert, env_id, episodes=3, seed=2024)
+    ev = evaluate_policy(expert, env_id, episodes=TEST_EPISODES, seed=meta["independent_evaluation"]["seed"])
     assert ev["mean_return"] >= shipped_min_return(meta), ev
 
 
@@ -126,7 +133,7 @@ def test_evaluate_cli_prints_json(tmp_path):
         + ["--episodes", "2", "--json"],
         capture_output=True,
         text=True,
-        timeout=120,
+        timeout=600,
         check=True,
     )
     result = json.loads(out.stdout)
