@@ -482,10 +482,13 @@ class Progress:
     def __init__(self, total: int, enabled: bool, initial: int = 0) -> None:
         self.enabled = enabled
         self.bar = None
+        self._last_refresh = 0.0
         if enabled:
             from tqdm import tqdm
 
-            self.bar = tqdm(total=total, initial=initial, unit="step", dynamic_ncols=True, smoothing=0.1)
+            self.bar = tqdm(
+                total=total, initial=initial, unit="step", dynamic_ncols=True, smoothing=0.1, mininterval=1.0
+            )
 
     def update(self, values: dict[str, Any]) -> None:
         if self.bar is None or "charts/global_step" not in values:
@@ -503,7 +506,10 @@ class Progress:
                 post[short] = fmt.format(float(values[key]))
         if post:
             self.bar.set_postfix(post, refresh=False)
-        self.bar.refresh()
+        now = time.monotonic()
+        if now - self._last_refresh >= 1.0:  # at most once a second (logs stay readable when not a terminal)
+            self._last_refresh = now
+            self.bar.refresh()
 
     def close(self) -> None:
         if self.bar is not None:
