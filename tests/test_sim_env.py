@@ -192,6 +192,11 @@ def test_step_before_reset_and_config_errors():
         PixelEnv("Hopper-v5", seed=-1, render=False)
     with pytest.raises(ConfigError, match=r"render=False"):
         env.render_frame()
+    other = (
+        "osmesa" if resolve_backend(None) == "egl" else "egl"
+    )  # `import mujoco` fixed $MUJOCO_GL's backend
+    with pytest.raises(ConfigError, match=rf"invalid backend '{other}': .* start it with MUJOCO_GL={other}"):
+        PixelEnv("Hopper-v5", backend=other)
 
 
 def test_occlusion_comes_and_goes_at_its_period():

@@ -17,7 +17,9 @@ Frames are ``(C, H, W)`` uint8, C-contiguous, top row first. Grayscale is ITU-R 
 ``cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)``: ``Y = 0.299 R + 0.587 G + 0.114 B`` in OpenCV's fixed-point integer
 arithmetic with rounding, so it is exact and identical on every machine.
 
-One process holds one GL backend: ``PYOPENGL_PLATFORM`` is fixed by the first context created.
+One process holds one GL backend: ``PYOPENGL_PLATFORM`` is fixed by the first GL import, and ``import mujoco``
+already imports the backend named by ``$MUJOCO_GL``; so ``backend`` may differ from ``$MUJOCO_GL`` only when
+that is unset.
 """
 
 from __future__ import annotations
@@ -61,8 +63,9 @@ def gl_context_class(backend: str) -> type:
     platform = os.environ.get("PYOPENGL_PLATFORM")
     if platform and platform.lower() != backend:
         raise ConfigError(
-            f"invalid backend {backend!r}: this process already renders with PYOPENGL_PLATFORM={platform!r}; "
-            "a process can use one GL backend only: use the same backend for every environment, or another process"
+            f"invalid backend {backend!r}: this process already uses PYOPENGL_PLATFORM={platform!r} (fixed by the "
+            "first GL import; `import mujoco` does it from $MUJOCO_GL): a process has one GL backend; start it with "
+            f"MUJOCO_GL={backend}, or use backend {platform.lower()!r}"
         )
     if backend == "egl":
         from mujoco.egl import GLContext
