@@ -106,7 +106,15 @@ def train(args: argparse.Namespace, spec: dict, minutes: float, steps: int) -> d
     folder = args.out / spec["name"]
     log = args.out / f"{spec['name']}.log"
     if (folder / "run_config.yaml").is_file():
-        cmd = [sys.executable, str(REPO / "run_system.py"), "--resume", str(folder), "--no-progress"]
+        cmd = [
+            sys.executable,
+            str(REPO / "run_system.py"),
+            "--resume",
+            str(folder),
+            "--no-progress",
+            "--stop-timeout-s",
+            str(args.stop_timeout_s),
+        ]
         if steps:
             cmd += ["--steps", str(steps)]
     else:
@@ -141,7 +149,7 @@ def train(args: argparse.Namespace, spec: dict, minutes: float, steps: int) -> d
             stopped = True
             os.killpg(proc.pid, signal.SIGINT)  # final checkpoint
             try:
-                proc.wait(timeout=300)
+                proc.wait(timeout=args.stop_timeout_s + 120)
             except subprocess.TimeoutExpired:
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait()
