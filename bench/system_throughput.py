@@ -54,6 +54,13 @@ def parse() -> argparse.Namespace:
     p.add_argument("--t-max", type=int, default=1, help="Algorithm 1 rounds per iteration")
     p.add_argument("--round-trip-steps", type=int, default=300, help="steps timed for the round-trip latency")
     p.add_argument("--device", default="cpu", help="auto, cpu or cuda")
+    p.add_argument(
+        "--repeats",
+        type=int,
+        choices=(1, 2),
+        default=2,
+        help="2: measure in the order ROS, in-process, in-process, ROS",
+    )
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     return p.parse_args()
 
@@ -95,6 +102,7 @@ def steps_per_s(rows: list[dict]) -> float:
 def bench_ros(args, demos: Path, tmp: Path) -> dict:
     import yaml
 
+    tmp.mkdir(parents=True, exist_ok=True)
     cfg_path = tmp / "ros.yaml"
     steps = args.c_max * args.iterations
     cfg_path.write_text(yaml.safe_dump(run_config(args, demos, steps)))
@@ -232,10 +240,17 @@ def main() -> int:
         demos = record_demos(args.env, tmp / "demos")
         rt = bench_round_trip(args, tmp)
         print(f"round trip: {rt}", file=sys.stderr, flush=True)
-        ros = bench_ros(args, demos, tmp)
-        print(f"ros: {ros}", file=sys.stderr, flush=True)
-        inproc = bench_inproc(args, demos)
-        print(f"in-process: {inproc}", file=sys.stderr, flush=True)
+        # A B B A order, so that a change of the machine's load during the run affects both sides alike
+        ros_runs, inproc_runs = [], []
+        for i, side in enumerate(["ros", "inproc", "inproc", "ros"][: 4 if args.repeats == 2 else 2]):
+            if side == "ros":
+                ros_runs.append(bench_ros(args, demos, tmp / f"ros{i}"))
+                print(f"ros: {ros_runs[-1]}", file=sys.stderr, flush=True)
+            else:
+                inproc_runs.append(bench_inproc(args, demos))
+                print(f"in-process: {inproc_runs[-1]}", file=sys.stderr, flush=True)
+        ros = {k: statistics.mean(r[k] for r in ros_runs) for k in ros_runs[0]}
+        inproc = {k: statistics.mean(r[k] for r in inproc_runs) for k in inproc_runs[0]}
     result = {
         "env": args.env,
         "variant": args.variant,
