@@ -7,9 +7,9 @@ Measured on the same machine, one after the other, with the same configuration:
   second of training from the learner's metrics rows (wall time between the end of the first iteration and
   the end of the last, so start-up and the first iteration's warm-up are excluded);
 - ``inproc``: the same :class:`~rm_discriminator.learner.Learner` (same LearnerConfig/PPOConfig) with the
-  in-process :class:`~rm_discriminator.learner.Collector` over the same PixelEnvs (no ROS), timed the same way;
-  it acts with one torch thread and trains with torch's default threads, exactly as the policy and learner
-  nodes do (batch-1 inference with 2 threads on a busy 2-core machine is several times slower);
+  in-process :class:`~rm_discriminator.learner.Collector` over the same PixelEnvs (no ROS), timed the same way
+  (torch's default threads for acting and training; switching torch.set_num_threads between collection and
+  update was tried and made the updates about 2x slower here);
 - ``round trip``: sim -> policy -> sim latency: the interval between frame t and frame t+1 of one environment
   seen by a listener on the frame topic while a policy node answers every frame (no learner, no quota), minus
   nothing: it includes the simulator's step + render and the policy's inference, which the in-process
@@ -124,7 +124,6 @@ def bench_ros(args, demos: Path, tmp: Path) -> dict:
 
 
 def bench_inproc(args, demos: Path) -> dict:
-    import torch
 
     from rm_discriminator.learner import Collector, Learner, collect_rollout
     from rm_discriminator.node import LearnerNodeConfig, algo_configs_from
@@ -145,12 +144,9 @@ def bench_inproc(args, demos: Path) -> dict:
     collector = Collector(envs, k=args.k, seed=0)
     ends, steps = [], []
     collect_s, step_costs = 0.0, []
-    train_threads = torch.get_num_threads()
     for _ in range(args.iterations):
         t0 = time.perf_counter()
-        torch.set_num_threads(1)  # acting as the policy node does (torch_threads=1): batch-1 inference
         rollout = collect_rollout(collector, learner)
-        torch.set_num_threads(train_threads)  # training with torch's default threads, as the learner node
         t1 = time.perf_counter()
         learner.update(rollout, dataset)
         ends.append(time.perf_counter())

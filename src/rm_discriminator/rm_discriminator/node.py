@@ -65,7 +65,7 @@ class LearnerNodeConfig:
     """Demonstration folder, or 'default' for the shipped expert's demos of env_id (generated on first use)."""
     num_demos: int = 8
     """Demonstration episodes used (the first N)."""
-    steps: int = 36_864
+    steps: int = 20_480
     """Training budget in environment steps, all learners together; the node exits when it is spent."""
     c_max: int = 1024
     """Transitions per rollout (Algorithm 1's c_max), all environments of this worker together."""

@@ -412,14 +412,28 @@ class Supervisor:
                 f"Fix the cause, then continue with: python run_system.py --resume {self.plan.run_dir}"
             )
 
-    def stop_all(self) -> None:
+    def stop_all(self, force: threading.Event | None = None) -> None:
+        """SIGINT to the learners, then the policies, then the simulators, each waited for; ``force`` (a second
+        Ctrl-C) kills whatever is still running at once."""
         for role in STOP_ORDER:
             group = [p for p in self.procs if p.role == role and p.alive]
             for p in group:
                 p.signal(signal.SIGINT)
             timeout = self.plan.run.stop_timeout_s if role == "learner" else 15.0
+            deadline = time.monotonic() + timeout
+            while any(p.alive for p in group) and time.monotonic() < deadline:
+                if force is not None and force.is_set():
+                    break
+                time.sleep(0.1)
             for p in group:
-                p.stop(timeout)
+                if p.alive:
+                    p.popen.kill()
+                    p.popen.wait(timeout=10)
+        if force is not None and force.is_set():
+            for p in self.procs:
+                if p.alive:
+                    p.popen.kill()
+                    p.popen.wait(timeout=10)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -602,8 +616,11 @@ def main(argv: list[str] | None = None) -> int:
     from rm_msgs_py.topics import Topics
 
     stop_requested = threading.Event()
+    force_stop = threading.Event()
 
     def _on_signal(signum, frame):
+        if stop_requested.is_set():
+            force_stop.set()
         stop_requested.set()
 
     old_int = signal.signal(signal.SIGINT, _on_signal)
@@ -635,7 +652,11 @@ def main(argv: list[str] | None = None) -> int:
                     progress.update(monitor.snapshot())
                     stop_requested.wait(0.25)
                 else:
-                    print("\nrun_system: stopping (final checkpoint) ...", flush=True)
+                    print(
+                        "\nrun_system: stopping: the learner finishes the update in progress and writes its final "
+                        "checkpoint (Ctrl-C again to stop at once; the last checkpoint stays) ...",
+                        flush=True,
+                    )
                     code = EXIT_INTERRUPTED
             except CrashLoop as exc:
                 print(f"\nrun_system: {exc}", file=sys.stderr, flush=True)
@@ -643,7 +664,7 @@ def main(argv: list[str] | None = None) -> int:
             finally:
                 progress.update(monitor.snapshot())
                 progress.close()
-                sup.stop_all()
+                sup.stop_all(force_stop)
                 monitor.close()
     finally:
         signal.signal(signal.SIGINT, old_int)

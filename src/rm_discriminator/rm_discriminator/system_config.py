@@ -65,8 +65,9 @@ class RunConfig:
     """Demonstration folder (rm_sim.demos format), or 'default' for the shipped expert's demos (made on first use)."""
     num_demos: int = 8
     """Number of demonstration episodes to learn from (the first N of the folder; the paper uses 8)."""
-    steps: int = 36_864
-    """Budget in environment steps used for training (the default completes in about 15 minutes on 2 cores)."""
+    steps: int = 20_480
+    """Budget in environment steps used for training, all workers together (default: 20 iterations of c_max=1024,
+    meant to take about 15 minutes on 2 free cores; see docs/system.md for the speed measured here)."""
     seed: int = 0
     """Random seed of the run (worker w uses seed + 1000 * w)."""
     envs: int = 1
@@ -86,8 +87,9 @@ class RunConfig:
     """Crash-loop limit: a process that dies more than this many times within restart_window_s stops the run."""
     restart_window_s: float = 120.0
     """Window (seconds) in which restarts of the same process are counted for the crash-loop limit."""
-    stop_timeout_s: float = 60.0
-    """Seconds a node may take to stop after SIGINT (the learner writes its final checkpoint) before SIGKILL."""
+    stop_timeout_s: float = 900.0
+    """Seconds the learner may take to stop after Ctrl-C (it finishes the update in progress, then writes its final
+    checkpoint) before it is killed; a second Ctrl-C stops everything at once (the last checkpoint stays)."""
     progress: bool = True
     """Show a progress bar (steps, steps/s, recent true return, discriminator accuracy)."""
 
