@@ -84,9 +84,8 @@ def test_training_is_deterministic_given_the_seed(tmp_path):
 
 
 def test_every_target_env_has_a_shipped_expert():
-    assert set(SHIPPED) >= {"InvertedPendulum-v5", "Reacher-v5", "Hopper-v5"}, SHIPPED
-    assert set(SHIPPED) <= set(TARGETS)
-    for env_id in ("InvertedPendulum-v5", "Reacher-v5", "Hopper-v5"):  # these meet their targets
+    assert set(SHIPPED) == set(TARGETS), SHIPPED
+    for env_id in TARGETS:  # all four meet their targets
         assert load_expert(env_id).meta["independent_evaluation"]["mean_return"] >= TARGETS[env_id]
 
 
