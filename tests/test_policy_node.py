@@ -203,7 +203,17 @@ def test_frame_stacks_across_resets(system):
         tester.wait(
             lambda n=n_before: len(dedupe(tester.actions[n:])) >= steps_per_env * N_ENVS, 120, "a quota"
         )
-        time.sleep(0.3)  # the frames answering the last actions arrive; nothing moves after that
+        # the frames answering the last actions arrive, then nothing moves: wait until the policy has stacked
+        # the latest frame the tester saw of every env (its last frame key), i.e. both views agree on "now"
+        time.sleep(0.3)
+
+        def caught_up() -> bool:
+            latest = {}
+            for tag, _ in tester.frames:
+                latest[tag.env] = tag.key
+            return all(policy._last_key[e] == latest.get(e) for e in range(N_ENVS))
+
+        tester.wait(caught_up, 60, "the policy to stack the latest frames")
         with tester.lock:
             frames = list(tester.frames)
         for env in range(N_ENVS):
