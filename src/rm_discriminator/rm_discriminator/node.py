@@ -65,6 +65,12 @@ class LearnerNodeConfig:
     """Demonstration folder, or 'default' for the shipped expert's demos of env_id (generated on first use)."""
     num_demos: int = 8
     """Demonstration episodes used (the first N)."""
+    demo_frame_offset: int = 0
+    """robustness study (time misalignment): the demos start this many control steps late (> 0 drops each
+    episode's first frames, < 0 repeats the first frame); 0 = aligned"""
+    demo_rate_mismatch: float = 0.0
+    """robustness study (frame-rate mismatch): play the demos this many times faster than the agent's control
+    rate (frames floor(j * r)); 0 or 1 = matched"""
     steps: int = 20_480
     """Training budget in environment steps, all learners together; the node exits when it is spent."""
     c_max: int = 1024
@@ -104,6 +110,7 @@ class LearnerNodeConfig:
         check_range("size", self.size, 8, 1024)
         check_range("num_envs", self.num_envs, 1, 256)
         check_range("num_demos", self.num_demos, 1)
+        check_range("demo_rate_mismatch", self.demo_rate_mismatch, 0.0)
         check_range("steps", self.steps, 1)
         check_range("c_max", self.c_max, 1)
         check_choice("reward_mode", self.reward_mode, ("gail", "env", "constant"))
@@ -395,7 +402,10 @@ class LearnerNode(_RosNode):
             default_demos(cfg.env_id, cfg.colors) if cfg.demos == "default" else Path(cfg.demos).expanduser()
         )
         self.demo_path = path
-        return DemoDataset(path, cfg.k, cfg.num_demos, colors=cfg.colors)
+        rate = cfg.demo_rate_mismatch if cfg.demo_rate_mismatch not in (0.0, 1.0) else None
+        return DemoDataset(
+            path, cfg.k, cfg.num_demos, colors=cfg.colors, frame_offset=cfg.demo_frame_offset, rate_mismatch=rate
+        )
 
     # ------------------------------------------------------------------ checkpoints
     def _resume(self) -> str | None:

@@ -88,7 +88,7 @@ class SweepConfig:
     """Stacked frames (the paper: 4 and 8)."""
     demos: int = 8
     """Demonstration episodes per run (the paper: 8)."""
-    steps: int = 36_864
+    steps: int = 20_480
     """Training budget of every run in environment steps."""
     out: str = "sweeps/sweep"
     """Sweep folder: runs go to OUT/<env>/<method>/k<k>/seed<s>."""
