@@ -8,7 +8,7 @@
 Each of (a), (b), (c) is run ``--repeats`` times, interleaved, and the best is reported (the load of a shared
 machine changes during a run; all trials are in the JSON). ``--breakdown`` also times the renderer alone under each setting of ``rm_sim.render`` (one child process per
 setting, since LP_NUM_THREADS and the GL backend are fixed per process), from gymnasium's ``env.render()`` to
-the settings in use, so docs/sim.md can say what each choice costs or saves per frame.
+the settings in use, so README.md (The simulator) can say what each choice costs or saves per frame.
 
     python bench/sim_throughput.py [--env Hopper-v5] [--frames 3000] [--breakdown] [--json]
 
@@ -227,7 +227,7 @@ def save_frames(folder: Path, steps: int = 20, scale: int = 4) -> list[Path]:
 
 
 def markdown(result: dict) -> str:
-    """The measured tables as Markdown (for docs/sim.md)."""
+    """The measured tables as Markdown (for README.md (The simulator))."""
     env = result["env_fps"]
     lines = [
         f"{result['env']}, {result['colors']}x84x84, best of {result['repeats']} interleaved trials of {result['frames']} "
@@ -271,7 +271,7 @@ def main(argv=None) -> int:
     p.add_argument("--colors", type=int, default=1, choices=(1, 3), help="1 grayscale (default), 3 RGB")
     p.add_argument("--breakdown", action="store_true", help="also time the renderer under each setting")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
-    p.add_argument("--markdown", action="store_true", help="print the tables as Markdown (docs/sim.md)")
+    p.add_argument("--markdown", action="store_true", help="print the tables as Markdown (README.md (The simulator))")
     p.add_argument("--save-frames", type=Path, help="write one upscaled frame per environment here and exit")
     p.add_argument("--probe", help=argparse.SUPPRESS)
     args = p.parse_args(argv)

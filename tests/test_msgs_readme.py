@@ -12,7 +12,10 @@ README = Path(__file__).resolve().parents[1] / "README.md"
 
 def _table_rows() -> dict[str, list[str]]:
     rows = {}
-    for line in README.read_text().splitlines():
+    text = README.read_text()
+    section = text[text.index("\n## Topics\n") :]
+    section = section[: section.index("\n## ", 1)]
+    for line in section.splitlines():
         if line.startswith("| `/"):
             cells = [c.strip() for c in line.strip().strip("|").split("|")]
             rows[cells[0].strip("`")] = cells

@@ -87,12 +87,12 @@ class LearnerConfig:
     """Rounds of (d_max discriminator updates, then g_max PPO updates) per rollout (Algorithm 1's t loop; the
     paper gives no value). 1: every PPO update of the iteration uses the rewards of the freshly updated
     discriminator, and the rewards are computed once per rollout (each round costs a discriminator pass over
-    the whole rollout: docs/learning.md)."""
+    the whole rollout: README.md (Learning))."""
     d_max: int = 4
     """Discriminator minibatch updates per round (the paper gives no value). 4 x 128 agent stacks = half the
     rollout seen once per iteration while PPO sees it 4 times: 8 agent samples for PPO per discriminator sample,
     about ppo-gail-pytorch's ratio (g_steps 3 rollouts x 4 epochs per discriminator pass, d_steps 1). The
-    discriminator with its gradient penalty is the most expensive network of an iteration (docs/learning.md)."""
+    discriminator with its gradient penalty is the most expensive network of an iteration (README.md (Learning))."""
     g_max: int = 0
     """PPO minibatch updates per round; 0: PPOConfig.update_epochs passes over the rollout spread over the t_max
     rounds, i.e. ceil(update_epochs x (c_max // minibatch_size) / t_max) (= 4 x 1024 / 128 = 32 with the

@@ -15,7 +15,7 @@ writes to ``--out``:
 
 The returns are the run's evaluation returns (``--metric``, default: the first of :data:`RETURN_KEYS` the run
 logged), at the environment step of the same metrics row (the first of :data:`STEP_KEYS`). The pooled returns
-and the step budget of a table are defined in ``rm_discriminator.ccdf`` and docs/evaluation.md.
+and the step budget of a table are defined in ``rm_discriminator.ccdf`` and README.md (Evaluation).
 """
 
 from __future__ import annotations
@@ -469,7 +469,7 @@ def write_summary(runs: Sequence[RunRecord], out: Path, step_budget: float = 0.0
         f"{len(runs)} runs. Returns: the true return at each evaluation point of each run (metrics key "
         f"{', '.join(sorted({r.metric for r in runs}))}). Area under the CCDF: the sum of the pooled returns of all "
         "seeds and evaluation points up to the table's step budget (the area under the unnormalised survival "
-        "function from 0; see docs/evaluation.md). Best per environment in bold.",
+        "function from 0; see README.md (Evaluation)). Best per environment in bold.",
         "",
     ]
     for k in sorted({r["k"] for r in rows}):

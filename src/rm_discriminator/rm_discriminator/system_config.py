@@ -67,7 +67,7 @@ class RunConfig:
     """Number of demonstration episodes to learn from (the first N of the folder; the paper uses 8)."""
     steps: int = 20_480
     """Budget in environment steps used for training, all workers together (default: 20 iterations of c_max=1024,
-    meant to take about 15 minutes on 2 free cores; see docs/system.md for the speed measured here)."""
+    meant to take about 15 minutes on 2 free cores; see README.md (The running system) for the speed measured here)."""
     seed: int = 0
     """Random seed of the run (worker w uses seed + 1000 * w)."""
     envs: int = 1

@@ -1,6 +1,6 @@
 """Every network of Relational Mimic, in one module.
 
-Pieces (see ``docs/networks.md`` for the architecture table and the choices made where the paper is silent):
+Pieces (see ``README.md (Networks)`` for the architecture table and the choices made where the paper is silent):
 
 * ``MLPEncoder``: the dense torso of the proprioceptive experts.
 * ``Actor`` / ``Critic``: the Gaussian policy head and the value head, shared by every encoder.
@@ -338,7 +338,7 @@ class AgentStack(nn.Module):
     x/255 -> Conv 7x7 s2 p3 (``conv_channels``) + ReLU -> MaxPool3D 3x3x3 s2 p1 (channels halve, 42 -> 21) ->
     Residual(inner ``inner1``) -> [Relational] -> Residual + ReLU -> MaxPool3D (3,1,1) s(2,1,1) p(1,0,0)
     (channels halve) -> Residual(inner ``inner2``) -> Residual + ReLU -> FC ``features`` + LayerNorm + ReLU.
-    The default widths (16 / 4 / 8) reproduce the paper's parameter and FLOP figures (docs/networks.md).
+    The default widths (16 / 4 / 8) reproduce the paper's parameter and FLOP figures (README.md (Networks)).
     """
 
     def __init__(
@@ -452,7 +452,7 @@ class Discriminator(nn.Module):
     (no affine: every parameterised layer is spectrally normalised) + leaky ReLU -> Linear -> 1 logit.
     Spectral normalisation on every conv, every relational-block conv and both dense layers. ``forward``
     returns ``logits_expert_is_high`` ``(B,)``: D = sigmoid(logit) is the probability the input is expert.
-    The paper gives no widths; ``channels`` defaults to (16, 32, 64, 128, 128) (docs/networks.md).
+    The paper gives no widths; ``channels`` defaults to (16, 32, 64, 128, 128) (README.md (Networks)).
     """
 
     def __init__(
@@ -499,7 +499,7 @@ class Discriminator(nn.Module):
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# CPU speed helpers (measured in bench/nets.py; docs/networks.md says what is default and why)
+# CPU speed helpers (measured in bench/nets.py; README.md (Networks) says what is default and why)
 # ---------------------------------------------------------------------------------------------------------------
 
 

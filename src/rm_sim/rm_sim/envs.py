@@ -339,7 +339,7 @@ def check_env_id(env_id: str) -> None:
     if env_id not in TASKS:
         raise ConfigError(
             f"unknown environment {env_id!r}: expected one of {', '.join(ENV_IDS)} "
-            "(gymnasium ids; the -v5 versions, see docs/sim.md for the paper's -v3)"
+            "(gymnasium ids; the -v5 versions, see README.md (The simulator) for the paper's -v3)"
         )
 
 
