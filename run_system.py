@@ -18,8 +18,10 @@ def _reexec_with_venv() -> None:
     try:
         import rclpy  # noqa: F401
     except ImportError:
-        venv_python = Path(__file__).resolve().parent / ".venv" / "bin" / "python"
-        if venv_python.exists() and Path(sys.executable).resolve() != venv_python.resolve():
+        venv = Path(__file__).resolve().parent / ".venv"
+        venv_python = venv / "bin" / "python"
+        # compare prefixes, not interpreters: a venv's python is a symlink to the very interpreter it was made from
+        if venv_python.exists() and Path(sys.prefix).resolve() != venv.resolve():
             os.execv(str(venv_python), [str(venv_python), str(Path(__file__).resolve()), *sys.argv[1:]])
         print(
             "run_system.py: rclpy is not importable and there is no .venv next to this file; "
