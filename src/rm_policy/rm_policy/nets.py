@@ -331,7 +331,29 @@ class RelationalBlock(nn.Module):
         return self.e(mixed) + u  # (B, C, H, W)
 
 
-class AgentStack(nn.Module):
+class PixelEncoder(nn.Module):
+    """Common frame of the pixel encoders: ``convs`` (ending in Flatten), then FC + LayerNorm + ReLU.
+
+    Subclasses build ``self.convs`` and call ``_add_dense_head``; the flatten size comes from a dry forward pass.
+    """
+
+    def __init__(self, in_channels: int):
+        super().__init__()
+        if in_channels < 1:
+            raise ConfigError(f"{type(self).__name__}: in_channels={in_channels} must be >= 1 (#colors x k)")
+        self.in_channels = in_channels
+
+    def _add_dense_head(self, features: int) -> None:
+        flat = dry_out_shape(self.convs, self.in_channels).numel()
+        self.fc = nn.Sequential(ortho_init(nn.Linear(flat, features)), nn.LayerNorm(features), nn.ReLU())
+        self.flat_dim, self.out_dim = flat, features
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        check_pixels(x, self.in_channels, type(self).__name__)
+        return self.fc(self.convs(scale_pixels(x)))  # (B, features)
+
+
+class AgentStack(PixelEncoder):
     """The paper's Local (``relational=False``) / Non-Local (``relational=True``) agent perception stack.
 
     ``(B, C*k, 84, 84) uint8 -> (B, 256)``:
@@ -350,10 +372,8 @@ class AgentStack(nn.Module):
         inner2: int = 8,
         features: int = 256,
     ):
-        super().__init__()
-        if in_channels < 1:
-            raise ConfigError(f"AgentStack: in_channels={in_channels} must be >= 1 (#colors x k)")
-        self.in_channels, self.relational = in_channels, relational
+        super().__init__(in_channels)
+        self.relational = relational
         c1 = (conv_channels + 2 - 3) // 2 + 1  # channels after the first MaxPool3D
         c2 = (c1 + 2 - 3) // 2 + 1  # channels after the second MaxPool3D
         layers: list[nn.Module] = [
@@ -374,23 +394,14 @@ class AgentStack(nn.Module):
             nn.Flatten(),
         ]
         self.convs = nn.Sequential(*layers)
-        flat = dry_out_shape(self.convs, in_channels).numel()
-        self.fc = nn.Sequential(ortho_init(nn.Linear(flat, features)), nn.LayerNorm(features), nn.ReLU())
-        self.flat_dim, self.out_dim = flat, features
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        check_pixels(x, self.in_channels, type(self).__name__)
-        return self.fc(self.convs(scale_pixels(x)))  # (B, features)
+        self._add_dense_head(features)
 
 
-class NatureCNN(nn.Module):
+class NatureCNN(PixelEncoder):
     """Nature DQN torso (Mnih et al. 2015): 32 8x8 s4, 64 4x4 s2, 64 3x3 s1 (ReLU), FC 512 + LayerNorm + ReLU."""
 
     def __init__(self, in_channels: int, features: int = 512):
-        super().__init__()
-        if in_channels < 1:
-            raise ConfigError(f"NatureCNN: in_channels={in_channels} must be >= 1 (#colors x k)")
-        self.in_channels = in_channels
+        super().__init__(in_channels)
         self.convs = ortho_init(
             nn.Sequential(
                 nn.Conv2d(in_channels, 32, 8, stride=4),
@@ -402,16 +413,10 @@ class NatureCNN(nn.Module):
                 nn.Flatten(),
             )
         )
-        flat = dry_out_shape(self.convs, in_channels).numel()
-        self.fc = nn.Sequential(ortho_init(nn.Linear(flat, features)), nn.LayerNorm(features), nn.ReLU())
-        self.flat_dim, self.out_dim = flat, features
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        check_pixels(x, self.in_channels, type(self).__name__)
-        return self.fc(self.convs(scale_pixels(x)))  # (B, features)
+        self._add_dense_head(features)
 
 
-class LargeImpala(nn.Module):
+class LargeImpala(PixelEncoder):
     """Large IMPALA torso (Espeholt et al. 2018) as in the first author's code (lionelblonde/ppo-gail-pytorch).
 
     Three stacks of [Conv 3x3 s1 no padding -> MaxPool 3 s2 no padding -> 2 x pre-activation residual block
@@ -419,10 +424,7 @@ class LargeImpala(nn.Module):
     """
 
     def __init__(self, in_channels: int, channels: Sequence[int] = (16, 32, 32), features: int = 256):
-        super().__init__()
-        if in_channels < 1:
-            raise ConfigError(f"LargeImpala: in_channels={in_channels} must be >= 1 (#colors x k)")
-        self.in_channels = in_channels
+        super().__init__(in_channels)
         layers: list[nn.Module] = []
         width = in_channels
         for c in channels:
@@ -435,13 +437,7 @@ class LargeImpala(nn.Module):
             width = c
         layers += [nn.ReLU(), nn.Flatten()]
         self.convs = nn.Sequential(*layers)
-        flat = dry_out_shape(self.convs, in_channels).numel()
-        self.fc = nn.Sequential(ortho_init(nn.Linear(flat, features)), nn.LayerNorm(features), nn.ReLU())
-        self.flat_dim, self.out_dim = flat, features
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        check_pixels(x, self.in_channels, type(self).__name__)
-        return self.fc(self.convs(scale_pixels(x)))  # (B, features)
+        self._add_dense_head(features)
 
 
 class Discriminator(nn.Module):

@@ -15,6 +15,7 @@ floor's render-grid spacing (a rendering-only parameter, see ``rm_sim.render``).
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 import functools
 import os
@@ -126,7 +127,7 @@ class EnvSpec:
 # ----------------------------------------------------------------------------------------------------------
 # tasks: reset distribution, observation, reward and termination of each gymnasium environment
 # ----------------------------------------------------------------------------------------------------------
-class Task:
+class Task(abc.ABC):
     """One gymnasium MuJoCo task on a bare ``MjModel``/``MjData`` (subclasses mirror gymnasium's code)."""
 
     env_id: ClassVar[str]
@@ -139,21 +140,21 @@ class Task:
     def __init__(self, model: mujoco.MjModel) -> None:
         self.dt = float(model.opt.timestep * self.frame_skip)
 
+    @abc.abstractmethod
     def reset_model(self, model, data, rng: np.random.Generator, init_qpos, init_qvel) -> None:
         """Set qpos/qvel of a freshly ``mj_resetData``-ed ``data`` (no ``mj_forward``; the caller does it)."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def observation(self, data) -> np.ndarray:
         """The gymnasium observation (float64)."""
-        raise NotImplementedError
 
     def before_step(self, data) -> float:
         """Whatever the reward needs from the state before the step (the torso x for the locomotion tasks)."""
         return 0.0
 
+    @abc.abstractmethod
     def reward(self, model, data, action: np.ndarray, before: float) -> tuple[float, bool, dict[str, float]]:
         """(reward, terminated, reward terms) after the simulation step taken with ``action``."""
-        raise NotImplementedError
 
 
 class _Locomotion(Task):
