@@ -17,6 +17,7 @@ from rm_policy import arch_table
 from rm_policy.nets import (
     Actor,
     AgentStack,
+    ChannelSpacePool,
     Critic,
     Discriminator,
     InputShapeError,
@@ -158,6 +159,25 @@ def test_relational_block_is_permutation_equivariant() -> None:
     # a 3x3 convolution (positional) is not: the check above can tell the difference
     conv = nn.Conv2d(8, 8, 3, padding=1)
     assert not torch.allclose(conv(permuted).flatten(2), conv(u).flatten(2)[:, :, perm], atol=1e-3)
+
+
+@pytest.mark.parametrize(
+    ("kernel", "stride", "padding", "shape"),
+    [((3, 3, 3), (2, 2, 2), (1, 1, 1), (3, 16, 42, 42)), ((3, 1, 1), (2, 1, 1), (1, 0, 0), (3, 8, 21, 21))],
+)
+def test_channel_space_pool_is_max_pool3d(kernel, stride, padding, shape) -> None:
+    """The two-2D-pool implementation gives max_pool3d's values bit for bit, and its gradients: the same input
+    elements receive gradient, the same sums up to float rounding (overlapping windows add in another order)."""
+    x = torch.randn(*shape, generator=torch.Generator().manual_seed(0), requires_grad=True)
+    ref_x = x.detach().clone().requires_grad_(True)
+    out = ChannelSpacePool(kernel, stride, padding)(x)
+    ref = torch.nn.functional.max_pool3d(ref_x.unsqueeze(1), kernel, stride, padding).squeeze(1)
+    assert out.shape == ref.shape and torch.equal(out, ref)
+    g = torch.randn(ref.shape, generator=torch.Generator().manual_seed(1))
+    out.backward(g)
+    ref.backward(g)
+    assert torch.equal(x.grad != 0, ref_x.grad != 0)
+    torch.testing.assert_close(x.grad, ref_x.grad, rtol=0, atol=1e-5)
 
 
 def test_residual_block_is_pre_activation_bottleneck_with_skip() -> None:

@@ -31,7 +31,7 @@ from torch import nn
 from torch.overrides import TorchFunctionMode
 from torch.utils._pytree import tree_flatten
 
-from rm_policy.nets import FRAME_SIZE, ResidualBlock
+from rm_policy.nets import FRAME_SIZE, ChannelSpacePool, ResidualBlock
 from rm_policy.variants import build_actor, build_discriminator
 
 PAPER = {
@@ -54,7 +54,7 @@ ROWS = (
 
 _VIEW_OPS = {"view", "reshape", "flatten", "unsqueeze", "squeeze", "transpose", "permute", "expand",
              "expand_as", "contiguous", "float", "to", "__getitem__", "size", "dim", "t", "detach",
-             "clone", "type_as", "dtype", "shape"}  # fmt: skip
+             "clone", "type_as", "dtype", "shape", "numel", "cat"}  # fmt: skip
 _ELEMENTWISE = {"relu": 1, "leaky_relu": 1, "add": 1, "__add__": 1, "__radd__": 1, "__iadd__": 1,
                 "div": 1, "__truediv__": 1, "mul": 1, "__mul__": 1, "sub": 1, "__sub__": 1,
                 "softmax": 1, "layer_norm": 1, "tanh": 1, "sigmoid": 1, "exp": 1}  # fmt: skip
@@ -97,9 +97,10 @@ def _name(func) -> str:
 class _CountMode(TorchFunctionMode):
     """Counts operations on activations (tensors derived from the input) and tracks the conv depth."""
 
-    def __init__(self, measure: Measure, bottleneck_stack: list[bool]):
+    def __init__(self, measure: Measure, bottleneck_stack: list[bool], pool_stack: list[bool]):
         super().__init__()
         self.m = measure
+        self.in_pool = pool_stack  # non-empty inside a ChannelSpacePool (counted once, by its input)
         self.depth: dict[int, int] = {}
         self.keep: list[torch.Tensor] = []  # keeps tracked tensors alive so their ids stay unique
         self.bottleneck = bottleneck_stack
@@ -131,7 +132,8 @@ class _CountMode(TorchFunctionMode):
             m.macs += outs[0].numel() * w.shape[1]
             m.bias += outs[0].numel() if bias is not None else 0
         elif name in ("max_pool2d", "max_pool3d", "max_pool2d_with_indices", "max_pool3d_with_indices"):
-            m.pool_in += args[0].numel()
+            if not self.in_pool:
+                m.pool_in += args[0].numel()
         elif name in ("bmm", "matmul", "__matmul__"):
             a, b = args[0], args[1]
             m.attn_macs += a.numel() * b.shape[-1]
@@ -146,21 +148,30 @@ class _CountMode(TorchFunctionMode):
         return out
 
 
+def _enter_pool(m: Measure, pools: list[int], x: torch.Tensor) -> None:
+    m.pool_in += x.numel()
+    pools.append(1)
+
+
 def measure(module: nn.Module, in_channels: int) -> Measure:
     """Count the FLOPs / conv depth of one forward pass of ``module`` at batch 1 (eval mode, no grad)."""
     m = Measure()
     stack: list[bool] = []
+    pools: list[int] = []
     hooks = []
     for sub in module.modules():
         if isinstance(sub, ResidualBlock):
             is_bottleneck = 1 in sub.kernel_sizes
             hooks.append(sub.register_forward_pre_hook(lambda *_a, b=is_bottleneck: stack.append(b)))
             hooks.append(sub.register_forward_hook(lambda *_a: [stack.pop(), None][1]))  # must return None
+        if isinstance(sub, ChannelSpacePool):  # one 3D max-pool in the paper's count, however it is computed
+            hooks.append(sub.register_forward_pre_hook(lambda _mod, args: _enter_pool(m, pools, args[0])))
+            hooks.append(sub.register_forward_hook(lambda *_a: [pools.pop(), None][1]))  # must return None
     was_training = module.training
     module.eval()
     x = torch.zeros(1, in_channels, FRAME_SIZE, FRAME_SIZE, dtype=torch.uint8)
     try:
-        with torch.no_grad(), _CountMode(m, stack) as mode:
+        with torch.no_grad(), _CountMode(m, stack, pools) as mode:
             mode.track(x, 0)
             out = module(x)
             outs = [t for t in tree_flatten(out)[0] if isinstance(t, torch.Tensor)]

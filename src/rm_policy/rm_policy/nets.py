@@ -266,9 +266,17 @@ class ChannelSpacePool(nn.Module):
         self.kernel, self.stride, self.padding = kernel, stride, padding
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        # x: (B, C, H, W) -> (B, 1, C, H, W): channels become the pooled depth axis
-        y = F.max_pool3d(x.unsqueeze(1), self.kernel, self.stride, self.padding)
-        return y.squeeze(1)  # (B, C', H', W')
+        # A max over a (channel, height, width) box is a max over the channel window of the spatial maxima, so
+        # the 3D pool is two 2D pools: max_pool3d on CPU was 17% of a baseline Algorithm-1 iteration, the two 2D
+        # pools cost a tenth of it, with bit-identical outputs and the same gradients (tests/test_nets.py).
+        kc, kh, kw = self.kernel
+        sc, sh, sw = self.stride
+        pc, ph, pw = self.padding
+        if (kh, kw, sh, sw, ph, pw) != (1, 1, 1, 1, 0, 0):
+            x = F.max_pool2d(x, (kh, kw), (sh, sw), (ph, pw))  # (B, C, H', W') spatial pool per channel
+        b, c, h, w = x.shape
+        y = F.max_pool2d(x.reshape(b, 1, c, h * w), (kc, 1), (sc, 1), (pc, 0))  # (B, 1, C', H'W') channel pool
+        return y.view(b, -1, h, w)  # (B, C', H', W')
 
 
 class ResidualBlock(nn.Module):
@@ -316,19 +324,39 @@ class RelationalBlock(nn.Module):
 
     def attention(self, u: torch.Tensor) -> torch.Tensor:
         """Attention map ``(B, N, N)``, row i = softmax over positions j of ``q(u_i)^T k(u_j)``."""
-        b, _, h, w = u.shape  # u: (B, C, H, W)
-        q = self.q(u).flatten(2)  # (B, C/2, N)
+        q = self.q(u).flatten(2).transpose(1, 2)  # (B, N, C/2)
         k = self.k(u).flatten(2)  # (B, C/2, N)
-        logits = torch.bmm(q.transpose(1, 2), k)  # (B, N, N): logits[b, i, j] = q_i . k_j
-        return torch.softmax(logits, dim=-1)  # (B, N, N), rows sum to 1
+        return _attention_map(q, k)  # (B, N, N)
 
     def forward(self, u: torch.Tensor) -> torch.Tensor:
         b, c, h, w = u.shape  # u: (B, C, H, W)
-        attn = self.attention(u)  # (B, N, N)
-        v = self.v(u).flatten(2)  # (B, C/2, N)
-        mixed = torch.bmm(v, attn.transpose(1, 2))  # (B, C/2, N): mixed[:, :, i] = sum_j attn[i, j] v_j
-        mixed = mixed.view(b, self.inner, h, w)  # (B, C/2, H, W)
+        n = h * w
+        q = self.q(u).flatten(2).transpose(1, 2)  # (B, N, C/2)
+        k = self.k(u).flatten(2)  # (B, C/2, N)
+        v = self.v(u).flatten(2).transpose(1, 2)  # (B, N, C/2)
+        chunk = b if u.device.type != "cpu" else max(1, ATTENTION_CHUNK_BYTES // (4 * n * n))
+        parts = [
+            torch.bmm(_attention_map(q[i : i + chunk], k[i : i + chunk]), v[i : i + chunk])  # (b', N, C/2)
+            for i in range(0, b, chunk)
+        ]
+        # mixed[:, i] = sum_j attn[i, j] v_j; attn @ v keeps every (b', N, N) map in its own layout forward and
+        # backward (v^T @ attn^T made autograd copy a transposed map per backward)
+        mixed = parts[0] if len(parts) == 1 else torch.cat(parts)  # (B, N, C/2)
+        mixed = mixed.transpose(1, 2).reshape(b, self.inner, h, w)  # (B, C/2, H, W)
         return self.e(mixed) + u  # (B, C, H, W)
+
+
+ATTENTION_CHUNK_BYTES = 2 * 2**20
+"""On CPU, :class:`RelationalBlock` computes its attention in batch chunks whose float32 ``(chunk, N, N)`` maps
+take at most this many bytes (about one core's L2 cache here): for the agents' 21x21 maps (N = 441), 2 samples
+per chunk. Measured here (2 threads, B = 128, q/k/v of 4 channels): one batched map 198 ms forward + backward,
+chunks of 2 77 ms. The values are the same (each sample's attention is independent); on CUDA the batch is one
+chunk."""
+
+
+def _attention_map(q: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+    """``softmax_j(q_i . k_j)`` for ``q (B, N, d)`` and ``k (B, d, N)``: ``(B, N, N)``, rows sum to 1."""
+    return torch.softmax(torch.bmm(q, k), dim=-1)  # (B, N, N): logits[b, i, j] = q_i . k_j
 
 
 class PixelEncoder(nn.Module):
