@@ -1,6 +1,6 @@
 """Learner throughput: env-steps/s of learner work for one full Algorithm-1 iteration, per variant, on CPU.
 
-    python bench/learner.py [--variants baseline,rm-l-l,rm-l-nl,rm-nl-nl] [--modes fp32,bf16,cl+bf16]
+    python bench/learner.py [--variants baseline,rm-l-l,rm-l-nl,rm-nl-nl] [--modes fp32,cl,cl+bf16]
                             [--threads 2] [--c-max 1024] [--repeats 1] [--json]
 
 One iteration = everything :meth:`rm_discriminator.learner.Learner.update` does on a rollout of ``c_max``
@@ -12,9 +12,10 @@ c_max / the iteration's wall-clock time. The data are random uint8 stacks (the c
 The FLOPs of an iteration are counted by ``torch.utils.flop_counter.FlopCounterMode`` (2 x multiply-adds, convs
 and matmuls incl. backward and the gradient penalty's double backward; elementwise ops not counted) on one of
 each kind of step, multiplied by how many the iteration does; the achieved FLOP/s is compared with the
-machine's matmul peak measured in the same run (2048^2 fp32 and bf16 matmuls). Modes: ``fp32``;
-``bf16`` = bf16 autocast for the policy/value passes (the discriminator and its gradient penalty stay fp32);
-``cl+bf16`` = the same with channels_last. Every mode of a variant is timed in the same process, interleaved
+machine's matmul peak measured in the same run (2048^2 fp32 and bf16 matmuls). Modes: ``fp32`` = float32 in
+NCHW layout; ``cl`` = float32 in channels_last layout (the learner's default, LearnerConfig.channels_last);
+``bf16`` = NCHW with bf16 autocast for the policy/value passes (the discriminator and its gradient penalty stay
+fp32); ``cl+bf16`` = channels_last with that autocast. Every mode of a variant is timed in the same process, interleaved
 across repeats, so the ratios between modes are comparable even on a loaded machine.
 """
 
@@ -147,7 +148,7 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--variants", default="baseline,rm-l-l,rm-l-nl,rm-nl-nl")
-    parser.add_argument("--modes", default="fp32,bf16,cl+bf16")
+    parser.add_argument("--modes", default="fp32,cl,cl+bf16")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--c-max", type=int, default=1024, help="rollout length (paper default 1024)")
     parser.add_argument(

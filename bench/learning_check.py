@@ -83,6 +83,12 @@ def parse() -> argparse.Namespace:
     p.add_argument(
         "--run-config", type=Path, default=None, help="extra YAML for every run (run_system --config)"
     )
+    p.add_argument(
+        "--stop-timeout-s",
+        type=float,
+        default=120.0,
+        help="seconds a run may take to write its final checkpoint after the clock stops it (SIGINT)",
+    )
     return p.parse_args()
 
 
@@ -132,6 +138,8 @@ def train(args: argparse.Namespace, spec: dict, minutes: float, steps: int) -> d
             "--out",
             str(folder),
             "--no-progress",
+            "--stop-timeout-s",
+            str(args.stop_timeout_s),
         ]
         if steps:
             cmd += ["--steps", str(steps)]

@@ -165,11 +165,15 @@ def test_relational_block_is_permutation_equivariant() -> None:
     ("kernel", "stride", "padding", "shape"),
     [((3, 3, 3), (2, 2, 2), (1, 1, 1), (3, 16, 42, 42)), ((3, 1, 1), (2, 1, 1), (1, 0, 0), (3, 8, 21, 21))],
 )
-def test_channel_space_pool_is_max_pool3d(kernel, stride, padding, shape) -> None:
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_channel_space_pool_is_max_pool3d(kernel, stride, padding, shape, channels_last) -> None:
     """The two-2D-pool implementation gives max_pool3d's values bit for bit, and its gradients: the same input
     elements receive gradient, the same sums up to float rounding (overlapping windows add in another order)."""
-    x = torch.randn(*shape, generator=torch.Generator().manual_seed(0), requires_grad=True)
-    ref_x = x.detach().clone().requires_grad_(True)
+    x = torch.randn(*shape, generator=torch.Generator().manual_seed(0))
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last)
+    x.requires_grad_(True)
+    ref_x = x.detach().clone().contiguous().requires_grad_(True)
     out = ChannelSpacePool(kernel, stride, padding)(x)
     ref = torch.nn.functional.max_pool3d(ref_x.unsqueeze(1), kernel, stride, padding).squeeze(1)
     assert out.shape == ref.shape and torch.equal(out, ref)
@@ -178,6 +182,36 @@ def test_channel_space_pool_is_max_pool3d(kernel, stride, padding, shape) -> Non
     ref.backward(g)
     assert torch.equal(x.grad != 0, ref_x.grad != 0)
     torch.testing.assert_close(x.grad, ref_x.grad, rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("relational", [False, True])
+def test_agent_stack_equals_the_paper_layer_order(relational: bool) -> None:
+    """ReLU after each pool (the implementation) == conv -> ReLU -> MaxPool3D (the paper), values and gradients."""
+    torch.manual_seed(0)
+    enc = AgentStack(4, relational=relational)
+    x = torch.randint(0, 256, (3, 4, 84, 84), dtype=torch.uint8)
+
+    def paper_order(x: torch.Tensor) -> torch.Tensor:
+        h, mods, i = x.float() / 255.0, list(enc.convs), 0
+        while i < len(mods):
+            if isinstance(mods[i], ChannelSpacePool):
+                assert isinstance(mods[i + 1], nn.ReLU)
+                pool = mods[i]
+                h = torch.nn.functional.max_pool3d(
+                    torch.relu(h).unsqueeze(1), pool.kernel, pool.stride, pool.padding
+                ).squeeze(1)
+                i += 2
+            else:
+                h = mods[i](h)
+                i += 1
+        return enc.fc(h)
+
+    out, ref = enc(x), paper_order(x)
+    torch.testing.assert_close(out, ref, rtol=1e-4, atol=1e-5)
+    grads = torch.autograd.grad(out.sum(), list(enc.parameters()))
+    ref_grads = torch.autograd.grad(ref.sum(), list(enc.parameters()))
+    for g, r in zip(grads, ref_grads, strict=True):
+        torch.testing.assert_close(g, r, rtol=1e-3, atol=1e-4)
 
 
 def test_residual_block_is_pre_activation_bottleneck_with_skip() -> None:

@@ -54,7 +54,7 @@ ROWS = (
 
 _VIEW_OPS = {"view", "reshape", "flatten", "unsqueeze", "squeeze", "transpose", "permute", "expand",
              "expand_as", "contiguous", "float", "to", "__getitem__", "size", "dim", "t", "detach",
-             "clone", "type_as", "dtype", "shape", "numel", "cat"}  # fmt: skip
+             "clone", "type_as", "dtype", "shape", "numel", "cat", "is_contiguous"}  # fmt: skip
 _ELEMENTWISE = {"relu": 1, "leaky_relu": 1, "add": 1, "__add__": 1, "__radd__": 1, "__iadd__": 1,
                 "div": 1, "__truediv__": 1, "mul": 1, "__mul__": 1, "sub": 1, "__sub__": 1,
                 "softmax": 1, "layer_norm": 1, "tanh": 1, "sigmoid": 1, "exp": 1}  # fmt: skip
@@ -131,7 +131,7 @@ class _CountMode(TorchFunctionMode):
             bias = args[2] if len(args) > 2 else kwargs.get("bias")
             m.macs += outs[0].numel() * w.shape[1]
             m.bias += outs[0].numel() if bias is not None else 0
-        elif name in ("max_pool2d", "max_pool3d", "max_pool2d_with_indices", "max_pool3d_with_indices"):
+        elif name in ("max_pool1d", "max_pool2d", "max_pool3d", "max_pool2d_with_indices", "max_pool3d_with_indices"):
             if not self.in_pool:
                 m.pool_in += args[0].numel()
         elif name in ("bmm", "matmul", "__matmul__"):

@@ -229,8 +229,10 @@ def check_pixels(x: torch.Tensor, in_channels: int, who: str) -> None:
 
 
 def scale_pixels(x: torch.Tensor) -> torch.Tensor:
-    """``x / 255`` in float32 (uint8 stacked states, or float interpolates in [0, 255] for the gradient penalty)."""
-    return x.float() / 255.0
+    """``x / 255`` in float32 (uint8 stacked states, or float interpolates in [0, 255] for the gradient penalty).
+
+    Computed as ``x * (1 / 255)``: one pass from uint8 to float32 (``x.float() / 255`` makes two)."""
+    return x * (1.0 / 255.0) if x.dtype == torch.uint8 else x.float() * (1.0 / 255.0)
 
 
 SN_POWER_ITERATIONS = 2
@@ -275,6 +277,10 @@ class ChannelSpacePool(nn.Module):
         if (kh, kw, sh, sw, ph, pw) != (1, 1, 1, 1, 0, 0):
             x = F.max_pool2d(x, (kh, kw), (sh, sw), (ph, pw))  # (B, C, H', W') spatial pool per channel
         b, c, h, w = x.shape
+        if x.is_contiguous(memory_format=torch.channels_last) and c > 1:
+            # (B, H', W', C) in memory: pool each pixel's channel vector, no layout copy
+            y = F.max_pool1d(x.permute(0, 2, 3, 1).reshape(b * h * w, 1, c), kc, sc, pc)  # (B H' W', 1, C')
+            return y.view(b, h, w, -1).permute(0, 3, 1, 2)  # (B, C', H', W') channels_last
         y = F.max_pool2d(x.reshape(b, 1, c, h * w), (kc, 1), (sc, 1), (pc, 0))  # (B, 1, C', H'W') channel pool
         return y.view(b, -1, h, w)  # (B, C', H', W')
 
@@ -324,16 +330,14 @@ class RelationalBlock(nn.Module):
 
     def attention(self, u: torch.Tensor) -> torch.Tensor:
         """Attention map ``(B, N, N)``, row i = softmax over positions j of ``q(u_i)^T k(u_j)``."""
-        q = self.q(u).flatten(2).transpose(1, 2)  # (B, N, C/2)
-        k = self.k(u).flatten(2)  # (B, C/2, N)
-        return _attention_map(q, k)  # (B, N, N)
+        return _attention_map(_positions(self.q(u)), _positions(self.k(u)))  # (B, N, N)
 
     def forward(self, u: torch.Tensor) -> torch.Tensor:
         b, c, h, w = u.shape  # u: (B, C, H, W)
         n = h * w
-        q = self.q(u).flatten(2).transpose(1, 2)  # (B, N, C/2)
-        k = self.k(u).flatten(2)  # (B, C/2, N)
-        v = self.v(u).flatten(2).transpose(1, 2)  # (B, N, C/2)
+        q = _positions(self.q(u))  # (B, N, C/2)
+        k = _positions(self.k(u))  # (B, N, C/2)
+        v = _positions(self.v(u))  # (B, N, C/2)
         chunk = b if u.device.type != "cpu" else max(1, ATTENTION_CHUNK_BYTES // (4 * n * n))
         parts = [
             torch.bmm(_attention_map(q[i : i + chunk], k[i : i + chunk]), v[i : i + chunk])  # (b', N, C/2)
@@ -342,8 +346,14 @@ class RelationalBlock(nn.Module):
         # mixed[:, i] = sum_j attn[i, j] v_j; attn @ v keeps every (b', N, N) map in its own layout forward and
         # backward (v^T @ attn^T made autograd copy a transposed map per backward)
         mixed = parts[0] if len(parts) == 1 else torch.cat(parts)  # (B, N, C/2)
-        mixed = mixed.transpose(1, 2).reshape(b, self.inner, h, w)  # (B, C/2, H, W)
+        mixed = mixed.view(b, h, w, self.inner).permute(0, 3, 1, 2)  # (B, C/2, H, W), channels_last layout
         return self.e(mixed) + u  # (B, C, H, W)
+
+
+def _positions(x: torch.Tensor) -> torch.Tensor:
+    """``(B, C, H, W) -> (B, N = H*W, C)``: one row per position (a view for channels_last tensors)."""
+    b, c, h, w = x.shape
+    return x.permute(0, 2, 3, 1).reshape(b, h * w, c)  # (B, N, C)
 
 
 ATTENTION_CHUNK_BYTES = 2 * 2**20
@@ -355,8 +365,8 @@ chunk."""
 
 
 def _attention_map(q: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
-    """``softmax_j(q_i . k_j)`` for ``q (B, N, d)`` and ``k (B, d, N)``: ``(B, N, N)``, rows sum to 1."""
-    return torch.softmax(torch.bmm(q, k), dim=-1)  # (B, N, N): logits[b, i, j] = q_i . k_j
+    """``softmax_j(q_i . k_j)`` for ``q, k (B, N, d)``: ``(B, N, N)``, rows sum to 1."""
+    return torch.softmax(torch.bmm(q, k.transpose(1, 2)), dim=-1)  # (B, N, N): logits[b, i, j] = q_i . k_j
 
 
 class PixelEncoder(nn.Module):
@@ -387,7 +397,7 @@ class AgentStack(PixelEncoder):
     ``(B, C*k, 84, 84) uint8 -> (B, 256)``:
     x/255 -> Conv 7x7 s2 p3 (``conv_channels``) + ReLU -> MaxPool3D 3x3x3 s2 p1 (channels halve, 42 -> 21) ->
     Residual(inner ``inner1``) -> [Relational] -> Residual + ReLU -> MaxPool3D (3,1,1) s(2,1,1) p(1,0,0)
-    (channels halve) -> Residual(inner ``inner2``) -> Residual + ReLU -> FC ``features`` + LayerNorm + ReLU.
+    (channels halve) [each ReLU is computed after its pool: the same function, cheaper] -> Residual(inner ``inner2``) -> Residual + ReLU -> FC ``features`` + LayerNorm + ReLU.
     The default widths (16 / 4 / 8) reproduce the paper's parameter and FLOP figures (README.md (Networks)).
     """
 
@@ -404,18 +414,20 @@ class AgentStack(PixelEncoder):
         self.relational = relational
         c1 = (conv_channels + 2 - 3) // 2 + 1  # channels after the first MaxPool3D
         c2 = (c1 + 2 - 3) // 2 + 1  # channels after the second MaxPool3D
+        # max-pooling and ReLU commute (both are monotone), so each ReLU runs after its pool, on 8x (then 2x)
+        # fewer elements: the same values and gradients as the paper's conv -> ReLU -> pool order
         layers: list[nn.Module] = [
             ortho_init(nn.Conv2d(in_channels, conv_channels, 7, stride=2, padding=3)),
-            nn.ReLU(),
             ChannelSpacePool((3, 3, 3), (2, 2, 2), (1, 1, 1)),
+            nn.ReLU(),
             ResidualBlock(c1, inner1),
         ]
         if relational:
             layers.append(RelationalBlock(c1))
         layers += [
             ResidualBlock(c1, inner1),
-            nn.ReLU(),
             ChannelSpacePool((3, 1, 1), (2, 1, 1), (1, 0, 0)),
+            nn.ReLU(),
             ResidualBlock(c2, inner2),
             ResidualBlock(c2, inner2),
             nn.ReLU(),
