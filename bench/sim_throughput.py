@@ -30,8 +30,36 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 
 
+def episode_schedule(env_id: str, frames: int) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    """The episodes (b) runs: ``(length, qpos, qvel at reset)`` of zero-action PixelEnv episodes (seed 0) covering
+    ``frames`` steps plus (a)'s warm-up, so that (a) simulates and renders exactly the states (b) does."""
+    from rm_sim.env import PixelEnv
+
+    env = PixelEnv(env_id, seed=0, render=False)
+    action = np.zeros(env.spec.action_dim)
+    schedule, total = [], 0
+    while total < frames + WARMUP:
+        env.reset()
+        qpos, qvel = env.data.qpos.copy(), env.data.qvel.copy()
+        length = 0
+        while True:
+            length += 1
+            _, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                break
+        schedule.append((length, qpos, qvel))
+        total += length
+    env.close()
+    return schedule
+
+
+WARMUP = 50
+"""Untimed steps before (a) and (b) start their clocks."""
+
+
 def bench_raw(env_id: str, frames: int, colors: int) -> float:
-    """(a) frames/s of mj_step x frame_skip + render + grayscale, nothing else."""
+    """(a) frames/s of mj_step x frame_skip + render + grayscale, nothing else, over the same states as (b): at
+    each of (b)'s episode starts the state is set to (b)'s reset state and its first frame is rendered."""
     import mujoco
 
     from rm_sim.envs import get_spec, load_model
@@ -41,14 +69,21 @@ def bench_raw(env_id: str, frames: int, colors: int) -> float:
     model = load_model(env_id)
     data = mujoco.MjData(model)
     renderer = FrameRenderer(model, spec.camera, colors=colors, floor_grid_spacing=spec.floor_grid_spacing)
-    mujoco.mj_forward(model, data)
-    for _ in range(50):  # warm-up
-        mujoco.mj_step(model, data, nstep=spec.frame_skip)
-        renderer.render(data)
-    t0 = time.perf_counter()
-    for i in range(frames):
-        if i % 1000 == 0:
+    starts = {}
+    step = 0
+    for length, qpos, qvel in episode_schedule(env_id, frames):
+        starts[step] = (qpos, qvel)
+        step += length
+    t0 = 0.0
+    for i in range(frames + WARMUP):
+        if i == WARMUP:
+            t0 = time.perf_counter()
+        if i in starts:
             mujoco.mj_resetData(model, data)
+            data.qpos[:], data.qvel[:] = starts[i]
+            mujoco.mj_forward(model, data)
+            renderer.reset_camera()
+            renderer.render(data)
         mujoco.mj_step(model, data, nstep=spec.frame_skip)
         renderer.render(data)
     fps = frames / (time.perf_counter() - t0)
@@ -63,11 +98,10 @@ def bench_env(env_id: str, frames: int, colors: int) -> float:
     env = PixelEnv(env_id, seed=0, colors=colors)
     action = np.zeros(env.spec.action_dim)
     env.reset()
-    for _ in range(50):
-        if env.step(action)[2]:
-            env.reset()
-    t0 = time.perf_counter()
-    for _ in range(frames):
+    t0 = 0.0
+    for i in range(frames + WARMUP):
+        if i == WARMUP:
+            t0 = time.perf_counter()
         _, _, terminated, truncated, _ = env.step(action)
         if terminated or truncated:
             env.reset()
@@ -76,8 +110,11 @@ def bench_env(env_id: str, frames: int, colors: int) -> float:
     return fps
 
 
-def bench_node(env_id: str, frames: int, colors: int, num_envs: int, domain_id: int) -> dict:
-    """(c) frames/s through the node: the responder answers every frame; timed after a warm-up."""
+def bench_node(
+    env_id: str, frames: int, colors: int, num_envs: int, domain_id: int, executor: str = "events"
+) -> dict:
+    """(c) frames/s through the node: the responder answers every frame; timed after a warm-up. ``executor``:
+    the rclpy executor of both processes (rm_msgs_py.runtime.EXECUTORS)."""
     from rm_msgs_py.runtime import ros_environment
 
     env = ros_environment(domain_id)
@@ -92,6 +129,8 @@ def bench_node(env_id: str, frames: int, colors: int, num_envs: int, domain_id: 
             str(num_envs),
             "--colors",
             str(colors),
+            "--executor",
+            executor,
         ],
         env=env,
         cwd=REPO,
@@ -104,7 +143,7 @@ def bench_node(env_id: str, frames: int, colors: int, num_envs: int, domain_id: 
         out = subprocess.run(
             [
                 sys.executable, "-m", "rm_sim.responder", "--env", env_id, "--action", "zeros",
-                "--max-frames", str(frames + warmup), "--warmup-frames", str(warmup),
+                "--max-frames", str(frames + warmup), "--warmup-frames", str(warmup), "--executor", executor,
             ],
             env=env, cwd=REPO, capture_output=True, text=True, timeout=600, check=True,
         ).stdout  # fmt: skip
@@ -243,6 +282,13 @@ def markdown(result: dict) -> str:
         f"| (c) node + responder process, N=4 (all envs) | {result['node_fps_n4']:.0f} "
         f"| (c4)/(b) = {result['node_n4_over_env']:.3f} | |",
     ]
+    if "node_fps_compare" in result:
+        c1 = result["node_fps_compare"]
+        lines.insert(
+            -1,
+            f"| (c) N=1, {result['compare_executor']} executor instead of {result['executor']} | {c1:.0f} "
+            f"| {c1 / env:.3f} | |",
+        )
     rows = result.get("render_breakdown")
     if rows:
         lines += [
@@ -270,6 +316,14 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=3, help="interleaved repeats; the best of each is reported")
     p.add_argument("--colors", type=int, default=1, choices=(1, 3), help="1 grayscale (default), 3 RGB")
     p.add_argument("--breakdown", action="store_true", help="also time the renderer under each setting")
+    p.add_argument(
+        "--executor", default="events", choices=("events", "single", "multi"), help="rclpy executor of (c)"
+    )
+    p.add_argument(
+        "--compare-executor",
+        default="single",
+        help="also measure (c) N=1 with this executor in the same run ('' = no comparison)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     p.add_argument("--markdown", action="store_true", help="print the tables as Markdown (README.md (The simulator))")
     p.add_argument("--save-frames", type=Path, help="write one upscaled frame per environment here and exit")
@@ -287,14 +341,17 @@ def main(argv=None) -> int:
 
     # interleaved repeats, best of each: on a shared machine the load changes during a run, and the best of
     # several short interleaved trials compares the layers under the most similar conditions
-    raws, envs, n1s, n4s = [], [], [], []
+    raws, envs, n1s, n4s, cmp1s = [], [], [], [], []
     for _ in range(args.repeats):
         raws.append(bench_raw(args.env, args.frames, args.colors))
         envs.append(bench_env(args.env, args.frames, args.colors))
         with free_domain_id() as dom:
-            n1s.append(bench_node(args.env, args.frames, args.colors, 1, dom))
+            n1s.append(bench_node(args.env, args.frames, args.colors, 1, dom, args.executor))
         with free_domain_id() as dom:
-            n4s.append(bench_node(args.env, args.frames, args.colors, 4, dom))
+            n4s.append(bench_node(args.env, args.frames, args.colors, 4, dom, args.executor))
+        if args.compare_executor:
+            with free_domain_id() as dom:
+                cmp1s.append(bench_node(args.env, args.frames, args.colors, 1, dom, args.compare_executor))
     raw, env = max(raws), max(envs)
     node1 = max(n1s, key=lambda r: r["fps"])
     node4 = max(n4s, key=lambda r: r["fps"])
@@ -314,6 +371,7 @@ def main(argv=None) -> int:
         "node_n1": node1,
         "node_n4": node4,
         "repeats": args.repeats,
+        "executor": args.executor,
         "all_fps": {
             "raw": raws,
             "env": envs,
@@ -321,6 +379,10 @@ def main(argv=None) -> int:
             "node_n4": [r["fps"] for r in n4s],
         },
     }
+    if cmp1s:
+        result["compare_executor"] = args.compare_executor
+        result["node_fps_compare"] = max(r["fps"] for r in cmp1s)
+        result["all_fps"]["node_n1_compare"] = [r["fps"] for r in cmp1s]
     if args.breakdown:
         result["render_breakdown"] = bench_breakdown(args.env, max(300, args.frames // 3))
     if args.json:
@@ -337,6 +399,10 @@ def main(argv=None) -> int:
     n1, n4 = node1["fps"], node4["fps"]
     print(f"{'(c) node + responder, N=1':<48} {n1:>10.0f} {f'(c)/(b) = {n1 / env:.3f}':>22}")
     print(f"{'(c) node + responder, N=4 (all envs)':<48} {n4:>10.0f} {f'/(b) = {n4 / env:.3f}':>22}")
+    if "node_fps_compare" in result:
+        c1 = result["node_fps_compare"]
+        name = f"(c) N=1 with the {args.compare_executor} executor"
+        print(f"{name:<48} {c1:>10.0f} {f'/(b) = {c1 / env:.3f}':>22}")
     for row in result.get("render_breakdown", []):
         ms = "error" if row["ms_per_frame"] is None else f"{row['ms_per_frame']:.3f} ms"
         print(f"  render {row['setting']:<13} {ms:>10}  {row['description']}")

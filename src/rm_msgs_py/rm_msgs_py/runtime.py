@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import random
 import signal
+import threading
 from collections.abc import Callable, Sequence
 from contextlib import contextmanager
 from typing import Any
@@ -74,35 +75,76 @@ def free_domain_id():
 # ----------------------------------------------------------------------------------------------------------
 # node main
 # ----------------------------------------------------------------------------------------------------------
+EXECUTORS = ("single", "multi", "events")
+"""Executors of :func:`run_node`: rclpy's SingleThreadedExecutor, MultiThreadedExecutor, and the C++
+EventsExecutor (``rclpy.experimental``), whose per-message cost is a fraction of the Python executors' (the
+simulator's lockstep loop uses it: README.md (The simulator))."""
+
+SPIN_SLICE_S = 0.1
+"""The node's spin loop returns to Python at least this often to see a stop request (SIGINT, SIGTERM,
+:func:`request_stop`); a C++ ``spin()`` would never return to let a signal handler run."""
+
+_STOP = threading.Event()
+
+
+def request_stop() -> None:
+    """Ask :func:`run_node`'s spin loop to stop after the current callback (then the clean shutdown path runs).
+    For a node that decides to end itself, e.g. after a fixed number of messages."""
+    _STOP.set()
+
+
 def run_node(
     node_factory: Callable[[], Any],
     args: Sequence[str] | None = None,
     *,
-    multithreaded: bool = False,
+    executor: str | Callable[[Any], str] = "single",
     num_threads: int | None = None,
     on_shutdown: Callable[[Any], None] | None = None,
 ) -> int:
     """The ``main()`` of every node: init, spin, and a clean exit on SIGINT/SIGTERM.
 
-    SIGTERM is turned into KeyboardInterrupt so both take the same path: ``on_shutdown(node)`` (e.g. a final
-    checkpoint), ``destroy_node``, ``rclpy.try_shutdown``. Returns the process exit code (0 on a clean stop,
-    2 on a configuration error, whose message is printed without a traceback).
+    SIGINT and SIGTERM take the same path: the spin loop stops after the running callback, then
+    ``on_shutdown(node)`` (e.g. a final checkpoint), ``destroy_node``, ``rclpy.try_shutdown``; before spinning
+    starts (while the node is built) they raise KeyboardInterrupt. Returns the process exit code (0 on a clean stop,
+    2 on a configuration error, whose message is printed without a traceback). ``executor``: one of
+    :data:`EXECUTORS` (``num_threads`` for ``multi``), or a function of the node that returns one (a node whose
+    configuration, ROS parameters included, names its executor).
     """
     import rclpy
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 
-    def _sigterm(signum, frame):
-        raise KeyboardInterrupt
+    _STOP.clear()
+    spinning = False
 
-    signal.signal(signal.SIGTERM, _sigterm)
+    def _on_signal(signum, frame):
+        # While spinning, only a flag: the spin loop stops after the callback that is running (an exception raised
+        # inside a callback would be swallowed by the EventsExecutor, and would cut a Python callback in half).
+        _STOP.set()
+        if not spinning:
+            raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _on_signal)
+    signal.signal(signal.SIGINT, _on_signal)
     rclpy.init(args=args, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     node = None
     code = 0
     try:
         node = node_factory()
-        executor = MultiThreadedExecutor(num_threads=num_threads) if multithreaded else SingleThreadedExecutor()
-        executor.add_node(node)
-        executor.spin()
+        kind = executor(node) if callable(executor) else executor
+        if kind not in EXECUTORS:
+            raise ConfigError(f"invalid executor {kind!r}: expected one of {', '.join(EXECUTORS)}")
+        if kind == "events":
+            from rclpy.experimental import EventsExecutor
+
+            spinner = EventsExecutor()
+        elif kind == "multi":
+            spinner = MultiThreadedExecutor(num_threads)
+        else:
+            spinner = SingleThreadedExecutor()
+        spinner.add_node(node)
+        spinning = True
+        while rclpy.ok() and not _STOP.is_set():
+            spinner.spin_once(timeout_sec=SPIN_SLICE_S)
     except ConfigError as exc:
         print(f"configuration error: {exc}", flush=True)
         code = 2

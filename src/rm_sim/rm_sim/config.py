@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from rm_msgs_py.config import check_choice, check_range
+from rm_msgs_py.runtime import EXECUTORS
 from rm_sim.env import Occlusion
 from rm_sim.envs import check_env_id
 from rm_sim.render import BACKENDS, COLORS
@@ -37,6 +38,9 @@ class SimConfig:
     """Publish the proprioceptive state (and true reward) on /rm/w{worker}/state after every step."""
     publish_clock: bool = True
     """Publish simulation time on /clock (only worker 0 ever does, so that several workers do not fight)."""
+    executor: str = "events"
+    """rclpy executor of the node: events (the C++ EventsExecutor of rclpy.experimental: a fraction of the
+    per-message cost, README.md (The simulator)), single (SingleThreadedExecutor) or multi."""
     occlusion_period: int = 0
     """Robustness study: steps between two occlusions of the frames; 0 = no occlusion."""
     occlusion_duration: int = 1
@@ -55,6 +59,7 @@ class SimConfig:
         check_range("worker", self.worker, 0)
         check_range("action_timeout_s", self.action_timeout_s, 0.0)
         check_choice("backend", self.backend, BACKEND_CHOICES)
+        check_choice("executor", self.executor, EXECUTORS)
         check_range("occlusion_period", self.occlusion_period, 0)
         _ = self.occlusion  # validates the occlusion fields
 

@@ -15,6 +15,9 @@ Bad input never crashes the node and never steps an environment: a malformed act
 size, NaN/inf, unknown env index) or reset request is logged with what was wrong and counted in
 ``actions_rejected``. In-range actions are clipped to the action space (``PixelEnv.check_action``).
 
+The state (``/rm/w{w}/state``) and ``/clock`` are published only while they have a subscriber (``ros2 topic
+echo`` is one): nobody pays for a message nobody reads.
+
 Stamps: ``header.stamp`` of a frame/state is that environment's simulation time since the node started
 (``steps * dt`` over all its episodes, so stamps never go back); ``/clock`` is the latest of them.
 
@@ -181,7 +184,8 @@ class SimNode(Node):
         ns = self._stamp_ns(slot)
         if ns > self._clock_ns:
             self._clock_ns = ns
-            self._clock_pub.publish(clock_msg(ns))
+            if self._clock_pub.get_subscription_count():
+                self._clock_pub.publish(clock_msg(ns))
 
     def _publish_episode(self, index: int, slot: _Slot, ended_by: str) -> None:
         env = slot.env
@@ -208,7 +212,7 @@ class SimNode(Node):
         slot.t = 0
         slot.last_applied = None
         self._publish_frame(slot, self._frame_message_at(index, slot, frame, "running"))
-        if self._state_pub is not None:
+        if self._state_pub is not None and self._state_pub.get_subscription_count():
             self._publish_state(index, slot, "running", None)
 
     def _frame_message_at(self, index: int, slot: _Slot, frame: np.ndarray, status: str) -> Image:
@@ -252,7 +256,8 @@ class SimNode(Node):
         slot.steps_total += 1
         status = "terminated" if terminated else "truncated" if truncated else "running"
         self._publish_frame(slot, self._frame_message_at(index, slot, frame, status))
-        if self._state_pub is not None:
+        # state and /clock only while someone listens (a message costs ~30 us to build and publish, a check 1 us)
+        if self._state_pub is not None and self._state_pub.get_subscription_count():
             self._publish_state(index, slot, status, reward)
         if self._clock_pub is not None:
             self._publish_clock(slot)
@@ -335,7 +340,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     flags, ros_args = split_ros_args(argv)
     config = parse_args(SimConfig, flags, prog="rm_sim") if flags else None
-    return run_node(lambda: SimNode(config), ["rm_sim", *ros_args])
+    return run_node(
+        lambda: SimNode(config), ["rm_sim", *ros_args], executor=lambda node: node.config.executor
+    )
 
 
 if __name__ == "__main__":

@@ -25,7 +25,7 @@ from rm_msgs_py import qos
 from rm_msgs_py.config import check_choice, check_range, parse_args
 from rm_msgs_py.convert import ActionTag, action_to_msg, parse_frame_tag, time_to_ns
 from rm_msgs_py.errors import ConfigError
-from rm_msgs_py.runtime import run_node
+from rm_msgs_py.runtime import EXECUTORS, request_stop, run_node
 from rm_msgs_py.topics import Topics
 from rm_sim.envs import check_env_id, get_spec
 
@@ -48,6 +48,8 @@ class ResponderConfig:
     """Stop after this many frames (0 = run until interrupted)."""
     warmup_frames: int = 0
     """Frames answered before the clock of the reported frames/s starts (discovery, first-frame latency)."""
+    executor: str = "events"
+    """rclpy executor: events, single or multi (rm_msgs_py.runtime.EXECUTORS)."""
 
     def __post_init__(self) -> None:
         check_env_id(self.env)
@@ -55,6 +57,7 @@ class ResponderConfig:
         check_choice("action", self.action, ACTIONS)
         check_range("max_frames", self.max_frames, 0)
         check_range("warmup_frames", self.warmup_frames, 0)
+        check_choice("executor", self.executor, EXECUTORS)
         if self.max_frames and self.warmup_frames >= self.max_frames:
             raise ConfigError(
                 f"invalid warmup_frames {self.warmup_frames}: expected fewer than max_frames={self.max_frames}"
@@ -109,12 +112,12 @@ class Responder(Node):
                 "seconds": elapsed,
             }
             print(json.dumps(report), flush=True)
-            raise KeyboardInterrupt  # leaves spin(); run_node shuts down cleanly
+            request_stop()  # run_node leaves its spin loop and shuts down cleanly
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     config = parse_args(ResponderConfig, sys.argv[1:] if argv is None else argv, prog="rm_sim.responder")
-    return run_node(lambda: Responder(config), ["rm_sim_responder"])
+    return run_node(lambda: Responder(config), ["rm_sim_responder"], executor=config.executor)
 
 
 if __name__ == "__main__":
