@@ -296,6 +296,17 @@ def test_bad_configuration_exits_with_the_valid_choices(ros_env):
     )
     assert out.returncode == 2
     assert "invalid colors 2: expected one of 1, 3" in out.stdout + out.stderr
+    out = subprocess.run(
+        [sys.executable, "-m", "rm_sim", "--ros-args", "-p", "executor:=fast"],
+        env=ros_env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 2
+    assert "invalid executor 'fast': expected one of single, multi, events" in out.stdout + out.stderr, (
+        out.stdout + out.stderr
+    )
 
 
 @pytest.mark.parametrize("executor", ["events", "single"])
