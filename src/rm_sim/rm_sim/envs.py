@@ -191,7 +191,7 @@ class _Locomotion(Task):
         healthy = self.is_healthy(data)
         forward_reward = self.forward_reward_weight * x_velocity
         healthy_reward = healthy * self.healthy_reward
-        ctrl_cost = self.ctrl_cost_weight * np.sum(np.square(action))
+        ctrl_cost = self.ctrl_cost_weight * np.square(action).sum()  # = np.sum(np.square(.)), 3 us less
         reward = (forward_reward + healthy_reward) - ctrl_cost
         terms = {
             "x_position": float(data.qpos[0]),
