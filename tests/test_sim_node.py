@@ -274,39 +274,26 @@ def test_responder_process_drives_the_node(spawn):
     assert "episodes=" in node_out and "actions_rejected=0" in node_out, node_out
 
 
-def test_bad_configuration_exits_with_the_valid_choices(ros_env):
+def _run_sim(ros_env, *args: str) -> tuple[int, str]:
     out = subprocess.run(
-        [sys.executable, "-m", "rm_sim", "--env", "Hopper-v3"],
-        env=ros_env,
-        capture_output=True,
-        text=True,
-        timeout=120,
+        [sys.executable, "-m", "rm_sim", *args], env=ros_env, capture_output=True, text=True, timeout=120
     )
-    assert out.returncode == 2
+    return out.returncode, out.stdout + out.stderr
+
+
+def test_bad_configuration_exits_with_the_valid_choices(ros_env):
+    code, text = _run_sim(ros_env, "--env", "Hopper-v3")
+    assert code == 2
     assert (
         "unknown environment 'Hopper-v3': expected one of Hopper-v5, Walker2d-v5, InvertedPendulum-v5, Reacher-v5"
-        in (out.stdout + out.stderr)
+        in text
     )
-    out = subprocess.run(
-        [sys.executable, "-m", "rm_sim", "--ros-args", "-p", "colors:=2"],
-        env=ros_env,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert out.returncode == 2
-    assert "invalid colors 2: expected one of 1, 3" in out.stdout + out.stderr
-    out = subprocess.run(
-        [sys.executable, "-m", "rm_sim", "--ros-args", "-p", "executor:=fast"],
-        env=ros_env,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert out.returncode == 2
-    assert "invalid executor 'fast': expected one of single, multi, events" in out.stdout + out.stderr, (
-        out.stdout + out.stderr
-    )
+    code, text = _run_sim(ros_env, "--ros-args", "-p", "colors:=2")
+    assert code == 2
+    assert "invalid colors 2: expected one of 1, 3" in text
+    code, text = _run_sim(ros_env, "--ros-args", "-p", "executor:=fast")
+    assert code == 2
+    assert "invalid executor 'fast': expected one of single, multi, events" in text, text
 
 
 @pytest.mark.parametrize("executor", ["events", "single"])

@@ -269,8 +269,9 @@ class ChannelSpacePool(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         # A max over a (channel, height, width) box is a max over the channel window of the spatial maxima, so
-        # the 3D pool is two 2D pools: max_pool3d on CPU was 17% of a baseline Algorithm-1 iteration, the two 2D
-        # pools cost a tenth of it, with bit-identical outputs and the same gradients (tests/test_nets.py).
+        # the 3D pool is two 2D pools: max_pool3d on CPU was 17% of a baseline Algorithm-1 iteration (26 ms per
+        # 128x16x42x42 batch); in channels_last the two pools take 7 ms, with bit-identical outputs and the same
+        # gradients (tests/test_nets.py).
         kc, kh, kw = self.kernel
         sc, sh, sw = self.stride
         pc, ph, pw = self.padding
