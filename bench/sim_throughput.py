@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from rm_msgs_py.runtime import EXECUTORS
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -316,12 +318,11 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=3, help="interleaved repeats; the best of each is reported")
     p.add_argument("--colors", type=int, default=1, choices=(1, 3), help="1 grayscale (default), 3 RGB")
     p.add_argument("--breakdown", action="store_true", help="also time the renderer under each setting")
-    p.add_argument(
-        "--executor", default="events", choices=("events", "single", "multi"), help="rclpy executor of (c)"
-    )
+    p.add_argument("--executor", default="events", choices=EXECUTORS, help="rclpy executor of (c)")
     p.add_argument(
         "--compare-executor",
         default="single",
+        choices=("", *EXECUTORS),
         help="also measure (c) N=1 with this executor in the same run ('' = no comparison)",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")

@@ -118,8 +118,8 @@ class LearnerConfig:
     measures what it buys; the discriminator and its gradient penalty always run in float32."""
     channels_last: bool = True
     """channels_last (NHWC) memory format for the networks and their inputs: the same float32 arithmetic, laid out
-    for oneDNN's fast CPU kernels. Measured by bench/learner.py (2 threads, c_max 256): baseline 111 -> 168
-    env-steps/s, rm-nl-nl 55 -> 74. Off only to compare."""
+    for oneDNN's fast CPU kernels. Measured by bench/learner.py (2 threads, c_max 256, quiet machine): baseline
+    100 -> 174 env-steps/s, rm-nl-nl 55 -> 75. Off only to compare."""
     device: str = "auto"
     """auto (CUDA when present), cpu or cuda."""
     seed: int = 0

@@ -97,7 +97,7 @@ def _name(func) -> str:
 class _CountMode(TorchFunctionMode):
     """Counts operations on activations (tensors derived from the input) and tracks the conv depth."""
 
-    def __init__(self, measure: Measure, bottleneck_stack: list[bool], pool_stack: list[bool]):
+    def __init__(self, measure: Measure, bottleneck_stack: list[bool], pool_stack: list[int]):
         super().__init__()
         self.m = measure
         self.in_pool = pool_stack  # non-empty inside a ChannelSpacePool (counted once, by its input)

@@ -232,7 +232,7 @@ def scale_pixels(x: torch.Tensor) -> torch.Tensor:
     """``x / 255`` in float32 (uint8 stacked states, or float interpolates in [0, 255] for the gradient penalty).
 
     Computed as ``x * (1 / 255)``: one pass from uint8 to float32 (``x.float() / 255`` makes two)."""
-    return x * (1.0 / 255.0) if x.dtype == torch.uint8 else x.float() * (1.0 / 255.0)
+    return (x if x.dtype == torch.uint8 else x.float()) * (1.0 / 255.0)
 
 
 SN_POWER_ITERATIONS = 2

@@ -172,6 +172,9 @@ class SimNode(Node):
         slot.published_at = time.monotonic()
 
     def _publish_state(self, index: int, slot: _Slot, status: str, reward: float | None) -> None:
+        # only while someone listens (a message costs ~30 us to build and publish, the check 1 us)
+        if self._state_pub is None or not self._state_pub.get_subscription_count():
+            return
         env = slot.env
         tag = FrameTag(env=index, ep=slot.ep, t=slot.t, status=status, reward=reward)
         applied = env.action if slot.t > 0 else None
@@ -212,8 +215,7 @@ class SimNode(Node):
         slot.t = 0
         slot.last_applied = None
         self._publish_frame(slot, self._frame_message_at(index, slot, frame, "running"))
-        if self._state_pub is not None and self._state_pub.get_subscription_count():
-            self._publish_state(index, slot, "running", None)
+        self._publish_state(index, slot, "running", None)
 
     def _frame_message_at(self, index: int, slot: _Slot, frame: np.ndarray, status: str) -> Image:
         tag = FrameTag(env=index, ep=slot.ep, t=slot.t, status=status)
@@ -256,9 +258,7 @@ class SimNode(Node):
         slot.steps_total += 1
         status = "terminated" if terminated else "truncated" if truncated else "running"
         self._publish_frame(slot, self._frame_message_at(index, slot, frame, status))
-        # state and /clock only while someone listens (a message costs ~30 us to build and publish, a check 1 us)
-        if self._state_pub is not None and self._state_pub.get_subscription_count():
-            self._publish_state(index, slot, status, reward)
+        self._publish_state(index, slot, status, reward)
         if self._clock_pub is not None:
             self._publish_clock(slot)
         if terminated or truncated:
