@@ -14,7 +14,11 @@ Parts (``--parts``, default all, in this order):
   surrogate reward replaced by a constant (``learner reward_mode: constant``; -log(1 - D) > 0 rewards survival
   on a task that ends when the pole falls, Kostrikov et al. 2019), reported beside them.
 - ``reacher``: Reacher-v5 (no early termination, so survival earns nothing): ``rm-nl-nl`` must close at least
-  half of the gap between the random policy and the expert, the constant-reward control must not.
+  half of the gap between the random policy and the expert, the constant-reward control must not. The lower
+  end of the gap is the better of two policies that know nothing: uniform random actions (about -43: the
+  control cost of random torques dominates) and zero actions (about -11.5: the arm stays where it starts).
+  Measured from uniform random, half the gap is reached by merely not moving, which the untrained agent (mean
+  action about 0) and the constant-reward control already do; from zero actions it takes reaching the target.
 - ``hopper``: a longer Hopper-v5 run of the default configuration (``python run_system.py`` defaults), its
   curve in ``OUT/hopper/plots`` and in the report.
 
@@ -203,7 +207,10 @@ def evaluate(folder: Path, episodes: int) -> dict:
 
 
 def reference_returns(env_id: str, episodes: int) -> dict:
-    """Return of the random policy (uniform actions, from pixels' evaluation loop) and of the shipped expert."""
+    """Returns of the uninformed policies (uniform random and zero actions) and of the shipped expert.
+
+    ``random`` is the better of the two uninformed ones: the lower end of the gap a Reacher run must close.
+    """
     import numpy as np
 
     from rm_discriminator.evaluate import DEFAULT_EVAL_SEED, evaluate_policy
@@ -220,7 +227,14 @@ def reference_returns(env_id: str, episodes: int) -> dict:
         DEFAULT_EVAL_SEED,
         k=1,
     )
-    out = {"random": rand["mean_return"]}
+    zero = evaluate_policy(
+        lambda s: np.zeros((len(s), spec.action_dim)), env_id, episodes, DEFAULT_EVAL_SEED, k=1
+    )
+    out = {
+        "uniform_random": rand["mean_return"],
+        "zero_action": zero["mean_return"],
+        "random": max(rand["mean_return"], zero["mean_return"]),
+    }
     try:
         out["expert"] = evaluate_expert(load_expert(env_id), env_id, episodes, DEFAULT_EVAL_SEED)[
             "mean_return"

@@ -22,6 +22,7 @@ from mcap_ros2.writer import Writer as Ros2Writer
 from rm_msgs_py.errors import ConfigError
 from rm_sim.demos import DemoDataset, DemoError, DemoWriter, default_demos, read_demo, read_info
 from rm_sim.demos.bag_layout import message_definition
+from rm_sim.demos.defaults import render_fingerprint
 from rm_sim.demos.importer import ImportConfig, import_demos
 from rm_sim.demos.record import RecordConfig, record
 from rm_sim.env import PixelEnv
@@ -722,7 +723,10 @@ def test_dataset_on_a_recorded_demo(recorded):
 def test_default_demos_are_made_once_from_the_shipped_expert(tmp_path, monkeypatch):
     monkeypatch.setenv("RM_CACHE_DIR", str(tmp_path / "cache"))
     path = default_demos(ENV)
-    assert path == tmp_path / "cache" / "demos" / f"{ENV}-c1-e8-s0"
+    assert path.parent == tmp_path / "cache" / "demos" and path.name.startswith(f"{ENV}-c1-e8-s0-r")
+    assert path.name.endswith(render_fingerprint(ENV)) and render_fingerprint(ENV) != render_fingerprint(
+        "Reacher-v5"
+    )  # another camera, another cache folder: demos made before a rendering change are not reused
     info = read_info(path)
     assert len(info.episodes) == 8 and info.source["expert"] == "shipped"
     assert min(e.true_return for e in info.episodes) > 900, "the shipped expert balances the pendulum"

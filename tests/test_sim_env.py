@@ -10,8 +10,8 @@ import pytest
 
 from rm_msgs_py.errors import ConfigError
 from rm_sim.env import ActionError, EpisodeOverError, Occlusion, PixelEnv
-from rm_sim.envs import ENV_IDS, CameraSpec, get_spec
-from rm_sim.render import resolve_backend
+from rm_sim.envs import ENV_IDS, CameraSpec, get_spec, load_model
+from rm_sim.render import RenderSettings, prepare_model, resolve_backend
 
 
 def random_actions(env_id: str, n: int, seed: int) -> np.ndarray:
@@ -144,15 +144,39 @@ def test_tracking_during_a_real_episode():
     assert min(counts) >= 20, counts
 
 
-def test_reacher_top_down_camera_frames_the_arena():
+def test_reacher_top_down_camera_shows_arm_and_target_in_every_pose():
     env = PixelEnv("Reacher-v5", seed=0, colors=3)
-    frame, _ = env.reset()
-    r, g, b = frame.astype(np.int32)
-    walls = (r - g > 40) & (b - g > 15)  # the pink arena border (0.9, 0.4, 0.6)
-    rows, cols = np.nonzero(walls)
-    assert rows.min() <= 6 and rows.max() >= 77 and cols.min() <= 6 and cols.max() >= 77  # fills the frame
-    arm = (b > r + 40) & (g > r)  # the blue-green links (0.0, 0.4, 0.6)
-    assert arm.sum() >= 20
+    rng = np.random.default_rng(0)
+    for seed in range(6):
+        frame, _ = env.reset(seed=seed)
+        for _ in range(rng.integers(0, 50)):  # random poses, some at full stretch
+            frame, *_ = env.step(rng.uniform(-1, 1, size=2))
+        r, g, b = frame.astype(np.int32)
+        target = (r > g + 40) & (r > b + 40)  # the red target (0.9, 0.2, 0.2), drawn with radius 2 cm
+        arm = (b > r + 40) & (g > r)  # the blue-green links (0.0, 0.4, 0.6)
+        assert target.sum() >= 20, (seed, target.sum())  # 9 mm (the XML's) would be 2-4 pixels
+        assert arm.sum() >= 40, (seed, arm.sum())
+        border = np.ones((84, 84), bool)
+        border[2:-2, 2:-2] = False
+        assert not (arm | target)[border].any(), "the reachable square must fit inside the frame"
+
+
+def test_reacher_marker_size_changes_no_physics():
+    drawn, bare = PixelEnv("Reacher-v5", seed=3), PixelEnv("Reacher-v5", seed=3, render=False)
+    g = mujoco.mj_name2id(drawn.model, mujoco.mjtObj.mjOBJ_GEOM, "target")
+    assert drawn.model.geom_size[g, 0] == 0.02 and bare.model.geom_size[g, 0] == 0.009
+    drawn.reset(), bare.reset()
+    for a in np.random.default_rng(1).uniform(-1, 1, size=(50, 2)):
+        _, r1, *_ = drawn.step(a)
+        _, r2, *_ = bare.step(a)
+        assert r1 == r2
+    assert np.array_equal(drawn.data.qpos, bare.data.qpos) and np.array_equal(drawn.data.qvel, bare.data.qvel)
+
+
+def test_marker_that_collides_is_refused():
+    model = load_model("Reacher-v5")
+    with pytest.raises(ConfigError, match=r"invalid marker geom 'link0': expected the name of a geom with contype"):
+        prepare_model(model, 84, RenderSettings(), None, (("link0", 0.05),))
 
 
 def test_bad_actions_are_refused_without_a_step_and_in_range_clipping():

@@ -166,6 +166,7 @@ class PixelEnv:
                     backend=backend,
                     settings=render_settings,
                     floor_grid_spacing=self.spec.floor_grid_spacing,
+                    marker_sizes=self.spec.marker_sizes,
                 )
                 self._owns_renderer = True
         self.data = mujoco.MjData(self.model)

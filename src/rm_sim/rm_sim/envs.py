@@ -116,6 +116,8 @@ class EnvSpec:
     """Path of gymnasium's model XML file."""
     floor_grid_spacing: float | None
     """Render-grid spacing set on the floor plane (rendering only), or None to keep the XML's."""
+    marker_sizes: tuple[tuple[str, float], ...] = ()
+    """(geom name, radius in m) of visual-only marker geoms drawn larger than in the XML (rendering only)."""
 
     def __eq__(self, other: object) -> bool:  # arrays make the generated __eq__ ambiguous
         return isinstance(other, EnvSpec) and self.env_id == other.env_id
@@ -136,6 +138,8 @@ class Task(abc.ABC):
     max_episode_steps: ClassVar[int]
     camera: ClassVar[CameraSpec]
     floor_grid_spacing: ClassVar[float | None] = None
+    marker_sizes: ClassVar[tuple[tuple[str, float], ...]] = ()
+    """Visual-only geoms (contype = conaffinity = 0) drawn with another radius: (geom name, radius in m)."""
 
     def __init__(self, model: mujoco.MjModel) -> None:
         self.dt = float(model.opt.timestep * self.frame_skip)
@@ -284,13 +288,14 @@ class ReacherTask(Task):
     reward_control_weight = 1.0
     camera = CameraSpec(
         mode="free",
-        distance=0.8,
+        distance=0.6,
         elevation=-90.0,
         azimuth=90.0,
         lookat=(0.0, 0.0, 0.0),
-        note="top-down view framing the 0.6 m x 0.6 m arena (gymnasium's default leaves arm and target a few "
-        "pixels wide at 84x84)",
+        note="top-down view of the 0.5 m x 0.5 m square the arm can reach (gymnasium's default leaves arm and "
+        "target a few pixels wide at 84x84); the target is drawn with radius 2 cm instead of 9 mm",
     )
+    marker_sizes = (("target", 0.02),)  # 9 mm is 1.5 px at 84x84; 2 cm is 6.7 px. No collision, mass fixed.
 
     def __init__(self, model) -> None:
         super().__init__(model)
@@ -392,4 +397,5 @@ def get_spec(env_id: str) -> EnvSpec:
         camera=cls.camera,
         xml_path=os.path.join(gymnasium_assets_dir(), cls.xml_file),
         floor_grid_spacing=cls.floor_grid_spacing,
+        marker_sizes=cls.marker_sizes,
     )

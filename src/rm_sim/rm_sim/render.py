@@ -111,9 +111,18 @@ GYMNASIUM_LIKE = RenderSettings(
 
 
 def prepare_model(
-    model: mujoco.MjModel, size: int, settings: RenderSettings, floor_grid_spacing: float | None
+    model: mujoco.MjModel,
+    size: int,
+    settings: RenderSettings,
+    floor_grid_spacing: float | None,
+    marker_sizes: tuple[tuple[str, float], ...] = (),
 ) -> None:
-    """Apply the model-side settings; must run before the ``MjrContext`` is made (it builds meshes from them)."""
+    """Apply the model-side settings; must run before the ``MjrContext`` is made (it builds meshes from them).
+
+    ``marker_sizes`` redraws visual-only geoms (no collision: contype = conaffinity = 0) with another radius.
+    The physics is unchanged: masses and inertias were computed when the model was compiled, and such a geom
+    takes part in no contact.
+    """
     model.vis.global_.offwidth = size
     model.vis.global_.offheight = size
     model.vis.quality.offsamples = settings.offsamples
@@ -125,6 +134,14 @@ def prepare_model(
         for g in range(model.ngeom):
             if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE:
                 model.geom_size[g, 2] = floor_grid_spacing
+    for name, radius in marker_sizes:
+        g = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name)
+        if g < 0 or model.geom_contype[g] or model.geom_conaffinity[g]:
+            raise ConfigError(
+                f"invalid marker geom {name!r}: expected the name of a geom with contype = conaffinity = 0 "
+                "(drawing it larger must not change the physics)"
+            )
+        model.geom_size[g, 0] = radius
 
 
 class FrameRenderer:
@@ -145,6 +162,7 @@ class FrameRenderer:
         backend: str | None = None,
         settings: RenderSettings = RenderSettings(),
         floor_grid_spacing: float | None = None,
+        marker_sizes: tuple[tuple[str, float], ...] = (),
         max_geom: int = 1000,
     ) -> None:
         if colors not in COLORS:
@@ -158,7 +176,7 @@ class FrameRenderer:
         self.colors = colors
         self.backend = resolve_backend(backend)
         self.settings = settings
-        prepare_model(model, size, settings, floor_grid_spacing)
+        prepare_model(model, size, settings, floor_grid_spacing, marker_sizes)
         try:
             self._ctx = gl_context_class(self.backend)(size, size)
         except (AttributeError, ImportError, OSError, RuntimeError) as exc:  # PyOpenGL found no such library

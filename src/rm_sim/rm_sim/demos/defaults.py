@@ -1,15 +1,19 @@
 """Default demonstrations that just work: made from the shipped expert on first use, then cached.
 
-``default_demos(env_id, colors)`` returns ``$RM_CACHE_DIR/demos/<env_id>-c<colors>-e8-s0`` (``RM_CACHE_DIR``
-defaults to ``~/.cache/relational_mimic``), recording it first with the shipped expert (8 episodes, seed 0) when it
-is missing. A file lock makes concurrent callers (several learners starting together) record it once; the
+``default_demos(env_id, colors)`` returns ``$RM_CACHE_DIR/demos/<env_id>-c<colors>-e8-s0-r<render>``
+(``RM_CACHE_DIR`` defaults to ``~/.cache/relational_mimic``; ``<render>`` is a fingerprint of the camera and the
+default render settings, so demos cached before a rendering change are not reused), recording it first with the
+shipped expert (8 episodes, seed 0) when it is missing. A file lock makes concurrent callers (several learners starting together) record it once; the
 atomic writer means an interrupted first use leaves no folder that looks complete. Delete the folder to remake
 it (e.g. after the shipped expert changed).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import fcntl
+import hashlib
+import json
 import os
 from pathlib import Path
 
@@ -27,9 +31,25 @@ def cache_root() -> Path:
     return Path(root).expanduser() if root else Path.home() / ".cache" / "relational_mimic"
 
 
+def render_fingerprint(env_id: str) -> str:
+    """8 hex digits naming how ``env_id``'s frames are rendered by default (camera, markers, render settings)."""
+    from rm_sim.envs import get_spec
+    from rm_sim.render import RenderSettings
+
+    spec = get_spec(env_id)
+    what = {
+        "camera": dataclasses.asdict(spec.camera),
+        "floor_grid_spacing": spec.floor_grid_spacing,
+        "marker_sizes": spec.marker_sizes,
+        "settings": dataclasses.asdict(RenderSettings()),
+    }
+    return hashlib.sha1(json.dumps(what, sort_keys=True, default=str).encode()).hexdigest()[:8]
+
+
 def default_demos_path(env_id: str, colors: int = 1) -> Path:
     """Where the default demos of ``env_id`` live (whether or not they exist yet)."""
-    return cache_root() / "demos" / f"{env_id}-c{colors}-e{DEFAULT_EPISODES}-s{DEFAULT_SEED}"
+    name = f"{env_id}-c{colors}-e{DEFAULT_EPISODES}-s{DEFAULT_SEED}-r{render_fingerprint(env_id)}"
+    return cache_root() / "demos" / name
 
 
 def default_demos(env_id: str, colors: int = 1, *, progress: bool = False) -> Path:

@@ -104,6 +104,7 @@ def render_description(env: Any) -> dict[str, Any]:
         "backend": renderer.backend,
         "camera": {**dataclasses.asdict(env.spec.camera), "description": env.spec.camera.description},
         "floor_grid_spacing": env.spec.floor_grid_spacing,
+        "marker_sizes": dict(env.spec.marker_sizes),
         "size": env.size,
         "colors": env.colors,
         "grayscale": "ITU-R BT.601 luma, cv2.COLOR_RGB2GRAY" if env.colors == 1 else None,
