@@ -113,10 +113,17 @@ def bench_env(env_id: str, frames: int, colors: int) -> float:
 
 
 def bench_node(
-    env_id: str, frames: int, colors: int, num_envs: int, domain_id: int, executor: str = "events"
+    env_id: str,
+    frames: int,
+    colors: int,
+    num_envs: int,
+    domain_id: int,
+    executor: str = "events",
+    step_thread: bool = True,
 ) -> dict:
     """(c) frames/s through the node: the responder answers every frame; timed after a warm-up. ``executor``:
-    the rclpy executor of both processes (rm_msgs_py.runtime.EXECUTORS)."""
+    the rclpy executor of both processes (rm_msgs_py.runtime.EXECUTORS); ``step_thread``: the node's
+    ``step_thread`` setting (False: stepped inline in the action callback)."""
     from rm_msgs_py.runtime import ros_environment
 
     env = ros_environment(domain_id)
@@ -133,6 +140,7 @@ def bench_node(
             str(colors),
             "--executor",
             executor,
+            "--step-thread" if step_thread else "--no-step-thread",
         ],
         env=env,
         cwd=REPO,
@@ -291,6 +299,10 @@ def markdown(result: dict) -> str:
             f"| (c) N=1, {result['compare_executor']} executor instead of {result['executor']} | {c1:.0f} "
             f"| {c1 / env:.3f} | |",
         )
+    for key, name in (("node_fps_inline", "N=1"), ("node_fps_n4_inline", "N=4 (all envs)")):
+        if key in result:
+            v = result[key]
+            lines.append(f"| (c) {name}, stepped inline in the callback (`step_thread: false`) | {v:.0f} | {v / env:.3f} | |")
     rows = result.get("render_breakdown")
     if rows:
         lines += [
@@ -325,6 +337,11 @@ def main(argv=None) -> int:
         choices=("", *EXECUTORS),
         help="also measure (c) N=1 with this executor in the same run ('' = no comparison)",
     )
+    p.add_argument(
+        "--compare-inline",
+        action="store_true",
+        help="also measure (c) N=1 and N=4 with the node stepping inline in its callback (--no-step-thread)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     p.add_argument("--markdown", action="store_true", help="print the tables as Markdown (README.md (The simulator))")
     p.add_argument("--save-frames", type=Path, help="write one upscaled frame per environment here and exit")
@@ -342,7 +359,7 @@ def main(argv=None) -> int:
 
     # interleaved repeats, best of each: on a shared machine the load changes during a run, and the best of
     # several short interleaved trials compares the layers under the most similar conditions
-    raws, envs, n1s, n4s, cmp1s = [], [], [], [], []
+    raws, envs, n1s, n4s, cmp1s, in1s, in4s = [], [], [], [], [], [], []
     for _ in range(args.repeats):
         raws.append(bench_raw(args.env, args.frames, args.colors))
         envs.append(bench_env(args.env, args.frames, args.colors))
@@ -353,6 +370,10 @@ def main(argv=None) -> int:
         if args.compare_executor:
             with free_domain_id() as dom:
                 cmp1s.append(bench_node(args.env, args.frames, args.colors, 1, dom, args.compare_executor))
+        if args.compare_inline:
+            for n, into in ((1, in1s), (4, in4s)):
+                with free_domain_id() as dom:
+                    into.append(bench_node(args.env, args.frames, args.colors, n, dom, args.executor, False))
     raw, env = max(raws), max(envs)
     node1 = max(n1s, key=lambda r: r["fps"])
     node4 = max(n4s, key=lambda r: r["fps"])
@@ -384,6 +405,11 @@ def main(argv=None) -> int:
         result["compare_executor"] = args.compare_executor
         result["node_fps_compare"] = max(r["fps"] for r in cmp1s)
         result["all_fps"]["node_n1_compare"] = [r["fps"] for r in cmp1s]
+    if in1s:
+        result["node_fps_inline"] = max(r["fps"] for r in in1s)
+        result["node_fps_n4_inline"] = max(r["fps"] for r in in4s)
+        result["all_fps"]["node_n1_inline"] = [r["fps"] for r in in1s]
+        result["all_fps"]["node_n4_inline"] = [r["fps"] for r in in4s]
     if args.breakdown:
         result["render_breakdown"] = bench_breakdown(args.env, max(300, args.frames // 3))
     if args.json:
@@ -404,6 +430,9 @@ def main(argv=None) -> int:
         c1 = result["node_fps_compare"]
         name = f"(c) N=1 with the {args.compare_executor} executor"
         print(f"{name:<48} {c1:>10.0f} {f'/(b) = {c1 / env:.3f}':>22}")
+    for key, name in (("node_fps_inline", "(c) N=1, stepped inline"), ("node_fps_n4_inline", "(c) N=4, stepped inline")):
+        if key in result:
+            print(f"{name:<48} {result[key]:>10.0f} {f'/(b) = {result[key] / env:.3f}':>22}")
     for row in result.get("render_breakdown", []):
         ms = "error" if row["ms_per_frame"] is None else f"{row['ms_per_frame']:.3f} ms"
         print(f"  render {row['setting']:<13} {ms:>10}  {row['description']}")

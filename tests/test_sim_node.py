@@ -7,6 +7,7 @@ import json
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections import deque
 
@@ -32,6 +33,7 @@ from rm_msgs_py.convert import (
 from rm_msgs_py.topics import Topics
 from rm_sim.env import PixelEnv
 from rm_sim.envs import get_spec
+from rm_sim.node import _Stepper
 
 pytestmark = pytest.mark.ros
 
@@ -130,13 +132,19 @@ def start_sim(spawn, *flags: str) -> subprocess.Popen:
     return spawn(["-m", "rm_sim", *flags])
 
 
-def test_lockstep_episodes_and_statistics_match_pixelenv(spawn):
+STEPPING = pytest.mark.parametrize(
+    "stepping", [[], ["--no-step-thread"]], ids=["step-thread", "inline"]
+)  # the environments stepped in the node's stepping thread (default) or inline in the action callback
+
+
+@STEPPING
+def test_lockstep_episodes_and_statistics_match_pixelenv(spawn, stepping):
     """Two InvertedPendulum envs over ROS: every frame equals PixelEnv's with the same seed and actions, t
     advances by exactly one per action, terminal frames are followed by t=0 of the next episode, and the
     episode statistics carry the true return and length."""
     env_id, seed = "InvertedPendulum-v5", 11
     proc = start_sim(
-        spawn, "--env", env_id, "--num-envs", "2", "--seed", str(seed), "--action-timeout-s", "20"
+        spawn, "--env", env_id, "--num-envs", "2", "--seed", str(seed), "--action-timeout-s", "20", *stepping
     )
     h = Harness(proc, env_id)
     refs = [PixelEnv(env_id, seed=seed + i) for i in range(2)]
@@ -184,9 +192,12 @@ def test_lockstep_episodes_and_statistics_match_pixelenv(spawn):
     assert "actions_applied=" in out and "actions_rejected=0" in out, out
 
 
-def test_bad_input_is_rejected_and_counted_and_the_node_keeps_running(spawn):
+@STEPPING
+def test_bad_input_is_rejected_and_counted_and_the_node_keeps_running(spawn, stepping):
     env_id = "Hopper-v5"
-    proc = start_sim(spawn, "--env", env_id, "--num-envs", "1", "--seed", "0", "--action-timeout-s", "20")
+    proc = start_sim(
+        spawn, "--env", env_id, "--num-envs", "1", "--seed", "0", "--action-timeout-s", "20", *stepping
+    )
     h = Harness(proc, env_id)
     try:
         tag, _ = h.frame()
@@ -314,3 +325,22 @@ def test_node_stops_cleanly_on_sigint_and_sigterm(spawn, executor, sig):
     out, _ = proc.communicate(timeout=SAFETY_S)
     assert proc.returncode == 0, "".join(lines) + out
     assert "stopping: actions_applied=0" in out, out
+
+
+def test_stepper_runs_in_order_in_its_thread_and_survives_errors():
+    errors: list[str] = []
+    stepper = _Stepper(True, errors.append)
+    seen: list[tuple[int, str]] = []
+    try:
+        for i in range(50):
+            stepper.submit(lambda i=i: seen.append((i, threading.current_thread().name)))
+        stepper.submit(lambda: 1 / 0)  # reported, and the thread goes on
+        assert stepper.call(lambda: len(seen)) == 50
+        assert [i for i, _ in seen] == list(range(50)) and {n for _, n in seen} == {"rm_sim-step"}
+        assert len(errors) == 1 and "ZeroDivisionError" in errors[0]
+        with pytest.raises(ValueError, match="raised to the caller"):
+            stepper.call(lambda: (_ for _ in ()).throw(ValueError("raised to the caller")))
+    finally:
+        stepper.stop()
+    inline = _Stepper(False, errors.append)
+    assert inline.call(threading.current_thread) is threading.current_thread()

@@ -41,6 +41,9 @@ class SimConfig:
     executor: str = "events"
     """rclpy executor of the node: events (the C++ EventsExecutor of rclpy.experimental: a fraction of the
     per-message cost, README.md (The simulator)), single (SingleThreadedExecutor) or multi."""
+    step_thread: bool = True
+    """Step, render and publish in a thread of their own (MuJoCo releases the GIL), so that the executor thread
+    receives the next action meanwhile; false: inline in the action callback (README.md (The simulator))."""
     occlusion_period: int = 0
     """Robustness study: steps between two occlusions of the frames; 0 = no occlusion."""
     occlusion_duration: int = 1

@@ -15,6 +15,15 @@ Bad input never crashes the node and never steps an environment: a malformed act
 size, NaN/inf, unknown env index) or reset request is logged with what was wrong and counted in
 ``actions_rejected``. In-range actions are clipped to the action space (``PixelEnv.check_action``).
 
+Threads (``step_thread``, default on): every environment operation (construction, step, reset, rendering,
+close) runs in one stepping thread that owns the environments and their GL context, and publishes the frames;
+the executor thread only receives, checks and matches actions and hands them over. MuJoCo's step and render
+release the GIL, so receiving the next environment's action overlaps the current one's physics. Matching stays
+in the executor thread: an action is taken only when its tag is the current frame's and that frame still
+waits for its action (``accepting``); the stepping thread checks the tag again before it steps, so an action
+overtaken by a reset request is dropped (counted out of date). With ``step_thread: false`` the same code runs
+inline in the callback.
+
 The state (``/rm/w{w}/state``) and ``/clock`` are published only while they have a subscriber (``ros2 topic
 echo`` is one): nobody pays for a message nobody reads.
 
@@ -26,10 +35,14 @@ Run: ``rm_sim --env Hopper-v5 --num-envs 4`` or ``python -m rm_sim --ros-args -p
 
 from __future__ import annotations
 
+import queue
 import sys
+import threading
 import time
-from collections.abc import Sequence
+import traceback
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
@@ -84,6 +97,61 @@ class _Slot:
     last_applied: tuple[int, int] | None = None
     frame_msg: Image | None = None
     published_at: float | None = None  # monotonic time of the last publish of frame_msg; None = never
+    accepting: bool = True  # the current frame waits for its action (False: taken, or a terminal frame)
+
+
+class _Stepper:
+    """Runs callables in one thread, in order (``threaded``), or inline in the caller.
+
+    ``submit`` hands a call over and returns; ``call`` waits for its result (raising what it raised). An
+    exception in a submitted call is reported to ``on_error`` and the thread goes on.
+    """
+
+    def __init__(self, threaded: bool, on_error: Callable[[str], None], name: str = "rm_sim-step") -> None:
+        self.threaded = threaded
+        self._on_error = on_error
+        self._jobs: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True) if threaded else None
+        if self._thread is not None:
+            self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                return
+            fn, args, done = job
+            try:
+                outcome = (True, fn(*args))
+            except BaseException as exc:  # noqa: BLE001  (the thread must survive; the error is reported)
+                outcome = (False, exc)
+                if done is None:
+                    self._on_error(f"{fn.__name__} failed: {traceback.format_exc()}")
+            if done is not None:
+                done.append(outcome)
+                done[0].set()
+
+    def submit(self, fn: Callable[..., Any], *args: Any) -> None:
+        if self._thread is None:
+            fn(*args)
+        else:
+            self._jobs.put((fn, args, None))
+
+    def call(self, fn: Callable[..., Any], *args: Any) -> Any:
+        if self._thread is None:
+            return fn(*args)
+        done: list = [threading.Event()]
+        self._jobs.put((fn, args, done))
+        done[0].wait()
+        ok, value = done[1]
+        if not ok:
+            raise value
+        return value
+
+    def stop(self, timeout: float = 10.0) -> None:
+        if self._thread is not None and self._thread.is_alive():
+            self._jobs.put(None)
+            self._thread.join(timeout)
 
 
 class SimNode(Node):
@@ -95,25 +163,10 @@ class SimNode(Node):
         self.config = cfg = from_ros_parameters(self, SimConfig, overrides=overrides)
         self.topics = Topics(cfg.worker)
         self.counters: dict[str, int] = dict.fromkeys(COUNTERS, 0)
-        first = PixelEnv(
-            cfg.env,
-            seed=cfg.env_seed(0),
-            colors=cfg.colors,
-            size=cfg.size,
-            backend=cfg.render_backend,
-            occlusion=cfg.occlusion,
-        )
-        envs = [first] + [
-            PixelEnv(
-                cfg.env,
-                seed=cfg.env_seed(i),
-                colors=cfg.colors,
-                size=cfg.size,
-                occlusion=cfg.occlusion,
-                share_renderer_with=first,
-            )
-            for i in range(1, cfg.num_envs)
-        ]
+        self._lock = threading.Lock()  # slot bookkeeping and counters, shared by the executor and stepping threads
+        self._stepper = _Stepper(cfg.step_thread, lambda text: self.get_logger().error(text))
+        envs = self._stepper.call(self._make_envs)
+        first = envs[0]
         self.spec = first.spec
         self._dt_ns = self.spec.dt * NS_PER_S
         self._slots = [_Slot(env=e) for e in envs]
@@ -131,9 +184,7 @@ class SimNode(Node):
         self.create_subscription(JointState, t.action, self._on_action, qos.LOCKSTEP)
         self.create_subscription(Int32, t.reset, self._on_reset, qos.MONITOR)
 
-        for index, slot in enumerate(self._slots):
-            frame, _ = slot.env.reset()
-            slot.frame_msg = self._frame_message_at(index, slot, frame, "running")
+        self._stepper.call(self._first_frames)
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         period = 0.05 if cfg.action_timeout_s == 0 else min(0.05, cfg.action_timeout_s / 4)
         self._watchdog = self.create_timer(period, self._on_watchdog, clock=steady)
@@ -142,6 +193,40 @@ class SimNode(Node):
             f"backend {first._renderer.backend}, {self.spec.camera.description}; dt {self.spec.dt} s, "
             f"time limit {self.spec.max_episode_steps} steps, seeds {cfg.seed}..{cfg.env_seed(cfg.num_envs - 1)}"
         )
+
+    # ------------------------------------------------------------------------------------------------------
+    # environment operations (run by the stepper: in the stepping thread, or inline)
+    # ------------------------------------------------------------------------------------------------------
+    def _make_envs(self) -> list[PixelEnv]:
+        cfg = self.config
+        first = PixelEnv(
+            cfg.env,
+            seed=cfg.env_seed(0),
+            colors=cfg.colors,
+            size=cfg.size,
+            backend=cfg.render_backend,
+            occlusion=cfg.occlusion,
+        )
+        return [first] + [
+            PixelEnv(
+                cfg.env,
+                seed=cfg.env_seed(i),
+                colors=cfg.colors,
+                size=cfg.size,
+                occlusion=cfg.occlusion,
+                share_renderer_with=first,
+            )
+            for i in range(1, cfg.num_envs)
+        ]
+
+    def _first_frames(self) -> None:
+        for index, slot in enumerate(self._slots):
+            frame, _ = slot.env.reset()
+            slot.frame_msg = self._frame_message_at(index, slot, frame, "running")
+
+    def _close_envs(self) -> None:
+        for slot in reversed(self._slots):
+            slot.env.close()
 
     # ------------------------------------------------------------------------------------------------------
     # public read-only views (tests, benchmarks)
@@ -166,10 +251,13 @@ class SimNode(Node):
     def _stamp_ns(self, slot: _Slot) -> int:
         return round(slot.steps_total * self._dt_ns)
 
-    def _publish_frame(self, slot: _Slot, msg: Image) -> None:
-        slot.frame_msg = msg
-        self._frame_pub.publish(msg)
-        slot.published_at = time.monotonic()
+    def _publish_frame(self, slot: _Slot, msg: Image, accepting: bool) -> None:
+        """Publish a new current frame; ``accepting``: it waits for an action (False for a terminal frame)."""
+        with self._lock:  # the watchdog republishes under the same lock: frames of a slot stay in order
+            slot.frame_msg = msg
+            slot.accepting = accepting
+            slot.published_at = time.monotonic()
+            self._frame_pub.publish(msg)
 
     def _publish_state(self, index: int, slot: _Slot, status: str, reward: float | None) -> None:
         # only while someone listens (a message costs ~30 us to build and publish, the check 1 us)
@@ -192,7 +280,9 @@ class SimNode(Node):
 
     def _publish_episode(self, index: int, slot: _Slot, ended_by: str) -> None:
         env = slot.env
-        self.counters["episodes"] += 1
+        with self._lock:
+            self.counters["episodes"] += 1
+            counters = dict(self.counters)
         values = {
             "env": index,
             "ep": slot.ep,
@@ -203,7 +293,7 @@ class SimNode(Node):
             "ended_by": ended_by,
             "env_id": self.spec.env_id,
             "sim_time_s": self._stamp_ns(slot) / NS_PER_S,
-            **self.counters,
+            **counters,
         }
         self._episode_pub.publish(
             stats_to_diagnostic(EPISODE_STATUS_NAME, values, self._stamp_ns(slot), self.spec.env_id)
@@ -211,10 +301,11 @@ class SimNode(Node):
 
     def _start_episode(self, index: int, slot: _Slot) -> None:
         frame, _ = slot.env.reset()
-        slot.ep += 1
-        slot.t = 0
-        slot.last_applied = None
-        self._publish_frame(slot, self._frame_message_at(index, slot, frame, "running"))
+        with self._lock:
+            slot.ep += 1
+            slot.t = 0
+            slot.last_applied = None
+        self._publish_frame(slot, self._frame_message_at(index, slot, frame, "running"), accepting=True)
         self._publish_state(index, slot, "running", None)
 
     def _frame_message_at(self, index: int, slot: _Slot, frame: np.ndarray, status: str) -> Image:
@@ -225,10 +316,10 @@ class SimNode(Node):
     # callbacks
     # ------------------------------------------------------------------------------------------------------
     def _reject(self, what: str) -> None:
-        self.counters["actions_rejected"] += 1
-        self.get_logger().error(
-            f"rejected action ({self.counters['actions_rejected']} so far): {what}; no step taken"
-        )
+        with self._lock:
+            self.counters["actions_rejected"] += 1
+            n = self.counters["actions_rejected"]
+        self.get_logger().error(f"rejected action ({n} so far): {what}; no step taken")
 
     def _on_action(self, msg: JointState) -> None:
         try:
@@ -243,48 +334,64 @@ class SimNode(Node):
             )
             return
         slot = self._slots[index]
-        key = (tag.ep, tag.t)
-        if key != (slot.ep, slot.t):
-            self._ignore(index, slot, key)
-            return
         try:
-            frame, reward, terminated, truncated, _ = slot.env.step(action)
+            action = slot.env.check_action(action)
         except ActionError as exc:
             self._reject(str(exc))
             return
-        self.counters["actions_applied"] += 1
-        slot.last_applied = key
-        slot.t += 1
-        slot.steps_total += 1
+        key = (tag.ep, tag.t)
+        with self._lock:
+            take = key == (slot.ep, slot.t) and slot.accepting
+            if take:
+                slot.accepting = False
+        if not take:
+            self._ignore(index, slot, key)
+            return
+        self._stepper.submit(self._apply, index, slot, key, action)
+
+    def _apply(self, index: int, slot: _Slot, key: tuple[int, int], action: np.ndarray) -> None:
+        """Step environment ``index`` with the action of its frame ``key`` and publish what follows."""
+        if key != (slot.ep, slot.t):  # a reset request overtook it
+            self._ignore(index, slot, key)
+            return
+        frame, reward, terminated, truncated, _ = slot.env.step(action)
         status = "terminated" if terminated else "truncated" if truncated else "running"
-        self._publish_frame(slot, self._frame_message_at(index, slot, frame, status))
+        with self._lock:
+            self.counters["actions_applied"] += 1
+            slot.last_applied = key
+            slot.t += 1
+            slot.steps_total += 1
+        done = terminated or truncated
+        self._publish_frame(slot, self._frame_message_at(index, slot, frame, status), accepting=not done)
         self._publish_state(index, slot, status, reward)
         if self._clock_pub is not None:
             self._publish_clock(slot)
-        if terminated or truncated:
+        if done:
             self._publish_episode(index, slot, status)
             self._start_episode(index, slot)
 
     def _ignore(self, index: int, slot: _Slot, key: tuple[int, int]) -> None:
-        current = (slot.ep, slot.t)
         log = self.get_logger()
         what = f"ignored action env={index} ep={key[0]} t={key[1]}"
+        with self._lock:
+            current = (slot.ep, slot.t)
+            duplicate = key == slot.last_applied or (key == current and not slot.accepting)
+            kind = "actions_duplicate" if duplicate else "actions_out_of_date"
+            self.counters[kind] += 1
+            n = self.counters[kind]
         # one call site per kind: rclpy throttles per call site (at most one line per second of each kind)
-        if key == slot.last_applied:
-            n = self.counters["actions_duplicate"] = self.counters["actions_duplicate"] + 1
+        if duplicate:
             log.warning(
                 f"{what}: the action for this frame was already applied (actions_duplicate={n})",
                 throttle_duration_sec=1.0,
             )
         elif key < current:
-            n = self.counters["actions_out_of_date"] = self.counters["actions_out_of_date"] + 1
             log.warning(
                 f"{what}: the frame is older than the current one ep={current[0]} t={current[1]} "
                 f"(actions_out_of_date={n})",
                 throttle_duration_sec=1.0,
             )
         else:
-            n = self.counters["actions_out_of_date"] = self.counters["actions_out_of_date"] + 1
             log.warning(
                 f"{what}: no such frame yet (current ep={current[0]} t={current[1]}) "
                 f"(actions_out_of_date={n})",
@@ -300,9 +407,14 @@ class SimNode(Node):
                 f"rejected reset request {which}: expected an env index 0..{n - 1} or -1 for all; nothing reset"
             )
             return
-        for index in range(n) if which == -1 else (which,):
+        self._stepper.submit(self._reset_envs, range(n) if which == -1 else (which,))
+
+    def _reset_envs(self, indices: Sequence[int]) -> None:
+        for index in indices:
             slot = self._slots[index]
-            self.counters["resets_requested"] += 1
+            with self._lock:
+                self.counters["resets_requested"] += 1
+                slot.accepting = False
             if slot.env.elapsed_steps > 0:
                 self._publish_episode(index, slot, "reset")
             self._start_episode(index, slot)
@@ -310,18 +422,25 @@ class SimNode(Node):
     def _on_watchdog(self) -> None:
         now = time.monotonic()
         timeout = self.config.action_timeout_s
-        for slot in self._slots:
-            if slot.published_at is None:
-                if self._frame_pub.get_subscription_count() > 0:
-                    self._publish_frame(slot, slot.frame_msg)
-            elif timeout > 0 and now - slot.published_at > timeout:
-                self.counters["frames_republished"] += 1
-                self._publish_frame(slot, slot.frame_msg)
+        listening = self._frame_pub.get_subscription_count() > 0
+        with self._lock:
+            for slot in self._slots:
+                if slot.published_at is None:  # the first frame, once someone listens
+                    if not listening:
+                        continue
+                elif timeout > 0 and slot.accepting and now - slot.published_at > timeout:
+                    self.counters["frames_republished"] += 1
+                else:
+                    continue
+                slot.published_at = now
+                self._frame_pub.publish(slot.frame_msg)  # under the lock: never after a newer frame
 
     def destroy_node(self) -> None:
         self.get_logger().info(f"stopping: {self.summary()}")
-        for slot in reversed(self._slots):
-            slot.env.close()
+        try:
+            self._stepper.call(self._close_envs)
+        finally:
+            self._stepper.stop()
         super().destroy_node()
 
 
