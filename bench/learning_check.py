@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import signal
 import subprocess
@@ -42,6 +43,12 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 PARTS = ("pendulum", "reacher", "hopper")
+
+REACHER_LOG_STD_INIT = round(math.log(0.15), 4)
+"""Reacher's initial policy std 0.15 instead of 0.6 (``algo: {log_std_init}``): the shipped expert's mean
+|action| is 0.04, and with std 0.6 the agent's jitter alone told its frames from the expert's (measured: the
+discriminator's accuracy rose to 0.95 while the mean-action return fell from -21 at 46k steps to -29.6 at 87k,
+the control cost growing from 12 to 20 per episode)."""
 
 RUNS = {
     "pendulum": [
@@ -55,8 +62,20 @@ RUNS = {
         },
     ],
     "reacher": [
-        {"name": "reacher-rm-nl-nl", "env": "Reacher-v5", "variant": "rm-nl-nl", "reward": "gail"},
-        {"name": "reacher-constant", "env": "Reacher-v5", "variant": "rm-nl-nl", "reward": "constant"},
+        {
+            "name": "reacher-rm-nl-nl",
+            "env": "Reacher-v5",
+            "variant": "rm-nl-nl",
+            "reward": "gail",
+            "algo": {"log_std_init": REACHER_LOG_STD_INIT},
+        },
+        {
+            "name": "reacher-constant",
+            "env": "Reacher-v5",
+            "variant": "rm-nl-nl",
+            "reward": "constant",
+            "algo": {"log_std_init": REACHER_LOG_STD_INIT},
+        },
     ],
     "hopper": [{"name": "hopper-default", "env": "Hopper-v5", "variant": "rm-nl-nl", "reward": "gail"}],
 }
@@ -97,13 +116,16 @@ def parse() -> argparse.Namespace:
 
 
 def run_config_file(out: Path, spec: dict, extra: Path | None) -> Path | None:
-    """The --config YAML of a run: the user's file plus ``learner: {reward_mode: constant}`` for the control."""
+    """The --config YAML of a run: the user's file plus ``learner: {reward_mode: constant}`` for the control and
+    the run's own ``algo:`` settings (LearnerConfig keys)."""
     import yaml
 
     data = yaml.safe_load(extra.read_text()) if extra else {}
     data = dict(data or {})
     if spec["reward"] != "gail":
         data["learner"] = {**(data.get("learner") or {}), "reward_mode": spec["reward"]}
+    if spec.get("algo"):
+        data["algo"] = {**spec["algo"], **(data.get("algo") or {})}  # the user's file wins
     if not data:
         return None
     path = out / f"{spec['name']}.config.yaml"

@@ -3,6 +3,8 @@ discriminator separating expert from agent stacks, and the in-process collector 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -180,7 +182,12 @@ def test_bad_configuration_and_inputs_give_clear_errors():
         LearnerConfig(arch="impala")
     with pytest.raises(ConfigError, match=r"invalid c_max 0: expected an integer >= 1"):
         LearnerConfig(c_max=0)
+    with pytest.raises(ConfigError, match=r"invalid log_std_init nan: expected a finite value in \[-10, 2\]"):
+        LearnerConfig(log_std_init=float("nan"))
     learner = Learner(tiny_config(), ACTION_DIM, tiny_ppo())
+    assert torch.allclose(learner.actor.log_std, torch.full((ACTION_DIM,), math.log(0.6)))
+    low = Learner(tiny_config(log_std_init=-1.9), ACTION_DIM, tiny_ppo())
+    assert torch.allclose(low.actor.log_std, torch.full((ACTION_DIM,), -1.9))  # the policy's initial std
     with pytest.raises(ValueError, match=r"needs an expert_sampler"):
         learner.update(random_rollout(1))
     with pytest.raises(ValueError, match=r"rollout stacks have 4 channels .* colors x k = 1 x 2 = 2"):

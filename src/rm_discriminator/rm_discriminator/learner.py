@@ -120,6 +120,11 @@ class LearnerConfig:
     """channels_last (NHWC) memory format for the networks and their inputs: the same float32 arithmetic, laid out
     for oneDNN's fast CPU kernels. Measured by bench/learner.py (2 threads, c_max 256, quiet machine): baseline
     100 -> 174 env-steps/s, rm-nl-nl 55 -> 75. Off only to compare."""
+    log_std_init: float = math.log(0.6)
+    """Initial log standard deviation of the Gaussian policy (a learned state-independent vector): log(0.6) by
+    default. Lower it where the expert's torques are small against 0.6: the agent's exploration noise then shows
+    in every frame, and the discriminator separates the two by the jitter alone (Reacher: the shipped expert's
+    mean |action| is 0.04; bench/learning_check.py uses log(0.15) there)."""
     device: str = "auto"
     """auto (CUDA when present), cpu or cuda."""
     seed: int = 0
@@ -149,6 +154,11 @@ class LearnerConfig:
         for name in ("nu", "disc_entropy_coef"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"invalid {name} {getattr(self, name)!r}: expected a value >= 0")
+        if not (math.isfinite(self.log_std_init) and -10.0 <= self.log_std_init <= 2.0):
+            raise ConfigError(
+                f"invalid log_std_init {self.log_std_init!r}: expected a finite value in [-10, 2] (log of the "
+                "initial policy standard deviation, e.g. -0.51 = log(0.6))"
+            )
         if not math.isfinite(self.constant_reward):
             raise ConfigError(f"invalid constant_reward {self.constant_reward!r}: expected a finite value")
 
@@ -301,7 +311,7 @@ class Learner:
         cin = config.in_channels
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(config.seed)
-            self.actor = build_actor(config.policy_arch, cin, self.action_dim)
+            self.actor = build_actor(config.policy_arch, cin, self.action_dim, log_std_init=config.log_std_init)
             self.critic = build_critic(config.policy_arch, cin)
             self.disc = (
                 build_discriminator(config.variant, cin, spectral_norm=config.disc_spectral_norm)
