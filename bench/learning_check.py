@@ -50,6 +50,12 @@ REACHER_LOG_STD_INIT = round(math.log(0.15), 4)
 discriminator's accuracy rose to 0.95 while the mean-action return fell from -21 at 46k steps to -29.6 at 87k,
 the control cost growing from 12 to 20 per episode)."""
 
+REACHER_DEMO_EPISODES = 160
+"""Reacher's demonstrations: 160 episodes of 50 steps, the 8,000 expert frames that 8 Hopper episodes of 1,000
+steps give. With 8 Reacher episodes the discriminator sees 400 frames and only 8 target positions: it told the
+agent from the expert by where the target was (accuracy 0.95 after 35k steps, the policy no better than zero
+actions)."""
+
 RUNS = {
     "pendulum": [
         {"name": "pendulum-rm-nl-nl", "env": "InvertedPendulum-v5", "variant": "rm-nl-nl", "reward": "gail"},
@@ -68,6 +74,7 @@ RUNS = {
             "variant": "rm-nl-nl",
             "reward": "gail",
             "algo": {"log_std_init": REACHER_LOG_STD_INIT},
+            "demo_episodes": REACHER_DEMO_EPISODES,
         },
         {
             "name": "reacher-constant",
@@ -75,6 +82,7 @@ RUNS = {
             "variant": "rm-nl-nl",
             "reward": "constant",
             "algo": {"log_std_init": REACHER_LOG_STD_INIT},
+            "demo_episodes": REACHER_DEMO_EPISODES,
         },
     ],
     "hopper": [{"name": "hopper-default", "env": "Hopper-v5", "variant": "rm-nl-nl", "reward": "gail"}],
@@ -115,6 +123,17 @@ def parse() -> argparse.Namespace:
     return p.parse_args()
 
 
+def ensure_demos(out: Path, env_id: str, episodes: int) -> Path:
+    """``OUT/demos/<env>-e<episodes>``: the shipped expert's demonstrations (seed 0), recorded if missing."""
+    path = (out / "demos" / f"{env_id}-e{episodes}").resolve()
+    if not (path / "metadata.yaml").is_file():
+        cmd = [sys.executable, "-m", "rm_sim.demos", "record", "--env", env_id, "--episodes", str(episodes)]
+        cmd += ["--seed", "0", "--expert", "shipped", "--no-progress", "--out", str(path)]
+        print(f"$ {' '.join(cmd)}", flush=True)
+        subprocess.run(cmd, cwd=REPO, check=True)
+    return path
+
+
 def run_config_file(out: Path, spec: dict, extra: Path | None) -> Path | None:
     """The --config YAML of a run: the user's file plus ``learner: {reward_mode: constant}`` for the control and
     the run's own ``algo:`` settings (LearnerConfig keys)."""
@@ -126,6 +145,9 @@ def run_config_file(out: Path, spec: dict, extra: Path | None) -> Path | None:
         data["learner"] = {**(data.get("learner") or {}), "reward_mode": spec["reward"]}
     if spec.get("algo"):
         data["algo"] = {**spec["algo"], **(data.get("algo") or {})}  # the user's file wins
+    if spec.get("demo_episodes") and "demos" not in data:
+        data["demos"] = str(ensure_demos(out, spec["env"], spec["demo_episodes"]))
+        data["num_demos"] = spec["demo_episodes"]
     if not data:
         return None
     path = out / f"{spec['name']}.config.yaml"
