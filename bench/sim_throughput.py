@@ -120,15 +120,21 @@ def bench_node(
     domain_id: int,
     executor: str = "events",
     step_thread: bool = True,
+    null_sim: bool = False,
 ) -> dict:
     """(c) frames/s through the node: the responder answers every frame; timed after a warm-up. ``executor``:
     the rclpy executor of both processes (rm_msgs_py.runtime.EXECUTORS); ``step_thread``: the node's
-    ``step_thread`` setting (False: stepped inline in the action callback)."""
+    ``step_thread`` setting (False: stepped inline in the action callback); ``null_sim``: the simulator is
+    replaced by :func:`null_sim_main` (messaging only, no step: the transport floor)."""
     from rm_msgs_py.runtime import ros_environment
 
     env = ros_environment(domain_id)
+    null_cmd = [sys.executable, str(Path(__file__).resolve()), "--null-sim", str(num_envs)]
+    null_cmd += ["--env", env_id, "--executor", executor]
     sim = subprocess.Popen(
-        [
+        null_cmd
+        if null_sim
+        else [
             sys.executable,
             "-m",
             "rm_sim",
@@ -164,6 +170,52 @@ def bench_node(
     report["fps"] = (report["timed_frames"] - 1) / report["seconds"]
     report["sim_summary"] = sim_out.strip().splitlines()[-1] if sim_out.strip() else ""
     return report
+
+
+def null_sim_main(num_envs: int, executor: str, action_dim: int) -> int:
+    """Child process (``--null-sim``): the node's messaging without its simulation.
+
+    Publishes a fixed 84x84 mono8 frame per environment and answers every matching action with the next frame
+    (tag ``t+1``), through the same conversions as the node (``msg_to_action``, ``frame_to_image``), with the
+    same QoS and executor: what (c) costs when a step costs nothing, i.e. the transport floor.
+    """
+    from rclpy.node import Node
+    from sensor_msgs.msg import Image, JointState
+
+    from rm_msgs_py import qos
+    from rm_msgs_py.convert import FrameTag, frame_to_image, msg_to_action
+    from rm_msgs_py.runtime import run_node
+    from rm_msgs_py.topics import Topics
+
+    frame = np.zeros((1, 84, 84), dtype=np.uint8)
+
+    class NullSim(Node):
+        def __init__(self) -> None:
+            super().__init__("rm_null_sim")
+            t = Topics(0)
+            self.t = [0] * num_envs
+            self.started = False
+            self.pub = self.create_publisher(Image, t.frame, qos.LOCKSTEP)
+            self.create_subscription(JointState, t.action, self.on_action, qos.LOCKSTEP)
+            self.create_timer(0.05, self.start)
+
+        def publish(self, env: int) -> None:
+            tag = FrameTag(env=env, ep=0, t=self.t[env], status="running")
+            self.pub.publish(frame_to_image(frame, self.t[env], tag.encode()))
+
+        def start(self) -> None:
+            if not self.started and self.pub.get_subscription_count() > 0:
+                self.started = True
+                for env in range(num_envs):
+                    self.publish(env)
+
+        def on_action(self, msg) -> None:
+            tag, _ = msg_to_action(msg, action_dim)
+            if tag.t == self.t[tag.env]:
+                self.t[tag.env] += 1
+                self.publish(tag.env)
+
+    return run_node(NullSim, ["rm_null_sim"], executor=executor)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -299,10 +351,16 @@ def markdown(result: dict) -> str:
             f"| (c) N=1, {result['compare_executor']} executor instead of {result['executor']} | {c1:.0f} "
             f"| {c1 / env:.3f} | |",
         )
-    for key, name in (("node_fps_inline", "N=1"), ("node_fps_n4_inline", "N=4 (all envs)")):
+    for key, name in (
+        ("node_fps_inline", "(c) N=1, stepped inline in the callback (`step_thread: false`)"),
+        ("node_fps_n4_inline", "(c) N=4 (all envs), stepped inline in the callback (`step_thread: false`)"),
+        ("transport_fps", "transport floor, N=1: the node's messages without a simulation"),
+        ("transport_fps_n4", "transport floor, N=4"),
+        ("node_fps_bound", "N=1 lockstep bound 1 / (1/(b) + 1/floor)"),
+    ):
         if key in result:
             v = result[key]
-            lines.append(f"| (c) {name}, stepped inline in the callback (`step_thread: false`) | {v:.0f} | {v / env:.3f} | |")
+            lines.append(f"| {name} | {v:.0f} | {v / env:.3f} | |")
     rows = result.get("render_breakdown")
     if rows:
         lines += [
@@ -346,6 +404,12 @@ def main(argv=None) -> int:
     p.add_argument("--markdown", action="store_true", help="print the tables as Markdown (README.md (The simulator))")
     p.add_argument("--save-frames", type=Path, help="write one upscaled frame per environment here and exit")
     p.add_argument("--probe", help=argparse.SUPPRESS)
+    p.add_argument("--null-sim", type=int, default=0, help=argparse.SUPPRESS)  # child: N environments
+    p.add_argument(
+        "--transport",
+        action="store_true",
+        help="also measure the transport floor: (c) with a simulator that does not simulate (N=1 and N=4)",
+    )
     args = p.parse_args(argv)
     if args.save_frames:
         for path in save_frames(args.save_frames):
@@ -354,12 +418,16 @@ def main(argv=None) -> int:
     if args.probe:
         print(probe_render(args.probe, args.env, args.frames))
         return 0
+    if args.null_sim:
+        from rm_sim.envs import get_spec
+
+        return null_sim_main(args.null_sim, args.executor, get_spec(args.env).action_dim)
 
     from rm_msgs_py.runtime import free_domain_id
 
     # interleaved repeats, best of each: on a shared machine the load changes during a run, and the best of
     # several short interleaved trials compares the layers under the most similar conditions
-    raws, envs, n1s, n4s, cmp1s, in1s, in4s = [], [], [], [], [], [], []
+    raws, envs, n1s, n4s, cmp1s, in1s, in4s, tr1s, tr4s = [], [], [], [], [], [], [], [], []
     for _ in range(args.repeats):
         raws.append(bench_raw(args.env, args.frames, args.colors))
         envs.append(bench_env(args.env, args.frames, args.colors))
@@ -370,6 +438,10 @@ def main(argv=None) -> int:
         if args.compare_executor:
             with free_domain_id() as dom:
                 cmp1s.append(bench_node(args.env, args.frames, args.colors, 1, dom, args.compare_executor))
+        if args.transport:
+            for n, into in ((1, tr1s), (4, tr4s)):
+                with free_domain_id() as dom:
+                    into.append(bench_node(args.env, args.frames, args.colors, n, dom, args.executor, null_sim=True))
         if args.compare_inline:
             for n, into in ((1, in1s), (4, in4s)):
                 with free_domain_id() as dom:
@@ -405,6 +477,13 @@ def main(argv=None) -> int:
         result["compare_executor"] = args.compare_executor
         result["node_fps_compare"] = max(r["fps"] for r in cmp1s)
         result["all_fps"]["node_n1_compare"] = [r["fps"] for r in cmp1s]
+    if tr1s:
+        result["transport_fps"] = max(r["fps"] for r in tr1s)
+        result["transport_fps_n4"] = max(r["fps"] for r in tr4s)
+        # lockstep at N=1 cannot beat one step plus one round trip: 1 / (1/env + 1/transport)
+        result["node_fps_bound"] = 1.0 / (1.0 / env + 1.0 / result["transport_fps"])
+        result["all_fps"]["transport_n1"] = [r["fps"] for r in tr1s]
+        result["all_fps"]["transport_n4"] = [r["fps"] for r in tr4s]
     if in1s:
         result["node_fps_inline"] = max(r["fps"] for r in in1s)
         result["node_fps_n4_inline"] = max(r["fps"] for r in in4s)
@@ -430,7 +509,13 @@ def main(argv=None) -> int:
         c1 = result["node_fps_compare"]
         name = f"(c) N=1 with the {args.compare_executor} executor"
         print(f"{name:<48} {c1:>10.0f} {f'/(b) = {c1 / env:.3f}':>22}")
-    for key, name in (("node_fps_inline", "(c) N=1, stepped inline"), ("node_fps_n4_inline", "(c) N=4, stepped inline")):
+    for key, name in (
+        ("transport_fps", "transport floor N=1 (no simulation)"),
+        ("transport_fps_n4", "transport floor N=4 (no simulation)"),
+        ("node_fps_bound", "N=1 bound: 1/(1/(b) + 1/floor)"),
+        ("node_fps_inline", "(c) N=1, stepped inline"),
+        ("node_fps_n4_inline", "(c) N=4, stepped inline"),
+    ):
         if key in result:
             print(f"{name:<48} {result[key]:>10.0f} {f'/(b) = {result[key] / env:.3f}':>22}")
     for row in result.get("render_breakdown", []):
