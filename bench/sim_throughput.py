@@ -119,7 +119,7 @@ def bench_node(
     num_envs: int,
     domain_id: int,
     executor: str = "events",
-    step_thread: bool = True,
+    step_thread: bool = False,
     null_sim: bool = False,
 ) -> dict:
     """(c) frames/s through the node: the responder answers every frame; timed after a warm-up. ``executor``:
@@ -352,8 +352,8 @@ def markdown(result: dict) -> str:
             f"| {c1 / env:.3f} | |",
         )
     for key, name in (
-        ("node_fps_inline", "(c) N=1, stepped inline in the callback (`step_thread: false`)"),
-        ("node_fps_n4_inline", "(c) N=4 (all envs), stepped inline in the callback (`step_thread: false`)"),
+        ("node_fps_thread", "(c) N=1, stepping thread (`step_thread: true`)"),
+        ("node_fps_n4_thread", "(c) N=4 (all envs), stepping thread (`step_thread: true`)"),
         ("transport_fps", "transport floor, N=1: the node's messages without a simulation"),
         ("transport_fps_n4", "transport floor, N=4"),
         ("node_fps_bound", "N=1 lockstep bound 1 / (1/(b) + 1/floor)"),
@@ -396,9 +396,9 @@ def main(argv=None) -> int:
         help="also measure (c) N=1 with this executor in the same run ('' = no comparison)",
     )
     p.add_argument(
-        "--compare-inline",
+        "--compare-thread",
         action="store_true",
-        help="also measure (c) N=1 and N=4 with the node stepping inline in its callback (--no-step-thread)",
+        help="also measure (c) N=1 and N=4 with the node's stepping thread (--step-thread)",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     p.add_argument("--markdown", action="store_true", help="print the tables as Markdown (README.md (The simulator))")
@@ -427,7 +427,7 @@ def main(argv=None) -> int:
 
     # interleaved repeats, best of each: on a shared machine the load changes during a run, and the best of
     # several short interleaved trials compares the layers under the most similar conditions
-    raws, envs, n1s, n4s, cmp1s, in1s, in4s, tr1s, tr4s = [], [], [], [], [], [], [], [], []
+    raws, envs, n1s, n4s, cmp1s, th1s, th4s, tr1s, tr4s = [], [], [], [], [], [], [], [], []
     for _ in range(args.repeats):
         raws.append(bench_raw(args.env, args.frames, args.colors))
         envs.append(bench_env(args.env, args.frames, args.colors))
@@ -442,10 +442,10 @@ def main(argv=None) -> int:
             for n, into in ((1, tr1s), (4, tr4s)):
                 with free_domain_id() as dom:
                     into.append(bench_node(args.env, args.frames, args.colors, n, dom, args.executor, null_sim=True))
-        if args.compare_inline:
-            for n, into in ((1, in1s), (4, in4s)):
+        if args.compare_thread:
+            for n, into in ((1, th1s), (4, th4s)):
                 with free_domain_id() as dom:
-                    into.append(bench_node(args.env, args.frames, args.colors, n, dom, args.executor, False))
+                    into.append(bench_node(args.env, args.frames, args.colors, n, dom, args.executor, True))
     raw, env = max(raws), max(envs)
     node1 = max(n1s, key=lambda r: r["fps"])
     node4 = max(n4s, key=lambda r: r["fps"])
@@ -484,11 +484,11 @@ def main(argv=None) -> int:
         result["node_fps_bound"] = 1.0 / (1.0 / env + 1.0 / result["transport_fps"])
         result["all_fps"]["transport_n1"] = [r["fps"] for r in tr1s]
         result["all_fps"]["transport_n4"] = [r["fps"] for r in tr4s]
-    if in1s:
-        result["node_fps_inline"] = max(r["fps"] for r in in1s)
-        result["node_fps_n4_inline"] = max(r["fps"] for r in in4s)
-        result["all_fps"]["node_n1_inline"] = [r["fps"] for r in in1s]
-        result["all_fps"]["node_n4_inline"] = [r["fps"] for r in in4s]
+    if th1s:
+        result["node_fps_thread"] = max(r["fps"] for r in th1s)
+        result["node_fps_n4_thread"] = max(r["fps"] for r in th4s)
+        result["all_fps"]["node_n1_thread"] = [r["fps"] for r in th1s]
+        result["all_fps"]["node_n4_thread"] = [r["fps"] for r in th4s]
     if args.breakdown:
         result["render_breakdown"] = bench_breakdown(args.env, max(300, args.frames // 3))
     if args.json:
@@ -513,8 +513,8 @@ def main(argv=None) -> int:
         ("transport_fps", "transport floor N=1 (no simulation)"),
         ("transport_fps_n4", "transport floor N=4 (no simulation)"),
         ("node_fps_bound", "N=1 bound: 1/(1/(b) + 1/floor)"),
-        ("node_fps_inline", "(c) N=1, stepped inline"),
-        ("node_fps_n4_inline", "(c) N=4, stepped inline"),
+        ("node_fps_thread", "(c) N=1, stepping thread"),
+        ("node_fps_n4_thread", "(c) N=4, stepping thread"),
     ):
         if key in result:
             print(f"{name:<48} {result[key]:>10.0f} {f'/(b) = {result[key] / env:.3f}':>22}")

@@ -133,8 +133,8 @@ def start_sim(spawn, *flags: str) -> subprocess.Popen:
 
 
 STEPPING = pytest.mark.parametrize(
-    "stepping", [[], ["--no-step-thread"]], ids=["step-thread", "inline"]
-)  # the environments stepped in the node's stepping thread (default) or inline in the action callback
+    "stepping", [["--step-thread"], ["--no-step-thread"]], ids=["step-thread", "inline"]
+)  # the environments stepped in the node's stepping thread or inline in the action callback (default)
 
 
 @STEPPING

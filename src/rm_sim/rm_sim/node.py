@@ -15,14 +15,14 @@ Bad input never crashes the node and never steps an environment: a malformed act
 size, NaN/inf, unknown env index) or reset request is logged with what was wrong and counted in
 ``actions_rejected``. In-range actions are clipped to the action space (``PixelEnv.check_action``).
 
-Threads (``step_thread``, default on): every environment operation (construction, step, reset, rendering,
+Threads (``step_thread``, default off): every environment operation (construction, step, reset, rendering,
 close) runs in one stepping thread that owns the environments and their GL context, and publishes the frames;
 the executor thread only receives, checks and matches actions and hands them over. MuJoCo's step and render
 release the GIL, so receiving the next environment's action overlaps the current one's physics. Matching stays
 in the executor thread: an action is taken only when its tag is the current frame's and that frame still
 waits for its action (``accepting``); the stepping thread checks the tag again before it steps, so an action
-overtaken by a reset request is dropped (counted out of date). With ``step_thread: false`` the same code runs
-inline in the callback.
+overtaken by a reset request is dropped (counted out of date). With ``step_thread: false`` (the default: on 2
+cores the thread measured slower, README.md (The simulator)) the same code runs inline in the callback.
 
 The state (``/rm/w{w}/state``) and ``/clock`` are published only while they have a subscriber (``ros2 topic
 echo`` is one): nobody pays for a message nobody reads.
