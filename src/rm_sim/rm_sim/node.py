@@ -108,7 +108,6 @@ class _Stepper:
     """
 
     def __init__(self, threaded: bool, on_error: Callable[[str], None], name: str = "rm_sim-step") -> None:
-        self.threaded = threaded
         self._on_error = on_error
         self._jobs: queue.SimpleQueue = queue.SimpleQueue()
         self._thread = threading.Thread(target=self._run, name=name, daemon=True) if threaded else None
