@@ -56,6 +56,14 @@ steps give. With 8 Reacher episodes the discriminator sees 400 frames and only 8
 agent from the expert by where the target was (accuracy 0.95 after 35k steps, the policy no better than zero
 actions)."""
 
+REACHER = {
+    "env": "Reacher-v5",
+    "variant": "rm-nl-nl",
+    "algo": {"log_std_init": REACHER_LOG_STD_INIT},
+    "demo_episodes": REACHER_DEMO_EPISODES,
+}
+"""What both Reacher runs share."""
+
 RUNS = {
     "pendulum": [
         {"name": "pendulum-rm-nl-nl", "env": "InvertedPendulum-v5", "variant": "rm-nl-nl", "reward": "gail"},
@@ -68,22 +76,8 @@ RUNS = {
         },
     ],
     "reacher": [
-        {
-            "name": "reacher-rm-nl-nl",
-            "env": "Reacher-v5",
-            "variant": "rm-nl-nl",
-            "reward": "gail",
-            "algo": {"log_std_init": REACHER_LOG_STD_INIT},
-            "demo_episodes": REACHER_DEMO_EPISODES,
-        },
-        {
-            "name": "reacher-constant",
-            "env": "Reacher-v5",
-            "variant": "rm-nl-nl",
-            "reward": "constant",
-            "algo": {"log_std_init": REACHER_LOG_STD_INIT},
-            "demo_episodes": REACHER_DEMO_EPISODES,
-        },
+        {"name": "reacher-rm-nl-nl", "reward": "gail", **REACHER},
+        {"name": "reacher-constant", "reward": "constant", **REACHER},
     ],
     "hopper": [{"name": "hopper-default", "env": "Hopper-v5", "variant": "rm-nl-nl", "reward": "gail"}],
 }
