@@ -3,7 +3,8 @@
 ``default_demos(env_id, colors)`` returns ``$RM_CACHE_DIR/demos/<env_id>-c<colors>-e8-s0-r<render>``
 (``RM_CACHE_DIR`` defaults to ``~/.cache/relational_mimic``; ``<render>`` is a fingerprint of the camera and the
 default render settings, so demos cached before a rendering change are not reused), recording it first with the
-shipped expert (8 episodes, seed 0) when it is missing. A file lock makes concurrent callers (several learners starting together) record it once; the
+shipped expert (8 episodes, seed 0) when it is missing. A file lock makes concurrent callers (several learners
+starting together) record it once; the
 atomic writer means an interrupted first use leaves no folder that looks complete. Delete the folder to remake
 it (e.g. after the shipped expert changed).
 """
