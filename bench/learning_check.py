@@ -50,16 +50,26 @@ REACHER_LOG_STD_INIT = round(math.log(0.15), 4)
 discriminator's accuracy rose to 0.95 while the mean-action return fell from -21 at 46k steps to -29.6 at 87k,
 the control cost growing from 12 to 20 per episode)."""
 
-REACHER_DEMO_EPISODES = 160
-"""Reacher's demonstrations: 160 episodes of 50 steps, the 8,000 expert frames that 8 Hopper episodes of 1,000
-steps give. With 8 Reacher episodes the discriminator sees 400 frames and only 8 target positions: it told the
-agent from the expert by where the target was (accuracy 0.95 after 35k steps, the policy no better than zero
-actions)."""
+REACHER_DEMO_EPISODES = 640
+"""Reacher's demonstrations: 640 episodes of 50 steps (32,000 frames; the target is placed at random in every
+episode, so the discriminator must see many targets). With 8 episodes it told the agent from the expert by where
+the target was (accuracy 0.95 after 35k steps, the policy no better than zero actions). Measured offline
+(a reward network trained 150 steps on zero-action stacks against the demos): the mean reward of demo stacks
+exceeded that of fresh expert episodes by 0.32 with 160 demos and by 0.16 with 640, i.e. it memorised fewer of
+the demos' targets."""
+
+REACHER_ALGO = {"log_std_init": REACHER_LOG_STD_INIT, "standardize_rewards": True}
+"""Reacher's learner settings (``algo:``): the small initial std above, and the rewards of each rollout
+standardised (``LearnerConfig.standardize_rewards``; Reacher has no early termination, so this changes no
+policy). Without it the critic's explained variance stayed at 0 for the first 35k steps of the 160-demo run: the
+mean surrogate reward jumped between 0.5 and 1.0 from one iteration to the next, the value targets were about
+60, and the advantages were noise while the policy moved by about the expert's action size every iteration
+(approx. KL 0.02-0.05)."""
 
 REACHER = {
     "env": "Reacher-v5",
     "variant": "rm-nl-nl",
-    "algo": {"log_std_init": REACHER_LOG_STD_INIT},
+    "algo": REACHER_ALGO,
     "demo_episodes": REACHER_DEMO_EPISODES,
 }
 """What both Reacher runs share."""
@@ -192,11 +202,14 @@ def train(args: argparse.Namespace, spec: dict, minutes: float, steps: int) -> d
     start = time.monotonic()
     with log.open("a") as fh:
         proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, cwd=REPO, start_new_session=True)
-        stopped = False
+        stopped = by_hand = False
         try:
             proc.wait(timeout=minutes * 60.0)
-        except subprocess.TimeoutExpired:
-            stopped = True
+        except (subprocess.TimeoutExpired, KeyboardInterrupt) as exc:
+            # the clock, or Ctrl-C / SIGINT to this script: stop the run the same way, then evaluate it
+            stopped, by_hand = True, isinstance(exc, KeyboardInterrupt)
+            if by_hand:
+                print(f"[{spec['name']}] interrupted: stopping the run, then evaluating it", flush=True)
             os.killpg(proc.pid, signal.SIGINT)  # final checkpoint
             try:
                 proc.wait(timeout=args.stop_timeout_s + 120)
@@ -210,7 +223,8 @@ def train(args: argparse.Namespace, spec: dict, minutes: float, steps: int) -> d
     return {
         "folder": str(folder),
         "exit": proc.returncode,
-        "stopped_by_clock": stopped,
+        "stopped_by_clock": stopped and not by_hand,
+        "stopped_by_hand": by_hand,
         "wall_s": wall,
         "steps": int(status.get("global_step", 0)),
         "log": str(log),
@@ -298,8 +312,16 @@ def verdict(spec: dict, ev: dict, refs: dict) -> str:
     return "reported"
 
 
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
 def main() -> int:
     args = parse()
+    # a script started with `&` from a non-interactive shell inherits SIGINT ignored: take it back (and SIGTERM),
+    # so that Ctrl-C, `kill -INT` or `kill` stops the current run cleanly and evaluates what it learned
+    signal.signal(signal.SIGINT, _interrupt)
+    signal.signal(signal.SIGTERM, _interrupt)
     args.out.mkdir(parents=True, exist_ok=True)
     results = []
     summary_path = args.out / "learning_check.json"
@@ -333,7 +355,8 @@ def main() -> int:
             print(
                 f"[{spec['name']}] eval return {ret:.1f} +/- {ev.get('std_return', float('nan')):.1f} "
                 f"({args.eval_episodes} episodes) after {tr['steps']} steps, {tr['wall_s'] / 60:.1f} min wall-clock"
-                f"{' (stopped by the clock)' if tr['stopped_by_clock'] else ''}: {row['verdict']}",
+                f"{' (stopped by the clock)' if tr['stopped_by_clock'] else ''}"
+                f"{' (stopped by hand)' if tr.get('stopped_by_hand') else ''}: {row['verdict']}",
                 flush=True,
             )
     print("\nrun                     env                   steps   wall (min)  eval return      verdict")

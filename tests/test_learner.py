@@ -173,6 +173,23 @@ def test_terminal_is_absorbing_and_truncation_bootstraps():
     assert float(returns[3, 1]) == pytest.approx(1.0 + 0.5 * float(returns[4, 1]), rel=1e-5)
 
 
+def test_standardize_rewards_makes_the_update_invariant_to_the_reward_level_and_scale():
+    """standardize_rewards: rewards r and 3 r + 5 give the same update (the level drift of the discriminator's
+    logits no longer reaches the critic); without it they differ."""
+    rollout = random_rollout(1)
+    shifted = Rollout(**{**rollout.__dict__, "env_rewards": 3.0 * rollout.env_rewards + 5.0})
+
+    def params_after(r: Rollout, standardize: bool) -> torch.Tensor:
+        learner = Learner(tiny_config(reward_mode="env", standardize_rewards=standardize), ACTION_DIM, tiny_ppo())
+        learner.update(r)
+        return flat_params(learner)
+
+    same = (params_after(rollout, True) - params_after(shifted, True)).abs().max()
+    differ = (params_after(rollout, False) - params_after(shifted, False)).abs().max()
+    print(f"max parameter difference: standardised {same:.2e}, raw {differ:.2e}")
+    assert same < 1e-6 and differ > 1e-4
+
+
 def test_bad_configuration_and_inputs_give_clear_errors():
     with pytest.raises(ConfigError, match=r"invalid variant 'rm-x'.*expected one of baseline, rm-l-l"):
         LearnerConfig(variant="rm-x")

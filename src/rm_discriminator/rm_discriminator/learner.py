@@ -38,7 +38,7 @@ from torch.nn.utils import parametrize
 
 from rm_discriminator import distributed
 from rm_discriminator.gail import discriminator_loss, gradient_penalty, reward_stats, surrogate_reward
-from rm_discriminator.ppo import PPO, PPOConfig, compute_gae
+from rm_discriminator.ppo import PPO, PPOConfig, compute_gae, normalize
 from rm_msgs_py.config import check_choice, to_dict
 from rm_msgs_py.errors import ConfigError
 from rm_msgs_py.runtime import resolve_device
@@ -125,6 +125,15 @@ class LearnerConfig:
     default. Lower it where the expert's torques are small against 0.6: the agent's exploration noise then shows
     in every frame, and the discriminator separates the two by the jitter alone (Reacher: the shipped expert's
     mean |action| is 0.04; bench/learning_check.py uses log(0.15) there)."""
+    standardize_rewards: bool = False
+    """Standardise the rewards of each rollout, (r - mean) / std, before GAE (off by default, as in the paper).
+    The discriminator's logits drift as a whole from one iteration to the next (measured on Reacher: the mean
+    surrogate reward moved between 0.5 and 1.0 while its spread within a rollout was 0.04-0.16), and with
+    bootstrapped time limits the value targets are about r / (1 - gamma) = 60: the critic spent the first 30k
+    steps chasing that level (explained variance 0) instead of the differences between states. Removing the
+    rollout's mean changes no policy on a task without early termination (Reacher-v5), but on a task that ends
+    when the agent falls it turns below-average rewards into a reason to fall: keep it off there. Applies to
+    every reward_mode (a constant reward becomes 0); the reward/ metrics are those before standardising."""
     device: str = "auto"
     """auto (CUDA when present), cpu or cuda."""
     seed: int = 0
@@ -495,7 +504,7 @@ class Learner:
             else:
                 rewards = torch.full((t_len, n_envs), cfg.constant_reward, device=self.device)
             advantages, returns = compute_gae(
-                rewards,
+                normalize(rewards) if cfg.standardize_rewards else rewards,
                 values,
                 next_values,
                 terminated,

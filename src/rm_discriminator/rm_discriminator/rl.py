@@ -13,6 +13,7 @@ plus ``charts/episode_return`` over the episodes finished in the iteration) and 
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -42,6 +43,10 @@ class RLConfig:
     """1 grayscale (paper), 3 RGB."""
     c_max: int = 1024
     """Transitions per rollout (ppo-gail-pytorch rollout_len: 1024)."""
+    log_std_init: float = math.log(0.6)
+    """Initial log standard deviation of the Gaussian policy (LearnerConfig.log_std_init)."""
+    standardize_rewards: bool = False
+    """Standardise each rollout's rewards before GAE (LearnerConfig.standardize_rewards)."""
     seed: int = 0
     """Seed of the networks, the learner's RNGs and the environments (env e starts with seed + e)."""
     device: str = "auto"
@@ -99,6 +104,8 @@ def train(cfg: RLConfig) -> Path:
         colors=cfg.colors,
         c_max=cfg.c_max,
         total_steps=cfg.steps,
+        log_std_init=cfg.log_std_init,
+        standardize_rewards=cfg.standardize_rewards,
         device=cfg.device,
         seed=cfg.seed,
     )
