@@ -23,7 +23,7 @@ def test_tiny_rl_run_writes_metrics_and_checkpoint_and_resumes(tmp_path):
     out = tmp_path / "rl"
     common = ["--env", "InvertedPendulum-v5", "--arch", "nature", "--k", "2", "--c-max", "16", "--envs", "2"]
     common += ["--device", "cpu", "--threads", "1", "--no-progress", "--out", str(out)]
-    proc = run_rl(*common, "--steps", "32")
+    proc = run_rl(*common, "--steps", "32", "--log-std-init", "-1.5", "--standardize-rewards")
     assert proc.returncode == 0, proc.stderr
     lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert [m["charts/env_steps"] for m in lines] == [16.0, 32.0]
@@ -31,6 +31,11 @@ def test_tiny_rl_run_writes_metrics_and_checkpoint_and_resumes(tmp_path):
     meta = read_meta(out / "checkpoint.safetensors")
     assert meta["counters"] == {"iteration": 2, "env_steps": 32}
     assert meta["learner_config"]["reward_mode"] == "env" and meta["learner_config"]["arch"] == "nature"
+    assert meta["learner_config"]["log_std_init"] == -1.5 and meta["learner_config"]["standardize_rewards"]
+    # the evaluation command reads the step count of a plain-RL checkpoint from the learner's counter
+    from rm_discriminator.evaluate import load_policy
+
+    assert load_policy(out / "checkpoint.safetensors").global_step == 32
     proc = run_rl(*common, "--steps", "48", "--resume")
     assert proc.returncode == 0, proc.stderr
     lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]

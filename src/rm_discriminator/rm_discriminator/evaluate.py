@@ -292,9 +292,9 @@ def load_policy(path: str | Path, device: str = "cpu", env_id: str = "") -> Load
             f"colors={cfg.colors} ({str(exc).splitlines()[0]}); expected a checkpoint of rm_discriminator.checkpoint"
         ) from None
     actor = actor.to(torch.device(device)).eval()
-    return LoadedPolicy(
-        actor, str(env), cfg.k, cfg.colors, cfg.policy_arch, ckpt, int(extra.get("global_step", -1)), run_dir
-    )
+    # run_system checkpoints carry the system's global step; others (rm_discriminator.rl) the learner's counter
+    steps = extra.get("global_step", (meta.get("counters") or {}).get("env_steps", -1))
+    return LoadedPolicy(actor, str(env), cfg.k, cfg.colors, cfg.policy_arch, ckpt, int(steps), run_dir)
 
 
 def _run_env(run_dir: Path | None) -> str:
