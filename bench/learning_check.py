@@ -15,8 +15,9 @@ Parts (``--parts``, default all, in this order):
   on a task that ends when the pole falls, Kostrikov et al. 2019), reported beside them.
 - ``reacher``: Reacher-v5 (no early termination, so survival earns nothing): ``rm-nl-nl`` must close at least
   half of the gap between the random policy and the expert, the constant-reward control must not. The lower
-  end of the gap is the better of two policies that know nothing: uniform random actions (about -43: the
-  control cost of random torques dominates) and zero actions (about -11.5: the arm stays where it starts).
+  end of the gap is the better of two policies that know nothing: uniform random actions (-41.2 on the
+  evaluation seeds: the control cost of random torques dominates) and zero actions (-10.4: the arm stays where
+  it starts).
   Measured from uniform random, half the gap is reached by merely not moving, which the untrained agent (mean
   action about 0) and the constant-reward control already do; from zero actions it takes reaching the target.
 - ``hopper``: a longer Hopper-v5 run of the default configuration (``python run_system.py`` defaults), its
