@@ -329,37 +329,43 @@ def main() -> int:
     if summary_path.is_file():
         results = json.loads(summary_path.read_text()).get("runs", [])
     refs_cache: dict[str, dict] = {}
-    for part in args.parts:
-        for spec in RUNS[part]:
-            if args.only and spec["name"] not in args.only:
-                continue
-            hopper = part == "hopper"
-            minutes = args.hopper_minutes if hopper else args.minutes
-            steps = args.hopper_steps if hopper else args.steps
-            tr = train(args, spec, minutes, steps)
-            ev = evaluate(Path(tr["folder"]), args.eval_episodes)
-            if spec["env"] not in refs_cache and spec["env"] == "Reacher-v5":
-                refs_cache[spec["env"]] = reference_returns(spec["env"], args.eval_episodes)
-            refs = refs_cache.get(spec["env"], {})
-            row = {
-                **spec,
-                **tr,
-                "eval": {k: v for k, v in ev.items() if k not in ("returns", "lengths")},
-                "refs": refs,
-                "verdict": verdict(spec, ev, refs),
-            }
-            if summary_path.is_file():  # re-read: another learning_check may have written meanwhile
-                results = json.loads(summary_path.read_text()).get("runs", [])
-            results = [r for r in results if r["name"] != spec["name"]] + [row]
-            summary_path.write_text(json.dumps({"runs": results}, indent=1) + "\n")
-            ret = ev.get("mean_return", float("nan"))
-            print(
-                f"[{spec['name']}] eval return {ret:.1f} +/- {ev.get('std_return', float('nan')):.1f} "
-                f"({args.eval_episodes} episodes) after {tr['steps']} steps, {tr['wall_s'] / 60:.1f} min wall-clock"
-                f"{' (stopped by the clock)' if tr['stopped_by_clock'] else ''}"
-                f"{' (stopped by hand)' if tr.get('stopped_by_hand') else ''}: {row['verdict']}",
-                flush=True,
-            )
+    todo = [
+        (part, spec)
+        for part in args.parts
+        for spec in RUNS[part]
+        if not args.only or spec["name"] in args.only
+    ]
+    for part, spec in todo:
+        hopper = part == "hopper"
+        minutes = args.hopper_minutes if hopper else args.minutes
+        steps = args.hopper_steps if hopper else args.steps
+        tr = train(args, spec, minutes, steps)
+        ev = evaluate(Path(tr["folder"]), args.eval_episodes)
+        if spec["env"] not in refs_cache and spec["env"] == "Reacher-v5":
+            refs_cache[spec["env"]] = reference_returns(spec["env"], args.eval_episodes)
+        refs = refs_cache.get(spec["env"], {})
+        row = {
+            **spec,
+            **tr,
+            "eval": {k: v for k, v in ev.items() if k not in ("returns", "lengths")},
+            "refs": refs,
+            "verdict": verdict(spec, ev, refs),
+        }
+        if summary_path.is_file():  # re-read: another learning_check may have written meanwhile
+            results = json.loads(summary_path.read_text()).get("runs", [])
+        results = [r for r in results if r["name"] != spec["name"]] + [row]
+        summary_path.write_text(json.dumps({"runs": results}, indent=1) + "\n")
+        ret = ev.get("mean_return", float("nan"))
+        print(
+            f"[{spec['name']}] eval return {ret:.1f} +/- {ev.get('std_return', float('nan')):.1f} "
+            f"({args.eval_episodes} episodes) after {tr['steps']} steps, {tr['wall_s'] / 60:.1f} min wall-clock"
+            f"{' (stopped by the clock)' if tr['stopped_by_clock'] else ''}"
+            f"{' (stopped by hand)' if tr.get('stopped_by_hand') else ''}: {row['verdict']}",
+            flush=True,
+        )
+        if tr.get("stopped_by_hand"):
+            print("stopped by hand: no further runs", flush=True)
+            break
     print("\nrun                     env                   steps   wall (min)  eval return      verdict")
     for r in results:
         ev = r["eval"]
