@@ -55,9 +55,9 @@ REACHER_DEMO_EPISODES = 640
 """Reacher's demonstrations: 640 episodes of 50 steps (32,000 frames; the target is placed at random in every
 episode, so the discriminator must see many targets). With 8 episodes it told the agent from the expert by where
 the target was (accuracy 0.95 after 35k steps, the policy no better than zero actions). Measured offline
-(a reward network trained 150 steps on zero-action stacks against the demos): the mean reward of demo stacks
-exceeded that of fresh expert episodes by 0.32 with 160 demos and by 0.16 with 640, i.e. it memorised fewer of
-the demos' targets."""
+(a reward network trained 150 steps on zero-action stacks against the demos, an early version of
+bench/reward_probe.py): the mean reward of demo stacks exceeded that of fresh expert episodes by 0.32 with 160
+demos and by 0.16 with 640, i.e. it memorised fewer of the demos' targets."""
 
 REACHER_ALGO = {"log_std_init": REACHER_LOG_STD_INIT, "standardize_rewards": True}
 """Reacher's learner settings (``algo:``): the small initial std above, and the rewards of each rollout
