@@ -48,3 +48,7 @@ def test_bad_arch_fails_with_the_valid_choices(tmp_path):
     assert proc.returncode == 2
     assert "invalid arch 'resnet': expected one of nature, impala, local, nonlocal" in proc.stderr
     assert not (tmp_path / "x").exists()
+    proc = run_rl("--log-std-init", "5", "--out", str(tmp_path / "y"), timeout=120)
+    assert proc.returncode == 2
+    assert "invalid log_std_init 5.0: expected a finite value in [-10, 2]" in proc.stderr
+    assert not (tmp_path / "y").exists()

@@ -74,11 +74,30 @@ class RLConfig:
             raise ConfigError(
                 f"invalid seed {self.seed!r} / threads {self.threads!r}: expected integers >= 0"
             )
+        self.learner_config()  # the learner's own checks (log_std_init, ...) at start-up, before any file
 
     @property
     def out_dir(self) -> Path:
         """The output folder as a Path."""
         return Path(self.out)
+
+    def learner_config(self):
+        """The :class:`~rm_discriminator.learner.LearnerConfig` of the run: plain RL on the environment's reward."""
+        from rm_discriminator.learner import LearnerConfig
+
+        return LearnerConfig(
+            variant="baseline",
+            arch=self.arch,
+            reward_mode="env",
+            k=self.k,
+            colors=self.colors,
+            c_max=self.c_max,
+            total_steps=self.steps,
+            log_std_init=self.log_std_init,
+            standardize_rewards=self.standardize_rewards,
+            device=self.device,
+            seed=self.seed,
+        )
 
 
 def train(cfg: RLConfig) -> Path:
@@ -86,7 +105,7 @@ def train(cfg: RLConfig) -> Path:
     import torch
 
     from rm_discriminator.checkpoint import restore_learner, save_learner
-    from rm_discriminator.learner import Collector, Learner, LearnerConfig, collect_rollout
+    from rm_discriminator.learner import Collector, Learner, collect_rollout
     from rm_msgs_py.runtime import set_random_seed
     from rm_sim.env import PixelEnv
 
@@ -96,19 +115,7 @@ def train(cfg: RLConfig) -> Path:
     out = cfg.out_dir
     out.mkdir(parents=True, exist_ok=True)
     ckpt = out / "checkpoint.safetensors"
-    learner_cfg = LearnerConfig(
-        variant="baseline",
-        arch=cfg.arch,
-        reward_mode="env",
-        k=cfg.k,
-        colors=cfg.colors,
-        c_max=cfg.c_max,
-        total_steps=cfg.steps,
-        log_std_init=cfg.log_std_init,
-        standardize_rewards=cfg.standardize_rewards,
-        device=cfg.device,
-        seed=cfg.seed,
-    )
+    learner_cfg = cfg.learner_config()
     first = PixelEnv(cfg.env, seed=cfg.seed, colors=cfg.colors)
     envs = [first] + [
         PixelEnv(cfg.env, seed=cfg.seed + e, colors=cfg.colors, share_renderer_with=first)
