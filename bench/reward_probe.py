@@ -119,7 +119,8 @@ def main(argv=None) -> int:
         return learner._to_device(x)
 
     demo_eval = tensor(demos.sample(min(len(demos), 600), np.random.default_rng(args.seed + 1)))
-    agent = tensor(groups[0.0]["stacks"])
+    inputs = {a: tensor(groups[a]["stacks"]) for a in args.alphas}  # converted once, scored at every report
+    agent = inputs[0.0]
     history = []
     for a in args.alphas:
         print(
@@ -132,9 +133,10 @@ def main(argv=None) -> int:
         stats = learner.discriminator_update(agent[idx], tensor(demos.sample(b, learner.rng)))
         if u % args.every and u != args.updates:
             continue
-        means = {a: float(learner.rewards(tensor(groups[a]["stacks"])).mean()) for a in args.alphas}
+        scored = {a: learner.rewards(inputs[a]).cpu().numpy() for a in args.alphas}
+        means = {a: float(scored[a].mean()) for a in args.alphas}
         pool = [a for a in args.alphas if a < 1]
-        r_sur = np.concatenate([learner.rewards(tensor(groups[a]["stacks"])).cpu().numpy() for a in pool])
+        r_sur = np.concatenate([scored[a] for a in pool])
         r_true = np.concatenate([groups[a]["rewards"] for a in pool])
         corr = (
             float(np.corrcoef(r_sur, r_true)[0, 1]) if r_sur.std() > 0 and r_true.std() > 0 else float("nan")
