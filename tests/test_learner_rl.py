@@ -23,7 +23,8 @@ def test_tiny_rl_run_writes_metrics_and_checkpoint_and_resumes(tmp_path):
     out = tmp_path / "rl"
     common = ["--env", "InvertedPendulum-v5", "--arch", "nature", "--k", "2", "--c-max", "16", "--envs", "2"]
     common += ["--device", "cpu", "--threads", "1", "--no-progress", "--out", str(out)]
-    proc = run_rl(*common, "--steps", "32", "--log-std-init", "-1.5", "--standardize-rewards")
+    flags = ["--log-std-init", "-1.5", "--standardize-rewards", "--gamma", "0.9", "--target-kl", "0.05"]
+    proc = run_rl(*common, "--steps", "32", *flags)
     assert proc.returncode == 0, proc.stderr
     lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert [m["charts/env_steps"] for m in lines] == [16.0, 32.0]
@@ -32,6 +33,7 @@ def test_tiny_rl_run_writes_metrics_and_checkpoint_and_resumes(tmp_path):
     assert meta["counters"] == {"iteration": 2, "env_steps": 32}
     assert meta["learner_config"]["reward_mode"] == "env" and meta["learner_config"]["arch"] == "nature"
     assert meta["learner_config"]["log_std_init"] == -1.5 and meta["learner_config"]["standardize_rewards"]
+    assert meta["ppo_config"]["gamma"] == 0.9 and meta["ppo_config"]["target_kl"] == 0.05
     # the evaluation command reads the step count of a plain-RL checkpoint from the learner's counter
     from rm_discriminator.evaluate import load_policy
 
@@ -52,3 +54,41 @@ def test_bad_arch_fails_with_the_valid_choices(tmp_path):
     assert proc.returncode == 2
     assert "invalid log_std_init 5.0: expected a finite value in [-10, 2]" in proc.stderr
     assert not (tmp_path / "y").exists()
+    proc = run_rl("--gamma", "1.5", "--out", str(tmp_path / "z"), timeout=120)
+    assert proc.returncode == 2
+    assert "PPOConfig.gamma=1.5: expected a value in [0, 1]" in proc.stderr
+    assert not (tmp_path / "z").exists()
+
+
+def test_ctrl_c_ends_the_run_with_a_line_that_says_how_to_resume(tmp_path):
+    import os
+    import signal
+    import time
+
+    out = tmp_path / "rl"
+    args = ["--env", "InvertedPendulum-v5", "--arch", "nature", "--k", "2", "--c-max", "16", "--envs", "1"]
+    args += ["--device", "cpu", "--threads", "1", "--no-progress", "--steps", "100000", "--out", str(out)]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "rm_discriminator.rl", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 300
+        metrics = out / "metrics.jsonl"
+        while not (metrics.exists() and metrics.read_text().count("\n") >= 2):
+            assert proc.poll() is None, proc.stderr.read()
+            assert time.monotonic() < deadline, "no two iterations within 300 s"
+            time.sleep(0.2)
+        os.kill(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err
+    assert f"interrupted: {out / 'checkpoint.safetensors'} holds the last finished iteration" in err
+    assert f"continue with --resume --out {out}" in err
+    # the metrics line of an iteration is written before its checkpoint: at least the first one is saved
+    assert read_meta(out / "checkpoint.safetensors")["counters"]["env_steps"] >= 16

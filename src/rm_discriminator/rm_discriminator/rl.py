@@ -14,11 +14,13 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from rm_discriminator.ppo import PPOConfig
 from rm_msgs_py.config import check_choice, parse_args, to_dict
 from rm_msgs_py.errors import ConfigError
 
@@ -47,6 +49,10 @@ class RLConfig:
     """Initial log standard deviation of the Gaussian policy (LearnerConfig.log_std_init)."""
     standardize_rewards: bool = False
     """Standardise each rollout's rewards before GAE (LearnerConfig.standardize_rewards)."""
+    gamma: float = PPOConfig.gamma
+    """Discount factor (PPOConfig.gamma)."""
+    target_kl: float | None = PPOConfig.target_kl
+    """Stop each PPO update early once a minibatch's approx-KL exceeds this (PPOConfig.target_kl); None: never."""
     seed: int = 0
     """Seed of the networks, the learner's RNGs and the environments (env e starts with seed + e)."""
     device: str = "auto"
@@ -75,6 +81,7 @@ class RLConfig:
                 f"invalid seed {self.seed!r} / threads {self.threads!r}: expected integers >= 0"
             )
         self.learner_config()  # the learner's own checks (log_std_init, ...) at start-up, before any file
+        self.ppo_config()
 
     @property
     def out_dir(self) -> Path:
@@ -99,6 +106,10 @@ class RLConfig:
             seed=self.seed,
         )
 
+    def ppo_config(self) -> PPOConfig:
+        """The run's :class:`~rm_discriminator.ppo.PPOConfig`: its defaults, with gamma and target_kl from here."""
+        return PPOConfig(gamma=self.gamma, target_kl=self.target_kl)
+
 
 def train(cfg: RLConfig) -> Path:
     """Train; returns the output folder."""
@@ -121,7 +132,7 @@ def train(cfg: RLConfig) -> Path:
         PixelEnv(cfg.env, seed=cfg.seed + e, colors=cfg.colors, share_renderer_with=first)
         for e in range(1, cfg.envs)
     ]
-    learner = Learner(learner_cfg, first.spec.action_dim)
+    learner = Learner(learner_cfg, first.spec.action_dim, cfg.ppo_config())
     if cfg.resume and ckpt.exists():
         restore_learner(ckpt, learner)
     collector = Collector(envs, k=cfg.k, seed=cfg.seed + 1000 * learner.iteration)
@@ -160,7 +171,17 @@ def train(cfg: RLConfig) -> Path:
 
 def main(argv: Sequence[str] | None = None) -> None:
     cfg = parse_args(RLConfig, argv, prog="python -m rm_discriminator.rl")
-    out = train(cfg)
+    try:
+        out = train(cfg)
+    except KeyboardInterrupt:  # Ctrl-C / kill -INT: the checkpoint of the last whole iteration is on disk
+        ckpt = cfg.out_dir / "checkpoint.safetensors"
+        print(
+            f"interrupted: {ckpt} holds the last finished iteration"
+            + ("" if ckpt.exists() else " (none finished yet: no checkpoint)")
+            + f"; continue with --resume --out {cfg.out}",
+            file=sys.stderr,
+        )
+        raise SystemExit(130) from None
     print(f"metrics: {out / 'metrics.jsonl'}\ncheckpoint: {out / 'checkpoint.safetensors'}")
 
 
