@@ -116,7 +116,7 @@ def main(argv=None) -> int:
     learner = Learner(cfg, get_spec(args.env).action_dim)
 
     def tensor(x: np.ndarray) -> torch.Tensor:
-        return learner._to_device(x)
+        return learner.to_device(x)
 
     demo_eval = tensor(demos.sample(min(len(demos), 600), np.random.default_rng(args.seed + 1)))
     inputs = {a: tensor(groups[a]["stacks"]) for a in args.alphas}  # converted once, scored at every report

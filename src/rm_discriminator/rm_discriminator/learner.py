@@ -374,7 +374,9 @@ class Learner:
     def _autocast(self):
         return autocast_context(self.device, self.config.autocast_bf16)
 
-    def _to_device(self, stacks: np.ndarray) -> torch.Tensor:
+    def to_device(self, stacks: np.ndarray) -> torch.Tensor:
+        """``(N, C*k, 84, 84)`` uint8 stacked states as a uint8 tensor on the learner's device, in the networks'
+        memory format (channels_last when configured); the networks scale pixels themselves."""
         x = torch.from_numpy(np.ascontiguousarray(stacks)).to(self.device, non_blocking=True)
         if self.config.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
@@ -383,7 +385,7 @@ class Learner:
     @torch.no_grad()
     def act(self, stacks: np.ndarray, deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Actions for ``(N, C*k, 84, 84)`` uint8 stacked states: ``(actions (N, A) float32, log_probs (N,))``."""
-        obs = self._to_device(stacks)
+        obs = self.to_device(stacks)
         self.actor.eval()
         with self._autocast():
             action, logp = self.actor.act(obs, deterministic=deterministic, generator=self.device_generator)
@@ -462,8 +464,8 @@ class Learner:
         t_len, n_envs = rollout.num_steps, rollout.num_envs
         m = rollout.num_transitions
         stack_shape = rollout.obs.shape[2:]
-        obs = self._to_device(rollout.obs.reshape(m, *stack_shape))  # (M, C*k, 84, 84) uint8
-        next_obs = self._to_device(rollout.next_obs.reshape(m, *stack_shape))  # (M, C*k, 84, 84) uint8
+        obs = self.to_device(rollout.obs.reshape(m, *stack_shape))  # (M, C*k, 84, 84) uint8
+        next_obs = self.to_device(rollout.next_obs.reshape(m, *stack_shape))  # (M, C*k, 84, 84) uint8
         actions = torch.as_tensor(rollout.actions.reshape(m, -1), dtype=torch.float32, device=self.device)
         old_log_prob = torch.as_tensor(rollout.log_probs.reshape(m), dtype=torch.float32, device=self.device)
         terminated = torch.as_tensor(rollout.terminated, dtype=torch.bool, device=self.device)  # (T, N)
@@ -492,7 +494,7 @@ class Learner:
                 for _ in range(cfg.d_max):
                     b = min(cfg.disc_batch_size, m)
                     idx = torch.from_numpy(self.rng.choice(m, size=b, replace=False)).to(self.device)
-                    expert = self._to_device(
+                    expert = self.to_device(
                         _check_expert(expert_sampler.sample(b, self.rng), b, stack_shape)
                     )
                     for k_, v_ in self.discriminator_update(next_obs[idx], expert).items():

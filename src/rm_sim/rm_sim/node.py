@@ -353,7 +353,7 @@ class SimNode(Node):
         if key != (slot.ep, slot.t):  # a reset request overtook it
             self._ignore(index, slot, key)
             return
-        frame, reward, terminated, truncated, _ = slot.env.step(action)
+        frame, reward, terminated, truncated, _ = slot.env.step_checked(action)  # checked on arrival
         status = "terminated" if terminated else "truncated" if truncated else "running"
         with self._lock:
             self.counters["actions_applied"] += 1
