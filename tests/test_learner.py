@@ -92,6 +92,20 @@ def test_update_runs_for_every_variant_and_changes_every_network(variant):
     assert actions.shape == (N, ACTION_DIM) and logp.shape == (N,)
 
 
+def test_num_updates_counts_the_updates_taken_when_target_kl_stops_ppo_early():
+    cfg = tiny_config(g_max=40, t_max=2)
+    full = Learner(cfg, ACTION_DIM, tiny_ppo()).update(random_rollout(1), random_sampler(2))
+    assert full["ppo/num_updates"] == 80.0 and full["ppo/early_stopped"] == 0.0
+    ppo = PPOConfig(minibatch_size=8, learning_rate=3e-2, target_kl=1e-4)
+    learner = Learner(cfg, ACTION_DIM, ppo)
+    rollout = random_rollout(1)
+    for t in range(T):  # on-policy actions and log-probs: the first minibatch's KL is 0, later ones grow
+        rollout.actions[t], rollout.log_probs[t] = learner.act(rollout.obs[t])
+    stopped = learner.update(rollout, random_sampler(2))
+    assert stopped["ppo/early_stopped"] > 0.0
+    assert 1.0 <= stopped["ppo/num_updates"] < 80.0
+
+
 @pytest.mark.parametrize("mode", ["env", "constant"])
 def test_plain_rl_and_constant_reward_modes_train_no_discriminator(mode):
     learner = Learner(

@@ -534,7 +534,9 @@ class Learner:
         for k_, v_ in sums.items():
             denom = cfg.t_max if k_.startswith("ppo/") else max(n_disc, 1)
             metrics[k_] = v_ / denom
-        metrics["ppo/num_updates"] = float(cfg.t_max * g_max)
+        # the minibatch updates actually taken over the t_max rounds (fewer than t_max * g_max after an early stop
+        # on target_kl); ppo/early_stopped is the fraction of rounds that stopped early
+        metrics["ppo/num_updates"] = sums.get("ppo/num_updates", 0.0)
         metrics.update(reward_stats(rewards))
         env_r = torch.as_tensor(rollout.env_rewards, dtype=torch.float32)
         metrics["charts/env_reward_mean"] = float(env_r.mean())
