@@ -248,13 +248,6 @@ class PixelEnv:
             )
         return np.minimum(np.maximum(a, self._low), self._high)  # = np.clip, without its wrapper overhead
 
-    def _require_episode(self) -> None:
-        if self.done:
-            raise EpisodeOverError(
-                f"step() on {self.spec.env_id} with no running episode "
-                f"({'no reset yet' if self.episode_count == 0 else 'the episode ended'}): call reset() first"
-            )
-
     def step(self, action) -> tuple[np.ndarray | None, float, bool, bool, dict]:
         """Apply ``action`` (clipped to the action space) for ``frame_skip`` MuJoCo steps; ActionError for an
         action that :meth:`check_action` rejects, EpisodeOverError when no episode is running."""
@@ -264,7 +257,11 @@ class PixelEnv:
         """:meth:`step` for an action that :meth:`check_action` has returned (the node checks each action
         before it accepts it for a frame, so the hot path does not check it twice). Raises
         EpisodeOverError like :meth:`step`."""
-        self._require_episode()
+        if self.done:
+            raise EpisodeOverError(
+                f"step() on {self.spec.env_id} with no running episode "
+                f"({'no reset yet' if self.episode_count == 0 else 'the episode ended'}): call reset() first"
+            )
         before = self._task.before_step(self.data)
         self.data.ctrl[:] = a
         mujoco.mj_step(self.model, self.data, nstep=self.spec.frame_skip)
