@@ -115,11 +115,9 @@ def main(argv=None) -> int:
     )
     learner = Learner(cfg, get_spec(args.env).action_dim)
 
-    def tensor(x: np.ndarray) -> torch.Tensor:
-        return learner.to_device(x)
-
-    demo_eval = tensor(demos.sample(min(len(demos), 600), np.random.default_rng(args.seed + 1)))
-    inputs = {a: tensor(groups[a]["stacks"]) for a in args.alphas}  # converted once, scored at every report
+    demo_eval = learner.to_device(demos.sample(min(len(demos), 600), np.random.default_rng(args.seed + 1)))
+    # converted once, scored at every report
+    inputs = {a: learner.to_device(groups[a]["stacks"]) for a in args.alphas}
     agent = inputs[0.0]
     history = []
     for a in args.alphas:
@@ -130,7 +128,7 @@ def main(argv=None) -> int:
     for u in range(1, args.updates + 1):
         b = min(cfg.disc_batch_size, len(agent))
         idx = torch.from_numpy(learner.rng.choice(len(agent), size=b, replace=False))
-        stats = learner.discriminator_update(agent[idx], tensor(demos.sample(b, learner.rng)))
+        stats = learner.discriminator_update(agent[idx], learner.to_device(demos.sample(b, learner.rng)))
         if u % args.every and u != args.updates:
             continue
         scored = {a: learner.rewards(inputs[a]).cpu().numpy() for a in args.alphas}
