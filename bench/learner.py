@@ -1,30 +1,42 @@
 """Learner throughput: env-steps/s of learner work for one full Algorithm-1 iteration, per variant, on CPU.
 
     python bench/learner.py [--variants baseline,rm-l-l,rm-l-nl,rm-nl-nl] [--modes fp32,cl,cl+bf16]
-                            [--threads 2] [--c-max 1024] [--repeats 1] [--json]
+                            [--threads 2] [--c-max 1024] [--repeats 1] [--json] [--baseline-rev REV]
 
 One iteration = everything :meth:`rm_discriminator.learner.Learner.update` does on a rollout of ``c_max``
 transitions with the defaults of LearnerConfig and PPOConfig (paper / ppo-gail-pytorch): V(s_t) over the rollout,
 t_max = 1 round of (d_max = 4 discriminator updates on 128 agent + 128 expert stacks with the gradient penalty,
 the surrogate reward over the rollout, GAE, g_max = 32 PPO minibatch updates of 128 = 4 epochs). env-steps/s =
 c_max / the iteration's wall-clock time. The data are random uint8 stacks (the cost does not depend on the pixels).
+Each row also gives the iteration's phases (``time/*`` of Learner.update: values, discriminator updates with the
+gradient penalty, rewards, GAE, PPO minibatches) and what the learner node adds after it: serialising the
+policy's weights for publishing, and writing a checkpoint.
 
 The FLOPs of an iteration are counted by ``torch.utils.flop_counter.FlopCounterMode`` (2 x multiply-adds, convs
 and matmuls incl. backward and the gradient penalty's double backward; elementwise ops not counted) on one of
 each kind of step, multiplied by how many the iteration does; the achieved FLOP/s is compared with the
 machine's matmul peak measured in the same run (2048^2 fp32 and bf16 matmuls). Modes: ``fp32`` = float32 in
-NCHW layout; ``cl`` = float32 in channels_last layout (the learner's default, LearnerConfig.channels_last);
-``bf16`` = NCHW with bf16 autocast for the policy/value passes (the discriminator and its gradient penalty stay
-fp32); ``cl+bf16`` = channels_last with that autocast. Every mode of a variant is timed in the same process, interleaved
-across repeats, so the ratios between modes are comparable even on a loaded machine.
+NCHW layout; ``cl`` = float32 in channels_last layout; ``bf16`` = NCHW with bf16 autocast of every network pass;
+``cl+bf16`` = channels_last with that autocast (``precision: auto`` picks it where the CPU computes bf16
+natively). Every mode of a variant is timed in the same process, interleaved across repeats, so the ratios
+between modes hold up on a loaded machine. The bf16 check compares the PPO gradients and the discriminator's
+gradients (loss + gradient penalty) under bf16 autocast with fp32 ones on the same weights and data.
+
+``--baseline-rev REV`` also times the code of git revision REV (a temporary git worktree) with ITS
+bench/learner.py, alternating old and current processes ``--repeats`` times, and prints old / current per
+variant and mode: the speed-up of the code since REV, measured side by side on this machine.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -33,10 +45,10 @@ from torch.utils.flop_counter import FlopCounterMode
 from rm_discriminator.learner import Learner, LearnerConfig, Rollout, StackSampler
 from rm_discriminator.ppo import PPOConfig
 
-MODES = {"fp32": (False, False), "bf16": (False, True), "cl+bf16": (True, True), "cl": (True, False)}
-"""Mode name -> (channels_last, bf16 autocast of the policy/value passes)."""
-TARGETS = {"baseline": 150.0, "rm-nl-nl": 60.0}
-"""Issue 5's targets on 2 cores (env-steps/s)."""
+MODES = {"fp32": (False, "fp32"), "bf16": (False, "bf16"), "cl+bf16": (True, "bf16"), "cl": (True, "fp32")}
+"""Mode name -> (channels_last, LearnerConfig.precision)."""
+REPO = Path(__file__).resolve().parents[1]
+PACKAGES = ("rm_msgs_py", "rm_sim", "rm_policy", "rm_discriminator")
 ACTION_DIM = 3  # Hopper-v5
 
 
@@ -108,39 +120,185 @@ def iteration_flops(learner: Learner, rollout: Rollout, sampler: StackSampler) -
     return total
 
 
+def _cosine_and_rel(g32: torch.Tensor, g16: torch.Tensor) -> tuple[float, float]:
+    return (
+        float(torch.nn.functional.cosine_similarity(g32, g16, dim=0)),
+        float((g16 - g32).norm() / g32.norm()),
+    )
+
+
 def bf16_gradient_agreement(variant: str, k: int, batch: int = 64) -> dict[str, float]:
-    """Cosine similarity and relative norm difference of the PPO loss gradients, bf16 autocast vs fp32, on one
-    minibatch (same weights, same data): how much bf16 changes what PPO would learn from it."""
+    """Cosine similarity and relative norm difference of the gradients, bf16 autocast vs fp32, on one minibatch
+    (same weights, same data): PPO's loss for the actor and critic, and the discriminator's loss with its
+    gradient penalty (same interpolation coefficients)."""
+    from torch.nn.utils import parametrize
+
+    from rm_discriminator.gail import discriminator_loss, gradient_penalty
     from rm_discriminator.ppo import policy_loss, value_loss
     from rm_policy.nets import autocast_context
 
     learner = Learner(LearnerConfig(variant=variant, k=k, device="cpu"), ACTION_DIM, PPOConfig())
     rollout = make_rollout(batch, k, seed=3)
     obs = torch.from_numpy(rollout.obs[:, 0])
+    expert = torch.from_numpy(make_rollout(batch, k, seed=4).obs[:, 0])
     actions = torch.from_numpy(rollout.actions[:, 0])
     adv = torch.randn(batch, generator=torch.Generator().manual_seed(0))
     ret = torch.randn(batch, generator=torch.Generator().manual_seed(1))
     with torch.no_grad():
         old = learner.actor.dist(obs).log_prob(actions).sum(-1) + 0.05
+    nets = [("actor", learner.actor), ("critic", learner.critic)]
+    if learner.disc is not None:
+        nets.append(("disc", learner.disc))
+        learner.disc.eval()  # the same spectral-norm estimate in both passes (no power iteration)
     grads = {}
     for bf16 in (False, True):
-        learner.actor.zero_grad(set_to_none=True)
-        learner.critic.zero_grad(set_to_none=True)
+        for _, mod in nets:
+            mod.zero_grad(set_to_none=True)
         with autocast_context("cpu", bf16):
             logp = learner.actor.dist(obs).log_prob(actions).sum(-1)
             v = learner.critic(obs)
         loss = policy_loss(logp.float(), old, adv, 0.2)[0] + value_loss(v.float(), ret)
+        if learner.disc is not None:
+            with parametrize.cached(), autocast_context("cpu", bf16):
+                logits = learner.disc(torch.cat([obs, expert]))
+                d_loss, _ = discriminator_loss(logits[:batch], logits[batch:], 0.001)
+                gp, _ = gradient_penalty(
+                    learner.disc, expert, obs, generator=torch.Generator().manual_seed(2)
+                )
+            loss = loss + d_loss + 10.0 * gp
         loss.backward()
         grads[bf16] = {
             name: torch.cat([p.grad.flatten() for p in mod.parameters() if p.grad is not None])
-            for name, mod in (("actor", learner.actor), ("critic", learner.critic))
+            for name, mod in nets
         }
     out = {}
-    for name in ("actor", "critic"):
-        g32, g16 = grads[False][name], grads[True][name]
-        out[f"{name}_cosine"] = float(torch.nn.functional.cosine_similarity(g32, g16, dim=0))
-        out[f"{name}_rel_norm_diff"] = float((g16 - g32).norm() / g32.norm())
+    for name, _ in nets:
+        out[f"{name}_cosine"], out[f"{name}_rel_norm_diff"] = _cosine_and_rel(
+            grads[False][name], grads[True][name]
+        )
     return out
+
+
+def node_phases(learner: Learner, tmp: Path) -> dict[str, float]:
+    """What the learner node does after an update: serialise the policy's weights for publishing, write a
+    checkpoint of the whole learner (seconds of each)."""
+    from rm_discriminator.checkpoint import save_learner
+    from rm_msgs_py.convert import weights_to_msg
+
+    t0 = time.perf_counter()
+    weights_to_msg(learner.policy_state_dict(), learner.iteration, {"variant": learner.config.variant})
+    t1 = time.perf_counter()
+    save_learner(tmp / "checkpoint", learner)
+    t2 = time.perf_counter()
+    return {"time/publish_weights_s": t1 - t0, "time/checkpoint_s": t2 - t1}
+
+
+def measure(args: argparse.Namespace, modes: list[str]) -> dict:
+    """Time every variant x mode of this checkout; the rows and the machine's peaks."""
+    torch.set_num_threads(args.threads)
+    peak_fp32 = matmul_peak(torch.float32)
+    peak_bf16 = matmul_peak(torch.bfloat16)
+    rows = []
+    variants = [v for v in args.variants.split(",") if v]
+    for variant in variants:
+        learners, times, phases = {}, {}, {}
+        rollout = make_rollout(args.c_max, args.k)
+        sampler = StackSampler(make_rollout(256, args.k, seed=1).obs[:, 0])
+        for mode in modes:
+            cl, precision = MODES[mode]
+            cfg = LearnerConfig(
+                variant=variant,
+                k=args.k,
+                c_max=args.c_max,
+                d_max=args.d_max,
+                device="cpu",
+                channels_last=cl,
+                precision=precision,
+            )
+            learners[mode] = Learner(cfg, ACTION_DIM, PPOConfig())
+            times[mode] = []
+        flops = iteration_flops(learners[modes[0]], rollout, sampler)
+        for _ in range(args.warmup):
+            for mode in modes:
+                learners[mode].update(rollout, sampler)
+        for _ in range(args.repeats):
+            for mode in modes:
+                t0 = time.perf_counter()
+                metrics = learners[mode].update(rollout, sampler)
+                times[mode].append(time.perf_counter() - t0)
+                if times[mode][-1] == min(times[mode]):
+                    phases[mode] = {k: v for k, v in metrics.items() if k.startswith("time/")}
+                print(f"  {variant} {mode}: {times[mode][-1]:.2f} s/iteration", file=sys.stderr, flush=True)
+        with tempfile.TemporaryDirectory() as tmp:
+            for mode in modes:
+                phases[mode].update(node_phases(learners[mode], Path(tmp)))
+        for mode in modes:
+            best = min(times[mode])
+            rows.append(
+                {
+                    "variant": variant,
+                    "mode": mode,
+                    "seconds_per_iteration": best,
+                    "env_steps_per_s": args.c_max / best,
+                    "gflop_per_iteration": flops / 1e9,
+                    "gflop_per_s": flops / best / 1e9,
+                    "fraction_of_fp32_peak": flops / best / peak_fp32,
+                    "fraction_of_bf16_peak": flops / best / peak_bf16,
+                    "speedup_vs_first_mode": min(times[modes[0]]) / best,
+                    "phases": phases[mode],
+                }
+            )
+    agreement = {}
+    if not args.no_bf16_check:
+        agreement = {v: bf16_gradient_agreement(v, args.k) for v in variants}
+    return {
+        "peak_fp32_gflop_s": peak_fp32 / 1e9,
+        "peak_bf16_gflop_s": peak_bf16 / 1e9,
+        "rows": rows,
+        "bf16_gradient_agreement": agreement,
+    }
+
+
+def _run_json(src: Path, script: Path, argv: list[str]) -> dict:
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(str(src / p) for p in PACKAGES))
+    out = subprocess.run(
+        [sys.executable, str(script), *argv, "--json"], env=env, check=True, capture_output=True, text=True
+    )
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def compare_with_rev(args: argparse.Namespace, modes: list[str]) -> None:
+    """Alternate processes of REV's bench and this one's; print old / current per variant and mode."""
+    common = ["--variants", args.variants, "--modes", ",".join(modes), "--threads", str(args.threads)]
+    common += ["--c-max", str(args.c_max), "--d-max", str(args.d_max), "--k", str(args.k), "--no-bf16-check"]
+    with tempfile.TemporaryDirectory() as tmp:
+        tree = Path(tmp) / "baseline"
+        subprocess.run(
+            ["git", "-C", str(REPO), "worktree", "add", "--detach", str(tree), args.baseline_rev],
+            check=True,
+            capture_output=True,
+        )
+        try:
+            best: dict[tuple[str, str, str], float] = {}
+            for r in range(args.repeats):
+                for label, src in (("old", tree), ("new", REPO)):
+                    res = _run_json(src / "src", src / "bench" / "learner.py", common + ["--repeats", "1"])
+                    for row in res["rows"]:
+                        key = (label, row["variant"], row["mode"])
+                        best[key] = min(best.get(key, float("inf")), row["seconds_per_iteration"])
+                    print(f"  round {r + 1}: {label} done", file=sys.stderr, flush=True)
+        finally:
+            subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(tree)], check=False)
+    print(
+        f"side by side with {args.baseline_rev} (best of {args.repeats} alternating processes, s/iteration):"
+    )
+    print(f"{'variant':10} {'mode':8} {'old':>8} {'new':>8} {'speed-up':>9}")
+    for variant in [v for v in args.variants.split(",") if v]:
+        for mode in modes:
+            old, new = best.get(("old", variant, mode)), best.get(("new", variant, mode))
+            if old is None or new is None:
+                continue
+            print(f"{variant:10} {mode:8} {old:8.2f} {new:8.2f} {old / new:8.2f}x")
 
 
 def main() -> None:
@@ -159,99 +317,47 @@ def main() -> None:
     )
     parser.add_argument("--k", type=int, default=4)
     parser.add_argument("--repeats", type=int, default=1, help="timed iterations per variant and mode")
+    parser.add_argument("--warmup", type=int, default=0, help="untimed iterations per variant and mode first")
     parser.add_argument("--json", action="store_true", help="print the rows as JSON")
     parser.add_argument("--no-bf16-check", action="store_true", help="skip the bf16 vs fp32 gradient check")
+    parser.add_argument("--baseline-rev", default="", help="also time git revision REV, side by side")
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
     modes = [m for m in args.modes.split(",") if m]
     for m in modes:
         if m not in MODES:
             parser.error(f"unknown mode {m!r}: expected one of {', '.join(MODES)}")
-
-    peak_fp32 = matmul_peak(torch.float32)
-    peak_bf16 = matmul_peak(torch.bfloat16)
-    rows = []
-    for variant in [v for v in args.variants.split(",") if v]:
-        learners, times = {}, {}
-        rollout = make_rollout(args.c_max, args.k)
-        sampler = StackSampler(make_rollout(256, args.k, seed=1).obs[:, 0])
-        for mode in modes:
-            cl, bf16 = MODES[mode]
-            cfg = LearnerConfig(
-                variant=variant,
-                k=args.k,
-                c_max=args.c_max,
-                d_max=args.d_max,
-                device="cpu",
-                channels_last=cl,
-                autocast_bf16=bf16,
-            )
-            learners[mode] = Learner(cfg, ACTION_DIM, PPOConfig())
-            times[mode] = []
-        flops = iteration_flops(learners[modes[0]], rollout, sampler)
-        for _ in range(args.repeats):
-            for mode in modes:
-                t0 = time.perf_counter()
-                learners[mode].update(rollout, sampler)
-                times[mode].append(time.perf_counter() - t0)
-                print(f"  {variant} {mode}: {times[mode][-1]:.1f} s/iteration", file=sys.stderr, flush=True)
-        for mode in modes:
-            best = min(times[mode])
-            rows.append(
-                {
-                    "variant": variant,
-                    "mode": mode,
-                    "seconds_per_iteration": best,
-                    "env_steps_per_s": args.c_max / best,
-                    "gflop_per_iteration": flops / 1e9,
-                    "gflop_per_s": flops / best / 1e9,
-                    "fraction_of_fp32_peak": flops / best / peak_fp32,
-                    "fraction_of_bf16_peak": flops / best / peak_bf16,
-                    "speedup_vs_first_mode": min(times[modes[0]]) / best,
-                    "target_env_steps_per_s": TARGETS.get(variant),
-                }
-            )
-    agreement = {}
-    if not args.no_bf16_check:
-        agreement = {
-            v: bf16_gradient_agreement(v, args.k) for v in [v for v in args.variants.split(",") if v]
-        }
+    if args.baseline_rev:
+        compare_with_rev(args, modes)
+        return
+    res = measure(args, modes)
     if args.json:
-        print(
-            json.dumps(
-                {
-                    "peak_fp32_gflop_s": peak_fp32 / 1e9,
-                    "peak_bf16_gflop_s": peak_bf16 / 1e9,
-                    "rows": rows,
-                    "bf16_gradient_agreement": agreement,
-                }
-            )
-        )
+        print(json.dumps(res))
         return
     print(
-        f"threads={args.threads} c_max={args.c_max} d_max={args.d_max} k={args.k}  matmul peak: fp32 {peak_fp32 / 1e9:.1f} GFLOP/s, "
-        f"bf16 {peak_bf16 / 1e9:.1f} GFLOP/s"
+        f"threads={args.threads} c_max={args.c_max} d_max={args.d_max} k={args.k}  matmul peak: "
+        f"fp32 {res['peak_fp32_gflop_s']:.1f} GFLOP/s, bf16 {res['peak_bf16_gflop_s']:.1f} GFLOP/s"
     )
-    head = f"{'variant':10} {'mode':8} {'s/iter':>8} {'steps/s':>8} {'GFLOP/it':>9} {'GFLOP/s':>8} {'%fp32pk':>8} {'x':>5} target"
-    print(head)
-    for r in rows:
-        target = r["target_env_steps_per_s"]
-        verdict = (
-            ""
-            if target is None
-            else f">= {target:.0f} {'met' if r['env_steps_per_s'] >= target else 'MISSED'}"
-        )
+    print(
+        f"{'variant':10} {'mode':8} {'s/iter':>8} {'steps/s':>8} {'GFLOP/it':>9} {'GFLOP/s':>8} {'%fp32pk':>8} "
+        f"{'%bf16pk':>8} {'x':>5}"
+    )
+    for r in res["rows"]:
         print(
             f"{r['variant']:10} {r['mode']:8} {r['seconds_per_iteration']:8.2f} {r['env_steps_per_s']:8.1f} "
             f"{r['gflop_per_iteration']:9.1f} {r['gflop_per_s']:8.1f} {100 * r['fraction_of_fp32_peak']:7.1f}% "
-            f"{r['speedup_vs_first_mode']:5.2f} {verdict}"
+            f"{100 * r['fraction_of_bf16_peak']:7.1f}% {r['speedup_vs_first_mode']:5.2f}"
         )
-    for variant, a in agreement.items():
-        print(
-            f"bf16 vs fp32 PPO gradients ({variant}, one minibatch of 64): actor cosine {a['actor_cosine']:.4f} "
-            f"(rel. diff {a['actor_rel_norm_diff']:.3f}), critic cosine {a['critic_cosine']:.4f} "
-            f"(rel. diff {a['critic_rel_norm_diff']:.3f})"
+    print("phases of the best iteration (seconds):")
+    for r in res["rows"]:
+        text = "  ".join(f"{k[5:-2]} {v:.3f}" for k, v in r["phases"].items())
+        print(f"  {r['variant']:10} {r['mode']:8} {text}")
+    for variant, a in res["bf16_gradient_agreement"].items():
+        text = ", ".join(
+            f"{name} cosine {a[name + '_cosine']:.5f} (rel. diff {a[name + '_rel_norm_diff']:.4f})"
+            for name in ("actor", "critic", "disc")
+            if name + "_cosine" in a
         )
+        print(f"bf16 vs fp32 gradients ({variant}, one minibatch of 64): {text}")
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@ discriminator separating expert from agent stacks, and the in-process collector 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -131,10 +132,26 @@ def test_same_seed_same_result_different_seed_different_result():
     ma = a.update(rollout, sampler)
     mb = b.update(rollout, sampler)
     assert torch.equal(flat_params(a), flat_params(b))
-    assert {k: v for k, v in ma.items() if not k.startswith("charts/learner")} == {
-        k: v for k, v in mb.items() if not k.startswith("charts/learner")
+    timing = ("charts/learner", "time/")
+    assert {k: v for k, v in ma.items() if not k.startswith(timing)} == {
+        k: v for k, v in mb.items() if not k.startswith(timing)
     }
     np.testing.assert_array_equal(a.act(rollout.obs[0])[0], b.act(rollout.obs[0])[0])
+    assert {"time/values_s", "time/disc_s", "time/rewards_s", "time/gae_s", "time/ppo_s"} <= set(ma)
+
+
+def test_values_given_by_the_collector_give_the_same_update():
+    rollout, sampler = random_rollout(1), random_sampler(2)
+    a = Learner(tiny_config(seed=3), ACTION_DIM, tiny_ppo())
+    b = Learner(tiny_config(seed=3), ACTION_DIM, tiny_ppo())
+    t_len, n = rollout.obs.shape[:2]
+    values = a.values(a.to_device(rollout.obs.reshape(t_len * n, *rollout.obs.shape[2:])))
+    given = dataclasses.replace(rollout, values=values.view(t_len, n).numpy())
+    a.update(given, sampler)
+    b.update(rollout, sampler)
+    torch.testing.assert_close(flat_params(a), flat_params(b), rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match=r"Rollout.values: .* expected shape \(\d+, \d+\)"):
+        dataclasses.replace(rollout, values=np.zeros((t_len + 1, n), np.float32))
 
 
 def test_discriminator_separates_expert_from_agent_on_a_toy_dataset():

@@ -153,11 +153,11 @@ def test_config_errors_name_field_value_and_expectation():
 # ----------------------------------------------------------------------------------------------- update loop
 
 
-def _setup(seed: int, cfg: PPOConfig, n: int = 96, obs_dim: int = 5, act_dim: int = 2):
+def _setup(seed: int, cfg: PPOConfig, n: int = 96, obs_dim: int = 5, act_dim: int = 2, bf16: bool = False):
     torch.manual_seed(seed)
     actor = Actor(MLPEncoder(obs_dim), act_dim)
     critic = Critic(MLPEncoder(obs_dim))
-    ppo = PPO(actor, critic, *PPO.make_optimizers(actor, critic, cfg), cfg)
+    ppo = PPO(actor, critic, *PPO.make_optimizers(actor, critic, cfg), cfg, autocast_bf16=bf16)
     data = torch.Generator().manual_seed(1234)
     obs = torch.randn(n, obs_dim, generator=data)
     actions = torch.randn(n, act_dim, generator=data)
@@ -253,11 +253,18 @@ def test_advantage_sign_moves_log_prob_the_right_way():
     assert delta[:48].mean() > 0 > delta[48:].mean()
 
 
-def test_autocast_bf16_update_runs_and_is_finite():
-    cfg = PPOConfig(minibatch_size=32, update_epochs=1, autocast_bf16=True)
-    ppo, batch = _setup(0, cfg)
-    m = ppo.update(batch, torch.Generator().manual_seed(0))
-    assert all(math.isfinite(v) for k, v in m.items() if k != "ppo/explained_variance")
+def test_bf16_update_stays_close_to_fp32():
+    cfg = PPOConfig(minibatch_size=32, update_epochs=1)
+    runs = {}
+    for bf16 in (False, True):
+        ppo, batch = _setup(0, cfg, bf16=bf16)
+        start = _params(ppo)
+        runs[bf16] = (ppo.update(batch, torch.Generator().manual_seed(0)), _params(ppo) - start)
+    (m32, step32), (m16, step16) = runs[False], runs[True]
+    for key in ("ppo/policy_loss", "ppo/value_loss", "ppo/entropy"):
+        assert m16[key] == pytest.approx(m32[key], rel=0.02, abs=2e-3), key
+    # the parameter step of the bf16 update points the same way as the fp32 one
+    assert torch.nn.functional.cosine_similarity(step32, step16, dim=0) > 0.99
 
 
 def test_bad_batch_is_a_clear_error():

@@ -26,6 +26,7 @@ limit) bootstraps from ``V(s^k_{t+1})`` of the true final stacked state (``Rollo
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections.abc import Sequence
@@ -39,10 +40,10 @@ from torch.nn.utils import parametrize
 from rm_discriminator import distributed
 from rm_discriminator.gail import discriminator_loss, gradient_penalty, reward_stats, surrogate_reward
 from rm_discriminator.ppo import PPO, PPOConfig, compute_gae, normalize
-from rm_msgs_py.config import check_choice, to_dict
+from rm_msgs_py.config import check_choice
 from rm_msgs_py.errors import ConfigError
 from rm_msgs_py.runtime import resolve_device
-from rm_policy.nets import autocast_context, configure_speed
+from rm_policy.nets import PRECISIONS, autocast_context, configure_speed, resolve_precision
 from rm_policy.variants import ARCHS, VARIANTS, build_actor, build_critic, build_discriminator
 
 __all__ = [
@@ -113,9 +114,9 @@ class LearnerConfig:
     (ppo-gail-pytorch lr_schedule: linear); also the budget of the run_system default."""
     eval_batch_size: int = 256
     """Chunk size of the no-grad passes over a rollout (values, rewards): memory only, no effect on results."""
-    autocast_bf16: bool = False
-    """bfloat16 autocast for the policy/value passes (PPO and acting). Off by default: bench/learner.py
-    measures what it buys; the discriminator and its gradient penalty always run in float32."""
+    precision: str = "auto"
+    """Arithmetic of every network pass: auto (bf16 autocast where the device computes bf16 natively: CPUs with
+    AMX or AVX512-BF16, CUDA GPUs; else fp32), fp32, or bf16. Parameters, losses and optimiser steps stay fp32."""
     channels_last: bool = True
     """channels_last (NHWC) memory format for the networks and their inputs: the same float32 arithmetic, laid out
     for oneDNN's fast CPU kernels. Measured by bench/learner.py (2 threads, c_max 256, quiet machine): baseline
@@ -151,6 +152,7 @@ class LearnerConfig:
                 )
         check_choice("colors", self.colors, (1, 3))
         check_choice("device", self.device, ("auto", "cpu", "cuda"))
+        check_choice("precision", self.precision, PRECISIONS)
         for name in ("k", "c_max", "t_max", "disc_batch_size", "total_steps", "eval_batch_size"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"invalid {name} {getattr(self, name)!r}: expected an integer >= 1")
@@ -239,6 +241,9 @@ class Rollout:
     """``(T, N)`` bool: the episode was cut by the time limit at ``s_{t+1}`` (bootstrap from its value)."""
     env_rewards: np.ndarray
     """``(T, N)`` float32 true rewards: monitoring only, except in reward_mode env."""
+    values: np.ndarray | None = None
+    """``(T, N)`` float32 ``V(s^k_t)`` under the critic that the update starts from, computed during collection
+    (the critic does not change then); None: :meth:`Learner.update` computes them."""
 
     def __post_init__(self) -> None:
         if self.obs.ndim != 5 or self.obs.dtype != np.uint8:
@@ -255,6 +260,8 @@ class Rollout:
             "truncated": ((t, n), None),
             "env_rewards": ((t, n), None),
         }
+        if self.values is not None:
+            expected["values"] = ((t, n), None)
         for name, (shape, dtype) in expected.items():
             arr = getattr(self, name)
             if tuple(arr.shape) != tuple(shape) or (dtype is not None and arr.dtype != dtype):
@@ -337,8 +344,11 @@ class Learner:
         self.disc_optimizer = (
             torch.optim.Adam(self.disc.parameters(), lr=config.disc_lr) if self.disc else None
         )
-        self.ppo_config = PPOConfig(**{**to_dict(self.ppo_config), "autocast_bf16": config.autocast_bf16})
-        self.ppo = PPO(self.actor, self.critic, self.actor_optimizer, self.critic_optimizer, self.ppo_config)
+        self.bf16 = resolve_precision(config.precision, self.device)
+        """Whether the network passes autocast to bfloat16 (``config.precision`` resolved on this device)."""
+        self.ppo = PPO(
+            self.actor, self.critic, self.actor_optimizer, self.critic_optimizer, self.ppo_config, self.bf16
+        )
         # explicit RNGs: numpy for minibatch / expert sampling, torch (CPU) for PPO permutations, torch (device)
         # for the interpolation coefficients of the gradient penalty and for action sampling
         self.rng = np.random.default_rng(config.seed)
@@ -372,7 +382,7 @@ class Learner:
 
     # ---------------------------------------------------------------------------------------- acting
     def _autocast(self):
-        return autocast_context(self.device, self.config.autocast_bf16)
+        return autocast_context(self.device, self.bf16)
 
     def to_device(self, stacks: np.ndarray) -> torch.Tensor:
         """``(N, C*k, 84, 84)`` uint8 stacked states as a uint8 tensor on the learner's device, in the networks'
@@ -398,26 +408,25 @@ class Learner:
 
     # ---------------------------------------------------------------------------------------- no-grad passes
     @torch.no_grad()
-    def _chunked(self, module: torch.nn.Module, x: torch.Tensor, autocast: bool) -> torch.Tensor:
+    def _chunked(self, module: torch.nn.Module, x: torch.Tensor) -> torch.Tensor:
         was_training = module.training
         module.eval()  # spectral norm: no power iteration outside the discriminator's own updates
         out = []
-        ctx = self._autocast if autocast else _nullcontext
         for i in range(0, x.shape[0], self.config.eval_batch_size):
-            with ctx():
+            with self._autocast():
                 out.append(module(x[i : i + self.config.eval_batch_size]).float())
         module.train(was_training)
         return torch.cat(out)
 
     def values(self, obs: torch.Tensor) -> torch.Tensor:
         """``V(obs)`` for a flat ``(M, C*k, 84, 84)`` tensor, no grad: ``(M,)``."""
-        return self._chunked(self.critic, obs, autocast=True)
+        return self._chunked(self.critic, obs)
 
     def rewards(self, next_obs: torch.Tensor) -> torch.Tensor:
         """The surrogate reward ``softplus(logit(s^k_{t+1}))`` for a flat tensor of stacked states, no grad."""
         if self.disc is None:
             raise ConfigError(f"rewards(): reward_mode {self.config.reward_mode!r} has no discriminator")
-        return surrogate_reward(self._chunked(self.disc, next_obs, autocast=False))
+        return surrogate_reward(self._chunked(self.disc, next_obs))
 
     # ---------------------------------------------------------------------------------------- updates
     def discriminator_update(self, agent: torch.Tensor, expert: torch.Tensor) -> dict[str, float]:
@@ -427,7 +436,7 @@ class Learner:
         b = agent.shape[0]
         self.disc.train()
         # the spectrally normalised weights are computed once (one power iteration) for both passes
-        with parametrize.cached():
+        with parametrize.cached(), self._autocast():
             logits = self.disc(torch.cat([agent, expert]))  # (2B,) agent then expert
             loss, stats = discriminator_loss(logits[:b], logits[b:], entropy_coef=cfg.disc_entropy_coef)
             if cfg.nu > 0:
@@ -471,17 +480,23 @@ class Learner:
         terminated = torch.as_tensor(rollout.terminated, dtype=torch.bool, device=self.device)  # (T, N)
         truncated = torch.as_tensor(rollout.truncated, dtype=torch.bool, device=self.device)  # (T, N)
 
-        # V(s_t), and V(s_{t+1}): equal to V(s_{t+1} = obs[t+1]) inside an episode, so the critic only runs on
-        # next_obs where the episode was truncated or at the last step of the rollout (terminal: no bootstrap)
-        values = self.values(obs).view(t_len, n_envs)
-        next_values = torch.zeros_like(values)
-        next_values[:-1] = values[1:]
-        need = truncated.clone()
-        need[-1] |= ~terminated[-1]
-        flat_need = need.view(-1).nonzero().squeeze(-1)
-        if flat_need.numel():
-            next_values.view(-1)[flat_need] = self.values(next_obs[flat_need])
-        next_values = torch.where(terminated, torch.zeros_like(next_values), next_values)
+        clock = PhaseClock()
+        # V(s_t) (given by the collector, or computed here), and V(s_{t+1}): equal to V(s_{t+1} = obs[t+1]) inside
+        # an episode, so the critic only runs on next_obs where the episode was truncated or at the last step of
+        # the rollout (terminal: no bootstrap)
+        with clock("values"):
+            if rollout.values is not None:
+                values = torch.as_tensor(rollout.values, dtype=torch.float32, device=self.device)  # (T, N)
+            else:
+                values = self.values(obs).view(t_len, n_envs)
+            next_values = torch.zeros_like(values)
+            next_values[:-1] = values[1:]
+            need = truncated.clone()
+            need[-1] |= ~terminated[-1]
+            flat_need = need.view(-1).nonzero().squeeze(-1)
+            if flat_need.numel():
+                next_values.view(-1)[flat_need] = self.values(next_obs[flat_need])
+            next_values = torch.where(terminated, torch.zeros_like(next_values), next_values)
 
         g_max = self.g_max_for(m)
         progress = min(1.0, (self.env_steps + m) / cfg.total_steps)
@@ -491,29 +506,32 @@ class Learner:
         metrics: dict[str, float] = {}
         for _ in range(cfg.t_max):
             if cfg.learns_reward:
-                for _ in range(cfg.d_max):
-                    b = min(cfg.disc_batch_size, m)
-                    idx = torch.from_numpy(self.rng.choice(m, size=b, replace=False)).to(self.device)
-                    expert = self.to_device(
-                        _check_expert(expert_sampler.sample(b, self.rng), b, stack_shape)
-                    )
-                    for k_, v_ in self.discriminator_update(next_obs[idx], expert).items():
-                        sums[k_] = sums.get(k_, 0.0) + v_
-                    n_disc += 1
-                rewards = self.rewards(next_obs).view(t_len, n_envs)
+                with clock("disc"):
+                    for _ in range(cfg.d_max):
+                        b = min(cfg.disc_batch_size, m)
+                        idx = torch.from_numpy(self.rng.choice(m, size=b, replace=False)).to(self.device)
+                        expert = self.to_device(
+                            _check_expert(expert_sampler.sample(b, self.rng), b, stack_shape)
+                        )
+                        for k_, v_ in self.discriminator_update(next_obs[idx], expert).items():
+                            sums[k_] = sums.get(k_, 0.0) + v_
+                        n_disc += 1
+                with clock("rewards"):
+                    rewards = self.rewards(next_obs).view(t_len, n_envs)
             elif cfg.reward_mode == "env":
                 rewards = torch.as_tensor(rollout.env_rewards, dtype=torch.float32, device=self.device)
             else:
                 rewards = torch.full((t_len, n_envs), cfg.constant_reward, device=self.device)
-            advantages, returns = compute_gae(
-                normalize(rewards) if cfg.standardize_rewards else rewards,
-                values,
-                next_values,
-                terminated,
-                truncated,
-                self.ppo_config.gamma,
-                self.ppo_config.gae_lambda,
-            )
+            with clock("gae"):
+                advantages, returns = compute_gae(
+                    normalize(rewards) if cfg.standardize_rewards else rewards,
+                    values,
+                    next_values,
+                    terminated,
+                    truncated,
+                    self.ppo_config.gamma,
+                    self.ppo_config.gae_lambda,
+                )
             batch = {
                 "obs": obs,
                 "actions": actions,
@@ -522,13 +540,14 @@ class Learner:
                 "returns": returns.reshape(m),
                 "values": values.reshape(m),
             }
-            ppo_metrics = self.ppo.update(
-                batch,
-                generator=self.torch_generator,
-                progress=progress,
-                grad_hook=grad_hook,
-                num_minibatch_updates=g_max,
-            )
+            with clock("ppo"):
+                ppo_metrics = self.ppo.update(
+                    batch,
+                    generator=self.torch_generator,
+                    progress=progress,
+                    grad_hook=grad_hook,
+                    num_minibatch_updates=g_max,
+                )
             for k_, v_ in ppo_metrics.items():
                 sums[k_] = sums.get(k_, 0.0) + v_
         for k_, v_ in sums.items():
@@ -547,6 +566,7 @@ class Learner:
         metrics["charts/env_steps"] = float(self.env_steps)
         metrics["charts/learner_seconds"] = elapsed
         metrics["charts/learner_steps_per_s"] = m / elapsed if elapsed > 0 else float("inf")
+        metrics.update(clock.metrics())
         if cfg.learns_reward:
             metrics["disc/num_updates"] = float(n_disc)
         return metrics
@@ -562,10 +582,24 @@ class Learner:
         self.env_steps = int(counters["env_steps"])
 
 
-def _nullcontext():
-    import contextlib
+class PhaseClock:
+    """Wall-clock seconds per named phase of an iteration: ``with clock("ppo"): ...``; ``metrics()`` gives
+    ``time/<phase>_s``."""
 
-    return contextlib.nullcontext()
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+
+    @contextlib.contextmanager
+    def __call__(self, phase: str):
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[phase] = self.seconds.get(phase, 0.0) + time.perf_counter() - start
+
+    def metrics(self) -> dict[str, float]:
+        """``{"time/<phase>_s": seconds}`` for every phase timed so far."""
+        return {f"time/{k}_s": v for k, v in self.seconds.items()}
 
 
 def _check_expert(stacks: np.ndarray, batch: int, stack_shape: Sequence[int]) -> np.ndarray:

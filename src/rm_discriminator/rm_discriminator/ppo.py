@@ -15,7 +15,6 @@ Episodic handling (the paper's absorbing terminal states, gymnasium's ``terminat
 
 from __future__ import annotations
 
-import contextlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -23,6 +22,7 @@ import torch
 from torch import nn
 
 from rm_msgs_py.errors import ConfigError
+from rm_policy.nets import autocast_context
 
 BATCH_KEYS = ("obs", "actions", "old_log_prob", "advantages", "returns", "values")
 """The keys of the flat batch :meth:`PPO.update` takes, each a tensor with the same leading dimension."""
@@ -66,8 +66,6 @@ class PPOConfig:
     num_minibatch_updates: int = 0
     """If > 0: do exactly this many minibatch updates (Algorithm 1's g_max), drawing fresh permutations of the
     batch as needed, instead of ``update_epochs`` full passes; 0: ``update_epochs`` passes."""
-    autocast_bf16: bool = False
-    """Run the forward passes under ``torch.autocast`` in bfloat16 (losses and optimiser steps stay float32)."""
 
     def __post_init__(self) -> None:
         positive = {
@@ -263,8 +261,11 @@ class PPO:
         actor_optimizer: torch.optim.Optimizer,
         critic_optimizer: torch.optim.Optimizer | None,
         config: PPOConfig,
+        autocast_bf16: bool = False,
     ) -> None:
         self.actor = actor
+        self.autocast_bf16 = autocast_bf16
+        """Run the forward passes under ``torch.autocast`` in bfloat16 (losses and optimiser steps stay float32)."""
         self.critic = critic
         self.config = config
         self.optimizers: list[torch.optim.Optimizer] = [actor_optimizer]
@@ -284,10 +285,6 @@ class PPO:
             torch.optim.Adam(critic.parameters(), lr=config.learning_rate, eps=eps, foreach=True),
         )
 
-    def _autocast(self, device: torch.device):
-        if not self.config.autocast_bf16:
-            return contextlib.nullcontext()
-        return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
 
     def update(
         self,
@@ -339,7 +336,7 @@ class PPO:
                 adv = batch["advantages"][idx]
                 if cfg.normalize_advantages:
                     adv = normalize(adv)
-                with self._autocast(device):
+                with autocast_context(device, self.autocast_bf16):
                     new_log_prob, entropy = _log_prob_and_entropy(self.actor, obs, batch["actions"][idx])
                     new_values = self.critic(obs)
                 new_log_prob, entropy, new_values = new_log_prob.float(), entropy.float(), new_values.float()

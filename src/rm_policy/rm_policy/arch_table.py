@@ -137,6 +137,11 @@ class _CountMode(TorchFunctionMode):
         elif name in ("bmm", "matmul", "__matmul__"):
             a, b = args[0], args[1]
             m.attn_macs += a.numel() * b.shape[-1]
+        elif name == "scaled_dot_product_attention":
+            q, k = args[0], args[1]  # (B, 1, N, d): q k^T and attn v as two bmm, plus the softmax of the map
+            n_keys = k.shape[-2]
+            m.attn_macs += 2 * q.numel() * n_keys
+            m.elementwise += q.numel() // q.shape[-1] * n_keys
         elif name in _ELEMENTWISE:
             m.elementwise += _ELEMENTWISE[name] * outs[0].numel()
             if name == "relu" and self.bottleneck and self.bottleneck[-1]:

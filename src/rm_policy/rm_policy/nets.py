@@ -314,9 +314,14 @@ class RelationalBlock(nn.Module):
     q, k, v, e are 1x1 convolutions; q, k (and v) have ``channels // 2`` channels, e maps back to ``channels``.
     The softmax is row-wise over all N = H*W positions (no 1/sqrt(d) scaling: the paper has none). No batch
     norm. With ``spectral_norm=True`` (the reward network) all four convs are spectrally normalised.
+
+    ``fused=True`` computes the attention with ``scaled_dot_product_attention`` (a flash-attention kernel: the
+    ``(N, N)`` map is never stored), in float32 also under autocast. That kernel's backward is not differentiable,
+    so a network whose gradient is differentiated again (the reward network's gradient penalty) uses
+    ``fused=False``: the explicit softmax, computed in batch chunks on CPU.
     """
 
-    def __init__(self, channels: int, spectral_norm: bool = False):
+    def __init__(self, channels: int, spectral_norm: bool = False, fused: bool = True):
         super().__init__()
         if channels < 2:
             raise ConfigError(
@@ -328,6 +333,7 @@ class RelationalBlock(nn.Module):
         self.k = maybe_sn(ortho_init(nn.Conv2d(channels, half, 1), 1.0), spectral_norm)
         self.v = maybe_sn(ortho_init(nn.Conv2d(channels, half, 1), 1.0), spectral_norm)
         self.e = maybe_sn(ortho_init(nn.Conv2d(half, channels, 1), 1.0), spectral_norm)
+        self.fused = fused
 
     def attention(self, u: torch.Tensor) -> torch.Tensor:
         """Attention map ``(B, N, N)``, row i = softmax over positions j of ``q(u_i)^T k(u_j)``."""
@@ -339,15 +345,18 @@ class RelationalBlock(nn.Module):
         q = _positions(self.q(u))  # (B, N, C/2)
         k = _positions(self.k(u))  # (B, N, C/2)
         v = _positions(self.v(u))  # (B, N, C/2)
-        chunk = b if u.device.type != "cpu" else max(1, ATTENTION_CHUNK_BYTES // (4 * n * n))
-        parts = [
-            torch.bmm(_attention_map(q[i : i + chunk], k[i : i + chunk]), v[i : i + chunk])  # (b', N, C/2)
-            for i in range(0, b, chunk)
-        ]
-        # mixed[:, i] = sum_j attn[i, j] v_j; attn @ v keeps every (b', N, N) map in its own layout forward and
-        # backward (v^T @ attn^T made autograd copy a transposed map per backward)
-        mixed = parts[0] if len(parts) == 1 else torch.cat(parts)  # (B, N, C/2)
-        mixed = mixed.view(b, h, w, self.inner).permute(0, 3, 1, 2)  # (B, C/2, H, W), channels_last layout
+        if self.fused:
+            mixed = _fused_attention(q, k, v)  # (B, N, C/2)
+        else:
+            chunk = b if u.device.type != "cpu" else max(1, ATTENTION_CHUNK_BYTES // (4 * n * n))
+            parts = [
+                torch.bmm(_attention_map(q[i : i + chunk], k[i : i + chunk]), v[i : i + chunk])  # (b', N, C/2)
+                for i in range(0, b, chunk)
+            ]
+            # mixed[:, i] = sum_j attn[i, j] v_j; attn @ v keeps every (b', N, N) map in its own layout forward
+            # and backward (v^T @ attn^T made autograd copy a transposed map per backward)
+            mixed = parts[0] if len(parts) == 1 else torch.cat(parts)  # (B, N, C/2)
+        mixed = mixed.reshape(b, h, w, self.inner).permute(0, 3, 1, 2)  # (B, C/2, H, W), channels_last layout
         return self.e(mixed) + u  # (B, C, H, W)
 
 
@@ -363,6 +372,20 @@ take at most this many bytes (about one core's L2 cache here): for the agents' 2
 per chunk. Measured here (2 threads, B = 128, q/k/v of 4 channels): one batched map 198 ms forward + backward,
 chunks of 2 77 ms. The values are the same (each sample's attention is independent); on CUDA the batch is one
 chunk."""
+
+
+def _fused_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """``softmax_j(q_i . k_j) v_j`` for ``q, k, v (B, N, d)`` by the fused kernel, in float32: ``(B, N, d)``.
+
+    One head (``unsqueeze(1)``: the 4-D form selects the flash kernel on CPU; the 3-D form falls back to the
+    explicit map) and ``scale=1.0`` (the paper's block has no 1/sqrt(d)). Autocast is suspended inside: with
+    d = C/2 = 4 the bf16 kernel was 2x slower than the float32 one here (bench/nets.py).
+    """
+    with torch.autocast(q.device.type, enabled=False):
+        out = F.scaled_dot_product_attention(
+            q.float().unsqueeze(1), k.float().unsqueeze(1), v.float().unsqueeze(1), scale=1.0
+        )  # (B, 1, N, d)
+    return out.squeeze(1)  # (B, N, d)
 
 
 def _attention_map(q: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
@@ -516,7 +539,8 @@ class Discriminator(nn.Module):
                 nn.LeakyReLU(LEAKY_SLOPE),
             ]
             if relational and i in (2, 3):
-                layers.append(RelationalBlock(c, spectral_norm=spectral_norm))
+                # the gradient penalty differentiates the reward network's input gradient: explicit softmax
+                layers.append(RelationalBlock(c, spectral_norm=spectral_norm, fused=False))
             width = c
         layers.append(nn.Flatten())
         self.convs = nn.Sequential(*layers)
@@ -545,6 +569,28 @@ def configure_speed(module: nn.Module, channels_last: bool = False) -> nn.Module
     if channels_last:
         module.to(memory_format=torch.channels_last)
     return module
+
+
+PRECISIONS = ("auto", "fp32", "bf16")
+"""Arithmetic of the networks' passes: ``fp32``; ``bf16`` autocast (parameters, losses and optimiser steps stay
+float32); ``auto`` = bf16 where the device computes it natively, else fp32."""
+
+
+def native_bf16(device: torch.device | str) -> bool:
+    """Whether ``device`` computes bfloat16 natively: a CPU with AMX or AVX512-BF16, or a CUDA GPU with bf16."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    if device.type == "cpu":
+        return bool(torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
+    return False
+
+
+def resolve_precision(precision: str, device: torch.device | str) -> bool:
+    """``precision`` (one of :data:`PRECISIONS`) on ``device`` -> whether to autocast to bfloat16."""
+    if precision not in PRECISIONS:
+        raise ConfigError(f"invalid precision {precision!r}: expected one of {', '.join(PRECISIONS)}")
+    return precision == "bf16" or (precision == "auto" and native_bf16(device))
 
 
 def autocast_context(device: torch.device | str, enabled: bool, dtype: torch.dtype = torch.bfloat16):
