@@ -92,6 +92,13 @@ class LearnerNodeConfig:
     """Seconds without a new transition (not training, rollout incomplete) before the weights are re-sent."""
     torch_threads: int = 0
     """CPU threads of the learner (torch.set_num_threads); 0 = torch's default."""
+    attention_hz: float = 0.0
+    """Publish the value and reward networks' attention maps on /rm/w{worker}/attention/<net>/<block> at this rate
+    (Hz), on env 0's latest stacked state; 0 = off."""
+    attention_query: str = "centre"
+    """Query position of the attention maps: centre, max (the most attended position) or x,y (frame pixels)."""
+    attention_scale: int = 3
+    """Upscaling factor of the attention images (84 px -> 252 px by default)."""
 
     def __post_init__(self) -> None:
         from rm_policy.variants import get_variant
@@ -124,6 +131,11 @@ class LearnerNodeConfig:
         check_range("checkpoint_every", self.checkpoint_every, 1)
         check_range("regrant_s", self.regrant_s, 0.1)
         check_range("torch_threads", self.torch_threads, 0, 256)
+        check_range("attention_hz", self.attention_hz, 0.0, 1000.0)
+        check_range("attention_scale", self.attention_scale, 1, 16)
+        from rm_policy.overlay import parse_query
+
+        parse_query(self.attention_query, self.size)
         if self.c_max % self.num_envs:
             raise ConfigError(
                 f"invalid c_max {self.c_max}: expected a multiple of num_envs={self.num_envs} (a rollout holds "
@@ -343,10 +355,13 @@ class LearnerNode(_RosNode):
         self._reset_pub = self.create_publisher(Int32, t.reset, qos.MONITOR)
 
         self._build()
+        self._attention = self._build_attention() if cfg.attention_hz > 0 else None
         self.publish_weights()
         self._thread = threading.Thread(target=self._train_loop, name="learner-training", daemon=True)
         self._thread.start()
         self.create_timer(1.0, self._on_timer)
+        if self._attention is not None:
+            self.create_timer(1.0 / cfg.attention_hz, self._on_attention_timer)
         self.get_logger().info(
             f"learner {cfg.variant} k={cfg.k} c_max={cfg.c_max} on {self.learner.device}: version {self.version}, "
             f"step {self.global_step}/{cfg.steps}; demos {self.demo_path} ({len(self.demos)} stacked states)"
@@ -393,6 +408,54 @@ class LearnerNode(_RosNode):
             self.get_logger().info(
                 f"resumed from {resumed} at iteration {self.version}, step {self.global_step}"
             )
+
+    def _build_attention(self) -> dict[str, Any]:
+        """Copies of the value and reward networks (refreshed after each update, so that drawing a map never
+        touches the networks being trained) with their attention publishers, and env 0's own frame stack."""
+        import copy
+
+        from rm_policy.attention import AttentionPublisher
+        from rm_policy.framestack import FrameStack
+        from rm_policy.overlay import parse_query
+
+        cfg = self.config
+        query = parse_query(cfg.attention_query, cfg.size)
+        nets = {}
+        for net, module in (("value", self.learner.critic), ("reward", self.learner.disc)):
+            if module is None:
+                continue
+            snapshot = copy.deepcopy(module).eval()
+            pub = AttentionPublisher(self, cfg.worker, net, snapshot, cfg.attention_hz, query, cfg.colors,
+                                     cfg.attention_scale)  # fmt: skip
+            if pub.blocks:
+                nets[net] = (module, snapshot, pub)
+        return {
+            "nets": nets,
+            "lock": threading.Lock(),
+            "stack": FrameStack(1, cfg.k, (cfg.colors, cfg.size, cfg.size)),
+            "last": None,  # (stamp_ns, tag text) of env 0's latest stacked frame
+        }
+
+    def _refresh_attention(self) -> None:
+        """After an update: the copies take the new weights (training thread)."""
+        att = self._attention
+        with att["lock"]:
+            for module, snapshot, _pub in att["nets"].values():
+                snapshot.load_state_dict(module.state_dict())
+
+    def _on_attention_timer(self) -> None:
+        """Draw and publish the value/reward maps on env 0's latest stacked state (one sample: a few ms)."""
+        att = self._attention
+        with att["lock"]:
+            if att["last"] is None or not att["nets"]:
+                return
+            stack = att["stack"].stacks([0])  # (1, C*k, H, W)
+            stamp_ns, frame_id = att["last"]
+            x = self.learner.to_device(stack)
+            for _module, snapshot, pub in att["nets"].values():
+                with pub.capture() as inputs:
+                    snapshot(x)
+                pub.publish(inputs, stack[0], 0, stamp_ns, frame_id)
 
     def _load_demos(self):
         from rm_sim.demos import DemoDataset, default_demos
@@ -498,6 +561,12 @@ class LearnerNode(_RosNode):
             before = self.buffer.ready_counts()
             self.buffer.add_frame(tag.env, tag.ep, tag.t, tag.status, frame)
             self._after_input(before)
+        if self._attention is not None and tag.env == 0:
+            from rm_msgs_py.convert import time_to_ns
+
+            with self._attention["lock"]:
+                self._attention["stack"].observe(0, frame, tag.t)
+                self._attention["last"] = (time_to_ns(msg.header.stamp), msg.header.frame_id)
 
     def _on_action(self, msg) -> None:
         from rm_msgs_py.convert import msg_to_action
@@ -612,6 +681,8 @@ class LearnerNode(_RosNode):
                 self.buffer.set_version(self.version)
                 self._training = False
                 self._last_progress = time.monotonic()
+            if self._attention is not None:
+                self._refresh_attention()
             self.publish_weights()
             metrics.pop("charts/env_reward_mean", None)  # true rewards are not sent to the learner: always 0
             self._last_metrics = dict(metrics)

@@ -61,7 +61,7 @@ START_ORDER = ("learner", "sim", "policy")
 STOP_ORDER = ("learner", "policy", "sim")
 """The learner first (final checkpoint while the others still run), then the policy, then the simulator."""
 
-RESUME_OVERRIDES = ("steps", "max_restarts", "restart_window_s", "stop_timeout_s", "progress")
+RESUME_OVERRIDES = ("steps", "max_restarts", "restart_window_s", "stop_timeout_s", "progress", "attention_hz")
 """Flags a resumed run takes from the command line; everything else comes from the run's run_config.yaml."""
 
 EXIT_OK, EXIT_CONFIG, EXIT_CRASH_LOOP, EXIT_INTERRUPTED = 0, 2, 3, 130

@@ -92,6 +92,9 @@ class RunConfig:
     checkpoint) before it is killed; a second Ctrl-C stops everything at once (the last checkpoint stays)."""
     progress: bool = True
     """Show a progress bar (steps, steps/s, recent true return, discriminator accuracy)."""
+    attention_hz: float = 0.0
+    """Publish the policy, value and reward networks' attention maps on /rm/w{w}/attention/<net>/<block> at this
+    rate (Hz; 1 is plenty to watch them); 0 = off."""
 
     def __post_init__(self) -> None:
         check_choice("variant", self.variant, VARIANTS)
@@ -107,6 +110,7 @@ class RunConfig:
         check_range("max_restarts", self.max_restarts, 0)
         check_range("restart_window_s", self.restart_window_s, 0.0)
         check_range("stop_timeout_s", self.stop_timeout_s, 1.0)
+        check_range("attention_hz", self.attention_hz, 0.0, 1000.0)
         if not self.env:
             raise ConfigError("invalid env '': expected an environment id such as Hopper-v5")
         if self.demos != "default" and not Path(self.demos).expanduser().exists():
@@ -140,6 +144,7 @@ SHARED_ALIASES: dict[str, tuple[str, ...]] = {
     "learners": ("world_size", "learners"),
     "device": ("device",),
     "checkpoint_every": ("checkpoint_every",),
+    "attention_hz": ("attention_hz",),
     "worker": ("worker",),
     "run_dir": ("run_dir",),
 }

@@ -9,6 +9,8 @@
   ``ros2 topic echo`` started late needs no history.
 - Policy weights: RELIABLE + TRANSIENT_LOCAL, depth 1 ("latched"): a 2 MB message sent best-effort was lost
   73-96% of the time here, and a policy node that starts (or restarts) late must get the current weights.
+- Attention overlays (view): RELIABLE, VOLATILE, KEEP_LAST 1: a viewer wants the latest map only, and an
+  image history of 100 would hold megabytes per topic in the writer.
 - /clock: BEST_EFFORT, KEEP_LAST 1, as ROS's own clock publishers do (``ros2 topic echo /clock`` matches it).
 
 ``ros2 topic echo`` from a ROS 2 Jazzy install picks compatible QoS automatically for all of these.
@@ -45,6 +47,14 @@ LATCHED = QoSProfile(
 )
 """policy_weights: reliable + transient local, depth 1 (late joiners get the latest version)."""
 
+VIEW = QoSProfile(
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+)
+"""attention overlays: reliable, keep-last 1 (viewers want the latest image)."""
+
 CLOCK = QoSProfile(
     reliability=ReliabilityPolicy.BEST_EFFORT,
     durability=DurabilityPolicy.VOLATILE,
@@ -62,6 +72,7 @@ BY_STREAM = {
     "policy_weights": LATCHED,
     "metrics": MONITOR,
     "clock": CLOCK,
+    "attention": VIEW,
 }
 """Stream name (as in rm_msgs_py.topics.Topics.all()) -> QoS profile."""
 

@@ -65,6 +65,11 @@ class Topics:
         """diagnostic_msgs/DiagnosticArray, learner -> monitors: namespaced learner metrics per iteration."""
         return f"{self.ns}/metrics"
 
+    def attention(self, net: str, block: str) -> str:
+        """sensor_msgs/Image (rgb8), policy/learner -> viewers: attention overlay of one relational block of one
+        network (``net`` policy, value or reward; ``block`` block0, block1, ...)."""
+        return f"{self.ns}/attention/{net}/{block}"
+
     @property
     def clock(self) -> str:
         """rosgraph_msgs/Clock, simulator: simulation time (worker 0 only)."""
@@ -73,7 +78,7 @@ class Topics:
     def all(self) -> dict[str, str]:
         """Stream name -> topic name, for printing and for the README table test."""
         names = ("frame", "action", "state", "episode", "reset", "policy_weights", "metrics", "clock")
-        return {n: getattr(self, n) for n in names}
+        return {**{n: getattr(self, n) for n in names}, "attention": self.attention("<net>", "<block>")}
 
 
 TYPES = {
@@ -85,5 +90,6 @@ TYPES = {
     "policy_weights": "std_msgs/msg/UInt8MultiArray",
     "metrics": "diagnostic_msgs/msg/DiagnosticArray",
     "clock": "rosgraph_msgs/msg/Clock",
+    "attention": "sensor_msgs/msg/Image",
 }
 """Stream name -> ROS 2 message type (all from common_interfaces / rcl_interfaces: no custom .msg)."""

@@ -27,6 +27,7 @@ so the two cores go to the learner while it trains instead of producing transiti
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from dataclasses import dataclass
@@ -71,6 +72,12 @@ class PolicyNodeConfig:
     """How long a batch waits for the frames of the other environments once one arrived (milliseconds)."""
     torch_threads: int = 1
     """CPU threads for inference (torch.set_num_threads); 0 leaves torch's default."""
+    attention_hz: float = 0.0
+    """Publish the policy's attention maps on /rm/w{worker}/attention/policy/<block> at this rate (Hz); 0 = off."""
+    attention_query: str = "centre"
+    """Query position of the attention maps: centre, max (the most attended position) or x,y (frame pixels)."""
+    attention_scale: int = 3
+    """Upscaling factor of the attention images (84 px -> 252 px by default)."""
 
     def __post_init__(self) -> None:
         from rm_policy.variants import get_variant
@@ -88,6 +95,11 @@ class PolicyNodeConfig:
         check_range("steps_per_version", self.steps_per_version, 0)
         check_range("batch_wait_ms", self.batch_wait_ms, 0.0, 1000.0)
         check_range("torch_threads", self.torch_threads, 0, 256)
+        check_range("attention_hz", self.attention_hz, 0.0, 1000.0)
+        check_range("attention_scale", self.attention_scale, 1, 16)
+        from rm_policy.overlay import parse_query
+
+        parse_query(self.attention_query, self.size)
         if self.steps_per_version % self.num_envs:
             raise ConfigError(
                 f"invalid steps_per_version {self.steps_per_version}: expected a multiple of num_envs="
@@ -164,6 +176,15 @@ class PolicyNode(_RosNode):
         self._reset_asked: list[float] = [0.0] * cfg.num_envs
         self.create_subscription(Image, self.topics.frame, self._on_frame, qos.LOCKSTEP)
         self.create_subscription(UInt8MultiArray, self.topics.policy_weights, self._on_weights, qos.LATCHED)
+        self._attention = None
+        if cfg.attention_hz > 0:
+            from rm_policy.attention import AttentionPublisher
+            from rm_policy.overlay import parse_query
+
+            self._attention = AttentionPublisher(
+                self, cfg.worker, "policy", self.agent.actor, cfg.attention_hz,
+                parse_query(cfg.attention_query, cfg.size), cfg.colors, cfg.attention_scale,
+            )  # fmt: skip
         self._thread = threading.Thread(target=self._loop, name="policy-inference", daemon=True)
         self._thread.start()
         self.get_logger().info(
@@ -288,7 +309,7 @@ class PolicyNode(_RosNode):
             self.get_logger().info(f"env {env}: episode start not seen (joined mid-episode): reset requested")
 
     def _answer(self) -> None:
-        from rm_msgs_py.convert import ActionTag, action_to_msg
+        from rm_msgs_py.convert import ActionTag, action_to_msg, time_to_ns
 
         cfg = self.config
         if not self._waiting or (cfg.wait_for_weights and not self.agent.has_weights):
@@ -296,7 +317,10 @@ class PolicyNode(_RosNode):
         envs = sorted(e for e in self._waiting if not cfg.steps_per_env or self._acted[e] < cfg.steps_per_env)
         if not envs:
             return
-        actions, logps = self.agent.act(self.stacks.stacks(envs), deterministic=cfg.deterministic)
+        stacks = self.stacks.stacks(envs)  # (B, C*k, H, W)
+        tap = self._attention if self._attention is not None and self._attention.due() else None
+        with (tap.capture() if tap is not None else contextlib.nullcontext()) as block_inputs:
+            actions, logps = self.agent.act(stacks, deterministic=cfg.deterministic)
         version = self.agent.version
         for i, e in enumerate(envs):
             tag, stamp_ns = self._waiting.pop(e)
@@ -307,6 +331,9 @@ class PolicyNode(_RosNode):
             self._acted[e] += 1
         self.counters["actions"] += len(envs)
         self.counters["batches"] += 1
+        if tap is not None:  # after the actions went out: the map of the batch's first env
+            tag = self._answers[envs[0]]
+            tap.publish(block_inputs, stacks[0], 0, time_to_ns(tag.header.stamp), tag.header.frame_id)
 
     def stop(self) -> None:
         """Stop the inference thread (called on shutdown)."""
