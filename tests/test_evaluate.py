@@ -203,3 +203,69 @@ def test_cli_errors_are_clear(run_dir: Path, tmp_path: Path):
         timeout=120,
     )
     assert proc.returncode == 2 and "invalid occlusion_duration 9" in proc.stderr
+
+
+@pytest.fixture(scope="module")
+def relational_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A run folder with a rm-nl-nl learner checkpoint (relational policy, value and reward networks)."""
+    from rm_discriminator.checkpoint import save_learner
+    from rm_discriminator.learner import Learner, LearnerConfig
+
+    learner = Learner(LearnerConfig(variant="rm-nl-nl", k=2, device="cpu", c_max=64, total_steps=64), action_dim=1)
+    run = tmp_path_factory.mktemp("runs") / "InvertedPendulum-v5-rm-nl-nl-k2-s0-test"
+    save_learner(run / "checkpoints" / "iter_0000002.safetensors", learner, extra={"env_id": ENV, "global_step": 128})
+    return run
+
+
+def test_attention_video_is_frame_policy_and_reward_side_by_side(relational_run: Path, tmp_path: Path):
+    import cv2
+
+    from rm_discriminator.evaluate import attention_video, load_network, load_policy
+    from rm_policy.attention import attention_maps
+    from rm_policy.overlay import attention_panels, parse_query
+
+    policy = load_policy(relational_run)
+    disc = load_network(relational_run, "reward")
+    assert load_network(relational_run, "value") is not None
+    assert disc is not None and not disc.training
+    frames = evaluate_policy(
+        lambda s: np.zeros((len(s), 1)), ENV, episodes=1, seed=3, k=2, max_steps=6, record_episodes=1
+    )["frames"]
+    (video,) = attention_video(frames, 2, 1, {"policy": policy.actor, "reward": disc}, "max", scale=2, batch=4)
+    assert video.shape == (7, 168, 168 * 5, 3)  # T+1 steps; frame | policy [query | received] | reward [...]
+    t = 5
+    state = np.concatenate([frames[0][t - 1], frames[0][t]])  # the stacked state the agent saw at step t
+    big = cv2.resize(frames[0][t][0], (168, 168), interpolation=cv2.INTER_NEAREST)
+    np.testing.assert_array_equal(video[t][:, :168], np.repeat(big[:, :, None], 3, axis=2))
+    import torch
+
+    for col, net in ((1, policy.actor), (3, disc)):
+        attn, grid = attention_maps(net, torch.from_numpy(state[None]))["block0"]
+        expected = attention_panels(state, 1, attn, grid, parse_query("max"), scale=2)
+        np.testing.assert_array_equal(video[t][:, 168 * col : 168 * (col + 2)], expected)
+
+    out = tmp_path / "attention.mp4"
+    proc = subprocess.run(
+        [sys.executable, "-m", "rm_discriminator.evaluate", str(relational_run), "--episodes", "1", "--device",
+         "cpu", "--max-steps", "4", "--video", str(out), "--attention", "--video-scale", "2"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    cap = cv2.VideoCapture(str(out))
+    ok, first = cap.read()
+    cap.release()
+    assert ok and first.shape == (168, 168 * 5, 3)
+
+
+def test_attention_video_errors_are_clear(run_dir: Path, tmp_path: Path):
+    proc = subprocess.run(
+        [sys.executable, "-m", "rm_discriminator.evaluate", str(run_dir), "--attention"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert proc.returncode == 2 and "--attention draws into the evaluation video" in proc.stderr
+    proc = subprocess.run(
+        [sys.executable, "-m", "rm_discriminator.evaluate", str(run_dir), "--episodes", "1", "--max-steps", "2",
+         "--device", "cpu", "--video", str(tmp_path / "v.mp4"), "--attention"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert proc.returncode == 2 and "has a relational block" in proc.stderr and "rm-* variant" in proc.stderr

@@ -179,3 +179,33 @@ def test_metrics_csv_is_read_like_jsonl(tmp_path: Path):
     assert rec.metric == "charts/episode_return"
     assert rec.steps.tolist() == [1024.0, 2048.0] and rec.returns.tolist() == [12.5, 30.0]
     assert load_run(run, metric="disc/accuracy").returns.tolist() == [0.6, 0.7]
+
+
+def test_report_draws_attention_maps_at_the_runs_checkpoints(tmp_path: Path):
+    from rm_discriminator.checkpoint import save_learner
+    from rm_discriminator.learner import Learner, LearnerConfig
+
+    run = write_run(tmp_path / "runs" / "InvertedPendulum-v5-rm-nl-nl-k2-s0-x", [64, 128], [5.0, 6.0])
+    (run / "run_config.yaml").write_text("env: InvertedPendulum-v5\nvariant: rm-nl-nl\nk: 2\nseed: 0\n")
+    learner = Learner(LearnerConfig(variant="rm-nl-nl", k=2, device="cpu", c_max=64, total_steps=128), 1)
+    for it in (1, 2):
+        extra = {"env_id": "InvertedPendulum-v5", "global_step": 64 * it}
+        save_learner(run / "checkpoints" / f"iter_{it:07d}.safetensors", learner, extra=extra)
+    baseline = write_run(tmp_path / "runs" / "InvertedPendulum-v5-baseline-k2-s0-x", [64], [1.0])  # no checkpoint
+    assert baseline.is_dir()
+    out = tmp_path / "report"
+    proc = subprocess.run(
+        [sys.executable, "-m", "rm_discriminator.report", str(tmp_path / "runs"), "--out", str(out)],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    figures = sorted(p.name for p in out.glob("attention_*.png"))
+    assert figures == ["attention_001_InvertedPendulum-v5-rm-nl-nl-k2-s0-x.png"]
+    assert (out / figures[0]).read_bytes()[:8] == PNG_MAGIC
+    assert f"![{figures[0]}]({figures[0]})" in (out / "summary.md").read_text()
+    proc = subprocess.run(
+        [sys.executable, "-m", "rm_discriminator.report", str(tmp_path / "runs"), "--out", str(tmp_path / "r2"),
+         "--no-attention"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0 and not list((tmp_path / "r2").glob("attention_*.png")), proc.stderr

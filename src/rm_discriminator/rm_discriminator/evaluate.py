@@ -189,15 +189,21 @@ def eval_metrics(result: dict[str, Any]) -> dict[str, float]:
 
 
 def write_video(path: str | Path, episodes: Sequence[np.ndarray], fps: float, scale: int = 4) -> Path:
-    """Write episodes of ``(T, C, H, W)`` uint8 frames one after the other as an mp4 (mp4v), upscaled ``scale``x."""
+    """Write episodes one after the other as an mp4 (mp4v): ``(T, C, H, W)`` uint8 agent frames upscaled ``scale``x
+    (nearest neighbour), or ``(T, H, W, 3)`` uint8 RGB images (``attention_video``'s) as they are."""
     import cv2
 
     path = Path(path)
     if not episodes:
         raise EvaluationError("no frames to write: expected at least one recorded episode")
     path.parent.mkdir(parents=True, exist_ok=True)
-    _, c, h, w = episodes[0].shape
-    size = (w * scale, h * scale)
+    rgb = episodes[0].ndim == 4 and episodes[0].shape[-1] == 3 and episodes[0].shape[1] > 3
+    if rgb:
+        _, h, w, _ = episodes[0].shape
+        size = (w, h)
+    else:
+        _, c, h, w = episodes[0].shape
+        size = (w * scale, h * scale)
     tmp = path.with_name(f".{path.stem}.tmp{path.suffix or '.mp4'}")
     writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), size)
     if not writer.isOpened():
@@ -208,6 +214,9 @@ def write_video(path: str | Path, episodes: Sequence[np.ndarray], fps: float, sc
     try:
         for ep in episodes:
             for frame in ep:
+                if rgb:
+                    writer.write(cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_RGB2BGR))
+                    continue
                 img = frame[0] if c == 1 else frame.transpose(1, 2, 0)
                 img = cv2.resize(img, size, interpolation=cv2.INTER_NEAREST)
                 writer.write(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR if c == 1 else cv2.COLOR_RGB2BGR))
@@ -217,6 +226,61 @@ def write_video(path: str | Path, episodes: Sequence[np.ndarray], fps: float, sc
         writer.release()
     os.replace(tmp, path)
     return path
+
+
+def attention_video(
+    episodes: Sequence[np.ndarray], k: int, colors: int, nets: dict[str, Any], query: str = "centre", scale: int = 4,
+    batch: int = 32,
+) -> list[np.ndarray]:  # fmt: skip
+    """``frame | policy attention | reward attention`` side by side for every recorded step.
+
+    ``episodes``: ``(T, C, H, W)`` uint8 frames as the agent saw them; the stacked states are rebuilt exactly as
+    during the evaluation (``FrameStack``, padded with the first frame). ``nets``: ``{"policy": actor, "reward":
+    discriminator}`` (a network without relational blocks, or None, is left out); each shows its first block as
+    ``[query map | received map]`` (``rm_policy.overlay``). Returns one ``(T, H*scale, W', 3)`` uint8 array per
+    episode.
+    """
+    import cv2
+    import torch
+
+    from rm_policy.attention import capture_inputs, maps_from_inputs, relational_blocks
+    from rm_policy.framestack import FrameStack
+    from rm_policy.overlay import attention_panels, latest_frame_rgb, parse_query, side_by_side
+
+    q = parse_query(query)
+    first_blocks = {}
+    for name, net in nets.items():
+        blocks = relational_blocks(net) if net is not None else {}
+        if blocks:
+            first_blocks[name] = (net.eval(), {"block0": blocks["block0"]})
+    if not first_blocks:
+        raise EvaluationError(
+            "--attention: neither the policy nor the reward network of this checkpoint has a relational block "
+            "(variant baseline / a local policy without a reward network): expected a rm-* variant"
+        )
+    out = []
+    for frames in episodes:
+        stacks = FrameStack(1, k, frames.shape[1:])
+        states = np.stack([stacks.observe(0, f, t).copy() for t, f in enumerate(frames)])  # (T, C*k, H, W)
+        images = []
+        for i in range(0, len(states), batch):
+            chunk = states[i : i + batch]
+            captured = {}
+            for name, (net, blocks) in first_blocks.items():
+                device = next(net.parameters()).device
+                with torch.no_grad(), capture_inputs(blocks) as inputs:
+                    net(torch.from_numpy(chunk).to(device))
+                captured[name] = (blocks, inputs)
+            for j, state in enumerate(chunk):
+                frame = latest_frame_rgb(state, colors)
+                big = cv2.resize(frame, (frame.shape[1] * scale, frame.shape[0] * scale), interpolation=cv2.INTER_NEAREST)
+                panels = [big]
+                for blocks, inputs in captured.values():
+                    attn, grid = maps_from_inputs(blocks, inputs, j)["block0"]
+                    panels.append(attention_panels(state, colors, attn, grid, q, scale))
+                images.append(side_by_side(panels))
+        out.append(np.stack(images))
+    return out
 
 
 # ------------------------------------------------------------------------------------------------ checkpoints
@@ -297,6 +361,38 @@ def load_policy(path: str | Path, device: str = "cpu", env_id: str = "") -> Load
     return LoadedPolicy(actor, str(env), cfg.k, cfg.colors, cfg.policy_arch, ckpt, int(steps), run_dir)
 
 
+def load_network(path: str | Path, net: str, device: str = "cpu"):
+    """The ``value`` (critic) or ``reward`` (discriminator) network of a learner checkpoint, eval mode; None when
+    the checkpoint has none (no reward network for plain RL or reward_mode constant)."""
+    import torch
+
+    from rm_discriminator.checkpoint import load_checkpoint
+    from rm_discriminator.learner import LearnerConfig
+    from rm_msgs_py.config import check_choice, from_dict
+    from rm_policy.variants import build_critic, build_discriminator
+
+    check_choice("net", net, ("value", "reward"))
+    ckpt, _run = resolve_checkpoint(path)
+    tensors, meta = load_checkpoint(ckpt, device="cpu")
+    cfg = from_dict(LearnerConfig, {**meta["learner_config"], "device": "cpu"}, source=str(ckpt))
+    prefix = "critic." if net == "value" else "disc."
+    sd = {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
+    if not sd:
+        return None
+    if net == "value":
+        module = build_critic(cfg.policy_arch, cfg.in_channels)
+    else:
+        module = build_discriminator(cfg.variant, cfg.in_channels, spectral_norm=cfg.disc_spectral_norm)
+    try:
+        module.load_state_dict(sd, strict=True)
+    except RuntimeError as exc:
+        raise EvaluationError(
+            f"checkpoint {ckpt}: the {net} network weights do not fit a {cfg.variant} {net} network "
+            f"({str(exc).splitlines()[0]}); expected a checkpoint of rm_discriminator.checkpoint"
+        ) from None
+    return module.to(torch.device(device)).eval()
+
+
 def _run_env(run_dir: Path | None) -> str:
     if run_dir is None or not (run_dir / "run_config.yaml").is_file():
         return ""
@@ -352,6 +448,10 @@ class EvaluateConfig:
     """Episodes recorded in the video."""
     video_scale: int = 4
     """Upscaling factor of the video frames (nearest neighbour): 84 px -> 336 px by default."""
+    attention: bool = False
+    """Draw the video as frame | policy attention | reward attention (first relational block of each network)."""
+    attention_query: str = "centre"
+    """Query position of --attention: centre, max (the most attended position) or x,y (frame pixels)."""
     occlusion_period: int = 0
     """Robustness study: an occluding patch appears every P steps (0 = no occlusion)."""
     occlusion_duration: int = 0
@@ -385,6 +485,14 @@ class EvaluateConfig:
             )
         if self.video and not self.video.endswith(".mp4"):
             raise ConfigError(f"invalid video {self.video!r}: expected a file name ending in .mp4")
+        if self.attention and not self.video:
+            raise ConfigError(
+                "invalid attention True without a video: --attention draws into the evaluation video; pass "
+                "--video FILE.mp4 too"
+            )
+        from rm_policy.overlay import parse_query
+
+        parse_query(self.attention_query)
 
     @property
     def condition(self) -> str:
@@ -426,6 +534,9 @@ def run(cfg: EvaluateConfig) -> dict[str, Any]:
     )
     frames = result.pop("frames", None)
     if cfg.video:
+        if cfg.attention:
+            nets = {"policy": policy.actor, "reward": load_network(policy.checkpoint, "reward", str(device))}
+            frames = attention_video(frames, policy.k, policy.colors, nets, cfg.attention_query, cfg.video_scale)
         write_video(cfg.video, frames, fps=1.0 / spec.dt, scale=cfg.video_scale)
         result["video"] = cfg.video
     result.update(

@@ -426,6 +426,79 @@ def plot_ccdf(env: str, k: int, methods: dict[str, list[RunRecord]], budget: flo
 
 
 # ------------------------------------------------------------------------------------------------ markdown
+ATTENTION_POINTS = 3
+"""Checkpoints of a run shown in its attention figure (evenly spread over the ones it kept)."""
+
+
+def attention_state(env_id: str, k: int, colors: int, seed: int) -> np.ndarray:
+    """A fixed stacked state ``(C*k, 84, 84)`` uint8 to draw maps on: episode ``seed``, after k-1 zero actions."""
+    from rm_policy.framestack import FrameStack
+    from rm_sim.env import PixelEnv
+
+    with PixelEnv(env_id, seed=seed, colors=colors) as env:
+        frame, _ = env.reset(seed=seed)
+        stacks = FrameStack(1, k, frame.shape)
+        stacks.reset(0, frame)
+        for _ in range(k - 1):
+            frame, *_ = env.step(np.zeros(env.spec.action_dim))
+            stacks.push(0, frame)
+    return stacks.stack(0)
+
+
+def plot_attention(run: RunRecord, path: Path, points: int = ATTENTION_POINTS) -> bool:
+    """Attention maps of the run's networks at a few checkpoints (rows), one column per relational block, all on
+    the same state (``attention_state``, the evaluation seed). False (nothing written) when the run kept no
+    checkpoint or its networks have no relational block."""
+    import matplotlib.pyplot as plt
+    import torch
+
+    from rm_discriminator.evaluate import DEFAULT_EVAL_SEED, load_network, load_policy
+    from rm_discriminator.node import checkpoint_iterations, checkpoint_path
+    from rm_policy.attention import attention_maps
+    from rm_policy.overlay import Query, attention_panels
+
+    folder = run.path / "checkpoints"
+    iterations = checkpoint_iterations(folder)
+    if not iterations:
+        return False
+    picks = sorted({iterations[round(i)] for i in np.linspace(0, len(iterations) - 1, min(points, len(iterations)))})
+    rows, state = [], None
+    for it in picks:
+        ckpt = checkpoint_path(folder, it)
+        policy = load_policy(ckpt, env_id=run.env)
+        if state is None:
+            state = attention_state(policy.env_id, policy.k, policy.colors, DEFAULT_EVAL_SEED)
+        x = torch.from_numpy(state[None])  # (1, C*k, 84, 84)
+        nets = {"policy": policy.actor, "value": load_network(ckpt, "value"), "reward": load_network(ckpt, "reward")}
+        panels = []
+        for net, module in nets.items():
+            if module is None:
+                continue
+            for block, (attn, grid) in attention_maps(module, x).items():
+                panels.append((f"{net} {block} ({grid[0]}x{grid[1]})", attention_panels(state, policy.colors, attn,
+                                                                                       grid, Query("centre"))))  # fmt: skip
+        if not panels:
+            return False
+        rows.append((f"iter {it}\nstep {policy.global_step:,}", panels))
+    cols = len(rows[0][1])
+    fig, axes = plt.subplots(len(rows), cols, figsize=(3.4 * cols, 2.0 * len(rows)), squeeze=False)
+    for r, (label, panels) in enumerate(rows):
+        for c, (title, image) in enumerate(panels):
+            ax = axes[r][c]
+            ax.imshow(image, interpolation="nearest")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if r == 0:
+                ax.set_title(title + "\ncentre query | received", fontsize=8)
+            if c == 0:
+                ax.set_ylabel(label, fontsize=8)
+    fig.suptitle(f"{run.path.name}: attention (same state, evaluation seed)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
 def area_table(rows: Sequence[dict[str, Any]], k: int) -> list[str]:
     """Markdown lines of the paper's table for one k: Method | area under CCDF for each environment."""
     sel = [r for r in rows if r["k"] == k]
@@ -448,7 +521,9 @@ def area_table(rows: Sequence[dict[str, Any]], k: int) -> list[str]:
     return lines
 
 
-def write_summary(runs: Sequence[RunRecord], out: Path, step_budget: float = 0.0) -> dict[str, Any]:
+def write_summary(
+    runs: Sequence[RunRecord], out: Path, step_budget: float = 0.0, attention: bool = True
+) -> dict[str, Any]:
     """Plots + summary.md + summary.json into ``out``; returns the summary dict."""
     import matplotlib
 
@@ -463,6 +538,11 @@ def write_summary(runs: Sequence[RunRecord], out: Path, step_budget: float = 0.0
             path = out / f"{kind}_{env}_k{k}.png"
             fn(env, k, methods, budget, path)
             plots.append(path.name)
+    if attention:  # one figure per run that kept checkpoints of relational networks
+        for i, r in enumerate(runs):
+            path = out / f"attention_{i:03d}_{r.path.name}.png"
+            if plot_attention(r, path):
+                plots.append(path.name)
     robust = robustness_rows(runs)
     md = ["# Relational Mimic: results", ""]
     md += [
@@ -523,6 +603,8 @@ class ReportConfig:
     the table reached."""
     min_points: int = 1
     """Ignore runs with fewer evaluation points than this (e.g. a run that just started)."""
+    attention: bool = True
+    """Draw each run's attention maps at a few of its checkpoints (attention_<run>.png); --no-attention skips it."""
 
     def __post_init__(self) -> None:
         if not self.runs:
@@ -552,7 +634,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         runs = [r for r in runs if r.steps.size >= cfg.min_points]
         if not runs:
             raise ReportError(f"no run has at least --min-points {cfg.min_points} evaluation points yet")
-        summary = write_summary(runs, Path(cfg.out), cfg.step_budget)
+        summary = write_summary(runs, Path(cfg.out), cfg.step_budget, cfg.attention)
     except (ReportError, ValueError) as exc:
         print(f"report: error: {exc}", file=sys.stderr)
         return 2
