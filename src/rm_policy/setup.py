@@ -21,7 +21,8 @@ setup(
     license="MIT",
     entry_points={
         "console_scripts": [
-            "rm_policy = rm_policy.node:main"
+            "rm_policy = rm_policy.node:main",
+            "rm_deploy = rm_policy.deploy:main",
         ],
     },
 )

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -208,8 +209,11 @@ def image_to_array(msg: Image) -> np.ndarray:
     """
     enc = msg.encoding
     if enc not in CHANNELS_BY_ENCODING:
+        generic = re.fullmatch(r"\d+[USF]C\d", enc) is not None  # 16UC1 (depth), 32FC1, ...
         raise MessageValidationError(
             f"image encoding {enc!r} is not supported: expected one of {', '.join(CHANNELS_BY_ENCODING)}"
+            + (": a depth or generic matrix image is not a camera frame; use the camera's colour or mono topic"
+               if generic else "")
         )
     h, w, step = int(msg.height), int(msg.width), int(msg.step)
     ch, bpc = CHANNELS_BY_ENCODING[enc], BYTES_PER_CHANNEL[enc]
@@ -276,6 +280,45 @@ def image_to_frame(msg: Image, *, colors: int | None = None, size: int | None = 
     if size is not None and hwc.shape[:2] != (size, size):
         raise MessageValidationError(f"frame is {hwc.shape[0]}x{hwc.shape[1]}: expected {size}x{size}")
     return np.ascontiguousarray(np.transpose(hwc, (2, 0, 1)))
+
+
+AGENT_FRAME_SIZE = 84
+"""Height and width of an agent frame."""
+
+
+def to_agent_frame(
+    pixels: np.ndarray, encoding: str, colors: int, crop: tuple[int, ...] = (), size: int = AGENT_FRAME_SIZE
+) -> np.ndarray:
+    """Source pixels ``(H, W, ch)`` of ``encoding`` -> an agent frame ``(colors, size, size)`` uint8.
+
+    Crop (x, y, w, h), then resize to size x size with cv2.INTER_AREA in RGB (or mono), then grayscale/RGB.
+    The one conversion of foreign camera frames: demonstrations imported from bags and videos
+    (rm_sim.demos.importer) and the frames a deployed policy acts on (rm_policy.deploy). Raises ValueError when
+    the crop does not fit in the frame.
+    """
+    import cv2
+
+    h, w = pixels.shape[:2]
+    if crop:
+        x, y, cw, ch = crop
+        if x + cw > w or y + ch > h:
+            raise ValueError(f"crop x={x} y={y} w={cw} h={ch} does not fit in a {w}x{h} frame")
+        pixels = pixels[y : y + ch, x : x + cw]
+    mono = encoding in ("mono8", "mono16")
+    base = to_agent_pixels(np.ascontiguousarray(pixels), encoding, 1 if mono else 3)
+    if base.shape[:2] != (size, size):
+        base = cv2.resize(base, (size, size), interpolation=cv2.INTER_AREA)
+        base = base.reshape(size, size, 1 if mono else 3)
+    out = to_agent_pixels(base, "mono8" if mono else "rgb8", colors)
+    return np.ascontiguousarray(np.transpose(out, (2, 0, 1)))
+
+
+def camera_pixels(msg: Any) -> tuple[np.ndarray, str]:
+    """A camera message, sensor_msgs/Image or sensor_msgs/CompressedImage -> (pixels ``(H, W, ch)``, their
+    encoding), ready for :func:`to_agent_frame`. Raises MessageValidationError on a malformed or unsupported one."""
+    if hasattr(msg, "encoding"):
+        return image_to_array(msg), msg.encoding
+    return compressed_image_to_array(msg)
 
 
 # ----------------------------------------------------------------------------------------------------------

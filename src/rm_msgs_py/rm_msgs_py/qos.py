@@ -55,6 +55,15 @@ VIEW = QoSProfile(
 )
 """attention overlays: reliable, keep-last 1 (viewers want the latest image)."""
 
+CAMERA = QoSProfile(
+    reliability=ReliabilityPolicy.BEST_EFFORT,
+    durability=DurabilityPolicy.VOLATILE,
+    history=HistoryPolicy.KEEP_LAST,
+    depth=5,
+)
+"""A deployed policy's camera subscription: best effort (compatible with every camera publisher), keep-last 5
+(the node keeps only the newest frame anyway; rm_policy.deploy)."""
+
 CLOCK = QoSProfile(
     reliability=ReliabilityPolicy.BEST_EFFORT,
     durability=DurabilityPolicy.VOLATILE,

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 ROOT = "/rm"
 CLOCK = "/clock"
+DEPLOY_ACTION = "/rm/deploy/action"
+"""Default action topic of a deployed policy (rm_policy.deploy; its ``action_topic`` parameter changes it)."""
 
 
 def namespace(worker: int = 0) -> str:

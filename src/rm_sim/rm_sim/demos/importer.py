@@ -41,7 +41,11 @@ from rm_sim.demos import bag_layout
 from rm_sim.demos.errors import DemoError
 from rm_sim.demos.storage import DemoInfo, DemoWriter, open_mcap, resolve_mcap
 
-FRAME_SIZE = 84
+to_agent_frame = convert.to_agent_frame
+"""The pixel conversion (crop, INTER_AREA to 84x84, BT.601 luma / RGB): one function, shared with the policy's
+deploy mode (rm_policy.deploy), which converts camera frames exactly as demonstrations are imported."""
+
+FRAME_SIZE = convert.AGENT_FRAME_SIZE
 INTERPOLATION = "cv2.INTER_AREA"
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mkv", ".mov", ".webm", ".m4v", ".mpg", ".mpeg", ".ogv", ".gif")
@@ -107,33 +111,6 @@ class SourceEpisodes:
     episodes: list[tuple[np.ndarray, str]]
     """(frames (n, C, 84, 84) uint8 at the source rate, end status) per episode."""
     details: dict[str, Any]
-
-
-# ----------------------------------------------------------------------------------------------------------
-# pixel conversion
-# ----------------------------------------------------------------------------------------------------------
-def to_agent_frame(
-    pixels: np.ndarray, encoding: str, colors: int, crop: tuple[int, ...] = (), size: int = FRAME_SIZE
-) -> np.ndarray:
-    """Source pixels ``(H, W, ch)`` of ``encoding`` -> an agent frame ``(colors, size, size)`` uint8.
-
-    Crop (x, y, w, h), then resize to size x size with cv2.INTER_AREA in RGB (or mono), then grayscale/RGB.
-    """
-    import cv2
-
-    h, w = pixels.shape[:2]
-    if crop:
-        x, y, cw, ch = crop
-        if x + cw > w or y + ch > h:
-            raise ValueError(f"crop x={x} y={y} w={cw} h={ch} does not fit in a {w}x{h} frame")
-        pixels = pixels[y : y + ch, x : x + cw]
-    mono = encoding in ("mono8", "mono16")
-    base = convert.to_agent_pixels(np.ascontiguousarray(pixels), encoding, 1 if mono else 3)
-    if base.shape[:2] != (size, size):
-        base = cv2.resize(base, (size, size), interpolation=cv2.INTER_AREA)
-        base = base.reshape(size, size, 1 if mono else 3)
-    out = convert.to_agent_pixels(base, "mono8" if mono else "rgb8", colors)
-    return np.ascontiguousarray(np.transpose(out, (2, 0, 1)))
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -234,10 +211,7 @@ def read_bag(path: Path, cfg: ImportConfig) -> SourceEpisodes:
             with bar:
                 for _schema, _chan, message in reader.iter_messages(topics=[channel.topic]):
                     msg = deserialize_message(message.data, msg_type)
-                    if msg_type is Image:
-                        pixels, encoding = convert.image_to_array(msg), msg.encoding
-                    else:
-                        pixels, encoding = convert.compressed_image_to_array(msg)
+                    pixels, encoding = convert.camera_pixels(msg)
                     if first_shape is None:
                         first_shape = pixels.shape
                     elif pixels.shape != first_shape:
