@@ -445,6 +445,8 @@ class LearnerNode(_RosNode):
 
     def _on_attention_timer(self) -> None:
         """Draw and publish the value/reward maps on env 0's latest stacked state (one sample: a few ms)."""
+        import torch
+
         att = self._attention
         with att["lock"]:
             if att["last"] is None or not att["nets"]:
@@ -453,7 +455,9 @@ class LearnerNode(_RosNode):
             stamp_ns, frame_id = att["last"]
             x = self.learner.to_device(stack)
             for _module, snapshot, pub in att["nets"].values():
-                with pub.capture() as inputs:
+                if not pub.has_viewer():  # the timer sets the rate; nothing is drawn for nobody
+                    continue
+                with torch.no_grad(), pub.capture() as inputs:
                     snapshot(x)
                 pub.publish(inputs, stack[0], 0, stamp_ns, frame_id)
 

@@ -7,7 +7,8 @@ one sample's map with ``RelationalBlock.attention(u)``. Outside that ``with`` bl
 normal forward path costs nothing.
 
 :class:`AttentionPublisher` is what the nodes use: at ``hz`` maps per second at most, it draws the overlays of
-``rm_policy.overlay`` and publishes them as ``sensor_msgs/Image`` (rgb8) on ``/rm/w{w}/attention/<net>/<block>``.
+``rm_policy.overlay`` and publishes them as ``sensor_msgs/Image`` (rgb8) on ``/rm/w{w}/attention/<net>/<block>``,
+and only while someone subscribes to one of them.
 Blocks are named ``block0``, ``block1``, ... in the network's order (the policy and value agent stacks have one,
 the reward network two).
 """
@@ -132,12 +133,17 @@ class AttentionPublisher:
         self.published = 0
 
     def due(self) -> bool:
-        """True (and the next map is scheduled) when a map is due now; False for a network without blocks."""
+        """True (and the next map is scheduled) when a map is due now and someone subscribes to one of the topics;
+        False for a network without blocks. Without a viewer nothing is computed."""
         now = time.monotonic()
         if not self.blocks or now < self._next:
             return False
         self._next = now + self.period_s
-        return True
+        return self.has_viewer()
+
+    def has_viewer(self) -> bool:
+        """Whether anyone subscribes to one of this network's attention topics."""
+        return any(p.get_subscription_count() > 0 for p in self._pubs.values())
 
     def capture(self):
         """``with publisher.capture() as inputs: module(x)``: keep the blocks' inputs of that forward pass."""
