@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from rm_msgs_py.errors import MessageValidationError
+from rm_policy.nets import configure_speed
 from rm_policy.variants import build_actor
 
 INITIAL_VERSION = 0
@@ -35,7 +36,10 @@ class Agent:
         self, variant: str, in_channels: int, action_dim: int, device: torch.device, seed: int
     ) -> None:
         self.device = torch.device(device)
-        self.actor = build_actor(variant, in_channels, action_dim).to(self.device).eval()
+        # channels_last float32: at batch 1 on CPU 1.4 ms per Non-Local action against 2.0 ms NCHW, while bf16
+        # autocast was slower (1.9 ms) there (bench/nets.py)
+        self.actor = configure_speed(build_actor(variant, in_channels, action_dim), channels_last=True)
+        self.actor.to(self.device).eval()
         self.action_dim = int(action_dim)
         self.version = INITIAL_VERSION
         self.has_weights = False
@@ -64,5 +68,6 @@ class Agent:
         ``deterministic`` takes the mean action (evaluation mode); the log-probability is then that of the mean.
         """
         obs = torch.from_numpy(np.ascontiguousarray(stacks)).to(self.device)  # (B, C*k, H, W) uint8
+        obs = obs.contiguous(memory_format=torch.channels_last)
         action, logp = self.actor.act(obs, deterministic=deterministic, generator=self.generator)
         return action.double().cpu().numpy(), logp.double().cpu().numpy()
