@@ -28,6 +28,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from rm_msgs_py.config import from_dict, to_dict
+from rm_policy.loading import StateDictMismatch, check_state_dict
 
 __all__ = [
     "FORMAT",
@@ -197,6 +198,39 @@ def restore_rng_state(
         np_rng.bit_generator.state = meta["numpy_generator"]
 
 
+def _check_optimizer_state(name: str, opt: torch.optim.Optimizer, sd: dict) -> None:
+    """Raise ValueError unless ``sd`` fits ``opt``: the same parameter groups and sizes, and every per-parameter
+    state tensor (Adam's moments) of its parameter's shape and finite."""
+    groups = sd["param_groups"]
+    if len(groups) != len(opt.param_groups) or any(
+        len(g["params"]) != len(mine["params"]) for g, mine in zip(groups, opt.param_groups)
+    ):
+        raise ValueError(f"optimiser {name}: parameter groups of other sizes than the learner's")
+    params = {i: p for g, mine in zip(groups, opt.param_groups) for i, p in zip(g["params"], mine["params"])}
+    for idx, state in sd["state"].items():
+        if idx not in params:
+            raise ValueError(f"optimiser {name}: state for parameter {idx}, which the learner does not have")
+        for key, value in state.items():
+            if not isinstance(value, torch.Tensor) or value.dim() == 0:
+                continue  # a step counter
+            if tuple(value.shape) != tuple(params[idx].shape):
+                raise ValueError(
+                    f"optimiser {name}: {key} of parameter {idx} is {tuple(value.shape)}, expected "
+                    f"{tuple(params[idx].shape)}"
+                )
+            if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+                raise ValueError(f"optimiser {name}: NaN or inf in {key} of parameter {idx}")
+
+
+def _check_rng_state(tensors: dict[str, torch.Tensor], meta: dict) -> None:
+    """Raise KeyError/ValueError unless the RNG part of a checkpoint is complete."""
+    for key in ("rng.torch", "rng.gen.torch", "rng.gen.device"):
+        if key not in tensors:
+            raise KeyError(key)
+    if len(meta["python"]) != 3 or len(meta["numpy_global"]) < 2:
+        raise ValueError("incomplete Python/NumPy RNG state")
+
+
 # ------------------------------------------------------------------------------------------------ learner
 
 
@@ -245,21 +279,35 @@ def restore_learner(path: str | Path, learner) -> dict[str, Any]:
         raise CheckpointError(
             f"checkpoint {path} has action_dim {meta['action_dim']} but the learner has {learner.action_dim}"
         )
+    # all or nothing: every network, optimiser state and RNG state is checked before anything is copied
     try:
+        module_sds = {}
         for name, module in (("actor", learner.actor), ("critic", learner.critic), ("disc", learner.disc)):
             if module is None:
                 continue
             head = name + "."
-            sd = {k[len(head) :]: v for k, v in tensors.items() if k.startswith(head)}
-            module.load_state_dict(sd, strict=True)
+            module_sds[name] = sd = {k[len(head) :]: v for k, v in tensors.items() if k.startswith(head)}
+            try:
+                check_state_dict(module, sd)
+            except StateDictMismatch as exc:
+                raise ValueError(f"{name}: {exc}") from None
+        opt_sds = {
+            name: _unflatten_optimizer(f"opt.{name}", tensors, meta["optimizers"][name])
+            for name, opt in learner.optimizers.items()
+        }
         for name, opt in learner.optimizers.items():
-            opt.load_state_dict(_unflatten_optimizer(f"opt.{name}", tensors, meta["optimizers"][name]))
-        restore_rng_state(tensors, meta["rng"], learner.rng, _learner_generators(learner))
-    except (KeyError, RuntimeError, ValueError) as exc:
+            _check_optimizer_state(name, opt, opt_sds[name])
+        _check_rng_state(tensors, meta["rng"])
+    except (KeyError, ValueError, TypeError) as exc:
         raise CheckpointError(
             f"checkpoint {path} does not match the learner ({exc}); build the learner from the checkpoint's "
             "configuration (load_learner) or start a new run"
         ) from None
+    for name, sd in module_sds.items():
+        getattr(learner, name).load_state_dict(sd, strict=True)
+    for name, opt in learner.optimizers.items():
+        opt.load_state_dict(opt_sds[name])
+    restore_rng_state(tensors, meta["rng"], learner.rng, _learner_generators(learner))
     learner.set_counters(meta["counters"])
     return meta["extra"]
 

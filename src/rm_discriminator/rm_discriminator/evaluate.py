@@ -334,6 +334,7 @@ def load_policy(path: str | Path, device: str = "cpu", env_id: str = "") -> Load
     from rm_discriminator.checkpoint import load_checkpoint
     from rm_discriminator.learner import LearnerConfig
     from rm_msgs_py.config import from_dict
+    from rm_policy.loading import StateDictMismatch, load_state_dict_checked
     from rm_policy.variants import build_actor
 
     ckpt, run_dir = resolve_checkpoint(path)
@@ -349,11 +350,11 @@ def load_policy(path: str | Path, device: str = "cpu", env_id: str = "") -> Load
     actor = build_actor(cfg.policy_arch, cfg.in_channels, int(meta["action_dim"]))
     sd = {k[len("actor.") :]: v for k, v in tensors.items() if k.startswith("actor.")}
     try:
-        actor.load_state_dict(sd, strict=True)
-    except RuntimeError as exc:
+        load_state_dict_checked(actor, sd)
+    except StateDictMismatch as exc:
         raise EvaluationError(
             f"checkpoint {ckpt}: the actor weights do not fit a {cfg.policy_arch} policy with k={cfg.k}, "
-            f"colors={cfg.colors} ({str(exc).splitlines()[0]}); expected a checkpoint of rm_discriminator.checkpoint"
+            f"colors={cfg.colors} ({exc}); expected a checkpoint of rm_discriminator.checkpoint"
         ) from None
     actor = actor.to(torch.device(device)).eval()
     # run_system checkpoints carry the system's global step; others (rm_discriminator.rl) the learner's counter

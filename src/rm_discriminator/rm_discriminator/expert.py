@@ -35,6 +35,7 @@ from rm_discriminator.ppo import PPO, PPOConfig, compute_gae
 from rm_msgs_py.config import add_arguments, check_choice, namespace_to_config, to_dict
 from rm_msgs_py.errors import ConfigError
 from rm_msgs_py.runtime import DEVICES, resolve_device, set_random_seed
+from rm_policy.loading import StateDictMismatch, load_state_dict_checked
 from rm_policy.nets import Actor, Critic, MLPEncoder
 from rm_sim.env import PixelEnv
 
@@ -343,7 +344,13 @@ def load_expert(env_id: str, directory: str | Path | None = None) -> ExpertPolic
     actor = build_actor(
         meta["obs_dim"], meta["action_dim"], meta["hidden"], meta["activation"], meta["log_std_init"]
     )
-    actor.load_state_dict({k[len("actor.") :]: v for k, v in tensors.items() if k.startswith("actor.")})
+    try:
+        load_state_dict_checked(actor, {k[len("actor.") :]: v for k, v in tensors.items() if k.startswith("actor.")})
+    except StateDictMismatch as exc:
+        raise ValueError(
+            f"expert {weights} does not fit the network its {info.name} describes ({exc}); expected the pair "
+            f"written by `python -m rm_discriminator.expert train --env {env_id}`: train it again"
+        ) from None
     return ExpertPolicy(actor, tensors["obs_rms.mean"].numpy(), tensors["obs_rms.var"].numpy(), meta)
 
 

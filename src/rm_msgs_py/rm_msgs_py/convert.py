@@ -419,7 +419,11 @@ def msg_to_weights(msg: UInt8MultiArray) -> tuple[int, dict[str, Any], dict[str,
     try:
         version = int(label.split("v=", 1)[1])
     except ValueError:
-        raise MessageValidationError(f"weights label {label!r}: version is not an integer") from None
+        raise MessageValidationError(
+            f"weights label {label!r}: version is not an integer; expected 'safetensors v=<version>'"
+        ) from None
+    if version < 0:
+        raise MessageValidationError(f"weights label {label!r}: version {version} is negative; expected >= 0")
     data = bytes(msg.data)
     if len(data) == 0:
         raise MessageValidationError(f"weights message v={version} is empty: expected safetensors bytes")
@@ -429,6 +433,11 @@ def msg_to_weights(msg: UInt8MultiArray) -> tuple[int, dict[str, Any], dict[str,
         raise MessageValidationError(f"weights message v={version} is not valid safetensors data: {exc}") from None
     header_len = int.from_bytes(data[:8], "little")  # safetensors: u64 header length, then a JSON header
     metadata = dict(json.loads(data[8 : 8 + header_len]).get("__metadata__") or {})
+    if metadata.get("version", str(version)) != str(version):
+        raise MessageValidationError(
+            f"weights label {label!r} says v={version} but the safetensors metadata says "
+            f"version={metadata['version']!r}: expected one version, as weights_to_msg writes it"
+        )
     return version, tensors, metadata
 
 

@@ -1,7 +1,7 @@
 """The acting side of the policy: one Actor network, versioned weights, batched sampling. No ROS here.
 
 The Actor is built by :func:`rm_policy.variants.build_actor` exactly as the learner builds it, so a state dict
-published by the learner (``Learner.policy_state_dict()``) loads with ``strict=True``. Weights arrive as CPU
+published by the learner (``Learner.policy_state_dict()``) fits it key for key and shape for shape. Weights arrive as CPU
 tensors decoded from safetensors bytes (rm_msgs_py.convert.msg_to_weights); nothing is ever unpickled.
 """
 
@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from rm_msgs_py.errors import MessageValidationError
+from rm_policy.loading import StateDictMismatch, load_state_dict_checked
 from rm_policy.nets import configure_speed
 from rm_policy.variants import build_actor
 
@@ -48,15 +49,17 @@ class Agent:
         self.generator.manual_seed(int(seed))
 
     def load(self, state_dict: Mapping[str, torch.Tensor], version: int) -> None:
-        """Replace the weights (all or nothing) and take their version. Raises MessageValidationError on a
-        state dict that does not fit the network (wrong variant, k, colors or action size)."""
+        """Replace the weights and take their version, all or nothing: every key, shape, dtype and value is
+        checked before one tensor is copied (rm_policy.loading). Raises MessageValidationError on a state dict
+        that does not fit the network (wrong variant, k, colors or action size, NaN/inf); the network and its
+        version are then exactly as they were."""
         try:
-            self.actor.load_state_dict(dict(state_dict), strict=True)
-        except RuntimeError as exc:
-            first = str(exc).splitlines()[0]
+            load_state_dict_checked(self.actor, state_dict)
+        except StateDictMismatch as exc:
             raise MessageValidationError(
-                f"policy weights v={version} do not fit this policy network ({first}); expected a state dict of "
-                "the same variant, k, colors and action size: check that the policy and learner configurations match"
+                f"policy weights v={version} do not fit this policy network ({exc}); expected a finite state dict "
+                "of the same variant, k, colors and action size: check that the policy and learner configurations "
+                "match"
             ) from None
         self.version = int(version)
         self.has_weights = True
