@@ -12,6 +12,7 @@ from test_learner import ACTION_DIM, flat_params, random_rollout, random_sampler
 
 from rm_discriminator.checkpoint import (
     CheckpointError,
+    load_checkpoint,
     load_learner,
     read_meta,
     restore_learner,
@@ -65,7 +66,14 @@ def test_checkpoint_is_safetensors_plus_json_and_written_atomically(tmp_path):
     meta = read_meta(path)
     assert meta["format"] == "relational-mimic-learner/1"
     assert meta["learner_config"]["reward_mode"] == "constant" and meta["counters"]["iteration"] == 0
-    json.dumps(meta)  # plain JSON
+    # the file is safetensors: an 8-byte header length, a JSON header naming every tensor, and the JSON part
+    n = int.from_bytes(first[:8], "little")
+    header = json.loads(first[8 : 8 + n])
+    assert set(header["__metadata__"]) == {"rm_checkpoint"}
+    assert json.loads(header["__metadata__"]["rm_checkpoint"]) == meta
+    names = set(header) - {"__metadata__"}
+    assert {f"actor.{k}" for k in learner.actor.state_dict()} | {"rng.torch"} <= names
+    assert all(header[f"actor.{k}"]["shape"] == list(v.shape) for k, v in learner.actor.state_dict().items())
     learner.update(random_rollout(1))
     save_learner(path, learner)  # overwrite in place
     assert path.read_bytes() != first
@@ -111,3 +119,36 @@ def test_rng_states_are_restored(tmp_path):
     got = (random.random(), np.random.random(), torch.rand(1), learner.rng.random())  # noqa: NPY002
     assert got[0] == expected[0] and got[1] == expected[1] and torch.equal(got[2], expected[2])
     assert got[3] == expected[3]
+
+
+@pytest.mark.parametrize(
+    "fault",
+    ["disc shape", "critic missing", "actor NaN", "optimiser moment shape", "rng missing"],
+)
+def test_a_rejected_checkpoint_leaves_the_learner_untouched(tmp_path, fault):
+    """restore_learner checks every network, optimiser and RNG state before it copies anything."""
+    sampler = random_sampler(2)
+    source = Learner(tiny_config(), ACTION_DIM, tiny_ppo())
+    source.update(random_rollout(1), sampler)
+    tensors, meta = load_checkpoint(save_learner(tmp_path / "good.safetensors", source))
+    meta.pop("format")
+    disc_key = next(k for k in tensors if k.startswith("disc.") and tensors[k].dim() == 2)
+    if fault == "disc shape":
+        tensors[disc_key] = torch.zeros(tensors[disc_key].shape[0] + 1, tensors[disc_key].shape[1])
+    elif fault == "critic missing":
+        tensors.pop(next(k for k in tensors if k.startswith("critic.")))
+    elif fault == "actor NaN":
+        tensors["actor.mean.bias"] = torch.full_like(tensors["actor.mean.bias"], float("nan"))
+    elif fault == "optimiser moment shape":
+        key = next(k for k in tensors if k.startswith("opt.") and k.endswith(".exp_avg"))
+        tensors[key] = torch.zeros(tensors[key].numel() + 1)
+    else:
+        tensors.pop("rng.gen.torch")
+    bad = save_checkpoint(tmp_path / "bad.safetensors", tensors, meta)
+    target = Learner(tiny_config(), ACTION_DIM, tiny_ppo())
+    target.update(random_rollout(7), sampler)
+    params, moments, counters = flat_params(target), _optim_moments(target), target.counters()
+    with pytest.raises(CheckpointError, match=r"bad\.safetensors does not match the learner"):
+        restore_learner(bad, target)
+    assert torch.equal(flat_params(target), params) and torch.equal(_optim_moments(target), moments)
+    assert target.counters() == counters
