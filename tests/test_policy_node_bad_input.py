@@ -10,17 +10,18 @@ pixels is answered with a bit-identical action.
 from __future__ import annotations
 
 import threading
-import time
 
 import numpy as np
 import pytest
 import torch
+from malformed import BAD_FRAMES, assert_one_rejection, frame_msg, wait_for
 
 pytestmark = pytest.mark.ros
 
+MARKERS = ("rejected", "do not fit")  # the policy node's log lines for bad input
+
 ENV = "InvertedPendulum-v5"
 K = 2
-SAFETY_S = 60.0  # a guard against a hung node on a loaded machine; nothing here measures time
 
 
 def actor_state(k: int = K, action_dim: int = 1, seed: int = 1) -> dict[str, torch.Tensor]:
@@ -101,65 +102,11 @@ BAD_WEIGHTS = [  # (kind, message factory, text the log line must contain)
     ("non-safetensors bytes", lambda: _data(b"\x10\x00\x00\x00\x00\x00\x00\x00{not json}......"),
      "is not valid safetensors data"),
 ]  # fmt: skip
-
-PIXELS = np.random.default_rng(0).integers(0, 256, size=(1, 84, 84), dtype=np.uint8)
-
-
-def frame_msg(tag: str, pixels: np.ndarray = PIXELS):
-    from rm_msgs_py.convert import frame_to_image
-
-    return frame_to_image(pixels, 0, tag)
-
-
-def _image(fn, tag="env=0 ep={ep} t=0 status=running"):
-    def make(ep):
-        msg = frame_msg(tag.format(ep=ep))
-        fn(msg)
-        return msg
-
-    return make
-
-
-def _encoding(msg):
-    msg.encoding = "bgr8"
-    msg.step = msg.width * 3
-    msg.data = bytes(msg.step * msg.height)
-
-
-def _rgb(msg):
-    msg.encoding = "rgb8"
-    msg.step = msg.width * 3
-    msg.data = bytes(msg.step * msg.height)
-
-
-def _small(msg):
-    msg.height = msg.width = msg.step = 64
-    msg.data = bytes(64 * 64)
-
-
-def _short(msg):
-    msg.data = bytes(msg.data)[:-84]
-
-
-def _empty(msg):
-    msg.height = msg.width = msg.step = 0
-    msg.data = b""
-
-
-BAD_FRAMES = [  # (kind, factory(ep) -> Image, text the log line must contain)
-    ("non-integer ep", lambda ep: frame_msg("env=0 ep=x t=0 status=running"), "ep='x' is not an integer"),
-    ("not key=value", lambda ep: frame_msg("env 0"), "token 'env' is not key=value"),
-    ("missing t", lambda ep: frame_msg(f"env=0 ep={ep} status=running"), "missing t"),
-    ("unknown status", lambda ep: frame_msg(f"env=0 ep={ep} t=0 status=walking"), "status 'walking'"),
-    ("negative t", lambda ep: frame_msg(f"env=0 ep={ep} t=-1 status=running"), "t=-1 is negative"),
-    ("wrong env index", lambda ep: frame_msg(f"env=7 ep={ep} t=0 status=running"),
-     "frame for env 7: expected 0 <= env < num_envs=2"),
-    ("unsupported encoding", _image(_encoding), "frame encoding 'bgr8': expected 'mono8'"),
-    ("wrong colours", _image(_rgb), "has 3 channel(s): expected mono8 (colors=1)"),
-    ("wrong size", _image(_small), "frame is 64x64: expected 84x84"),
-    ("data shorter than step*height", _image(_short), "expected step*height = 84*84"),
-    ("empty", _image(_empty), "image is empty (0x0)"),
-]  # fmt: skip
+WRONG_ENV = (
+    "wrong env index",
+    lambda ep: frame_msg(f"env=7 ep={ep} t=0 status=running"),
+    "frame for env 7: expected 0 <= env < num_envs=2",
+)
 
 
 class Peer:
@@ -186,14 +133,6 @@ class Peer:
         tag, action = msg_to_action(msg, 1)
         with self.lock:
             self.actions[tag.key] = (tag.version, tag.log_prob, action.tobytes())
-
-
-def wait_for(predicate, what: str) -> None:
-    deadline = time.monotonic() + SAFETY_S
-    while not predicate():
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out waiting for {what}")
-        time.sleep(0.01)
 
 
 @pytest.fixture
@@ -231,20 +170,6 @@ def act(tester: Peer, ep: int) -> tuple:
         return tester.actions[key]
 
 
-def fault_lines(text: str, fragment: str) -> list[str]:
-    return [line for line in text.splitlines() if fragment in line]
-
-
-def assert_one_rejection(policy, before: int, capfd, fragment: str, kind: str) -> None:
-    wait_for(lambda: policy.counters["bad"] > before, f"the rejection of {kind}")
-    time.sleep(0.1)  # a second count for the same message would show up here
-    assert policy.counters["bad"] == before + 1, kind
-    err = capfd.readouterr().err
-    named = fault_lines(err, fragment)
-    assert len(named) == 1, f"{kind}: expected one log line naming {fragment!r}, got:\n{err}"
-    assert len(fault_lines(err, "rejected") + fault_lines(err, "do not fit")) == 1, err
-
-
 def same_network(policy, reference: dict[str, torch.Tensor]) -> bool:
     current = policy.agent.actor.state_dict()
     return current.keys() == reference.keys() and all(torch.equal(current[n], reference[n]) for n in reference)
@@ -261,7 +186,7 @@ def test_malformed_weights_leave_the_network_and_its_version_untouched(rig, capf
     for i, (kind, make, fragment) in enumerate(BAD_WEIGHTS, start=1):
         before = policy.counters["bad"]
         tester.weights_pub.publish(make())
-        assert_one_rejection(policy, before, capfd, fragment, kind)
+        assert_one_rejection(lambda: policy.counters["bad"], before, capfd, fragment, kind, MARKERS)
         assert policy.agent.version == 1 and policy.counters["swaps"] == 1, kind
         assert same_network(policy, good), f"{kind}: the network was (partly) overwritten"
         assert act(tester, ep=i) == reference, f"{kind}: the action for the same frame changed"
@@ -277,13 +202,14 @@ def test_malformed_frames_are_rejected_one_by_one(rig, capfd):
     wait_for(lambda: policy.counters["swaps"] == 1, "the first weights")
     reference = act(tester, ep=0)
     capfd.readouterr()
-    for i, (kind, make, fragment) in enumerate(BAD_FRAMES, start=1):
+    rows = [*BAD_FRAMES, WRONG_ENV]
+    for i, (kind, make, fragment) in enumerate(rows, start=1):
         before = policy.counters["bad"]
         counts = {k: policy.counters[k] for k in ("frames", "actions", "batches")}
         stacks = policy.stacks.stacks([0, 1]).copy()
         last = list(policy._last_key)
         tester.frame_pub.publish(make(1000 + i))
-        assert_one_rejection(policy, before, capfd, fragment, kind)
+        assert_one_rejection(lambda: policy.counters["bad"], before, capfd, fragment, kind, MARKERS)
         assert {k: policy.counters[k] for k in counts} == counts, kind
         assert np.array_equal(policy.stacks.stacks([0, 1]), stacks) and policy._last_key == last, kind
         assert act(tester, ep=i) == reference, f"{kind}: the node does not answer the same frame the same way"

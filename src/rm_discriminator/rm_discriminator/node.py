@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import threading
 import time
@@ -314,6 +315,17 @@ def _atomic_write(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+def _check_episode_values(values: dict[str, Any]) -> None:
+    """Raise MessageValidationError unless the episode statistics' return is a finite number and its length a
+    non-negative integer (when present)."""
+    ret = values.get("return")
+    if ret is not None and (isinstance(ret, bool | str) or not math.isfinite(ret)):
+        raise MessageValidationError(f"episode statistics: return={ret!r}; expected a finite number")
+    length = values.get("length", 0)
+    if isinstance(length, bool) or not isinstance(length, int) or length < 0:
+        raise MessageValidationError(f"episode statistics: length={length!r}; expected an integer >= 0")
+
+
 # ----------------------------------------------------------------------------------------------------------
 # the node
 # ----------------------------------------------------------------------------------------------------------
@@ -558,8 +570,7 @@ class LearnerNode(_RosNode):
                 raise MessageValidationError(f"frame for env {tag.env}: expected 0 <= env < {cfg.num_envs}")
             frame = image_to_frame(msg, colors=cfg.colors, size=cfg.size)
         except MessageValidationError as exc:
-            self.bad_messages += 1
-            self.get_logger().warning(f"rejected frame: {exc}", throttle_duration_sec=5.0)
+            self._reject("frame", exc)
             return
         with self._wake:
             before = self.buffer.ready_counts()
@@ -582,13 +593,16 @@ class LearnerNode(_RosNode):
                     f"action for env {tag.env}: expected 0 <= env < {self.config.num_envs}"
                 )
         except MessageValidationError as exc:
-            self.bad_messages += 1
-            self.get_logger().warning(f"rejected action: {exc}", throttle_duration_sec=5.0)
+            self._reject("action", exc)
             return
         with self._wake:
             before = self.buffer.ready_counts()
             self.buffer.add_action(tag.env, tag.ep, tag.t, tag.version, tag.log_prob, action)
             self._after_input(before)
+
+    def _reject(self, what: str, exc: MessageValidationError) -> None:
+        self.bad_messages += 1
+        self.get_logger().warning(f"rejected {what} ({self.bad_messages} bad messages so far): {exc}")
 
     def _after_input(self, before: list[int]) -> None:
         if self.buffer.ready_counts() != before:
@@ -601,8 +615,9 @@ class LearnerNode(_RosNode):
 
         try:
             _name, values = diagnostic_to_stats(msg)
-        except MessageValidationError:
-            self.bad_messages += 1
+            _check_episode_values(values)
+        except MessageValidationError as exc:
+            self._reject("episode statistics", exc)
             return
         if values.get("ended_by") == "reset":
             return  # cut short by a reset request: not a return of the policy
