@@ -153,6 +153,7 @@ def test_lockstep_episodes_and_statistics_match_pixelenv(spawn, stepping):
     expect = {0: (0, 0), 1: (0, 0)}
     ended = {0: 0, 1: 0}
     last_stamp = {0: -1, 1: -1}
+    ref_states = {}  # (env, ep, t) -> PixelEnv's (qpos, qvel, reward) after the step into t
     try:
         while min(ended.values()) < 2:
             tag, msg = h.frame()
@@ -177,14 +178,20 @@ def test_lockstep_episodes_and_statistics_match_pixelenv(spawn, stepping):
             action = rng.uniform(-0.5, 0.5, size=1)
             frame, reward, terminated, truncated, _ = refs[i].step(action)
             ref_frames[i] = frame
+            ref_states[(i, tag.ep, tag.t + 1)] = (refs[i].data.qpos.copy(), refs[i].data.qvel.copy(), reward)
             h.act(tag, action)
             expect[i] = (tag.ep, tag.t + 1)
         # the state stream carries qpos/qvel, the applied action and the true reward (monitoring only)
-        states = list(h.states)
-        assert states, "no state messages"
-        stag, qpos, qvel, applied = msg_to_state(states[-1])
-        assert qpos.shape == (2,) and qvel.shape == (2,)
-        assert any(msg_to_state(s)[0].reward == 1.0 for s in states)
+        h.executor.spin_once(timeout_sec=0.2)
+        compared = 0
+        for s in h.states:
+            stag, qpos, qvel, applied = msg_to_state(s)
+            if stag.key in ref_states:
+                ref_qpos, ref_qvel, ref_reward = ref_states[stag.key]
+                assert qpos.tolist() == ref_qpos.tolist() and qvel.tolist() == ref_qvel.tolist(), stag
+                assert stag.reward == ref_reward and len(applied) == 1, stag
+                compared += 1
+        assert compared >= len(ref_states) // 2, (compared, len(ref_states))
         h.executor.spin_once(timeout_sec=0.2)
         assert h.clock and h.clock == sorted(h.clock), "/clock must be published and never go back"
     finally:
