@@ -39,8 +39,13 @@ WORKER = textwrap.dedent(
     for it in range(2):
         metrics = learner.update(random_rollout(100 * rank + it), random_sampler(7 + rank))
     mean = distributed.mean_metrics({"losses/disc_bce": metrics["losses/disc_bce"]})
+    # closed form: loss_r = sum(W x_r + b) with x_r = (r + 1, r + 1, r + 1) -> dW_r = x_r, db_r = 1
+    lin = torch.nn.Linear(3, 1)
+    lin(torch.full((1, 3), float(rank + 1))).sum().backward()
+    distributed.average_gradients([lin])
     np.savez(out, init=init.numpy(), final=flat_params(learner).numpy(),
-             bce=metrics["losses/disc_bce"], bce_mean=mean["losses/disc_bce"])
+             bce=metrics["losses/disc_bce"], bce_mean=mean["losses/disc_bce"],
+             lin_w=lin.weight.grad.numpy(), lin_b=lin.bias.grad.numpy())
     distributed.shutdown_learners()
     """
 )
@@ -90,6 +95,8 @@ def test_two_learner_processes_keep_identical_parameters_while_their_data_differ
     assert not np.array_equal(r0["init"], r0["final"])  # and they did learn
     assert float(r0["bce"]) != float(r1["bce"])  # on different data
     assert float(r0["bce_mean"]) == pytest.approx(0.5 * (float(r0["bce"]) + float(r1["bce"])))
+    for r in (r0, r1):  # the mean of the learners' gradients (1 and 2), not their sum (Adam hides a scale)
+        assert r["lin_w"].tolist() == [[1.5, 1.5, 1.5]] and r["lin_b"].tolist() == [1.0]
 
     # rank 0 alone on its own data (no averaging) ends elsewhere: the other learner's gradients counted
     alone = Learner(tiny_config(seed=10), ACTION_DIM, tiny_ppo())
