@@ -253,18 +253,20 @@ def test_advantage_sign_moves_log_prob_the_right_way():
     assert delta[:48].mean() > 0 > delta[48:].mean()
 
 
-def test_bf16_update_stays_close_to_fp32():
-    cfg = PPOConfig(minibatch_size=32, update_epochs=1)
+def test_autocast_bf16_update_is_close_to_the_fp32_one():
     runs = {}
     for bf16 in (False, True):
-        ppo, batch = _setup(0, cfg, bf16=bf16)
-        start = _params(ppo)
-        runs[bf16] = (ppo.update(batch, torch.Generator().manual_seed(0)), _params(ppo) - start)
+        ppo, batch = _setup(0, PPOConfig(minibatch_size=32, update_epochs=1), bf16=bf16)
+        before = _params(ppo).clone()
+        m = ppo.update(batch, torch.Generator().manual_seed(0))
+        runs[bf16] = (m, _params(ppo) - before)
     (m32, step32), (m16, step16) = runs[False], runs[True]
-    for key in ("ppo/policy_loss", "ppo/value_loss", "ppo/entropy"):
-        assert m16[key] == pytest.approx(m32[key], rel=0.02, abs=2e-3), key
-    # the parameter step of the bf16 update points the same way as the fp32 one
-    assert torch.nn.functional.cosine_similarity(step32, step16, dim=0) > 0.99
+    assert all(math.isfinite(v) for k, v in m16.items() if k != "ppo/explained_variance")
+    assert not torch.equal(step16, step32), "autocast_bf16 changed nothing: the forward passes did not run in bf16"
+    for key in ("ppo/value_loss", "ppo/grad_norm_actor", "ppo/grad_norm_critic", "ppo/ratio_mean"):
+        assert m16[key] == pytest.approx(m32[key], rel=2e-2), key  # bf16 keeps ~3 significant digits
+    assert m16["ppo/approx_kl"] == pytest.approx(m32["ppo/approx_kl"], rel=0.1)
+    assert float((step16 - step32).norm() / step32.norm()) < 0.1  # the same update, up to bf16 rounding
 
 
 def test_bad_batch_is_a_clear_error():
