@@ -23,6 +23,7 @@ for t in range(20):
     frame[0, 0, :t] = 255
     pub.publish(convert.frame_to_image(frame, t * 8_000_000, convert.FrameTag(0, 0, t).encode()))
 time.sleep(2.0)
+print(f"published 20 frames; subscribers seen: {pub.get_subscription_count()}", flush=True)
 node.destroy_node(); rclpy.shutdown()
 """
 
@@ -88,9 +89,12 @@ def test_a_process_on_another_domain_sees_nothing(ros_env, spawn):
         try:
             node = Node("test_isolated_subscriber", context=context)
             node.create_subscription(Image, Topics(3).frame, received.append, qos.LOCKSTEP)
-            deadline = time.monotonic() + 8
+            deadline = time.monotonic() + 60  # a guard only: the publisher exits after ~5 s
             while time.monotonic() < deadline and proc.poll() is None:
                 _spin(node, context)
+            out = proc.communicate(timeout=30)[0]
+            # the publisher did run and publish (a crashed one would make the test pass without doing anything)
+            assert proc.returncode == 0 and "published 20 frames; subscribers seen: 0" in out, out
             assert received == []
             node.destroy_node()
         finally:
