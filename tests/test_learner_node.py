@@ -130,3 +130,26 @@ def test_algo_sections_cannot_override_run_level_values(tmp_path):
         algo_configs_from(cfg, {"c_max": 8}, {})
     with pytest.raises(ConfigError, match=r"unknown key\(s\) nope"):
         algo_configs_from(cfg, {}, {"nope": 1})
+
+
+def test_metrics_rows_past_the_checkpoint_are_dropped_on_resume(tmp_path):
+    """A run killed between a metrics row and its checkpoint resumes from the checkpoint: the rows after it
+    (and a torn last line) go, so the resumed run writes each iteration once."""
+    import csv
+    import json
+
+    from rm_discriminator.node import MetricsLog
+
+    rows = [{"charts/iteration": i, "charts/global_step": 32 * i, "losses/x": i / 10} for i in range(1, 6)]
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows) + '{"charts/itera')
+    log = MetricsLog(tmp_path, keep_until_iteration=3)
+    try:
+        assert log.rows == rows[:3]
+        log.append({"charts/iteration": 4, "charts/global_step": 128, "losses/x": 4.5})
+    finally:
+        log.close()
+    kept = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["charts/iteration"] for r in kept] == [1, 2, 3, 4] and kept[-1]["losses/x"] == 4.5
+    with open(tmp_path / "metrics.csv", newline="") as f:
+        table = list(csv.DictReader(f))
+    assert [r["charts/iteration"] for r in table] == ["1", "2", "3", "4"] and table[-1]["losses/x"] == "4.5"
