@@ -190,6 +190,19 @@ def test_bad_weights():
     msg.layout.dim[0].label = "pickle"
     with pytest.raises(MessageValidationError, match="no 'safetensors v=<version>' label"):
         convert.msg_to_weights(msg)
+    for label, text in (
+        ("safetensors v=two", r"version is not an integer; expected 'safetensors v=<version>'"),
+        ("safetensors v=-1", r"version -1 is negative; expected >= 0"),
+        ("safetensors v=2", r"says v=2 but the safetensors metadata says version='1'"),
+    ):
+        good = convert.weights_to_msg({"w": torch.ones(2)}, 1)
+        good.layout.dim[0].label = label
+        with pytest.raises(MessageValidationError, match=text):
+            convert.msg_to_weights(good)
+    empty = convert.weights_to_msg({"w": torch.ones(2)}, 4)
+    empty.data = b""
+    with pytest.raises(MessageValidationError, match=r"weights message v=4 is empty: expected safetensors bytes"):
+        convert.msg_to_weights(empty)
 
 
 def test_negative_stamp_rejected():
