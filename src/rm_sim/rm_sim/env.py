@@ -25,7 +25,7 @@ from rm_msgs_py.errors import ConfigError
 from rm_sim.envs import EnvSpec, get_spec, load_model, task_class
 from rm_sim.render import COLORS, FrameRenderer, RenderSettings
 
-__all__ = ["ActionError", "EpisodeOverError", "Occlusion", "PixelEnv"]
+__all__ = ["ActionError", "EpisodeOverError", "Occlusion", "PixelEnv", "check_action"]
 
 
 class ActionError(ValueError):
@@ -34,6 +34,31 @@ class ActionError(ValueError):
 
 class EpisodeOverError(RuntimeError):
     """``step`` after the episode ended (terminated or truncated) or before the first ``reset``."""
+
+
+def check_action(spec: EnvSpec, action, low: np.ndarray | None = None, high: np.ndarray | None = None) -> np.ndarray:
+    """``action`` for ``spec``'s task as a float64 array of the right size, clipped to the action space (``low``,
+    ``high``: the bounds as arrays, default ``spec``'s); ActionError if it is not numeric, has the wrong size or
+    holds NaN/inf. No step is taken here: the simulator node and the gymnasium face check before they act."""
+    low = np.asarray(spec.action_low) if low is None else low
+    high = np.asarray(spec.action_high) if high is None else high
+    try:
+        a = np.asarray(action, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ActionError(
+            f"action for {spec.env_id} is not numeric ({exc}): expected {spec.action_dim} floats"
+        ) from None
+    if a.shape != (spec.action_dim,):
+        raise ActionError(
+            f"action for {spec.env_id} has shape {a.shape}: expected ({spec.action_dim},), "
+            f"one value per actuator {list(spec.actuator_names)}"
+        )
+    if not np.isfinite(a).all():
+        raise ActionError(
+            f"action for {spec.env_id} contains NaN/inf {a.tolist()}: expected finite values in "
+            f"[{low.tolist()}, {high.tolist()}]"
+        )
+    return np.minimum(np.maximum(a, low), high)  # = np.clip, without its wrapper overhead
 
 
 @dataclasses.dataclass(frozen=True)
@@ -230,23 +255,7 @@ class PixelEnv:
 
     def check_action(self, action) -> np.ndarray:
         """``action`` as a float64 array of the right size, clipped to the action space; ActionError if not."""
-        try:
-            a = np.asarray(action, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise ActionError(
-                f"action for {self.spec.env_id} is not numeric ({exc}): expected {self.spec.action_dim} floats"
-            ) from None
-        if a.shape != (self.spec.action_dim,):
-            raise ActionError(
-                f"action for {self.spec.env_id} has shape {a.shape}: expected ({self.spec.action_dim},), "
-                f"one value per actuator {list(self.spec.actuator_names)}"
-            )
-        if not np.isfinite(a).all():
-            raise ActionError(
-                f"action for {self.spec.env_id} contains NaN/inf {a.tolist()}: expected finite values in "
-                f"[{self._low.tolist()}, {self._high.tolist()}]"
-            )
-        return np.minimum(np.maximum(a, self._low), self._high)  # = np.clip, without its wrapper overhead
+        return check_action(self.spec, action, self._low, self._high)
 
     def step(self, action) -> tuple[np.ndarray | None, float, bool, bool, dict]:
         """Apply ``action`` (clipped to the action space) for ``frame_skip`` MuJoCo steps; ActionError for an
