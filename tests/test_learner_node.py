@@ -74,9 +74,60 @@ def test_stale_versions_are_discarded_and_counted():
     assert not buf.ready and buf.counters["stale"] == 2
 
 
+def test_late_action_completes_its_transition_after_later_frames_and_an_episode_end():
+    # the action of (ep 0, t 1) comes after the frames t=2 (terminated), the next episode's t=0..3, and the
+    # actions that follow it: a sample of the policy's stream held back while the simulator's went on
+    buf = RolloutBuffer(num_envs=1, k=2, frame_shape=SHAPE, action_dim=1, steps_per_env=5)
+    buf.add_frame(0, 0, 0, "running", frame(10))
+    buf.add_action(0, 0, 0, 0, -1.0, np.array([0.0]))
+    buf.add_frame(0, 0, 1, "running", frame(11))
+    buf.add_frame(0, 0, 2, "terminated", frame(12))
+    for t in range(4):
+        buf.add_frame(0, 1, t, "running", frame(20 + t))
+        if t < 3:
+            buf.add_action(0, 1, t, 0, -2.0, np.array([float(t)]))
+    assert buf.ready_counts() == [4]
+    buf.add_action(0, 0, 1, 0, -1.1, np.array([0.9]))  # late
+    assert buf.ready
+    r = buf.pop_rollout()
+    # transitions in completion order: (0, 0), (1, 0), (1, 1), (1, 2), then the late (0, 1)
+    assert stack_values(r.obs[4, 0]) == [10, 11] and stack_values(r.next_obs[4, 0]) == [11, 12]
+    assert r.terminated[:, 0].tolist() == [False, False, False, False, True]
+    np.testing.assert_allclose(r.actions[:, 0, 0], [0.0, 0.0, 1.0, 2.0, 0.9])
+
+
+def test_repeated_action_makes_no_second_transition():
+    # the simulator republished a frame whose action was on its way; the policy answered it again, and the
+    # copy reached the learner after the next frame had completed the transition
+    buf = RolloutBuffer(num_envs=1, k=2, frame_shape=SHAPE, action_dim=1, steps_per_env=2)
+    buf.add_frame(0, 0, 0, "running", frame(1))
+    buf.add_action(0, 0, 0, 0, -1.0, np.array([0.5]))
+    buf.add_frame(0, 0, 0, "running", frame(1))  # republished
+    buf.add_frame(0, 0, 1, "running", frame(2))
+    buf.add_action(0, 0, 0, 0, -1.0, np.array([0.5]))  # the same action again
+    assert buf.ready_counts() == [1] and buf.counters["duplicate_actions"] == 1
+    buf.add_action(0, 0, 1, 0, -1.0, np.array([0.6]))
+    buf.add_frame(0, 0, 2, "running", frame(3))
+    r = buf.pop_rollout()
+    np.testing.assert_allclose(r.actions[:, 0, 0], [0.5, 0.6])
+
+
+def test_restarted_simulator_starts_a_fresh_history():
+    buf = RolloutBuffer(num_envs=1, k=2, frame_shape=SHAPE, action_dim=1, steps_per_env=1)
+    buf.add_frame(0, 3, 0, "running", frame(1))
+    buf.add_frame(0, 3, 1, "running", frame(2))
+    buf.add_frame(0, 0, 0, "running", frame(50))  # episode numbers start again: a new simulator process
+    buf.add_action(0, 3, 0, 0, -1.0, np.array([0.0]))  # an action for the old process's frame
+    assert buf.ready_counts() == [0]
+    buf.add_action(0, 0, 0, 0, -1.0, np.array([0.0]))
+    buf.add_frame(0, 0, 1, "running", frame(51))
+    r = buf.pop_rollout()
+    assert stack_values(r.obs[0, 0]) == [50, 50] and stack_values(r.next_obs[0, 0]) == [50, 51]
+
+
 def test_env_joined_mid_episode_waits_for_the_next_start():
     buf = RolloutBuffer(num_envs=2, k=2, frame_shape=SHAPE, action_dim=1, steps_per_env=1)
-    assert buf.unsynced_envs() == [0, 1]
+    assert buf.unsynced_envs() == []  # no frame yet: the first one is on its way, no reset needed
     buf.add_frame(0, 0, 0, "running", frame(1))
     buf.add_frame(1, 5, 17, "running", frame(50))  # the learner never saw env 1's episode start
     buf.add_action(1, 5, 17, 0, -1.0, np.array([0.0]))

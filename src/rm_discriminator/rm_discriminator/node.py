@@ -2,7 +2,8 @@
 
 Subscribes (worker ``w``): ``/rm/w{w}/frame`` (simulator), ``/rm/w{w}/action`` (policy: action, version, log-prob),
 ``/rm/w{w}/episode`` (true returns, for monitoring only). Publishes: ``/rm/w{w}/policy_weights`` (safetensors +
-version, reliable + transient local depth 1: a policy that starts late gets the current weights) and
+version, reliable + transient local depth 1: a policy that starts late gets the current weights),
+``/rm/w{w}/grant`` (quota top-ups, see below) and
 ``/rm/w{w}/metrics`` (DiagnosticArray, namespaced keys ``charts/ losses/ disc/ ppo/ reward/``), and reset
 requests on ``/rm/w{w}/reset`` for environments whose episode start it has not seen.
 
@@ -10,9 +11,10 @@ Threads: the ROS callbacks only validate messages and hand them to the :class:`R
 The Algorithm-1 update runs in a training thread; the executor keeps draining the subscriptions meanwhile.
 Iteration ``i``: the buffer fills with ``c_max`` transitions made by policy version ``i`` (stale ones are
 discarded, see rm_discriminator.rollout_buffer), the training thread runs ``Learner.update``, then publishes
-version ``i + 1``. When the policy node's per-version quota is spent and a transition went missing (a restarted
-simulator, a late action), the same weights are published again after ``regrant_s`` seconds without progress,
-which gives the policy a new quota.
+version ``i + 1``. When the policy node's per-version quota is spent and a transition went missing for good (a lost
+message, a restarted simulator, a reset), the learner publishes a *grant* on ``/rm/w{w}/grant`` after
+``regrant_s`` seconds without progress: the number of transitions of the current version each environment still
+lacks. The policy tops its quota up by exactly that much, so it makes only the missing steps.
 
 Files in ``run_dir`` (worker 0; worker w > 0 under ``workers/w{w}/``): ``metrics.jsonl`` and ``metrics.csv`` (one
 row per iteration), ``tensorboard/``, ``checkpoints/`` (every ``checkpoint_every`` iterations and on
@@ -90,7 +92,7 @@ class LearnerNodeConfig:
     checkpoint_every: int = 5
     """Checkpoint every N iterations (and on shutdown)."""
     regrant_s: float = 5.0
-    """Seconds without a new transition (not training, rollout incomplete) before the weights are re-sent."""
+    """Seconds without a new transition (not training, rollout incomplete) before the policy is granted the missing steps."""
     torch_threads: int = 0
     """CPU threads of the learner (torch.set_num_threads); 0 = torch's default."""
     attention_hz: float = 0.0
@@ -342,7 +344,7 @@ class LearnerNode(_RosNode):
         super().__init__("rm_learner", **node_kwargs)
         from diagnostic_msgs.msg import DiagnosticArray
         from sensor_msgs.msg import Image, JointState
-        from std_msgs.msg import Int32, UInt8MultiArray
+        from std_msgs.msg import Int32, UInt8MultiArray, UInt32MultiArray
 
         from rm_msgs_py import qos
         from rm_msgs_py.topics import Topics
@@ -363,6 +365,8 @@ class LearnerNode(_RosNode):
         self.create_subscription(JointState, t.action, self._on_action, qos.LOCKSTEP)
         self.create_subscription(DiagnosticArray, t.episode, self._on_episode, qos.MONITOR)
         self._weights_pub = self.create_publisher(UInt8MultiArray, t.policy_weights, qos.LATCHED)
+        self._grant_pub = self.create_publisher(UInt32MultiArray, t.grant, qos.BY_STREAM["grant"])
+        self.grants_sent = 0
         self._metrics_pub = self.create_publisher(DiagnosticArray, t.metrics, qos.MONITOR)
         self._reset_pub = self.create_publisher(Int32, t.reset, qos.MONITOR)
 
@@ -413,7 +417,7 @@ class LearnerNode(_RosNode):
         )
         self.buffer.set_version(self.version)
         self._last_progress = time.monotonic()
-        self._last_regrant = time.monotonic()
+        self._last_grant = time.monotonic()
         self._reset_sent: dict[int, float] = {}
         self._steps_at_start = self.global_step
         if resumed:
@@ -548,7 +552,15 @@ class LearnerNode(_RosNode):
 
         msg = weights_to_msg(self.learner.policy_state_dict(), self.version, {"variant": self.config.variant})
         self._weights_pub.publish(msg)
-        self._last_regrant = time.monotonic()
+        self._last_grant = time.monotonic()
+
+    def publish_grant(self, missing: list[int]) -> None:
+        """Grant the policy ``missing[e]`` more steps of the current version for environment e."""
+        from rm_msgs_py.convert import grant_to_msg
+
+        self._grant_pub.publish(grant_to_msg(self.version, missing))
+        self.grants_sent += 1
+        self._last_grant = time.monotonic()
 
     def _publish_metrics(self, name: str, values: dict[str, Any]) -> None:
         from rm_msgs_py.convert import stats_to_diagnostic
@@ -642,12 +654,13 @@ class LearnerNode(_RosNode):
             if now - self._reset_sent.get(e, 0.0) > 3.0:
                 self._reset_pub.publish(Int32(data=e))
                 self._reset_sent[e] = now
-        if stalled and now - self._last_regrant > self.config.regrant_s:
+        if stalled and now - self._last_grant > self.config.regrant_s:
+            missing = [max(0, self.config.steps_per_env - c) for c in counts]
             self.get_logger().info(
                 f"no new transition for {self.config.regrant_s:g} s ({sum(counts)}/{self.config.c_max} collected): "
-                f"re-sending weights v={self.version}"
+                f"granting the policy the {sum(missing)} missing step(s) of v={self.version} (per env {missing})"
             )
-            self.publish_weights()
+            self.publish_grant(missing)
             self._last_progress = now
         self._publish_metrics("progress", self._chart_values())
 
@@ -660,6 +673,8 @@ class LearnerNode(_RosNode):
             "charts/steps_per_s": (self.global_step - self._steps_at_start) / elapsed,
             "charts/episodes": self.episodes_seen,
             "charts/stale_transitions": self.buffer.counters["stale"],
+            "charts/quota_grants": self.grants_sent,
+            "charts/duplicate_actions": self.buffer.counters["duplicate_actions"],
             "charts/unsynced_frames": self.buffer.counters["unsynced"],
             "charts/bad_messages": self.bad_messages,
         }

@@ -7,7 +7,13 @@ Inputs (from the learner node's callbacks, in any interleaving of the two topics
 
 A transition ``(s^k_t, a_t, log pi, s^k_{t+1}, terminated, truncated)`` of environment e is complete when the
 frame ``t``, its action and the frame ``t + 1`` of the same episode have all arrived; the status of frame
-``t + 1`` gives the episode flags. Nothing relies on the order in which the two topics are delivered.
+``t + 1`` gives the episode flags. Nothing relies on the order in which the two topics are delivered: they come
+from two publishers (simulator, policy), and DDS orders the samples of one publisher only. An action may arrive
+long after the frames that follow it (a sample repaired by the reliable protocol holds back the later samples
+of its publisher): the stacks of recent steps are kept, across episode ends, for a window of
+``late_window`` frames per environment, so a late action still completes its transition. An action that
+repeats one already used (the policy answers a republished frame again) is counted in ``duplicate_actions``
+and never makes a second transition.
 
 Frames are stored once, in a ring buffer; a stacked state is k indices into it (oldest first, padded with the
 episode's first frame at an episode start, exactly as rm_policy.framestack does for the policy). The Rollout
@@ -27,7 +33,7 @@ environments to reset.
 
 from __future__ import annotations
 
-from collections import deque
+from collections import OrderedDict, deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,8 +49,15 @@ class _Transition:
     truncated: bool
 
 
+@dataclass
+class _Stack:
+    ids: np.ndarray  # (k,) absolute frame ids of the stacked state, oldest first
+    status: str  # of its newest frame
+    used: bool = False  # the state s^k_t of a completed transition (its action was taken)
+
+
 class _EnvState:
-    """Per-environment history: the frame ids of recent stacks, and actions waiting for their frames."""
+    """Per-environment history: the stacks of recent steps, and actions waiting for their frames."""
 
     def __init__(self, k: int) -> None:
         self.k = k
@@ -52,8 +65,8 @@ class _EnvState:
         self.episode: int | None = None
         self.last_t = -1
         self.ids = np.zeros(k, dtype=np.int64)  # frame ids of the current stack, oldest first
-        self.stacks: dict[int, tuple[np.ndarray, str]] = {}  # t -> (ids (k,), status) of this episode
-        self.actions: dict[tuple[int, int], tuple[np.ndarray, float, int]] = {}  # (ep, t) -> (a, logp, v)
+        self.stacks: OrderedDict[tuple[int, int], _Stack] = OrderedDict()  # (ep, t), in arrival order
+        self.actions: OrderedDict[tuple[int, int], tuple[np.ndarray, float, int]] = OrderedDict()  # (a, logp, v)
         self.done: deque[_Transition] = deque()
 
 
@@ -66,7 +79,9 @@ class RolloutBuffer:
         frame_shape: ``(C, H, W)`` of one frame.
         action_dim: actuators.
         steps_per_env: T of a rollout (c_max = T * num_envs).
-        capacity: frames held in the ring (default: enough for two rollouts and the stack histories).
+        late_window: steps per environment during which an action may still arrive after its frame (default: a
+            rollout, T + k + 4): the stacks of the last ``late_window * num_envs`` frames are kept.
+        capacity: frames held in the ring (default: two rollouts plus the late window).
     """
 
     def __init__(
@@ -77,18 +92,29 @@ class RolloutBuffer:
         action_dim: int,
         steps_per_env: int,
         capacity: int | None = None,
+        late_window: int | None = None,
     ) -> None:
         self.num_envs = int(num_envs)
         self.k = int(k)
         self.frame_shape = tuple(int(s) for s in frame_shape)
         self.action_dim = int(action_dim)
         self.steps_per_env = int(steps_per_env)
-        self.capacity = int(capacity or 2 * (self.steps_per_env + self.k + 4) * self.num_envs + 64)
+        self.late_window = int(late_window or self.steps_per_env + self.k + 4)
+        self.capacity = int(
+            capacity or (2 * (self.steps_per_env + self.k + 4) + self.late_window) * self.num_envs + 64
+        )
         self._frames = np.zeros((self.capacity, *self.frame_shape), dtype=np.uint8)  # (F, C, H, W) ring
         self._next_id = 0
         self._envs = [_EnvState(self.k) for _ in range(self.num_envs)]
         self.current_version = 0
-        self.counters = {"frames": 0, "repeated_frames": 0, "stale": 0, "unsynced": 0, "orphans": 0}
+        self.counters = {
+            "frames": 0,
+            "repeated_frames": 0,
+            "stale": 0,
+            "unsynced": 0,
+            "orphans": 0,
+            "duplicate_actions": 0,
+        }
 
     # ------------------------------------------------------------------ inputs
     def set_version(self, version: int) -> None:
@@ -105,41 +131,45 @@ class RolloutBuffer:
             self.counters["repeated_frames"] += 1  # republished after an action timeout
             return
         if t == 0:
+            if st.stacks and next(reversed(st.stacks))[0] >= ep:
+                # episode numbers went back: a restarted simulator. Its history is not this one's.
+                st.stacks.clear()
+                st.actions.clear()
             fid = self._store(frame)
             st.synced, st.episode, st.last_t = True, ep, 0
             st.ids[:] = fid
-            st.stacks = {0: (st.ids.copy(), status)}
-            st.actions = {key: v for key, v in st.actions.items() if key[0] >= ep}
+            self._add_stack(st, ep, 0, status)
             return
         if not st.synced or st.episode != ep or t != st.last_t + 1:
             # joined mid-episode, or a frame was lost: no faithful stack until the next episode starts
+            # (the stacks before the gap stay: late actions still complete their transitions)
             self.counters["unsynced"] += 1
             st.synced = False
             st.episode, st.last_t = ep, t
-            st.stacks.clear()
             return
         fid = self._store(frame)
         st.ids[:-1] = st.ids[1:]
         st.ids[-1] = fid
         st.last_t = t
-        st.stacks[t] = (st.ids.copy(), status)
+        self._add_stack(st, ep, t, status)
         self._complete(env, ep, t - 1)
-        # keep the last few stacks only (an action may still arrive late for t - 1 or t)
-        for old in [s for s in st.stacks if s < t - 2]:
-            del st.stacks[old]
 
     def add_action(
         self, env: int, ep: int, t: int, version: int, log_prob: float, action: np.ndarray
     ) -> None:
         """An action from the policy, answering frame ``(env, ep, t)``."""
         st = self._envs[env]
+        stack = st.stacks.get((ep, t))
+        if stack is not None and stack.used:
+            self.counters["duplicate_actions"] += 1  # its transition is complete already
+            return
         st.actions[(ep, t)] = (np.asarray(action, dtype=np.float32), float(log_prob), int(version))
-        if len(st.actions) > 16:  # actions whose frames never came (a restarted simulator): forget them
-            for key in sorted(st.actions)[:-8]:
-                del st.actions[key]
-                self.counters["orphans"] += 1
-        if st.episode == ep:
-            self._complete(env, ep, t)
+        st.actions.move_to_end((ep, t))
+        # actions whose frames never came (a restarted simulator): forget the oldest beyond the late window
+        while len(st.actions) > self.late_window:
+            st.actions.popitem(last=False)
+            self.counters["orphans"] += 1
+        self._complete(env, ep, t)
 
     # ------------------------------------------------------------------ assembly
     def _store(self, frame: np.ndarray) -> int:
@@ -149,30 +179,45 @@ class RolloutBuffer:
         self.counters["frames"] += 1
         return fid
 
+    @property
+    def _oldest_kept(self) -> int:
+        """Frame id below which stacks are dropped: a transition completed later could not be gathered in time."""
+        return self._next_id - self.late_window * self.num_envs
+
+    def _add_stack(self, st: _EnvState, ep: int, t: int, status: str) -> None:
+        st.stacks[(ep, t)] = _Stack(st.ids.copy(), status)
+        oldest = self._oldest_kept
+        while st.stacks and next(iter(st.stacks.values())).ids[0] < oldest:  # no action can be that late
+            st.stacks.popitem(last=False)
+
     def _complete(self, env: int, ep: int, t: int) -> None:
         st = self._envs[env]
-        if st.episode != ep or t not in st.stacks or (t + 1) not in st.stacks or (ep, t) not in st.actions:
+        obs, nxt = st.stacks.get((ep, t)), st.stacks.get((ep, t + 1))
+        if obs is None or nxt is None or obs.used or (ep, t) not in st.actions:
+            return
+        if obs.ids[0] < self._oldest_kept:  # the stacks of an env that stood still: too old to use
             return
         action, logp, version = st.actions.pop((ep, t))
-        obs_ids, _ = st.stacks[t]
-        next_ids, status = st.stacks[t + 1]
+        obs.used = True
         if version != self.current_version:
             self.counters["stale"] += 1
             return
         st.done.append(
             _Transition(
-                obs_ids=obs_ids,
-                next_ids=next_ids,
+                obs_ids=obs.ids,
+                next_ids=nxt.ids,
                 action=action,
                 log_prob=logp,
-                terminated=status == "terminated",
-                truncated=status == "truncated",
+                terminated=nxt.status == "terminated",
+                truncated=nxt.status == "truncated",
             )
         )
 
     def unsynced_envs(self) -> list[int]:
-        """Environments waiting for an episode start (candidates for a reset request)."""
-        return [e for e, st in enumerate(self._envs) if not st.synced]
+        """Environments seen in the middle of an episode, waiting for an episode start (candidates for a reset
+        request). An environment with no frame yet is not one: its first frame is still on its way, and a reset
+        would void the action the policy may already have sent for it."""
+        return [e for e, st in enumerate(self._envs) if not st.synced and st.episode is not None]
 
     def ready_counts(self) -> list[int]:
         """Completed current-version transitions per environment."""

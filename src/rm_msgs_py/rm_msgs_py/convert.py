@@ -22,7 +22,7 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Image, JointState
-from std_msgs.msg import MultiArrayDimension, UInt8MultiArray
+from std_msgs.msg import MultiArrayDimension, UInt8MultiArray, UInt32MultiArray
 
 from rm_msgs_py.errors import MessageValidationError
 
@@ -439,6 +439,42 @@ def msg_to_weights(msg: UInt8MultiArray) -> tuple[int, dict[str, Any], dict[str,
             f"version={metadata['version']!r}: expected one version, as weights_to_msg writes it"
         )
     return version, tensors, metadata
+
+
+GRANT_LABEL_PREFIX = "grant"
+
+
+def grant_to_msg(version: int, missing: Sequence[int]) -> UInt32MultiArray:
+    """A top-up of the policy's step quota -> std_msgs/UInt32MultiArray: ``layout.dim[0].label`` =
+    ``grant v=<version>``, ``data[e]`` = transitions of that version environment ``e`` still lacks."""
+    values = [int(m) for m in missing]
+    if any(m < 0 for m in values):
+        raise ValueError(f"grant v={version}: missing counts must be >= 0, got {values}")
+    msg = UInt32MultiArray()
+    msg.layout.dim = [MultiArrayDimension(label=f"{GRANT_LABEL_PREFIX} v={int(version)}", size=len(values), stride=1)]
+    msg.data = values
+    return msg
+
+
+def msg_to_grant(msg: UInt32MultiArray, num_envs: int) -> tuple[int, list[int]]:
+    """std_msgs/UInt32MultiArray -> (version, transitions still missing per environment), validated."""
+    if not msg.layout.dim or not msg.layout.dim[0].label.startswith(GRANT_LABEL_PREFIX + " v="):
+        raise MessageValidationError(
+            "grant message has no 'grant v=<version>' label in layout.dim[0]: expected a message made by "
+            "rm_msgs_py.convert.grant_to_msg"
+        )
+    label = msg.layout.dim[0].label
+    try:
+        version = int(label.split("v=", 1)[1])
+    except ValueError:
+        raise MessageValidationError(f"grant label {label!r}: version is not an integer") from None
+    missing = [int(m) for m in msg.data]
+    if len(missing) != num_envs:
+        raise MessageValidationError(
+            f"grant v={version} has {len(missing)} counts: expected one per environment ({num_envs}); the learner "
+            "and the policy must be configured with the same number of environments"
+        )
+    return version, missing
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -6,7 +6,9 @@
   simulator publishes at most one frame per env per step, and the policy answers each, so 1000 samples hold
   over a second of traffic.
 - Monitoring streams (state, episode, metrics): RELIABLE, VOLATILE, KEEP_LAST 100; cheap, and an
-  ``ros2 topic echo`` started late needs no history.
+  ``ros2 topic echo`` started late needs no history. The small control streams (reset, grant) use the same
+  profile: a request is meant for the nodes running when it is sent (a policy that starts later gets a fresh
+  quota with the latched weights).
 - Policy weights: RELIABLE + TRANSIENT_LOCAL, depth 1 ("latched"): a 2 MB message sent best-effort was lost
   73-96% of the time here, and a policy node that starts (or restarts) late must get the current weights.
 - Attention overlays (view): RELIABLE, VOLATILE, KEEP_LAST 1: a viewer wants the latest map only, and an
@@ -37,7 +39,7 @@ MONITOR = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
     depth=MONITOR_DEPTH,
 )
-"""state, episode, metrics, reset: reliable, keep-last 100."""
+"""state, episode, metrics, reset, grant: reliable, keep-last 100."""
 
 LATCHED = QoSProfile(
     reliability=ReliabilityPolicy.RELIABLE,
@@ -79,6 +81,7 @@ BY_STREAM = {
     "episode": MONITOR,
     "reset": MONITOR,
     "policy_weights": LATCHED,
+    "grant": MONITOR,
     "metrics": MONITOR,
     "clock": CLOCK,
     "attention": VIEW,

@@ -63,6 +63,11 @@ class Topics:
         return f"{self.ns}/policy_weights"
 
     @property
+    def grant(self) -> str:
+        """std_msgs/UInt32MultiArray, learner -> policy: transitions of the current version still missing per env."""
+        return f"{self.ns}/grant"
+
+    @property
     def metrics(self) -> str:
         """diagnostic_msgs/DiagnosticArray, learner -> monitors: namespaced learner metrics per iteration."""
         return f"{self.ns}/metrics"
@@ -79,7 +84,7 @@ class Topics:
 
     def all(self) -> dict[str, str]:
         """Stream name -> topic name, for printing and for the README table test."""
-        names = ("frame", "action", "state", "episode", "reset", "policy_weights", "metrics", "clock")
+        names = ("frame", "action", "state", "episode", "reset", "policy_weights", "grant", "metrics", "clock")
         return {**{n: getattr(self, n) for n in names}, "attention": self.attention("<net>", "<block>")}
 
 
@@ -90,6 +95,7 @@ TYPES = {
     "episode": "diagnostic_msgs/msg/DiagnosticArray",
     "reset": "std_msgs/msg/Int32",
     "policy_weights": "std_msgs/msg/UInt8MultiArray",
+    "grant": "std_msgs/msg/UInt32MultiArray",
     "metrics": "diagnostic_msgs/msg/DiagnosticArray",
     "clock": "rosgraph_msgs/msg/Clock",
     "attention": "sensor_msgs/msg/Image",

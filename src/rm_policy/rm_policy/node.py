@@ -22,7 +22,11 @@ Steps per version (``steps_per_version``): Algorithm 1 collects c_max transition
 updates. With ``steps_per_version = c_max`` the policy answers ``c_max / num_envs`` frames per environment
 with each version and then waits for the next weights; the simulator waits with it (it steps only on actions),
 so the two cores go to the learner while it trains instead of producing transitions it would discard as stale.
-``0`` = no limit (evaluation, or asynchronous training).
+``0`` = no limit (evaluation, or asynchronous training). Every new weights message starts a fresh quota. When a
+transition of the current version went missing on its way to the learner, the learner sends a grant on
+``/rm/w{w}/grant`` (version, steps still missing per environment): the quota of that version is raised to the
+actions already sent plus the missing ones, never reset, so only the missing steps are made. A grant for another
+version than the one loaded is ignored.
 """
 
 from __future__ import annotations
@@ -130,7 +134,7 @@ class PolicyNode(_RosNode):
         super().__init__("rm_policy", **node_kwargs)
         import torch
         from sensor_msgs.msg import Image, JointState
-        from std_msgs.msg import Int32, UInt8MultiArray
+        from std_msgs.msg import Int32, UInt8MultiArray, UInt32MultiArray
 
         from rm_msgs_py import qos
         from rm_msgs_py.runtime import resolve_device, set_random_seed
@@ -154,12 +158,14 @@ class PolicyNode(_RosNode):
         self._lock = threading.Condition()
         self._queue: list[tuple[object, object]] = []  # (FrameTag, Image) received, not processed yet
         self._new_weights: tuple[int, dict] | None = None
+        self._new_grant: tuple[int, list[int]] | None = None
         self._stop = False
         # per env, touched only by the inference thread:
         self._last_key: list[tuple[int, int, int] | None] = [None] * cfg.num_envs  # last frame stacked
         self._waiting: dict[int, tuple[object, int]] = {}  # env -> (tag, stamp_ns) stacked, not answered yet
         self._answers: dict[int, JointState] = {}  # env -> last action sent (for republished frames)
         self._acted = np.zeros(cfg.num_envs, dtype=np.int64)  # actions sent with the current version
+        self._quota = np.full(cfg.num_envs, cfg.steps_per_env, dtype=np.int64)  # allowed with it (if limited)
         self.counters = {
             "frames": 0,
             "actions": 0,
@@ -168,6 +174,7 @@ class PolicyNode(_RosNode):
             "bad": 0,
             "swaps": 0,
             "resets_asked": 0,
+            "grants": 0,
         }
 
         self._action_pub = self.create_publisher(JointState, self.topics.action, qos.LOCKSTEP)
@@ -176,6 +183,7 @@ class PolicyNode(_RosNode):
         self._reset_asked: list[float] = [0.0] * cfg.num_envs
         self.create_subscription(Image, self.topics.frame, self._on_frame, qos.LOCKSTEP)
         self.create_subscription(UInt8MultiArray, self.topics.policy_weights, self._on_weights, qos.LATCHED)
+        self.create_subscription(UInt32MultiArray, self.topics.grant, self._on_grant, qos.BY_STREAM["grant"])
         self._attention = None
         if cfg.attention_hz > 0:
             from rm_policy.attention import AttentionPublisher
@@ -223,12 +231,25 @@ class PolicyNode(_RosNode):
             self._new_weights = (version, state_dict)
             self._lock.notify_all()
 
+    def _on_grant(self, msg) -> None:
+        from rm_msgs_py.convert import msg_to_grant
+
+        try:
+            grant = msg_to_grant(msg, self.config.num_envs)
+        except MessageValidationError as exc:
+            self.counters["bad"] += 1
+            self.get_logger().error(f"rejected grant: {exc}")
+            return
+        with self._lock:
+            self._new_grant = grant
+            self._lock.notify_all()
+
     # ------------------------------------------------------------------ inference thread
     def _loop(self) -> None:
         wait_s = self.config.batch_wait_ms / 1000.0
         while True:
             with self._lock:
-                while not self._stop and not self._queue and self._new_weights is None:
+                while not self._stop and not self._queue and self._new_weights is None and self._new_grant is None:
                     self._lock.wait(0.5)
                 if self._stop:
                     return
@@ -244,10 +265,13 @@ class PolicyNode(_RosNode):
                 ):
                     self._lock.wait(max(0.0, deadline - time.monotonic()))
                 weights, self._new_weights = self._new_weights, None
+                grant, self._new_grant = self._new_grant, None
                 batch, self._queue = self._queue, []
             try:
                 if weights is not None:  # between batches only
                     self._swap(*weights)
+                if grant is not None:  # after the weights it may belong to
+                    self._top_up(*grant)
                 for tag, msg in batch:  # arrival order: an env's frames are stacked in sequence
                     self._stack(tag, msg)
                 self._answer()
@@ -262,8 +286,24 @@ class PolicyNode(_RosNode):
             self.get_logger().error(str(exc))
             return
         self._acted[:] = 0
+        self._quota[:] = self.config.steps_per_env
         self.counters["swaps"] += 1
         self.get_logger().info(f"loaded policy weights v={version}")
+
+    def _top_up(self, version: int, missing: list[int]) -> None:
+        """A grant: ``missing[e]`` more actions of ``version`` for env e, on top of those already sent."""
+        if not self.config.steps_per_env:
+            return  # no quota to raise
+        if not self.agent.has_weights or version != self.agent.version:
+            self.get_logger().info(
+                f"ignored grant for v={version}: serving v={self.agent.version if self.agent.has_weights else None}"
+            )
+            return
+        self._quota[:] = self._acted + np.asarray(missing, dtype=np.int64)
+        self.counters["grants"] += 1
+        self.get_logger().info(
+            f"grant v={version}: {sum(missing)} more step(s) (per env {list(missing)}, sent {self._acted.tolist()})"
+        )
 
     def _stack(self, tag, msg) -> None:
         from rm_msgs_py.convert import image_to_frame, time_to_ns
@@ -314,7 +354,7 @@ class PolicyNode(_RosNode):
         cfg = self.config
         if not self._waiting or (cfg.wait_for_weights and not self.agent.has_weights):
             return
-        envs = sorted(e for e in self._waiting if not cfg.steps_per_env or self._acted[e] < cfg.steps_per_env)
+        envs = sorted(e for e in self._waiting if not cfg.steps_per_env or self._acted[e] < self._quota[e])
         if not envs:
             return
         stacks = self.stacks.stacks(envs)  # (B, C*k, H, W)
