@@ -112,6 +112,18 @@ def test_repeated_action_makes_no_second_transition():
     np.testing.assert_allclose(r.actions[:, 0, 0], [0.5, 0.6])
 
 
+def test_missing_counts_leave_out_the_action_whose_next_frame_is_on_its_way():
+    buf = RolloutBuffer(num_envs=1, k=2, frame_shape=SHAPE, action_dim=1, steps_per_env=2)
+    assert buf.missing_counts() == [2]
+    buf.add_frame(0, 0, 0, "running", frame(1))
+    buf.add_action(0, 0, 0, 0, -1.0, np.array([0.0]))
+    assert buf.missing_counts() == [1]  # the simulator steps on it: its transition will complete
+    buf.add_frame(0, 0, 1, "running", frame(2))
+    assert buf.missing_counts() == [1]
+    buf.add_action(0, 0, 1, 0, -1.0, np.array([0.0]))
+    assert buf.missing_counts() == [0]
+
+
 def test_restarted_simulator_starts_a_fresh_history():
     buf = RolloutBuffer(num_envs=1, k=2, frame_shape=SHAPE, action_dim=1, steps_per_env=1)
     buf.add_frame(0, 3, 0, "running", frame(1))

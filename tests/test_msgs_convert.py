@@ -208,3 +208,21 @@ def test_bad_weights():
 def test_negative_stamp_rejected():
     with pytest.raises(MessageValidationError, match="negative"):
         convert.ns_to_time(-1)
+
+
+def test_grant_round_trip_and_malformed_grants_name_the_fix():
+    from std_msgs.msg import UInt32MultiArray
+
+    from rm_msgs_py.convert import grant_to_msg, msg_to_grant
+
+    msg = grant_to_msg(7, [0, 3])
+    assert msg.layout.dim[0].label == "grant v=7"
+    assert msg_to_grant(msg, num_envs=2) == (7, [0, 3])
+    with pytest.raises(MessageValidationError, match=r"grant v=7 has 2 counts: expected one per environment \(3\)"):
+        msg_to_grant(msg, num_envs=3)
+    with pytest.raises(MessageValidationError, match=r"no 'grant v=<version>' label .* convert.grant_to_msg"):
+        msg_to_grant(UInt32MultiArray(data=[1]), num_envs=1)
+    bad = grant_to_msg(1, [1])
+    bad.layout.dim[0].label = "grant v=x"
+    with pytest.raises(MessageValidationError, match=r"grant label 'grant v=x': version is not an integer"):
+        msg_to_grant(bad, num_envs=1)

@@ -418,6 +418,7 @@ class LearnerNode(_RosNode):
         self.buffer.set_version(self.version)
         self._last_progress = time.monotonic()
         self._last_grant = time.monotonic()
+        self._stall_seen = False
         self._reset_sent: dict[int, float] = {}
         self._steps_at_start = self.global_step
         if resumed:
@@ -649,13 +650,16 @@ class LearnerNode(_RosNode):
                 not training and not self.buffer.ready and now - self._last_progress > self.config.regrant_s
             )
             counts = self.buffer.ready_counts()
+            missing = self.buffer.missing_counts()
+        # a stall seen on two ticks in a row: after a pause of this process the timer runs before the
+        # subscriptions have delivered what arrived meanwhile
+        stalled, self._stall_seen = stalled and self._stall_seen, stalled
         # environments whose episode start this learner did not see: ask the simulator to restart them
         for e in unsynced:
             if now - self._reset_sent.get(e, 0.0) > 3.0:
                 self._reset_pub.publish(Int32(data=e))
                 self._reset_sent[e] = now
-        if stalled and now - self._last_grant > self.config.regrant_s:
-            missing = [max(0, self.config.steps_per_env - c) for c in counts]
+        if stalled and now - self._last_grant > self.config.regrant_s and any(missing):
             self.get_logger().info(
                 f"no new transition for {self.config.regrant_s:g} s ({sum(counts)}/{self.config.c_max} collected): "
                 f"granting the policy the {sum(missing)} missing step(s) of v={self.version} (per env {missing})"

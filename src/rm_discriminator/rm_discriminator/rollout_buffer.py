@@ -223,6 +223,16 @@ class RolloutBuffer:
         """Completed current-version transitions per environment."""
         return [len(st.done) for st in self._envs]
 
+    def missing_counts(self) -> list[int]:
+        """Transitions of the current version each environment still lacks for a rollout, not counting one whose
+        action arrived and whose next frame is still to come (the action answering the current frame)."""
+        out = []
+        for st in self._envs:
+            current = st.actions.get((st.episode, st.last_t)) if st.synced else None
+            pending = int(current is not None and current[2] == self.current_version)
+            out.append(max(0, self.steps_per_env - len(st.done) - pending))
+        return out
+
     @property
     def ready(self) -> bool:
         """True when every environment has ``steps_per_env`` completed transitions."""

@@ -25,8 +25,8 @@ so the two cores go to the learner while it trains instead of producing transiti
 ``0`` = no limit (evaluation, or asynchronous training). Every new weights message starts a fresh quota. When a
 transition of the current version went missing on its way to the learner, the learner sends a grant on
 ``/rm/w{w}/grant`` (version, steps still missing per environment): the quota of that version is raised to the
-actions already sent plus the missing ones, never reset, so only the missing steps are made. A grant for another
-version than the one loaded is ignored.
+actions already sent plus the missing ones (never lowered, never reset), so only the missing steps are made. A
+grant for another version than the one loaded is ignored.
 """
 
 from __future__ import annotations
@@ -299,7 +299,8 @@ class PolicyNode(_RosNode):
                 f"ignored grant for v={version}: serving v={self.agent.version if self.agent.has_weights else None}"
             )
             return
-        self._quota[:] = self._acted + np.asarray(missing, dtype=np.int64)
+        # never below the quota already granted: a grant sent while actions were still on their way would lower it
+        self._quota[:] = np.maximum(self._quota, self._acted + np.asarray(missing, dtype=np.int64))
         self.counters["grants"] += 1
         self.get_logger().info(
             f"grant v={version}: {sum(missing)} more step(s) (per env {list(missing)}, sent {self._acted.tolist()})"
