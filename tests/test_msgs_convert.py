@@ -220,7 +220,7 @@ def test_grant_round_trip_and_malformed_grants_name_the_fix():
     assert msg_to_grant(msg, num_envs=2) == (7, [0, 3])
     with pytest.raises(MessageValidationError, match=r"grant v=7 has 2 counts: expected one per environment \(3\)"):
         msg_to_grant(msg, num_envs=3)
-    with pytest.raises(MessageValidationError, match=r"no 'grant v=<version>' label .* convert.grant_to_msg"):
+    with pytest.raises(MessageValidationError, match=r"no 'grant v=<version>' label in layout.dim.*rm_msgs_py.convert.grant_to_msg"):
         msg_to_grant(UInt32MultiArray(data=[1]), num_envs=1)
     bad = grant_to_msg(1, [1])
     bad.layout.dim[0].label = "grant v=x"
