@@ -60,6 +60,33 @@ def test_transitions_across_an_episode_end_with_out_of_order_delivery():
     assert not buf.ready and buf.pop_rollout() is None
 
 
+def test_values_computed_during_collection_come_with_the_rollout():
+    buf = RolloutBuffer(num_envs=2, k=2, frame_shape=SHAPE, action_dim=1, steps_per_env=2)
+    for e in range(2):
+        for t in range(3):
+            buf.add_frame(e, 0, t, "running", frame(10 * e + t))
+            if t < 2:
+                buf.add_action(e, 0, t, 0, -1.0, np.array([0.1]))
+    refs, stacks = buf.unvalued(3)  # env 0's two transitions, then env 1's first
+    assert [stack_values(s) for s in stacks] == [[0, 0], [0, 1], [10, 10]]
+    buf.set_values(refs, np.array([1.0, 2.0, 3.0]))
+    refs, stacks = buf.unvalued(3)
+    assert [stack_values(s) for s in stacks] == [[10, 11]]
+    partial = buf.pop_rollout()
+    assert partial.values is None  # one value missing: the update computes them all
+    buf = RolloutBuffer(num_envs=1, k=2, frame_shape=SHAPE, action_dim=1, steps_per_env=2)
+    for t in range(3):
+        buf.add_frame(0, 0, t, "running", frame(t))
+        if t < 2:
+            buf.add_action(0, 0, t, 0, -1.0, np.array([0.1]))
+    refs, _ = buf.unvalued(8)
+    buf.set_values(refs, np.array([4.0, 5.0]))
+    assert buf.unvalued(8)[0] == []
+    np.testing.assert_array_equal(buf.pop_rollout().values, [[4.0], [5.0]])
+    with pytest.raises(ValueError):
+        buf.set_values(refs, np.array([1.0]))  # one value per transition
+
+
 def test_stale_versions_are_discarded_and_counted():
     buf = RolloutBuffer(num_envs=1, k=2, frame_shape=SHAPE, action_dim=1, steps_per_env=1)
     buf.set_version(3)

@@ -42,6 +42,9 @@ from rm_msgs_py.config import check_choice, check_range, from_ros_parameters
 from rm_msgs_py.errors import ConfigError, MessageValidationError
 
 DEVICES = ("auto", "cpu", "cuda")
+VALUE_CHUNK = 64
+"""Completed transitions per critic pass while a rollout is collected (values_during_collection): small, so that
+the pass left when the rollout completes is short."""
 
 
 @dataclass
@@ -95,6 +98,9 @@ class LearnerNodeConfig:
     """Seconds without a new transition (not training, rollout incomplete) before the policy is granted the missing steps."""
     torch_threads: int = 0
     """CPU threads of the learner (torch.set_num_threads); 0 = torch's default."""
+    values_during_collection: bool = True
+    """Evaluate the critic's V(s_t) on completed transitions while the rollout is still being collected (the
+    critic does not change then), so that the update starts without that pass; off: the update computes them."""
     attention_hz: float = 0.0
     """Publish the value and reward networks' attention maps on /rm/w{worker}/attention/<net>/<block> at this rate
     (Hz), on env 0's latest stacked state; 0 = off."""
@@ -698,14 +704,25 @@ class LearnerNode(_RosNode):
         from rm_discriminator import distributed
 
         cfg = self.config
+        chunk = VALUE_CHUNK if cfg.values_during_collection else 0
         while True:
             with self._wake:
-                while not self._stop and not self.buffer.ready:
-                    self._wake.wait(0.5)
                 if self._stop:
                     return
-                rollout = self.buffer.pop_rollout()
-                self._training = True
+                refs, stacks = self.buffer.unvalued(chunk) if chunk else ([], None)
+                # a chunk of V(s_t) is worth a critic pass once it is full, or when it completes the rollout
+                valuing = bool(refs) and (len(refs) == chunk or self.buffer.ready)
+                if not valuing:
+                    if not self.buffer.ready:
+                        self._wake.wait(0.2)
+                        continue
+                    rollout = self.buffer.pop_rollout()
+                    self._training = True
+            if valuing:
+                values = self.learner.values(self.learner.to_device(stacks))  # outside the lock: frames go on
+                with self._wake:
+                    self.buffer.set_values(refs, values.cpu().numpy())
+                continue
             try:
                 metrics = self.learner.update(rollout, self.demos)
                 metrics = distributed.mean_metrics(metrics)

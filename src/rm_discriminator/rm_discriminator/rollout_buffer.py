@@ -47,6 +47,7 @@ class _Transition:
     log_prob: float
     terminated: bool
     truncated: bool
+    value: float | None = None  # V(s^k_t) under the critic of the current version, once computed
 
 
 @dataclass
@@ -238,6 +239,29 @@ class RolloutBuffer:
         """True when every environment has ``steps_per_env`` completed transitions."""
         return all(len(st.done) >= self.steps_per_env for st in self._envs)
 
+    def unvalued(self, limit: int) -> tuple[list, np.ndarray]:
+        """Up to ``limit`` completed transitions of the next rollout whose ``V(s^k_t)`` is not known yet, and their
+        stacked states ``(M, C*k, H, W)`` uint8 (a copy): for the learner to evaluate its critic while the rollout
+        is still being collected. Give the values back with :meth:`set_values`."""
+        refs = []
+        for st in self._envs:
+            for tr in list(st.done)[: self.steps_per_env]:
+                if tr.value is None:
+                    refs.append(tr)
+                    if len(refs) == limit:
+                        break
+            if len(refs) == limit:
+                break
+        c, h, w = self.frame_shape
+        ids = np.array([tr.obs_ids for tr in refs], dtype=np.int64).reshape(len(refs), self.k)
+        return refs, self._frames[ids % self.capacity].reshape(len(refs), self.k * c, h, w)
+
+    @staticmethod
+    def set_values(refs: list, values: np.ndarray) -> None:
+        """Attach the critic's values to the transitions :meth:`unvalued` returned (same order)."""
+        for tr, v in zip(refs, np.asarray(values, dtype=np.float32).reshape(-1), strict=True):
+            tr.value = float(v)
+
     def pop_rollout(self):
         """The next Rollout (T = steps_per_env per env), gathered from the ring; None when not ready."""
         from rm_discriminator.learner import Rollout
@@ -263,4 +287,7 @@ class RolloutBuffer:
         truncated = np.array([[tr.truncated for tr in row] for row in trs], dtype=bool).T
         env_rewards = np.zeros((t_len, n), dtype=np.float32)  # the imitation learner never sees true rewards
         arrays = [obs, next_obs, actions, log_probs, terminated, truncated, env_rewards]
-        return Rollout(*(np.ascontiguousarray(a) for a in arrays))
+        values = None
+        if all(tr.value is not None for row in trs for tr in row):
+            values = np.array([[tr.value for tr in row] for row in trs], dtype=np.float32).T  # (T, N)
+        return Rollout(*(np.ascontiguousarray(a) for a in arrays), values=values)
