@@ -18,6 +18,13 @@ Measured on the same machine, one after the other, with the same configuration:
 The demonstrations are recorded on the fly with a random policy (throughput does not depend on their content).
 Target: ros / inproc >= 0.9. Prints a table, and JSON with ``--json``.
 
+``--default-run`` measures instead the default ``python run_system.py`` (Hopper-v5, rm-nl-nl, k=4, 20,480 steps
+unless ``--steps``): its wall-clock, the average CPU use of all its processes (user + system time of the run's
+process tree over its wall-clock, 100% = one core), ``charts/learner_steps_per_s`` inside the system against
+``bench/learner.py`` on the same configuration (the learner alone), and ``charts/stale_transitions``.
+``--baseline-rev REV`` runs the same for the code of git revision REV (a temporary git worktree) right before,
+so both sides are measured on this machine in one run.
+
     python bench/system_throughput.py                       # InvertedPendulum-v5, baseline, small rollouts
     python bench/system_throughput.py --env Hopper-v5 --variant rm-nl-nl --c-max 1024 --iterations 4
 """
@@ -62,7 +69,112 @@ def parse() -> argparse.Namespace:
         help="2: measure in the order ROS, in-process, in-process, ROS",
     )
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.add_argument("--default-run", action="store_true", help="measure the default python run_system.py")
+    p.add_argument("--steps", type=int, default=20_480, help="--default-run: training budget")
+    p.add_argument("--baseline-rev", default="", help="--default-run: also measure git revision REV first")
     return p.parse_args()
+
+
+PACKAGES = ("rm_msgs_py", "rm_sim", "rm_policy", "rm_discriminator")
+
+
+def tree_env(tree: Path) -> dict:
+    """The environment that makes the project's interpreter import the packages of checkout ``tree``."""
+    return dict(os.environ, PYTHONPATH=os.pathsep.join(str(tree / "src" / p) for p in PACKAGES))
+
+
+def default_run(tree: Path, steps: int, out: Path) -> dict:
+    """Wall-clock, CPU use and learner speed of ``python run_system.py --steps S`` from checkout ``tree``."""
+    import resource
+
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    start = time.perf_counter()
+    res = subprocess.run(
+        [sys.executable, str(tree / "run_system.py"), "--steps", str(steps), "--out", str(out)],
+        cwd=tree, env=tree_env(tree), capture_output=True, text=True,
+    )  # fmt: skip
+    wall = time.perf_counter() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if res.returncode != 0:
+        raise SystemExit(
+            f"run_system in {tree} failed ({res.returncode}):\n{res.stdout[-3000:]}\n{res.stderr[-3000:]}"
+        )
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    inside = [r["charts/learner_steps_per_s"] for r in rows[1:]]  # the first update pays warm-up costs
+    return {
+        "wall_s": wall,
+        "cpu_percent": 100.0 * cpu / wall,
+        "learner_steps_per_s_in_system": statistics.median(inside),
+        "stale_transitions": max(r.get("charts/stale_transitions", 0) for r in rows),
+        "iterations": len(rows),
+    }
+
+
+def learner_alone(tree: Path) -> float:
+    """env-steps/s of bench/learner.py of checkout ``tree`` on the default configuration and its default mode."""
+    probe = "from rm_discriminator.learner import LearnerConfig as C; print(getattr(C, 'precision', 'fp32'))"
+    precision = subprocess.run(
+        [sys.executable, "-c", probe], env=tree_env(tree), capture_output=True, text=True, check=True
+    ).stdout.strip()
+    native = (
+        subprocess.run(
+            [sys.executable, "-c", "from rm_policy.nets import native_bf16; print(native_bf16('cpu'))"],
+            env=tree_env(REPO),
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
+        == "True"
+    )
+    mode = "cl+bf16" if precision == "bf16" or (precision == "auto" and native) else "cl"
+    res = subprocess.run(
+        [sys.executable, str(tree / "bench" / "learner.py"), "--variants", "rm-nl-nl", "--modes", mode,
+         "--repeats", "2", "--no-bf16-check", "--json"],
+        env=tree_env(tree), capture_output=True, text=True, check=True,
+    )  # fmt: skip
+    return json.loads(res.stdout.strip().splitlines()[-1])["rows"][0]["env_steps_per_s"]
+
+
+def main_default_run(args) -> int:
+    sides = []
+    with tempfile.TemporaryDirectory(prefix="rm_bench_") as tmp_name:
+        tmp = Path(tmp_name)
+        trees = [("current", REPO)]
+        if args.baseline_rev:
+            old = tmp / "baseline"
+            subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(old), args.baseline_rev],
+                           check=True, capture_output=True)  # fmt: skip
+            trees.insert(0, (args.baseline_rev, old))
+        try:
+            for label, tree in trees:
+                row = {"code": label, **default_run(tree, args.steps, tmp / f"run_{len(sides)}")}
+                row["learner_alone_steps_per_s"] = learner_alone(tree)
+                row["in_system_over_alone"] = (
+                    row["learner_steps_per_s_in_system"] / row["learner_alone_steps_per_s"]
+                )
+                sides.append(row)
+                print(f"{label}: {row}", file=sys.stderr, flush=True)
+        finally:
+            if args.baseline_rev:
+                subprocess.run(
+                    ["git", "-C", str(REPO), "worktree", "remove", "--force", str(tmp / "baseline")]
+                )
+    if args.json:
+        print(json.dumps(sides, indent=1))
+        return 0
+    print(f"default run (python run_system.py --steps {args.steps}), {os.cpu_count()} CPUs:")
+    print(
+        f"{'code':10} {'wall':>8} {'CPU':>6} {'learner in system':>18} {'alone':>7} {'ratio':>6} {'stale':>6}"
+    )
+    for r in sides:
+        print(
+            f"{r['code']:10} {r['wall_s']:7.0f}s {r['cpu_percent']:5.0f}% {r['learner_steps_per_s_in_system']:14.1f}/s "
+            f"{r['learner_alone_steps_per_s']:6.1f} {r['in_system_over_alone']:6.2f} {r['stale_transitions']:6d}"
+        )
+    if len(sides) == 2:
+        print(f"wall-clock {sides[0]['wall_s'] / sides[1]['wall_s']:.2f}x shorter than {sides[0]['code']}")
+    return 0
 
 
 def record_demos(env: str, out: Path) -> Path:
@@ -231,6 +343,8 @@ def bench_round_trip(args, tmp: Path) -> dict:
 
 def main() -> int:
     args = parse()
+    if args.default_run:
+        return main_default_run(args)
     with tempfile.TemporaryDirectory(prefix="rm_bench_") as tmp_name:
         tmp = Path(tmp_name)
         demos = record_demos(args.env, tmp / "demos")
