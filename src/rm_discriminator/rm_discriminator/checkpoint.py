@@ -259,7 +259,10 @@ def save_learner(path: str | Path, learner, extra: dict[str, Any] | None = None)
 
 
 def _learner_generators(learner) -> dict[str, torch.Generator]:
-    return {"torch": learner.torch_generator, "device": learner.device_generator}
+    gens = {"torch": learner.torch_generator, "device": learner.device_generator}
+    if getattr(learner, "augment_generator", None) is not None:  # LearnerConfig.augment != none
+        gens["augment"] = learner.augment_generator
+    return gens
 
 
 def restore_learner(path: str | Path, learner) -> dict[str, Any]:

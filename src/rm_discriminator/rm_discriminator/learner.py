@@ -38,6 +38,7 @@ import torch
 from torch.nn.utils import parametrize
 
 from rm_discriminator import distributed
+from rm_discriminator.augment import AUGMENT_CHOICES, random_shift
 from rm_discriminator.gail import discriminator_loss, gradient_penalty, reward_stats, surrogate_reward
 from rm_discriminator.ppo import PPO, PPOConfig, compute_gae, normalize
 from rm_msgs_py.config import check_choice
@@ -139,9 +140,18 @@ class LearnerConfig:
     """auto (CUDA when present), cpu or cuda."""
     seed: int = 0
     """Seed of the networks' initialisation and of the learner's minibatch / interpolation / action RNGs."""
+    augment: str = "none"
+    """Random-shift augmentation (beyond the paper; rm_discriminator.augment): none; reward = the reward
+    network's inputs (agent and expert stacks, before the gradient penalty); all = also PPO's minibatches."""
 
     def __post_init__(self) -> None:
         check_choice("variant", self.variant, VARIANTS)
+        check_choice("augment", self.augment, AUGMENT_CHOICES)
+        if self.augment == "reward" and self.reward_mode != "gail":
+            raise ConfigError(
+                f"invalid augment 'reward' with reward_mode {self.reward_mode!r}: there is no reward network to "
+                "augment; use augment all (the policy/value minibatches) or none"
+            )
         check_choice("reward_mode", self.reward_mode, REWARD_MODES)
         if self.arch:
             check_choice("arch", self.arch, ARCHS)
@@ -354,6 +364,10 @@ class Learner:
         self.rng = np.random.default_rng(config.seed)
         self.torch_generator = _seeded_generator(config.seed, torch.device("cpu"))
         self.device_generator = _seeded_generator(config.seed + 1, self.device)
+        # augmentation: its own stream (seed + 2), so that augment none leaves every other stream as it was
+        self.augment_generator = (
+            _seeded_generator(config.seed + 2, self.device) if config.augment != "none" else None
+        )
         self.iteration = 0
         """Algorithm-1 iterations done."""
         self.env_steps = 0
@@ -405,6 +419,10 @@ class Learner:
     def policy_state_dict(self) -> dict[str, torch.Tensor]:
         """The actor's parameters and buffers as contiguous CPU tensors (for publishing weights)."""
         return {k: v.detach().to("cpu").contiguous().clone() for k, v in self.actor.state_dict().items()}
+
+    def augment(self, stacks: torch.Tensor) -> torch.Tensor:
+        """``rm_discriminator.augment.random_shift`` of ``(B, C*k, 84, 84)`` stacks, from the augment stream."""
+        return random_shift(stacks, self.augment_generator)
 
     # ---------------------------------------------------------------------------------------- no-grad passes
     @torch.no_grad()
@@ -513,7 +531,10 @@ class Learner:
                         expert = self.to_device(
                             _check_expert(expert_sampler.sample(b, self.rng), b, stack_shape)
                         )
-                        for k_, v_ in self.discriminator_update(next_obs[idx], expert).items():
+                        agent = next_obs[idx]
+                        if cfg.augment != "none":  # the reward network's inputs, before the gradient penalty
+                            agent, expert = self.augment(agent), self.augment(expert)
+                        for k_, v_ in self.discriminator_update(agent, expert).items():
                             sums[k_] = sums.get(k_, 0.0) + v_
                         n_disc += 1
                 with clock("rewards"):
@@ -547,6 +568,7 @@ class Learner:
                     progress=progress,
                     grad_hook=grad_hook,
                     num_minibatch_updates=g_max,
+                    augment=self.augment if cfg.augment == "all" else None,
                 )
             for k_, v_ in ppo_metrics.items():
                 sums[k_] = sums.get(k_, 0.0) + v_

@@ -293,11 +293,13 @@ class PPO:
         progress: float | None = None,
         grad_hook: GradHook | None = None,
         num_minibatch_updates: int | None = None,
+        augment: Callable[[torch.Tensor], torch.Tensor] | None = None,
     ) -> dict[str, float]:
         """Run the PPO epochs x minibatches on ``batch`` (keys :data:`BATCH_KEYS`); return ``ppo/...`` metrics.
 
         ``generator`` (a CPU ``torch.Generator``) draws the minibatch permutations. ``progress`` in [0, 1] sets
         the annealed learning rate when ``config.anneal_lr``. ``num_minibatch_updates`` overrides the config's.
+        ``augment`` (e.g. a random shift of stacked states) is applied to each minibatch's observations.
         """
         cfg = self.config
         missing = [k for k in BATCH_KEYS if k not in batch]
@@ -333,6 +335,8 @@ class PPO:
                     break
                 idx = perm[i * mb : (i + 1) * mb]
                 obs = batch["obs"][idx]
+                if augment is not None:  # the same augmented states for the policy and the value loss
+                    obs = augment(obs)
                 adv = batch["advantages"][idx]
                 if cfg.normalize_advantages:
                     adv = normalize(adv)
