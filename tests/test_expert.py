@@ -23,10 +23,12 @@ from rm_discriminator.expert import (
     main,
     train,
 )
+from rm_discriminator.offset import OFFSET_EXPERT
 from rm_discriminator.ppo import PPOConfig
 from rm_msgs_py.errors import ConfigError
 
-SHIPPED = sorted(p.stem for p in EXPERTS_DIR.glob("*.safetensors"))
+SHIPPED = sorted(p.stem for p in EXPERTS_DIR.glob("*.safetensors") if p.stem != OFFSET_EXPERT)
+"""The experts of the paper's environments (the offset probe's expert is tested in test_expert_offset.py)."""
 
 
 TEST_EPISODES = 5
@@ -121,7 +123,7 @@ def test_missing_expert_error_names_the_fix(tmp_path):
 def test_shipped_files_are_safetensors_and_json_only():
     for path in EXPERTS_DIR.iterdir():
         assert path.suffix in (".safetensors", ".json"), path
-    for env_id in SHIPPED:
+    for env_id in [*SHIPPED, OFFSET_EXPERT]:
         tensors = load_file(str(EXPERTS_DIR / f"{env_id}.safetensors"))
         assert {"obs_rms.mean", "obs_rms.var"} <= set(tensors)
 

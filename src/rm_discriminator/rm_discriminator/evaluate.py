@@ -72,6 +72,7 @@ def evaluate_policy(
     occlusion=None,
     max_steps: int = 0,
     record_episodes: int = 0,
+    target_x: float | None = None,
 ) -> dict[str, Any]:
     """Run ``episodes`` episodes of ``actor_fn`` from pixels, all environments in lockstep (one batch per step).
 
@@ -79,6 +80,9 @@ def evaluate_policy(
     ``rm_sim.env.Occlusion``) is painted on every frame the agent sees. ``max_steps`` > 0 cuts episodes short
     (their return so far is reported; 0 = the environment's time limit). The first ``record_episodes``
     episodes' frames are kept in ``result["frames"]`` (a list of ``(T+1, C, H, W)`` uint8 arrays).
+    ``target_x`` (InvertedPendulum-v5 only: the offset probe, ``rm_discriminator.offset``) adds the probe
+    metric: ``abs_offsets`` (per episode, the mean |x - x*| of the cart after each step) and their mean
+    ``mean_abs_offset``.
 
     Returns ``{env, episodes, seed, k, colors, occlusion, returns, lengths, mean_return, std_return,
     min_return, max_return, mean_length, std_length, min_length, max_length}`` (+ ``frames``).
@@ -90,6 +94,15 @@ def evaluate_policy(
     check_range("seed", seed, 0)
     check_range("k", k, 1)
     check_range("max_steps", max_steps, 0)
+    if target_x is not None:
+        from rm_discriminator.offset import BASE_ENV, abs_offsets, cart_x, check_target_x
+
+        check_target_x(target_x)
+        if env_id != BASE_ENV:
+            raise EvaluationError(
+                f"target_x {target_x} is the offset probe's metric of {BASE_ENV}, not of {env_id}; drop --target-x"
+            )
+    xs: list[list[float]] = [[] for _ in range(episodes)]
     envs: list[PixelEnv] = []
     try:
         for i in range(episodes):
@@ -127,6 +140,8 @@ def evaluate_policy(
                 frame, reward, terminated, truncated, _ = envs[i].step(actions[j])
                 returns[i] += reward
                 lengths[i] += 1
+                if target_x is not None:
+                    xs[i].append(cart_x(envs[i]))
                 if i < len(frames):
                     frames[i].append(frame)
                 if terminated or truncated or (max_steps and lengths[i] >= max_steps):
@@ -154,6 +169,9 @@ def evaluate_policy(
         "lengths": [int(n) for n in lengths],
         **return_stats(returns, lengths),
     }
+    if target_x is not None:
+        offsets = [abs_offsets(x, target_x) for x in xs]
+        result.update(target_x=float(target_x), abs_offsets=offsets, mean_abs_offset=float(np.mean(offsets)))
     if frames:
         result["frames"] = [np.stack(f) for f in frames]
     return result
@@ -179,13 +197,16 @@ def return_stats(
 
 def eval_metrics(result: dict[str, Any]) -> dict[str, float]:
     """Namespaced metrics of an evaluation (what a learner logs at an evaluation point)."""
-    return {
+    metrics = {
         "charts/eval_return": result["mean_return"],
         "charts/eval_return_std": result["std_return"],
         "charts/eval_return_min": result["min_return"],
         "charts/eval_return_max": result["max_return"],
         "charts/eval_length": result["mean_length"],
     }
+    if "mean_abs_offset" in result:
+        metrics["charts/eval_abs_offset"] = result["mean_abs_offset"]
+    return metrics
 
 
 def write_video(path: str | Path, episodes: Sequence[np.ndarray], fps: float, scale: int = 4) -> Path:
@@ -461,6 +482,8 @@ class EvaluateConfig:
     """Side of the square occluding patch in pixels (centred in the 84x84 frame)."""
     occlusion_value: int = 0
     """Pixel value of the patch (0 black, 255 white)."""
+    target_x: float | None = None
+    """Offset probe (InvertedPendulum-v5): also report the mean |x - x*| of the cart for this x* (m)."""
     record: str = ""
     """Also write the result as JSON to this file; 'auto' = <run folder>/evaluations/<checkpoint>_<condition>.json
     (read by rm_discriminator.report's robustness table)."""
@@ -484,6 +507,10 @@ class EvaluateConfig:
                 "invalid checkpoint '': expected a checkpoint file or a run folder, e.g. "
                 "python -m rm_discriminator.evaluate runs/<name>"
             )
+        if self.target_x is not None:
+            from rm_discriminator.offset import check_target_x
+
+            check_target_x(self.target_x)
         if self.video and not self.video.endswith(".mp4"):
             raise ConfigError(f"invalid video {self.video!r}: expected a file name ending in .mp4")
         if self.attention and not self.video:
@@ -532,6 +559,7 @@ def run(cfg: EvaluateConfig) -> dict[str, Any]:
         occlusion=occlusion,
         max_steps=cfg.max_steps,
         record_episodes=cfg.video_episodes if cfg.video else 0,
+        target_x=cfg.target_x,
     )
     frames = result.pop("frames", None)
     if cfg.video:
@@ -580,6 +608,8 @@ def format_result(result: dict[str, Any]) -> str:
         f"  length: mean {result['mean_length']:.1f}  std {result['std_length']:.1f}  "
         f"min {result['min_length']:.0f}  max {result['max_length']:.0f}",
     ]
+    if "mean_abs_offset" in result:
+        lines.append(f"  mean |x - x*|: {result['mean_abs_offset']:.3f} m (x* = {result['target_x']:+.2f})")
     if "checkpoint" in result:
         lines.append(f"  checkpoint: {result['checkpoint']} (trained {result['global_step']} steps)")
     for key in ("video", "record"):

@@ -22,7 +22,7 @@ import os
 import shlex
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -203,8 +203,8 @@ class VecEnv:
     the observation the policy sees next (the reset one), so that time-limit truncation can bootstrap.
     """
 
-    def __init__(self, env_id: str, num_envs: int, seed: int):
-        self.envs = [make_env(env_id) for _ in range(num_envs)]
+    def __init__(self, env_id: str, num_envs: int, seed: int, make: Callable[[str], Any] | None = None):
+        self.envs = [(make or make_env)(env_id) for _ in range(num_envs)]
         self.action_low = self.envs[0].action_low
         self.action_high = self.envs[0].action_high
         self.obs_dim = self.envs[0].obs_dim
@@ -354,10 +354,13 @@ def load_expert(env_id: str, directory: str | Path | None = None) -> ExpertPolic
     return ExpertPolicy(actor, tensors["obs_rms.mean"].numpy(), tensors["obs_rms.var"].numpy(), meta)
 
 
-def evaluate_policy(policy, env_id: str, episodes: int, seed: int) -> dict[str, Any]:
+def evaluate_policy(
+    policy, env_id: str, episodes: int, seed: int, make: Callable[[str], Any] | None = None
+) -> dict[str, Any]:
     """Run ``episodes`` episodes of ``policy(obs batch) -> actions`` in parallel environments (episode i reset
-    with seed + i); return {env, mean_return, std_return, episodes, returns, lengths}."""
-    envs = [make_env(env_id) for _ in range(episodes)]
+    with seed + i; ``make(env_id)`` builds them, default :func:`make_env`); return {env, mean_return,
+    std_return, episodes, returns, lengths}."""
+    envs = [(make or make_env)(env_id) for _ in range(episodes)]
     obs = np.stack([env.reset(seed=seed + i) for i, env in enumerate(envs)]).astype(np.float32)
     returns, lengths = np.zeros(episodes), np.zeros(episodes, dtype=np.int64)
     alive = np.ones(episodes, bool)
@@ -403,15 +406,23 @@ class TrainResult:
 
 
 def train(
-    cfg: TrainConfig, ppo_cfg: PPOConfig, command: str = "", save: bool = True, log=print
+    cfg: TrainConfig,
+    ppo_cfg: PPOConfig,
+    command: str = "",
+    save: bool = True,
+    log=print,
+    make_env: Callable[[str], Any] | None = None,
 ) -> TrainResult:
-    """Train an expert for ``cfg.env``; save the best evaluation so far under ``cfg.out`` as it happens."""
+    """Train an expert for ``cfg.env``; save the best evaluation so far under ``cfg.out`` as it happens.
+
+    ``make_env(env_id)`` builds the training and evaluation environments (default: :class:`ProprioEnv`; the
+    offset probe task passes its own, ``rm_discriminator.offset``)."""
     torch.set_num_threads(cfg.threads)
     set_random_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     device = resolve_device(cfg.device)
     sample_gen = torch.Generator(device=device).manual_seed(cfg.seed + 1)
-    envs = VecEnv(cfg.env, cfg.num_envs, cfg.seed)
+    envs = VecEnv(cfg.env, cfg.num_envs, cfg.seed, make=make_env)
     n, t_len, obs_dim, act_dim = cfg.num_envs, cfg.num_steps, envs.obs_dim, envs.action_dim
     actor = build_actor(obs_dim, act_dim, cfg.hidden, cfg.activation, cfg.log_std_init).to(device)
     critic = Critic(MLPEncoder(obs_dim, cfg.hidden, cfg.activation)).to(device)
@@ -461,7 +472,7 @@ def train(
         nonlocal eval_time
         t0 = time.perf_counter()
         policy = ExpertPolicy(actor.cpu(), obs_rms.mean, obs_rms.var, meta_base)
-        ev = evaluate_policy(policy, cfg.env, cfg.eval_episodes, seed=cfg.seed + 100_000)
+        ev = evaluate_policy(policy, cfg.env, cfg.eval_episodes, seed=cfg.seed + 100_000, make=make_env)
         actor.to(device).train()
         eval_time += time.perf_counter() - t0
         row = {"step": step, "mean_return": ev["mean_return"], "std_return": ev["std_return"]}

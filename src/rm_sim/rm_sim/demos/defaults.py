@@ -16,6 +16,7 @@ import fcntl
 import hashlib
 import json
 import os
+from collections.abc import Callable
 from pathlib import Path
 
 from rm_sim.demos.errors import DemoError
@@ -67,6 +68,13 @@ def default_demos(env_id: str, colors: int = 1, *, progress: bool = False) -> Pa
         expert="shipped",
         progress=progress,
     )  # validates env_id/colors before anything is made
+    return cached_demos(path, lambda: record(cfg))
+
+
+def cached_demos(path: Path, make: Callable[[], object]) -> Path:
+    """``path`` if it holds a readable demo folder, else ``make()`` (which records it there) first; a file lock
+    beside it makes concurrent callers record it once. A folder that exists but cannot be read is an error
+    (delete it to remake it)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path.parent / f".{path.name}.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
@@ -76,7 +84,7 @@ def default_demos(env_id: str, colors: int = 1, *, progress: bool = False) -> Pa
                 return path
             except DemoError as exc:
                 raise DemoError(
-                    f"{path}: the cached default demos are unusable ({exc}); delete the folder to remake them"
+                    f"{path}: the cached demos are unusable ({exc}); delete the folder to remake them"
                 ) from None
-        record(cfg)
+        make()
     return path

@@ -112,16 +112,25 @@ def render_description(env: Any) -> dict[str, Any]:
     }
 
 
-def record(cfg: RecordConfig) -> DemoInfo:
-    """Record ``cfg.episodes`` episodes of the expert into ``cfg.out``; returns the demo's description."""
+def record(
+    cfg: RecordConfig,
+    policy: Callable[[np.ndarray], np.ndarray] | None = None,
+    who: dict[str, Any] | None = None,
+) -> DemoInfo:
+    """Record ``cfg.episodes`` episodes of the expert into ``cfg.out``; returns the demo's description.
+
+    ``policy(proprio_obs) -> action`` records that policy instead of ``cfg.expert`` (a caller that owns the
+    policy, e.g. the offset probe's x*-conditioned expert in rm_discriminator, passes it in); ``who`` then
+    describes it in the demo's source metadata."""
     from tqdm import tqdm
 
     from rm_sim.env import PixelEnv
 
     rng = set_random_seed(cfg.seed)
     with PixelEnv(cfg.env, seed=cfg.seed, colors=cfg.colors, backend=cfg.render_backend) as env:
-        policy, who = make_policy(cfg.expert, env, rng)
-        source = {"kind": "record", "seed": cfg.seed, **who}
+        if policy is None:
+            policy, who = make_policy(cfg.expert, env, rng)
+        source = {"kind": "record", "seed": cfg.seed, **(who or {"expert": "given policy"})}
         writer = DemoWriter(
             cfg.out,
             env_id=cfg.env,
