@@ -20,6 +20,12 @@ Parts (``--parts``, default all, in this order):
   it starts).
   Measured from uniform random, half the gap is reached by merely not moving, which the untrained agent (mean
   action about 0) and the constant-reward control already do; from zero actions it takes reaching the target.
+- ``offset``: the offset probe (``rm_discriminator.offset``): InvertedPendulum-v5 with the offset expert's 8
+  demonstrations, which hold the cart at x* = ``--target-x`` (default +0.5 m) while balancing; the task's reward
+  and termination are unchanged, so surviving is not enough. Target: ``rm-nl-nl`` brings the mean |x - x*| of
+  its evaluation episodes below 0.1 m with a return >= 800 within 60 minutes; the constant-reward control, same
+  budget, must stay above 0.3 m; ``baseline`` is reported beside them, and so are the offset expert and zero
+  actions (true return and mean |x - x*| on the evaluation seeds).
 - ``hopper``: a longer Hopper-v5 run of the default configuration (``python run_system.py`` defaults), its
   curve in ``OUT/hopper/plots`` and in the report.
 
@@ -43,7 +49,7 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-PARTS = ("pendulum", "reacher", "hopper")
+PARTS = ("pendulum", "reacher", "offset", "hopper")
 
 REACHER_LOG_STD_INIT = round(math.log(0.15), 4)
 """Reacher's initial policy std 0.15 instead of 0.6 (``algo: {log_std_init}``): the shipped expert's mean
@@ -90,12 +96,28 @@ RUNS = {
         {"name": "reacher-rm-nl-nl", "reward": "gail", **REACHER},
         {"name": "reacher-constant", "reward": "constant", **REACHER},
     ],
+    "offset": [
+        {"name": "offset-rm-nl-nl", "env": "InvertedPendulum-v5", "variant": "rm-nl-nl", "reward": "gail"},
+        {"name": "offset-baseline", "env": "InvertedPendulum-v5", "variant": "baseline", "reward": "gail"},
+        {
+            "name": "offset-constant",
+            "env": "InvertedPendulum-v5",
+            "variant": "rm-nl-nl",
+            "reward": "constant",
+        },
+    ],
     "hopper": [{"name": "hopper-default", "env": "Hopper-v5", "variant": "rm-nl-nl", "reward": "gail"}],
 }
 """The runs of each part (name = folder under --out)."""
 
 TARGETS = {"InvertedPendulum-v5": 800.0}
 """Absolute evaluation-return targets of the imitation runs (rm-nl-nl)."""
+
+OFFSET_MAX = 0.1
+"""Offset probe: rm-nl-nl's mean |x - x*| must end below this (m), with a return >= TARGETS' 800."""
+
+OFFSET_CONTROL_MIN = 0.3
+"""Offset probe: the constant-reward control's mean |x - x*| must stay above this (m)."""
 
 
 def parse() -> argparse.Namespace:
@@ -112,6 +134,14 @@ def parse() -> argparse.Namespace:
     )
     p.add_argument("--envs", type=int, default=4, help="environments per simulator")
     p.add_argument("--seed", type=int, default=0, help="seed of every run")
+    p.add_argument("--target-x", type=float, default=0.5, help="offset part: the cart position x* (m)")
+    p.add_argument(
+        "--augment",
+        default="none",
+        choices=("none", "reward", "all"),
+        help="LearnerConfig.augment of every run (reward applies to the imitation runs only); run names get "
+        "a suffix -aug-<mode>",
+    )
     p.add_argument(
         "--eval-episodes", type=int, default=10, help="evaluation episodes of each final checkpoint"
     )
@@ -150,6 +180,13 @@ def run_config_file(out: Path, spec: dict, extra: Path | None) -> Path | None:
         data["learner"] = {**(data.get("learner") or {}), "reward_mode": spec["reward"]}
     if spec.get("algo"):
         data["algo"] = {**spec["algo"], **(data.get("algo") or {})}  # the user's file wins
+    augment = spec.get("augment", "none")
+    if augment != "none" and not (augment == "reward" and spec["reward"] != "gail"):
+        data["algo"] = {"augment": augment, **(data.get("algo") or {})}
+    if spec.get("target_x") is not None and "demos" not in data:
+        from rm_discriminator.offset import offset_demos
+
+        data["demos"] = str(offset_demos(spec["target_x"], progress=True))  # recorded on first use, cached
     if spec.get("demo_episodes") and "demos" not in data:
         data["demos"] = str(ensure_demos(out, spec["env"], spec["demo_episodes"]))
         data["num_demos"] = spec["demo_episodes"]
@@ -232,8 +269,8 @@ def train(args: argparse.Namespace, spec: dict, minutes: float, steps: int) -> d
     }
 
 
-def evaluate(folder: Path, episodes: int) -> dict:
-    """Evaluate the run's latest checkpoint from pixels (mean action)."""
+def evaluate(folder: Path, episodes: int, target_x: float | None = None) -> dict:
+    """Evaluate the run's latest checkpoint from pixels (mean action); with ``target_x`` also the probe metric."""
     cmd = [
         sys.executable,
         "-m",
@@ -249,6 +286,8 @@ def evaluate(folder: Path, episodes: int) -> dict:
         "--torch-threads",
         "2",
     ]
+    if target_x is not None:
+        cmd += ["--target-x", str(target_x)]
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO)
     if proc.returncode != 0:
         return {
@@ -297,12 +336,36 @@ def reference_returns(env_id: str, episodes: int) -> dict:
     return out
 
 
+def offset_references(target_x: float, episodes: int) -> dict:
+    """The offset expert's and zero actions' true return and mean |x - x*| on the evaluation seeds."""
+    from rm_discriminator.evaluate import DEFAULT_EVAL_SEED
+    from rm_discriminator.offset import conditioned, evaluate_expert, load_offset_expert, zero_policy
+
+    out = {}
+    for name, policy in (
+        ("expert", conditioned(load_offset_expert(), target_x)),
+        ("zero_action", zero_policy),
+    ):
+        ev = evaluate_expert(policy, target_x, episodes, DEFAULT_EVAL_SEED)
+        out[name] = ev["mean_return"]
+        out[f"{name}_abs_offset"] = ev["mean_abs_offset"]
+    return out
+
+
 def verdict(spec: dict, ev: dict, refs: dict) -> str:
     """Pass/fail text of one run against the issue's targets."""
     if "error" in ev:
         return f"no evaluation ({ev['error']})"
     r = ev["mean_return"]
     env = spec["env"]
+    if spec.get("target_x") is not None:
+        off = ev["mean_abs_offset"]
+        if spec["reward"] == "gail" and spec["variant"] == "rm-nl-nl":
+            ok = off < OFFSET_MAX and r >= TARGETS[env]
+            return f"{'PASS' if ok else 'FAIL'} (target |x - x*| < {OFFSET_MAX} m and return >= {TARGETS[env]:.0f})"
+        if spec["reward"] == "constant":
+            return f"{'PASS' if off > OFFSET_CONTROL_MIN else 'FAIL'} (control: |x - x*| > {OFFSET_CONTROL_MIN} m)"
+        return "reported"
     if env in TARGETS and spec["reward"] == "gail" and spec["variant"] == "rm-nl-nl":
         return f"{'PASS' if r >= TARGETS[env] else 'FAIL'} (target >= {TARGETS[env]:.0f})"
     if env == "Reacher-v5" and "expert" in refs:
@@ -311,6 +374,18 @@ def verdict(spec: dict, ev: dict, refs: dict) -> str:
         ok = closed >= 0.5 if want else closed < 0.5
         return f"{'PASS' if ok else 'FAIL'} (gap closed {closed:.0%}; target {'>=' if want else '<'} 50%)"
     return "reported"
+
+
+def with_options(part: str, spec: dict, args: argparse.Namespace) -> dict:
+    """The run ``spec`` with the command line's options: x* for the offset part, the augmentation (and the
+    run-name suffix that keeps augmented runs apart)."""
+    spec = dict(spec)
+    if part == "offset":
+        spec["target_x"] = args.target_x
+    if args.augment != "none":
+        spec["augment"] = args.augment
+        spec["name"] = f"{spec['name']}-aug-{args.augment}"
+    return spec
 
 
 def _interrupt(signum, frame):
@@ -330,20 +405,22 @@ def main() -> int:
         results = json.loads(summary_path.read_text()).get("runs", [])
     refs_cache: dict[str, dict] = {}
     todo = [
-        (part, spec)
+        (part, with_options(part, spec, args))
         for part in args.parts
         for spec in RUNS[part]
-        if not args.only or spec["name"] in args.only
+        if not args.only or with_options(part, spec, args)["name"] in args.only
     ]
     for part, spec in todo:
         hopper = part == "hopper"
         minutes = args.hopper_minutes if hopper else args.minutes
         steps = args.hopper_steps if hopper else args.steps
         tr = train(args, spec, minutes, steps)
-        ev = evaluate(Path(tr["folder"]), args.eval_episodes)
+        ev = evaluate(Path(tr["folder"]), args.eval_episodes, spec.get("target_x"))
         if spec["env"] not in refs_cache and spec["env"] == "Reacher-v5":
             refs_cache[spec["env"]] = reference_returns(spec["env"], args.eval_episodes)
-        refs = refs_cache.get(spec["env"], {})
+        if part == "offset" and "offset" not in refs_cache:
+            refs_cache["offset"] = offset_references(spec["target_x"], args.eval_episodes)
+        refs = refs_cache.get("offset" if part == "offset" else spec["env"], {})
         row = {
             **spec,
             **tr,
@@ -356,8 +433,9 @@ def main() -> int:
         results = [r for r in results if r["name"] != spec["name"]] + [row]
         summary_path.write_text(json.dumps({"runs": results}, indent=1) + "\n")
         ret = ev.get("mean_return", float("nan"))
+        probe = f", mean |x - x*| {ev['mean_abs_offset']:.3f} m" if "mean_abs_offset" in ev else ""
         print(
-            f"[{spec['name']}] eval return {ret:.1f} +/- {ev.get('std_return', float('nan')):.1f} "
+            f"[{spec['name']}] eval return {ret:.1f} +/- {ev.get('std_return', float('nan')):.1f}{probe} "
             f"({args.eval_episodes} episodes) after {tr['steps']} steps, {tr['wall_s'] / 60:.1f} min wall-clock"
             f"{' (stopped by the clock)' if tr['stopped_by_clock'] else ''}"
             f"{' (stopped by hand)' if tr.get('stopped_by_hand') else ''}: {row['verdict']}",
@@ -366,7 +444,9 @@ def main() -> int:
         if tr.get("stopped_by_hand"):
             print("stopped by hand: no further runs", flush=True)
             break
-    print("\nrun                     env                   steps   wall (min)  eval return      verdict")
+    print(
+        "\nrun                     env                   steps   wall (min)  eval return      |x - x*| (m)  verdict"
+    )
     for r in results:
         ev = r["eval"]
         ret = (
@@ -374,8 +454,17 @@ def main() -> int:
             if "mean_return" in ev
             else "     n/a         "
         )
+        probe = f"{ev['mean_abs_offset']:12.3f}" if "mean_abs_offset" in ev else " " * 12
         print(
-            f"{r['name']:23s} {r['env']:20s} {r['steps']:7d}   {r['wall_s'] / 60:8.1f}  {ret}  {r['verdict']}"
+            f"{r['name']:23s} {r['env']:20s} {r['steps']:7d}   {r['wall_s'] / 60:8.1f}  {ret}  {probe}  "
+            f"{r['verdict']}"
+        )
+    offset_refs = refs_cache.get("offset")
+    if offset_refs:
+        print(
+            f"offset references (x* = {args.target_x:+.2f}): expert return {offset_refs['expert']:.1f}, "
+            f"|x - x*| {offset_refs['expert_abs_offset']:.3f} m; zero actions return "
+            f"{offset_refs['zero_action']:.1f}, |x - x*| {offset_refs['zero_action_abs_offset']:.3f} m"
         )
     subprocess.run(
         [sys.executable, "-m", "rm_discriminator.report", str(args.out), "--out", str(args.out / "report")],
