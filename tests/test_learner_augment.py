@@ -107,10 +107,12 @@ def test_augment_none_is_bit_identical_and_draws_from_no_stream():
     explicit_cfg = from_dict(LearnerConfig, {**to_dict(tiny_config()), "augment": "none"}, source="test")
     explicit = Learner(explicit_cfg, ACTION_DIM, tiny_ppo())
     m_explicit = explicit.update(random_rollout(1), random_sampler(2))
-    timing = ("charts/learner_seconds", "charts/learner_steps_per_s")
-    assert {k: v for k, v in m_default.items() if k not in timing} == {
-        k: v for k, v in m_explicit.items() if k not in timing
-    }
+
+    def results(m: dict) -> dict:  # everything but the wall-clock timings
+        timing = ("charts/learner_seconds", "charts/learner_steps_per_s")
+        return {k: v for k, v in m.items() if k not in timing and not k.startswith("time/")}
+
+    assert results(m_default) == results(m_explicit) and "losses/disc_bce" in results(m_default)
     assert torch.equal(flat_params(default), flat_params(explicit))
     for a, b in zip(rng_streams(default), rng_streams(explicit), strict=True):
         assert a == b if isinstance(a, str) else torch.equal(a, b)
