@@ -269,7 +269,7 @@ class OffsetRecordConfig:
     target_x: float = DEFAULT_TARGET_X
     """Cart position x* (m) the expert holds, in [-0.6, 0.6]."""
     out: str = ""
-    """Output demo folder; empty: the cached folder run_system-style tools use (printed at the end)."""
+    """Output demo folder; empty: the cached 8-episode, seed-0 folder recorded on first use (path printed)."""
     episodes: int = 8
     """Number of episodes to record (the paper uses 8 demonstrations)."""
     seed: int = 0
