@@ -146,7 +146,9 @@ def test_values_given_by_the_collector_give_the_same_update():
     b = Learner(tiny_config(seed=3), ACTION_DIM, tiny_ppo())
     t_len, n = rollout.obs.shape[:2]
     values = a.values(a.to_device(rollout.obs.reshape(t_len * n, *rollout.obs.shape[2:])))
-    given = dataclasses.replace(rollout, values=values.view(t_len, n).numpy())
+    # as the rollout buffer builds them: (N, T) transposed, not C-contiguous
+    given = dataclasses.replace(rollout, values=values.view(t_len, n).numpy().T.copy().T)
+    assert n == 1 or not given.values.flags.c_contiguous
     a.update(given, sampler)
     b.update(rollout, sampler)
     torch.testing.assert_close(flat_params(a), flat_params(b), rtol=1e-4, atol=1e-5)

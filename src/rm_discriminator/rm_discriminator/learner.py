@@ -504,7 +504,8 @@ class Learner:
         # the rollout (terminal: no bootstrap)
         with clock("values"):
             if rollout.values is not None:
-                values = torch.as_tensor(rollout.values, dtype=torch.float32, device=self.device)  # (T, N)
+                values = torch.as_tensor(rollout.values, dtype=torch.float32, device=self.device)
+                values = values.contiguous()  # (T, N): views of it below
             else:
                 values = self.values(obs).view(t_len, n_envs)
             next_values = torch.zeros_like(values)

@@ -289,5 +289,5 @@ class RolloutBuffer:
         arrays = [obs, next_obs, actions, log_probs, terminated, truncated, env_rewards]
         values = None
         if all(tr.value is not None for row in trs for tr in row):
-            values = np.array([[tr.value for tr in row] for row in trs], dtype=np.float32).T  # (T, N)
+            values = np.ascontiguousarray(np.array([[tr.value for tr in row] for row in trs], np.float32).T)
         return Rollout(*(np.ascontiguousarray(a) for a in arrays), values=values)
