@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -57,15 +58,46 @@ def small_config(path: Path, demos: Path, steps: int) -> Path:
     return path
 
 
-def run(args: list[str], env: dict[str, str], timeout: float = 400) -> subprocess.CompletedProcess:
+def run(
+    args: list[str], env: dict[str, str], timeout: float = 400, prefix: tuple[str, ...] = ()
+) -> subprocess.CompletedProcess:
+    """run_system.py with ``args`` (``prefix``: a command that runs it, e.g. in a namespace of its own)."""
     return subprocess.run(
-        [sys.executable, str(RUN_SYSTEM), *args],
+        [*prefix, sys.executable, str(RUN_SYSTEM), *args],
         cwd=REPO,
         env=env,
         capture_output=True,
         text=True,
         timeout=timeout,
     )
+
+
+def masking(*paths: str) -> tuple[str, ...]:
+    """A command prefix that runs the rest in a mount namespace where the files ``paths`` are /dev/null (a library
+    there cannot be loaded); needs root (unshare -m)."""
+    mounts = " && ".join(f"mount --bind /dev/null {shlex.quote(os.path.realpath(p))}" for p in paths)
+    return ("unshare", "-m", "sh", "-c", f'{mounts} && exec "$@"', "sh")
+
+
+def holding_all_domains() -> tuple[str, ...]:
+    """A command prefix that runs the rest in a network namespace of its own where every ROS domain id that
+    domain_coordinator hands out (ports 32769-32868) is already held; needs root (unshare -n)."""
+    hold = (
+        "import socket, subprocess, sys; "
+        "held = [socket.socket() for _ in range(100)]; "
+        "[s.bind(('', 32769 + i)) for i, s in enumerate(held)]; "
+        "sys.exit(subprocess.call(sys.argv[1:]))"
+    )
+    return ("unshare", "-n", sys.executable, "-c", hold)
+
+
+def lib_path(name: str) -> str:
+    """The file of shared library ``name`` (e.g. libEGL.so.1) as the dynamic loader finds it."""
+    out = subprocess.run(["ldconfig", "-p"], capture_output=True, text=True, check=True).stdout
+    for line in out.splitlines():
+        if line.strip().startswith(name + " ("):
+            return line.rsplit("=>", 1)[1].strip()
+    raise AssertionError(f"{name} is not installed here: the test needs it to mask it")
 
 
 def rows(run_dir: Path) -> list[dict]:
@@ -128,6 +160,52 @@ def test_invalid_configuration_fails_before_any_process(tmp_path, ros_env):
     for flag in ("--env", "--variant", "--k", "--demos", "--steps", "--seed", "--envs", "--learners", "--device",
                  "--out", "--resume", "--config"):  # fmt: skip
         assert flag in res.stdout
+
+
+def test_run_level_checks_fail_before_anything_starts(tmp_path, ros_env, demos):
+    """Each check the orchestrator can make fails before any node process or run folder exists: one line, the
+    fix, exit status 2. The GPU check runs on this machine, which has no GPU; the renderer check with libEGL
+    really missing (masked in a mount namespace); the ROS domain check with every domain id really held."""
+    import torch
+
+    assert not torch.cuda.is_available(), "the device check needs a machine without a GPU"
+    base = ["--demos", str(demos), "--num-demos", "4", "--env", "InvertedPendulum-v5", "--device", "cpu"]
+    sized = tmp_path / "sized.yaml"
+    sized.write_text(yaml.safe_dump({"sim": {"size": 64}, "learner": {"size": 64}}))
+    cases = [
+        (
+            [*base, "--device", "cuda"],
+            (),
+            "invalid device 'cuda': no CUDA device is available here; use --device auto or cpu",
+        ),
+        (
+            [*base, "--env", "Reacher-v5"],
+            (),
+            f"invalid demos '{demos}': they show InvertedPendulum-v5 but the run trains on --env Reacher-v5; "
+            "expected demonstrations of Reacher-v5",
+        ),
+        ([*base, "--colors", "3"], (), "their frames are grayscale (colors=1) but the run uses --colors 3"),
+        ([*base, "--config", str(sized)], (), "their frames are 84x84 pixels but the learner uses size=64"),
+        (
+            [*base, "--out", "/proc/rm_run"],
+            (),
+            "invalid out '/proc/rm_run': its nearest existing parent /proc is not writable here",
+        ),
+        (
+            base,
+            masking(lib_path("libEGL.so.1")),
+            "the simulator cannot render here: invalid backend 'egl': no EGL OpenGL library could be loaded here",
+        ),
+        (base, holding_all_domains(), "no free ROS domain: ROS_DOMAIN_ID 1-100 are all held"),
+    ]
+    for i, (args, prefix, message) in enumerate(cases):
+        out = tmp_path / f"run{i}"
+        res = run(["--out", str(out), *args], ros_env, timeout=300, prefix=prefix)
+        assert res.returncode == 2, (args, res.stdout, res.stderr)
+        lines = res.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("run_system.py: error: "), (args, res.stderr)
+        assert message in lines[0], (args, res.stderr)
+        assert "run folder" not in res.stdout and not out.exists(), f"{args}: something was made"
 
 
 def test_run_recovers_from_kill9_then_resumes_at_the_same_step(tmp_path, ros_env, demos):

@@ -776,9 +776,17 @@ class LearnerNode(_RosNode):
 
 def main(args=None) -> int:
     """Console script ``rm_discriminator`` / ``python -m rm_discriminator``: run the learner node."""
+    from rm_discriminator.checkpoint import CheckpointError
     from rm_msgs_py.runtime import run_node
+    from rm_sim.demos.errors import DemoError
 
-    return run_node(LearnerNode, args, on_shutdown=lambda node: node.shutdown())
+    # an unusable demo or checkpoint fails every start the same way: exit as for a configuration error
+    return run_node(
+        LearnerNode,
+        args,
+        on_shutdown=lambda node: node.shutdown(),
+        config_errors=(ConfigError, DemoError, CheckpointError),
+    )
 
 
 if __name__ == "__main__":

@@ -8,11 +8,18 @@ Life of a run:
 
 1. The configuration is read (flags > ``--config`` YAML > dataclass defaults) and composed into one config per
    node (rm_discriminator.system_config). Every config is built before any process starts, so a bad value
-   exits with status 2 and the valid choices, leaving nothing running.
-2. The run folder gets ``run_config.yaml`` (what ``--resume`` reads back), ``params/*.yaml`` (the ROS parameter
-   file of each node) and ``logs/`` (one log per node process).
-3. A free ROS_DOMAIN_ID is reserved (domain_coordinator) and printed with the topic names.
-4. The nodes start as separate processes. The supervisor polls them: a dead simulator or policy is restarted;
+   exits with status 2 and the valid choices, leaving nothing running. A resume (``--resume DIR``) reads the
+   run's ``run_config.yaml`` back; a flag that would change the learned state is refused (until the run's first
+   checkpoint, when there is none yet, every flag may change).
+2. Everything else that can be checked here is checked before a process or the run folder is made
+   (:func:`preflight`): the run folder can be written, the torch device exists, the renderer's GL backend loads,
+   the demonstrations fit the environment and the frame format; then a free ROS_DOMAIN_ID is reserved
+   (domain_coordinator). Each failure is one line and exit status 2.
+3. The run folder gets ``run_config.yaml`` (what ``--resume`` reads back), ``params/*.yaml`` (the ROS parameter
+   file of each node) and ``logs/`` (one log per node process); the domain id is printed with the topic names.
+4. The nodes start as separate processes. The supervisor polls them: a node that exits with status 2 (its
+   configuration, or a data file it was pointed at, is unusable: rm_msgs_py.runtime.EXIT_CONFIG) stops the run at
+   once, since a restart would fail the same way; a dead (crashed) simulator or policy is restarted;
    a dead learner is restarted and resumes from its last checkpoint (with several learners, all of them are
    restarted together, since the survivors would wait forever in the gradient all-reduce); a process that dies
    more than ``max_restarts`` times within ``restart_window_s`` stops the run with a crash-loop message that
@@ -20,13 +27,16 @@ Life of a run:
 5. The learner exits by itself (status 0, ``status.json`` ``done: true``) when the step budget is spent, after
    its final checkpoint. Ctrl-C (SIGINT) or SIGTERM stops the learner first (it finishes the update in progress
    and writes a checkpoint), then the policy and the simulator.
-6. At the end the orchestrator writes a learning-curve plot and prints where metrics, checkpoint and plots are.
+6. At the end the orchestrator writes a learning-curve plot and prints how the run ended (:class:`Ending`: the
+   budget spent, Ctrl-C, a crash loop, a failed start; exit status 0, 130, 3, 2) and where metrics, checkpoint
+   and plots are.
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import ctypes
 import json
 import os
@@ -34,6 +44,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
@@ -53,6 +64,7 @@ from rm_discriminator.system_config import (
 )
 from rm_msgs_py.config import add_arguments, namespace_to_config, to_dict
 from rm_msgs_py.errors import ConfigError
+from rm_msgs_py.runtime import EXIT_CONFIG
 
 NODE_MODULES = {"sim": "rm_sim.node", "policy": "rm_policy.node", "learner": "rm_discriminator.node"}
 """Role -> module whose ``main()`` runs that node."""
@@ -61,10 +73,20 @@ START_ORDER = ("learner", "sim", "policy")
 STOP_ORDER = ("learner", "policy", "sim")
 """The learner first (final checkpoint while the others still run), then the policy, then the simulator."""
 
-RESUME_OVERRIDES = ("steps", "max_restarts", "restart_window_s", "stop_timeout_s", "progress", "attention_hz")
-"""Flags a resumed run takes from the command line; everything else comes from the run's run_config.yaml."""
+RESUME_OVERRIDES = (
+    "steps", "device", "max_restarts", "restart_window_s", "stop_timeout_s", "progress", "attention_hz"
+)
+"""Flags a resumed run may change: none of them changes the learned state (a checkpoint loads on any device;
+attention maps are only drawn for a viewer). Any other flag given with ``--resume`` must equal the run's value,
+until the run's first checkpoint."""
+SECTION_RESUME_OVERRIDES = {
+    "policy": ("device", "torch_threads", "attention_hz"),
+    "learner": ("device", "torch_threads", "attention_hz"),
+}
+"""Keys of the ``--config`` sections a resumed run may change (same reason)."""
 
-EXIT_OK, EXIT_CONFIG, EXIT_CRASH_LOOP, EXIT_INTERRUPTED = 0, 2, 3, 130
+EXIT_OK, EXIT_CRASH_LOOP, EXIT_INTERRUPTED = 0, 3, 130
+"""Exit statuses of run_system.py besides EXIT_CONFIG (2: failed at start; README.md, Exit status)."""
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -100,6 +122,10 @@ class Plan:
     run_dir: Path
     workers: list[dict[str, Any]]
     """Per worker: role -> composed node config (a dataclass instance)."""
+    changes: list[tuple[str, Any, Any]] = field(default_factory=list)
+    """A resume's changed values: (key, value in the run, new value); run_config.yaml is rewritten with them."""
+    restart: bool = False
+    """A resume of a run without a checkpoint: it starts from nothing again, in the same folder."""
 
     @property
     def resuming(self) -> bool:
@@ -110,34 +136,106 @@ def make_plan(argv: list[str] | None = None) -> tuple[Plan, argparse.Namespace]:
     """Parse, compose and validate; raises ConfigError (the caller prints it and exits 2)."""
     parser = build_parser()
     ns = parser.parse_args(argv)
+    changes: list[tuple[str, Any, Any]] = []
+    restart = False
     if ns.resume:
         run_dir = Path(ns.resume).expanduser()
-        saved = run_dir / "run_config.yaml"
-        if not saved.is_file():
-            raise ConfigError(
-                f"invalid resume {str(run_dir)!r}: {saved} does not exist; expected the folder of a run started by "
-                "run_system.py (it holds run_config.yaml, checkpoints/ and metrics.jsonl)"
-            )
-        keys, sections = read_config_file(saved)
-        for name in RESUME_OVERRIDES:  # a larger budget and the orchestrator's own settings may change
-            if getattr(ns, name, None) is not None:
-                keys[name] = getattr(ns, name)
-        keys["resume"] = str(run_dir)
-        keys["out"] = str(run_dir)
+        keys, sections, changes, restart = resume_values(run_dir, ns)
         run = namespace_to_config(RunConfig, argparse.Namespace(), yaml_values=keys)
     else:
         keys, sections = read_config_file(ns.config) if ns.config is not None else ({}, {})
         run = namespace_to_config(RunConfig, ns, yaml_values=keys)
         run_dir = Path(run.out).expanduser() if run.out else Path("runs") / run.default_name
         if (run_dir / "run_config.yaml").exists():
+            again = (
+                f"continue that run with --resume {run_dir}"
+                if has_learned_state(run_dir)
+                else f"it has no checkpoint yet, so start it again there, with any flag changed: python "
+                f"run_system.py --resume {run_dir} --FLAG VALUE"
+            )
             raise ConfigError(
-                f"invalid out {str(run_dir)!r}: this folder already holds a run; expected a new folder, "
-                f"or continue that run with --resume {run_dir}"
+                f"invalid out {str(run_dir)!r}: this folder already holds a run; expected a new folder, or {again}"
             )
     workers = compose(run, run_dir.resolve(), sections)
     for group in workers:
         link_configs(group)
-    return Plan(run=run, sections=sections, run_dir=run_dir.resolve(), workers=workers), ns
+    plan = Plan(run=run, sections=sections, run_dir=run_dir.resolve(), workers=workers)
+    plan.changes, plan.restart = changes, restart
+    return plan, ns
+
+
+def has_learned_state(run_dir: Path) -> bool:
+    """True when the run folder holds a learner checkpoint (of any worker)."""
+    from rm_discriminator.node import CHECKPOINT_GLOB
+
+    folders = [run_dir / "checkpoints", *sorted(run_dir.glob("workers/w*/checkpoints"))]
+    return any(any(f.glob(CHECKPOINT_GLOB)) for f in folders if f.is_dir())
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def resume_values(
+    run_dir: Path, ns: argparse.Namespace
+) -> tuple[dict[str, Any], dict[str, dict[str, Any]], list[tuple[str, Any, Any]], bool]:
+    """The configuration of ``--resume run_dir``: the run's run_config.yaml, with what the command line (flags
+    and ``--config``) may change. Returns (RunConfig keys, sections, changes, restart).
+
+    With a checkpoint, only :data:`RESUME_OVERRIDES` and :data:`SECTION_RESUME_OVERRIDES` may change: another
+    flag given with a different value raises ConfigError naming it and the run's value. Without one (the run
+    failed before its first checkpoint: nothing is learned) everything may change (``restart`` is True).
+    """
+    saved = run_dir / "run_config.yaml"
+    if not saved.is_file():
+        raise ConfigError(
+            f"invalid resume {str(run_dir)!r}: {saved} does not exist; expected the folder of a run started by "
+            "run_system.py (it holds run_config.yaml, checkpoints/ and metrics.jsonl)"
+        )
+    keys, sections = read_config_file(saved)
+    file_keys, file_sections = read_config_file(ns.config) if ns.config is not None else ({}, {})
+    given = {**file_keys}
+    for name in RunConfig.__dataclass_fields__:
+        if getattr(ns, name, None) is not None:
+            given[name] = getattr(ns, name)
+    given.pop("resume", None)
+    out = given.pop("out", None)
+    if out and Path(out).expanduser().resolve() != run_dir.resolve():
+        raise ConfigError(
+            f"invalid out {out!r} with --resume: a resumed run stays in its folder {run_dir}; leave out --out, or "
+            "start a new run with --out (without --resume)"
+        )
+    restart = not has_learned_state(run_dir)
+    changes: list[tuple[str, Any, Any]] = []
+    allowed = ", ".join(_flag(n) for n in RESUME_OVERRIDES) + " and the torch_threads of the policy:/learner: sections"
+    for name, value in given.items():
+        old = keys.get(name)
+        if value == old:
+            continue
+        if not restart and name not in RESUME_OVERRIDES:
+            raise ConfigError(
+                f"invalid {_flag(name)} {value!r} with --resume: the run {run_dir} has {name}={old!r}, and it cannot "
+                f"change once the run has a checkpoint (only {allowed} may); start a new run with "
+                f"{_flag(name)} {value} --out NEW_FOLDER instead"
+            )
+        keys[name] = value
+        changes.append((name, old, value))
+    for section, values in file_sections.items():
+        for key, value in values.items():
+            old = sections.get(section, {}).get(key, "(not set: the node's default)")
+            if value == old:
+                continue
+            if not restart and key not in SECTION_RESUME_OVERRIDES.get(section, ()):
+                raise ConfigError(
+                    f"invalid {section}.{key} {value!r} in {ns.config} with --resume: the run {run_dir} has "
+                    f"{section}.{key}={old!r}, and it cannot change once the run has a checkpoint (only {allowed} "
+                    "may); start a new run with --config and --out NEW_FOLDER instead"
+                )
+            sections.setdefault(section, {})[key] = value
+            changes.append((f"{section}.{key}", old, value))
+    keys["resume"] = str(run_dir)
+    keys["out"] = str(run_dir)
+    return keys, sections, changes, restart
 
 
 def link_configs(group: dict[str, Any]) -> None:
@@ -154,8 +252,8 @@ def resolve_demos(plan: Plan) -> None:
     """Make the default demonstrations now (with a progress bar), not inside the learner, and check the folder.
 
     ``demos: default`` becomes the cached folder of the shipped expert's demos (recorded on first use by
-    rm_sim.demos.default_demos); every learner config then names that folder. A folder that is not a valid demo
-    fails here, before any process starts.
+    rm_sim.demos.default_demos); every learner config then names that folder. A folder that is not a valid demo,
+    or whose environment, colours or frame size do not fit the learners, fails here, before any process starts.
     """
     import dataclasses
 
@@ -174,8 +272,96 @@ def resolve_demos(plan: Plan) -> None:
         raise ConfigError(
             f"invalid num_demos {run.num_demos}: {path} holds {len(info.episodes)} episode(s); expected at most that"
         )
+    learner = plan.workers[0]["learner"]
+    record = f"record demos of it with `python -m rm_sim.demos record --env {run.env} --out DIR`, or use --demos default"
+    if info.env_id != learner.env_id:
+        raise ConfigError(
+            f"invalid demos {str(path)!r}: they show {info.env_id} but the run trains on --env {learner.env_id}; "
+            f"expected demonstrations of {learner.env_id}: {record}"
+        )
+    if info.colors == 1 and learner.colors == 3:
+        raise ConfigError(
+            f"invalid demos {str(path)!r}: their frames are grayscale (colors=1) but the run uses --colors 3; "
+            "expected RGB demonstrations (they can also train a grayscale run): record or import them with "
+            "--colors 3, or train with --colors 1"
+        )
+    if info.size != learner.size:
+        raise ConfigError(
+            f"invalid demos {str(path)!r}: their frames are {info.size}x{info.size} pixels but the learner uses "
+            f"size={learner.size}; expected {learner.size}x{learner.size} frames: {record}"
+        )
     for group in plan.workers:
         group["learner"] = dataclasses.replace(group["learner"], demos=str(path))
+
+
+def check_out(run_dir: Path) -> None:
+    """The run folder can be made and written (checked without making anything)."""
+    target = run_dir
+    while not target.exists() and target != target.parent:
+        target = target.parent
+    if not target.is_dir():
+        raise ConfigError(
+            f"invalid out {str(run_dir)!r}: {target} is a file, not a folder; expected a folder to write the run "
+            "into: choose another --out"
+        )
+    try:  # os.access says yes to root on a read-only file system: make (and remove) a folder to know
+        if not os.access(target, os.W_OK | os.X_OK):
+            raise PermissionError("permission denied")
+        os.rmdir(tempfile.mkdtemp(prefix=".rm_write_check_", dir=target))
+    except OSError as exc:
+        what = "the run folder" if target == run_dir else f"its nearest existing parent {target}"
+        reason = exc.strerror or str(exc)
+        raise ConfigError(
+            f"invalid out {str(run_dir)!r}: {what} is not writable here ({reason}); expected a folder you can write "
+            "to: choose another --out, or change the folder's permissions"
+        ) from None
+
+
+def check_devices(plan: Plan) -> None:
+    """Every torch device the nodes will use exists here (``cuda`` without a GPU fails now, not in each node)."""
+    from rm_msgs_py.runtime import resolve_device
+
+    for group in plan.workers:
+        for role in ("policy", "learner"):
+            device = getattr(group[role], "device", "auto")
+            try:
+                resolve_device(device)
+            except ConfigError as exc:
+                hint = ""
+                if plan.resuming:
+                    hint = (
+                        f" (the run was started with device {device!r}: a checkpoint loads on any device; resume "
+                        f"here with: python run_system.py --resume {plan.run_dir} --device cpu)"
+                    )
+                raise ConfigError(f"{exc}{hint}") from None
+
+
+def check_renderers(plan: Plan) -> None:
+    """The GL backend of every simulator loads (rm_sim.render.check_backend, in a process of its own as each
+    simulator has: a process has one GL backend, fixed at its first GL import)."""
+    backends = {group["sim"].render_backend for group in plan.workers}
+    env = dict(os.environ)
+    env.setdefault("MUJOCO_GL", "egl")  # what the node processes get (rm_msgs_py.runtime.ros_environment)
+    for backend in sorted(backends, key=str):
+        res = subprocess.run(
+            [sys.executable, "-m", "rm_sim.render", *([backend] if backend else [])],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        if res.returncode != 0:
+            lines = [ln for ln in res.stderr.splitlines() if ln.startswith("configuration error: ")]
+            reason = lines[-1].removeprefix("configuration error: ") if lines else res.stderr.strip()[-500:]
+            raise ConfigError(f"the simulator cannot render here: {reason}")
+
+
+def preflight(plan: Plan) -> None:
+    """Every check that needs no node process, before anything is made (ConfigError / DemoError, one line)."""
+    check_out(plan.run_dir)
+    check_devices(plan)
+    check_renderers(plan)
+    resolve_demos(plan)
 
 
 def write_run_files(plan: Plan) -> dict[tuple[str, int], Path]:
@@ -183,7 +369,7 @@ def write_run_files(plan: Plan) -> dict[tuple[str, int], Path]:
     plan.run_dir.mkdir(parents=True, exist_ok=True)
     (plan.run_dir / "logs").mkdir(exist_ok=True)
     (plan.run_dir / "params").mkdir(exist_ok=True)
-    if not plan.resuming:
+    if not plan.resuming or plan.changes:
         saved = RunConfig(**{**to_dict(plan.run), "out": str(plan.run_dir), "resume": ""})
         _atomic_write(plan.run_dir / "run_config.yaml", run_config_yaml(saved, plan.sections))
     if any(plan.sections.get(s) for s in ALGO_SECTIONS):
@@ -288,6 +474,12 @@ class NodeProcess:
             self.popen.kill()
             return self.popen.wait(timeout=10)
 
+    def last_line(self) -> str:
+        """The last non-empty line of this node's log (a node that exits with a configuration error prints it
+        last)."""
+        lines = [ln for ln in self.log_tail(10).splitlines() if ln.strip()]
+        return lines[-1].strip() if lines else "(its log is empty)"
+
     def log_tail(self, lines: int = 25) -> str:
         try:
             text = self.log_path.read_text(errors="replace").splitlines()
@@ -334,6 +526,14 @@ class CrashLoop(RuntimeError):
     """A node died too often: the text says which, how often, and where its log is."""
 
 
+class NodeConfigFailure(RuntimeError):
+    """A node exited with :data:`rm_msgs_py.runtime.EXIT_CONFIG`: a restart would fail the same way."""
+
+    def __init__(self, proc: NodeProcess) -> None:
+        self.label, self.line, self.log_path = proc.label, proc.last_line(), proc.log_path
+        super().__init__(f"{self.label}: {self.line}")
+
+
 class Supervisor:
     """Starts the node processes, restarts dead ones, detects crash loops and stops everything in order."""
 
@@ -368,6 +568,9 @@ class Supervisor:
         if all(p.poll() == 0 for p in learners) and self.learner_done():
             return True
         dead = [p for p in self.procs if p.popen is not None and p.poll() is not None]
+        for p in dead:
+            if p.poll() == EXIT_CONFIG:  # its configuration or data: restarting cannot help
+                raise NodeConfigFailure(p)
         for p in dead:
             if p.role == "learner" and p.poll() == 0 and self.learner_done():
                 continue  # finished its budget; waiting for the other learners
@@ -408,8 +611,7 @@ class Supervisor:
             raise CrashLoop(
                 f"crash loop: {p.label} died {len(p.deaths)} times within {window:g} s (last exit code "
                 f"{p.poll()}), more than max_restarts={self.plan.run.max_restarts}; the run is stopped. "
-                f"Its log is {p.log_path}; last lines:\n{p.log_tail()}\n"
-                f"Fix the cause, then continue with: python run_system.py --resume {self.plan.run_dir}"
+                f"Its log is {p.log_path}; last lines:\n{p.log_tail()}"
             )
 
     def stop_all(self, force: threading.Event | None = None) -> None:
@@ -577,18 +779,53 @@ def plot_run(run_dir: Path) -> Path | None:
     return path
 
 
-def summary(plan: Plan, plot: Path | None) -> str:
+@dataclass
+class Ending:
+    """How a run ended: what the closing summary says, and the exit status."""
+
+    kind: str
+    """'finished' (the budget is spent), 'interrupted' (Ctrl-C / SIGTERM), 'crash_loop' or 'failed_at_start'
+    (a node stopped with a configuration error)."""
+    code: int
+    """Exit status: 0, 130, 3, 2 (README.md, Exit status)."""
+    node: str = ""
+    """The node that failed ('failed_at_start')."""
+    last_line: str = ""
+    """Printed after the summary, as the very last line (the failed node's error line)."""
+
+
+def summary(plan: Plan, plot: Path | None, ending: Ending) -> str:
+    """The closing lines: how the run ended, where its files are, and how to go on."""
     d = plan.run_dir
     ckpt = d / "checkpoints"
+    step, budget = _status_step(d / "status.json"), plan.run.steps
+    headline = {
+        "finished": f"run_system: done: the budget of {budget} steps is spent.",
+        "interrupted": f"run_system: stopped by Ctrl-C (or SIGTERM) at step {step} of {budget}.",
+        "crash_loop": f"run_system: stopped by a crash loop at step {step} of {budget} (see the message above).",
+        "failed_at_start": f"run_system: failed at start: {ending.node} refused its configuration (its error is "
+        "the last line below); nothing was restarted.",
+    }[ending.kind]
+    if ending.kind == "finished":
+        go_on = f"  continue   : python run_system.py --resume {d} --steps N   (N > {budget})"
+    elif has_learned_state(d):
+        go_on = f"  continue   : python run_system.py --resume {d}" + (
+            "" if ending.kind == "interrupted" else "   (after fixing the cause)"
+        )
+    else:
+        go_on = (
+            f"  start again: python run_system.py --resume {d} --FLAG VALUE ...   (no checkpoint was written, so "
+            "nothing is learned yet: every flag may change)"
+        )
     lines = [
-        "run_system: done.",
+        headline,
         f"  run folder : {d}",
         f"  metrics    : {d / 'metrics.jsonl'} and {d / 'metrics.csv'}",
         f"  tensorboard: tensorboard --logdir {d / 'tensorboard'}",
         f"  checkpoint : {ckpt}",
         f"  plots      : {plot if plot else '(no metrics yet, no plot)'}",
         f"  logs       : {d / 'logs'}",
-        f"  continue   : python run_system.py --resume {d} --steps N",
+        go_on,
     ]
     return "\n".join(lines)
 
@@ -597,22 +834,32 @@ def summary(plan: Plan, plot: Path | None) -> str:
 # main
 # ----------------------------------------------------------------------------------------------------------
 def main(argv: list[str] | None = None) -> int:
+    from rm_msgs_py.runtime import free_domain_id
+    from rm_sim.demos.errors import DemoError
+
     try:
         plan, ns = make_plan(argv)
-    except ConfigError as exc:
+        if ns.show_config:
+            print(show_config(plan))
+            return EXIT_OK
+        with contextlib.ExitStack() as stack:
+            preflight(plan)
+            domain_id = stack.enter_context(free_domain_id())
+            params = write_run_files(plan)
+            ending = supervise(plan, params, domain_id)
+    except (ConfigError, DemoError) as exc:  # a DemoError is a ValueError, not a ConfigError
         print(f"run_system.py: error: {exc}", file=sys.stderr)
         return EXIT_CONFIG
-    if ns.show_config:
-        print(show_config(plan))
-        return EXIT_OK
-    try:
-        resolve_demos(plan)
-    except (ConfigError, ValueError) as exc:  # DemoError is a ValueError
-        print(f"run_system.py: error: demonstrations: {exc}", file=sys.stderr)
-        return EXIT_CONFIG
-    params = write_run_files(plan)
+    plot = plot_run(plan.run_dir)
+    print(summary(plan, plot, ending), flush=True)
+    if ending.last_line:
+        print(ending.last_line, file=sys.stderr, flush=True)
+    return ending.code
 
-    from rm_msgs_py.runtime import free_domain_id, ros_environment
+
+def supervise(plan: Plan, params: dict[tuple[str, int], Path], domain_id: int) -> Ending:
+    """Start the nodes on ``domain_id``, supervise them until the run ends, stop them; how it ended."""
+    from rm_msgs_py.runtime import ros_environment
     from rm_msgs_py.topics import Topics
 
     stop_requested = threading.Event()
@@ -625,53 +872,60 @@ def main(argv: list[str] | None = None) -> int:
 
     old_int = signal.signal(signal.SIGINT, _on_signal)
     old_term = signal.signal(signal.SIGTERM, _on_signal)
-    code = EXIT_OK
+    ending = Ending("finished", EXIT_OK)
     try:
-        with free_domain_id() as domain_id:
-            env = ros_environment(domain_id)
-            os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
-            print(f"run_system: run folder {plan.run_dir}", flush=True)
+        env = ros_environment(domain_id)
+        os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
+        print(f"run_system: run folder {plan.run_dir}", flush=True)
+        if plan.changes:
             print(
-                f"run_system: ROS_DOMAIN_ID={domain_id} (inspect with: ROS_DOMAIN_ID={domain_id} "
-                "ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ros2 topic list / echo / hz)",
+                "run_system: resuming with "
+                + ", ".join(f"{key} {old!r} -> {new!r}" for key, old, new in plan.changes)
+                + (" (no checkpoint yet: a fresh start)" if plan.restart else ""),
                 flush=True,
             )
-            for w in range(len(plan.workers)):
-                topics = Topics(w).all()
-                print(f"run_system: worker {w} topics: " + ", ".join(topics.values()), flush=True)
-            procs = make_processes(plan, params, env)
-            sup = Supervisor(plan, procs, plan.run_dir / "status.json")
-            initial = _status_step(plan.run_dir / "status.json")
-            monitor = Monitor()
-            progress = Progress(plan.run.steps, plan.run.progress, initial=min(initial, plan.run.steps))
-            sup.start_all()
-            try:
-                while not stop_requested.is_set():
-                    if sup.check():
-                        break
-                    progress.update(monitor.snapshot())
-                    stop_requested.wait(0.25)
-                else:
-                    print(
-                        "\nrun_system: stopping: the learner finishes the update in progress and writes its final "
-                        "checkpoint (Ctrl-C again to stop at once; the last checkpoint stays) ...",
-                        flush=True,
-                    )
-                    code = EXIT_INTERRUPTED
-            except CrashLoop as exc:
-                print(f"\nrun_system: {exc}", file=sys.stderr, flush=True)
-                code = EXIT_CRASH_LOOP
-            finally:
+        print(
+            f"run_system: ROS_DOMAIN_ID={domain_id} (inspect with: ROS_DOMAIN_ID={domain_id} "
+            "ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ros2 topic list / echo / hz)",
+            flush=True,
+        )
+        for w in range(len(plan.workers)):
+            topics = Topics(w).all()
+            print(f"run_system: worker {w} topics: " + ", ".join(topics.values()), flush=True)
+        procs = make_processes(plan, params, env)
+        sup = Supervisor(plan, procs, plan.run_dir / "status.json")
+        initial = _status_step(plan.run_dir / "status.json")
+        monitor = Monitor()
+        progress = Progress(plan.run.steps, plan.run.progress, initial=min(initial, plan.run.steps))
+        sup.start_all()
+        try:
+            while not stop_requested.is_set():
+                if sup.check():
+                    break
                 progress.update(monitor.snapshot())
-                progress.close()
-                sup.stop_all(force_stop)
-                monitor.close()
+                stop_requested.wait(0.25)
+            else:
+                print(
+                    "\nrun_system: stopping: the learner finishes the update in progress and writes its final "
+                    "checkpoint (Ctrl-C again to stop at once; the last checkpoint stays) ...",
+                    flush=True,
+                )
+                ending = Ending("interrupted", EXIT_INTERRUPTED)
+        except CrashLoop as exc:
+            print(f"\nrun_system: {exc}", file=sys.stderr, flush=True)
+            ending = Ending("crash_loop", EXIT_CRASH_LOOP)
+        except NodeConfigFailure as exc:
+            print(f"\nrun_system: {exc.label} exited with a configuration error; stopping the run", flush=True)
+            ending = Ending("failed_at_start", EXIT_CONFIG, node=exc.label, last_line=f"run_system: {exc}")
+        finally:
+            progress.update(monitor.snapshot())
+            progress.close()
+            sup.stop_all(force_stop)
+            monitor.close()
     finally:
         signal.signal(signal.SIGINT, old_int)
         signal.signal(signal.SIGTERM, old_term)
-    plot = plot_run(plan.run_dir)
-    print(summary(plan, plot), flush=True)
-    return code
+    return ending
 
 
 def _status_step(path: Path) -> int:

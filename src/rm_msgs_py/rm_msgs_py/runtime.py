@@ -16,6 +16,11 @@ from rm_msgs_py.errors import ConfigError
 
 DEVICES = ("auto", "cpu", "cuda")
 
+EXIT_CONFIG = 2
+"""Exit status of a process that stopped because of its configuration (or of data it was pointed at): restarting it
+cannot help, so the supervisor of run_system.py stops the run instead of restarting the process. A crash (an
+unexpected exception: status 1; a signal: negative) is restarted."""
+
 
 def set_random_seed(seed: int) -> np.random.Generator:
     """Seed Python, NumPy and PyTorch (if imported) once per entry point; return the NumPy generator to pass on.
@@ -65,11 +70,25 @@ def ros_environment(domain_id: int, base: dict[str, str] | None = None) -> dict[
 
 @contextmanager
 def free_domain_id():
-    """Reserve a ROS domain id no other process on this host holds (ros-jazzy-domain-coordinator)."""
+    """Reserve a ROS domain id no other process on this host holds (ros-jazzy-domain-coordinator); ConfigError
+    when all of them are taken. An exception of the body is not thrown into domain_coordinator's generator (it
+    would catch an OSError and try the next id)."""
     import domain_coordinator
 
-    with domain_coordinator.domain_id() as domain_id:
+    reservation = domain_coordinator.domain_id()
+    try:
+        domain_id = reservation.__enter__()
+    except RuntimeError:
+        first, last = domain_coordinator.impl.PORT_BASE + 1, domain_coordinator.impl.PORT_BASE + 100
+        raise ConfigError(
+            "no free ROS domain: ROS_DOMAIN_ID 1-100 are all held by other runs or tests on this host (their "
+            f"reservations are the TCP ports {first}-{last}); expected a free one: stop another run, or wait for one "
+            "to end"
+        ) from None
+    try:
         yield int(domain_id)
+    finally:
+        reservation.__exit__(None, None, None)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -100,13 +119,16 @@ def run_node(
     executor: str | Callable[[Any], str] = "single",
     num_threads: int | None = None,
     on_shutdown: Callable[[Any], None] | None = None,
+    config_errors: tuple[type[BaseException], ...] = (ConfigError,),
 ) -> int:
     """The ``main()`` of every node: init, spin, and a clean exit on SIGINT/SIGTERM.
 
     SIGINT and SIGTERM take the same path: the spin loop stops after the running callback, then
     ``on_shutdown(node)`` (e.g. a final checkpoint), ``destroy_node``, ``rclpy.try_shutdown``; before spinning
-    starts (while the node is built) they raise KeyboardInterrupt. Returns the process exit code (0 on a clean stop,
-    2 on a configuration error, whose message is printed without a traceback). ``executor``: one of
+    starts (while the node is built) they raise KeyboardInterrupt. Returns the process exit code: 0 on a clean stop,
+    :data:`EXIT_CONFIG` on one of ``config_errors`` (ConfigError, and errors a restart cannot fix such as a bad
+    data file: the node passes them), whose message is printed as the process's last line, without a traceback.
+    An unexpected exception propagates (status 1: a crash, which the supervisor restarts). ``executor``: one of
     :data:`EXECUTORS` (``num_threads`` for ``multi``), or a function of the node that returns one (a node whose
     configuration, ROS parameters included, names its executor).
     """
@@ -128,6 +150,7 @@ def run_node(
     rclpy.init(args=args, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     node = None
     code = 0
+    failure = ""
     try:
         node = node_factory()
         kind = executor(node) if callable(executor) else executor
@@ -145,9 +168,9 @@ def run_node(
         spinning = True
         while rclpy.ok() and not _STOP.is_set():
             spinner.spin_once(timeout_sec=SPIN_SLICE_S)
-    except ConfigError as exc:
-        print(f"configuration error: {exc}", flush=True)
-        code = 2
+    except config_errors as exc:
+        code = EXIT_CONFIG
+        failure = f"configuration error: {exc}" if isinstance(exc, ConfigError) else f"error: {exc}"
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
@@ -156,4 +179,6 @@ def run_node(
                 on_shutdown(node)
             node.destroy_node()
         rclpy.try_shutdown()
+    if code == EXIT_CONFIG:
+        print(failure, flush=True)  # after the shutdown's own output: the last line, which run_system.py shows
     return code

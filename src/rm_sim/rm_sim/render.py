@@ -74,6 +74,30 @@ def gl_context_class(backend: str) -> type:
     return GLContext
 
 
+def open_context(backend: str, size: int) -> object:
+    """A ``size`` x ``size`` offscreen GL context of ``backend``; ConfigError naming what to install if the backend's
+    libraries cannot be loaded here."""
+    try:
+        return gl_context_class(backend)(size, size)
+    except Exception as exc:  # noqa: BLE001 - PyOpenGL found no such library (ImportError, NullFunctionError, ...)
+        other = "osmesa" if backend == "egl" else "egl"
+        packages = "libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri" if backend == "egl" else "libosmesa6"
+        raise ConfigError(
+            f"invalid backend {backend!r}: no {backend.upper()} OpenGL library could be loaded here "
+            f"({type(exc).__name__}: {exc}); install it (sudo apt-get install -y {packages}) or use backend "
+            f"{other!r} (MUJOCO_GL={other})"
+        ) from None
+
+
+def check_backend(backend: str | None = None) -> str:
+    """Open and free a tiny context of ``backend`` (None: ``$MUJOCO_GL`` or egl): rendering works in this process.
+    Returns the backend's name; ConfigError as :func:`open_context`. ``python -m rm_sim.render [BACKEND]`` runs it
+    in a fresh process (a process has one GL backend) and exits 2 with the message."""
+    name = resolve_backend(backend)
+    open_context(name, 8).free()
+    return name
+
+
 @dataclasses.dataclass(frozen=True)
 class RenderSettings:
     """The renderer's speed/fidelity knobs (defaults = the measured fast settings)."""
@@ -177,14 +201,7 @@ class FrameRenderer:
         self.backend = resolve_backend(backend)
         self.settings = settings
         prepare_model(model, size, settings, floor_grid_spacing, marker_sizes)
-        try:
-            self._ctx = gl_context_class(self.backend)(size, size)
-        except (AttributeError, ImportError, OSError, RuntimeError) as exc:  # PyOpenGL found no such library
-            other = "osmesa" if self.backend == "egl" else "egl"
-            raise ConfigError(
-                f"invalid backend {self.backend!r}: no {self.backend.upper()} OpenGL library could be loaded here "
-                f"({type(exc).__name__}: {exc}); install it (apt: libegl1 / libosmesa6) or use backend {other!r}"
-            ) from None
+        self._ctx = open_context(self.backend, size)
         self._make_current()
         self._con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._con)
@@ -262,3 +279,13 @@ class FrameRenderer:
             self.close()
         except Exception:  # interpreter shutdown: GL libraries may already be gone
             pass
+
+
+if __name__ == "__main__":
+    import sys
+
+    try:
+        print(f"rendering works here with backend {check_backend(sys.argv[1] if len(sys.argv) > 1 else None)!r}")
+    except ConfigError as exc:
+        print(f"configuration error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
