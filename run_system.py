@@ -3,7 +3,8 @@
 
 Starts the simulator, policy and learner nodes as separate processes on an isolated ROS_DOMAIN_ID, supervises
 them, shows progress and stops them cleanly (Ctrl-C or end of the budget) with a final checkpoint. The code
-lives in ``rm_discriminator.rm_system``; this file only makes sure the project's interpreter runs it.
+lives in ``rm_discriminator.rm_system``; this file only makes sure the project's interpreter runs it (setting up
+``.venv`` first when it is missing or out of date).
 """
 
 from __future__ import annotations
@@ -13,26 +14,27 @@ import sys
 from pathlib import Path
 
 
-def _reexec_with_venv() -> None:
-    """Started with a system python without rclpy? Re-run with ``.venv/bin/python`` next to this file."""
+def _setup_then_reexec() -> None:
+    """Set up ``.venv`` next to this file if it is missing or out of date (bootstrap.py: the steps of ./setup.sh,
+    one progress line each), then re-run with its python unless this already is it."""
+    here = Path(__file__).resolve().parent
+    sys.path.insert(0, str(here))
+    import bootstrap  # standard library only: runs under any python3
+
     try:
-        import rclpy  # noqa: F401
-    except ImportError:
-        venv = Path(__file__).resolve().parent / ".venv"
-        venv_python = venv / "bin" / "python"
-        # compare prefixes, not interpreters: a venv's python is a symlink to the very interpreter it was made from
-        if venv_python.exists() and Path(sys.prefix).resolve() != venv.resolve():
-            os.execv(str(venv_python), [str(venv_python), str(Path(__file__).resolve()), *sys.argv[1:]])
-        print(
-            "run_system.py: rclpy is not importable and there is no .venv next to this file; "
-            "run ./setup.sh first (see README, Quick start)",
-            file=sys.stderr,
-        )
+        bootstrap.setup(here, quiet_if_current=True)
+    except bootstrap.SetupError as exc:
+        print(f"run_system.py: set-up: error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
+    venv = here / ".venv"
+    # compare prefixes, not interpreters: a venv's python is a symlink to the very interpreter it was made from
+    if Path(sys.prefix).resolve() != venv.resolve():
+        venv_python = venv / "bin" / "python"
+        os.execv(str(venv_python), [str(venv_python), str(Path(__file__).resolve()), *sys.argv[1:]])
 
 
 if __name__ == "__main__":
-    _reexec_with_venv()
+    _setup_then_reexec()
     from rm_discriminator.rm_system import main
 
     raise SystemExit(main())

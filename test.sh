@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
-# The test command: lint (ruff) then the whole pytest suite, two workers, each test on its own ROS domain.
+# The test command: the set-up if .venv is missing or out of date (./setup.sh), then lint (ruff) and the whole
+# pytest suite, two workers, each test on its own ROS domain.
 set -euo pipefail
 cd "$(dirname "$0")"
+./setup.sh
 PY=.venv/bin/python
-[ -x "$PY" ] || { echo "no .venv: run ./setup.sh first" >&2; exit 2; }
 "$PY" -m ruff check .
 "$PY" -m pytest -n 2 --timeout 600 tests "$@"

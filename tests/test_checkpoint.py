@@ -152,3 +152,25 @@ def test_a_rejected_checkpoint_leaves_the_learner_untouched(tmp_path, fault):
         restore_learner(bad, target)
     assert torch.equal(flat_params(target), params) and torch.equal(_optim_moments(target), moments)
     assert target.counters() == counters
+
+
+def test_checkpoint_written_on_another_device_loads_here(tmp_path):
+    """The device a checkpoint was written on does not matter (map_location): a checkpoint whose configuration
+    says cuda (rewritten here, as a GPU machine would write it) restores into a CPU learner with the same state."""
+    from safetensors.torch import load_file
+
+    sampler = random_sampler(2)
+    learner = Learner(tiny_config(), ACTION_DIM, tiny_ppo())
+    learner.update(random_rollout(1), sampler)
+    path = save_learner(tmp_path / "gpu.safetensors", learner)
+    meta, tensors = read_meta(path), load_file(str(path))
+    meta.pop("format")
+    meta["learner_config"]["device"] = "cuda"
+    save_checkpoint(path, tensors, meta)
+    assert read_meta(path)["learner_config"]["device"] == "cuda"
+    here = Learner(tiny_config(), ACTION_DIM, tiny_ppo())
+    restore_learner(path, here)
+    assert torch.equal(flat_params(learner), flat_params(here))
+    assert torch.equal(_optim_moments(learner), _optim_moments(here))
+    moved, _ = load_learner(path, device="cpu")
+    assert moved.device.type == "cpu" and torch.equal(flat_params(learner), flat_params(moved))

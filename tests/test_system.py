@@ -249,9 +249,39 @@ def test_run_recovers_from_kill9_then_resumes_at_the_same_step(tmp_path, ros_env
     assert "start #2" in (run_dir / "logs" / "sim_w0.log").read_text()
     assert not children_alive(json.loads((run_dir / "pids.json").read_text()))
 
-    # --resume with a larger budget continues at step 256 with the checkpointed state
-    res = run(["--resume", str(run_dir), "--steps", "320"], ros_env)
+    # --resume refuses what would change the learned state, naming the flag and the run's value; nothing changes
+    saved = (run_dir / "run_config.yaml").read_text()
+    changed = tmp_path / "changed.yaml"
+    changed.write_text(yaml.safe_dump({"algo": {"t_max": 2}, "learner": {"torch_threads": 1}}))
+    for args, message in (
+        (["--variant", "rm-nl-nl"], "invalid --variant 'rm-nl-nl' with --resume: the run "
+         f"{run_dir} has variant='baseline', and it cannot change once the run has a checkpoint"),
+        (["--k", "8"], "invalid --k 8 with --resume: the run"),
+        (["--config", str(changed)], f"invalid algo.t_max 2 in {changed} with --resume: the run {run_dir} has "
+         "algo.t_max=1"),
+        (["--out", str(tmp_path / "elsewhere")], "a resumed run stays in its folder"),
+    ):  # fmt: skip
+        res = run(["--resume", str(run_dir), *args], ros_env, timeout=120)
+        assert res.returncode == 2, (args, res.stdout, res.stderr)
+        assert message in res.stderr and len(res.stderr.strip().splitlines()) == 1, (args, res.stderr)
+        assert "only --steps, --device" in res.stderr or "--out" in args
+    assert (run_dir / "run_config.yaml").read_text() == saved
+
+    # a run made on a GPU machine (device cuda in run_config.yaml and in its checkpoints) resumed here, without a
+    # GPU: refused before anything starts, with the flag that moves it; with --device cpu it continues at step 256
+    cfg_data = yaml.safe_load(saved)
+    (run_dir / "run_config.yaml").write_text(yaml.safe_dump({**cfg_data, "device": "cuda"}))
+    for ckpt in (run_dir / "checkpoints").glob("iter_*.safetensors"):
+        rewrite_checkpoint_device(ckpt, "cuda")
+    res = run(["--resume", str(run_dir), "--steps", "320"], ros_env, timeout=120)
+    assert res.returncode == 2, res.stdout + res.stderr
+    assert "invalid device 'cuda': no CUDA device is available here" in res.stderr
+    assert f"resume here with: python run_system.py --resume {run_dir} --device cpu" in res.stderr
+    res = run(["--resume", str(run_dir), "--steps", "320", "--device", "cpu"], ros_env)
     assert res.returncode == 0, res.stdout + res.stderr
+    assert "resuming with steps 256 -> 320, device 'cuda' -> 'cpu'" in res.stdout
+    assert "run_system: done: the budget of 320 steps is spent." in res.stdout
+    assert yaml.safe_load((run_dir / "run_config.yaml").read_text())["device"] == "cpu"  # kept for the next resume
     got = rows(run_dir)
     assert [r["charts/iteration"] for r in got] == list(range(1, 11))
     assert got[8]["charts/global_step"] == 288 and got[-1]["charts/global_step"] == 320
@@ -259,10 +289,95 @@ def test_run_recovers_from_kill9_then_resumes_at_the_same_step(tmp_path, ros_env
     assert "resumed from" in learner_log and "at iteration 8, step 256" in learner_log
     assert not children_alive(json.loads((run_dir / "pids.json").read_text()))
 
-    # a corrupted last checkpoint: the learner dies at every start -> crash loop, clear message, exit 3
+    # a corrupted last checkpoint fails every start the same way: no restart, the run stops at once, exit 2, the
+    # learner's error line last
     (run_dir / "checkpoints" / "iter_9999999.safetensors").write_bytes(b"not a checkpoint")
-    res = run(["--resume", str(run_dir), "--steps", "400", "--max-restarts", "1"], ros_env)
-    assert res.returncode == 3, res.stdout + res.stderr
-    assert "crash loop: learner[w0] died 2 times" in res.stderr
-    assert "learner_w0.log" in res.stderr and "iter_9999999.safetensors" in res.stderr
+    starts = learner_log.count("===== run_system: start #")
+    res = run(["--resume", str(run_dir), "--steps", "400"], ros_env)
+    assert res.returncode == 2, res.stdout + res.stderr
+    assert "restarting" not in res.stdout + res.stderr and "run_system: done" not in res.stdout
+    assert "run_system: failed at start: learner[w0] refused its configuration" in res.stdout
+    last = res.stderr.strip().splitlines()[-1]
+    assert last.startswith("run_system: learner[w0]: error: checkpoint ") and "iter_9999999.safetensors" in last
+    assert "is corrupt or truncated" in last
+    learner_log = (run_dir / "logs" / "learner_w0.log").read_text()
+    assert learner_log.count("===== run_system: start #") == starts + 1
+    assert not children_alive(json.loads((run_dir / "pids.json").read_text()))
+
+
+def rewrite_checkpoint_device(path: Path, device: str) -> None:
+    """Rewrite the device field of a checkpoint's learner configuration (as if it had been made on ``device``)."""
+    from safetensors.torch import load_file
+
+    from rm_discriminator.checkpoint import read_meta, save_checkpoint
+
+    meta, tensors = read_meta(path), load_file(str(path))
+    meta.pop("format")
+    meta["learner_config"]["device"] = device
+    save_checkpoint(path, tensors, meta)
+
+
+def test_endings_config_error_then_restart_in_place_crash_loop_and_ctrl_c(tmp_path, ros_env, demos):
+    """How a run ends, said honestly with its exit status: a configuration error only a node can see (the learner's
+    demo offset leaves no frames) stops the run at once, without a restart, with the learner's line last (2); the
+    folder, which holds no checkpoint, starts again with a changed flag; a crash loop (3); Ctrl-C (130)."""
+    run_dir = tmp_path / "run"
+    cfg = small_config(tmp_path / "small.yaml", demos, steps=100_000)
+    bad = yaml.safe_load(cfg.read_text())
+    bad["learner"]["demo_frame_offset"] = 1000
+    bad_cfg = tmp_path / "bad.yaml"
+    bad_cfg.write_text(yaml.safe_dump(bad))
+    res = run(["--config", str(bad_cfg), "--out", str(run_dir)], ros_env)
+    out = res.stdout + res.stderr
+    assert res.returncode == 2, out
+    assert "restarting" not in out and "run_system: done" not in out
+    assert "run_system: failed at start: learner[w0] refused its configuration" in res.stdout
+    assert f"start again: python run_system.py --resume {run_dir} --FLAG VALUE" in res.stdout
+    last = res.stderr.strip().splitlines()[-1]
+    assert last.startswith("run_system: learner[w0]: error: ") and "none left after frame_offset=1000" in last, out
+    assert (run_dir / "logs" / "learner_w0.log").read_text().count("===== run_system: start #") == 1
+    assert not children_alive(json.loads((run_dir / "pids.json").read_text()))
+
+    # no checkpoint, nothing learned: the same folder starts again with changed flags (here in a config file);
+    # then the simulator is killed with --max-restarts 0: a crash loop
+    fixed = tmp_path / "fixed.yaml"
+    fixed.write_text(yaml.safe_dump({"learner": {"demo_frame_offset": 0}}))
+    proc = subprocess.Popen(
+        [sys.executable, str(RUN_SYSTEM), "--resume", str(run_dir), "--config", str(fixed), "--max-restarts", "0"],
+        cwd=REPO, env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    try:
+        wait_for(lambda: (run_dir / "metrics.jsonl").is_file() and rows(run_dir), 300, "an iteration", proc)
+        wait_for(lambda: list((run_dir / "checkpoints").glob("iter_*.safetensors")), 60, "a checkpoint", proc)
+        os.kill(json.loads((run_dir / "pids.json").read_text())["sim[w0]"], signal.SIGKILL)
+        out, _ = proc.communicate(timeout=400)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 3, out
+    assert "resuming with learner.demo_frame_offset 1000 -> 0, max_restarts 3 -> 0 (no checkpoint yet" in out
+    assert "crash loop: sim[w0] died 1 times within 120 s" in out and "sim_w0.log" in out
+    assert "run_system: stopped by a crash loop at step" in out and "run_system: done" not in out
+    assert f"continue   : python run_system.py --resume {run_dir}   (after fixing the cause)" in out
+    assert not children_alive(json.loads((run_dir / "pids.json").read_text()))
+
+    # Ctrl-C: the learner checkpoints, the run says so, exit 130
+    n = len(rows(run_dir))
+    proc = subprocess.Popen(
+        [sys.executable, str(RUN_SYSTEM), "--resume", str(run_dir)],
+        cwd=REPO, env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    try:
+        wait_for(lambda: len(rows(run_dir)) > n, 300, "an iteration after the resume", proc)
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=400)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 130, out
+    assert "run_system: stopped by Ctrl-C (or SIGTERM) at step" in out and "run_system: done" not in out
+    assert f"continue   : python run_system.py --resume {run_dir}\n" in out
+    assert not json.loads((run_dir / "status.json").read_text())["done"]
     assert not children_alive(json.loads((run_dir / "pids.json").read_text()))

@@ -266,8 +266,12 @@ def _learner_generators(learner) -> dict[str, torch.Generator]:
 
 
 def restore_learner(path: str | Path, learner) -> dict[str, Any]:
-    """Load the checkpoint at ``path`` into ``learner`` (built with the same configuration); returns ``extra``."""
-    tensors, meta = load_checkpoint(path, device="cpu")
+    """Load the checkpoint at ``path`` into ``learner`` (built with the same configuration); returns ``extra``.
+
+    The tensors are read onto the CPU (the map_location) and copied into the learner's modules and optimisers on
+    whatever device it was built for: a checkpoint written on a GPU loads on a CPU-only machine and the other way
+    round (the checkpoint's own ``device`` field is not used)."""
+    tensors, meta = load_checkpoint(path, device="cpu")  # map_location: CPU, then onto the learner's device
     from rm_discriminator.learner import LearnerConfig
 
     saved = from_dict(LearnerConfig, meta["learner_config"], source=str(path))

@@ -194,10 +194,9 @@ def resume_values(
         )
     keys, sections = read_config_file(saved)
     file_keys, file_sections = read_config_file(ns.config) if ns.config is not None else ({}, {})
-    given = {**file_keys}
-    for name in RunConfig.__dataclass_fields__:
-        if getattr(ns, name, None) is not None:
-            given[name] = getattr(ns, name)
+    typed = namespace_to_config(RunConfig, ns, yaml_values={**keys, **file_keys})  # flags as typed values
+    names = set(file_keys) | {n for n in RunConfig.__dataclass_fields__ if getattr(ns, n, None) is not None}
+    given = {name: getattr(typed, name) for name in RunConfig.__dataclass_fields__ if name in names}
     given.pop("resume", None)
     out = given.pop("out", None)
     if out and Path(out).expanduser().resolve() != run_dir.resolve():
