@@ -356,7 +356,7 @@ def test_endings_config_error_then_restart_in_place_crash_loop_and_ctrl_c(tmp_pa
             proc.kill()
             proc.communicate()
     assert proc.returncode == 3, out
-    assert "resuming with learner.demo_frame_offset 1000 -> 0, max_restarts 3 -> 0 (no checkpoint yet" in out
+    assert "resuming with max_restarts 3 -> 0, learner.demo_frame_offset 1000 -> 0 (no checkpoint yet" in out
     assert "crash loop: sim[w0] died 1 times within 120 s" in out and "sim_w0.log" in out
     assert "run_system: stopped by a crash loop at step" in out and "run_system: done" not in out
     assert f"continue   : python run_system.py --resume {run_dir}   (after fixing the cause)" in out

@@ -79,8 +79,9 @@ class RunConfig:
     out: str = ""
     """Run folder (metrics, checkpoints, logs, plots); empty = runs/<env>-<variant>-k<k>-s<seed>-<time>."""
     resume: str = ""
-    """Run folder of a stopped run to continue at the same step with the same state; only --steps (a larger budget)
-    and the supervision flags may change, everything else comes from the run's run_config.yaml."""
+    """Run folder of a stopped run to continue at the same step with the same state; only --steps (a larger budget),
+    --device, the supervision flags and the sections' torch_threads may change (any flag, while the run has no
+    checkpoint yet), everything else comes from the run's run_config.yaml."""
     checkpoint_every: int = 5
     """Write a checkpoint every N learner iterations (and always at the end and on Ctrl-C)."""
     max_restarts: int = 3
