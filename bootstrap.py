@@ -233,8 +233,11 @@ def setup(repo: Path = REPO, *, quiet_if_current: bool = False) -> None:
 
 
 def _run(cmd: list[str], cwd: Path | None = None) -> None:
-    if subprocess.run(cmd, cwd=cwd).returncode != 0:
-        raise SetupError(f"`{' '.join(cmd)}` failed (see above); fix the cause and run ./setup.sh again")
+    """Run a step's command; its output is shown only when it fails (one progress line per step otherwise)."""
+    res = subprocess.run(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    if res.returncode != 0:
+        print("\n".join(res.stdout.splitlines()[-40:]), file=sys.stderr)
+        raise SetupError(f"`{' '.join(cmd)}` failed (its output is above); fix the cause and run ./setup.sh again")
 
 
 def check() -> None:
