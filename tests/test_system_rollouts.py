@@ -5,7 +5,7 @@ this process forwards the simulator's frames and the policy's actions to it, wit
 
 - iteration 1 (version 0): one action is held back until four more frames of its environment went through, as a
   sample that the reliable protocol has to repair holds back its publisher's later samples. The learner must
-  still complete that transition: no grant, exactly c_max actions of version 0.
+  still complete that transition: exactly c_max actions of version 0.
 - iteration 2 (version 1): one action never reaches the learner (every copy dropped), as a lost message. The
   learner must grant exactly that one missing step: the policy makes c_max + 1 actions of version 1, not a
   second rollout.
@@ -146,7 +146,7 @@ def test_late_and_lost_actions_cost_no_stale_transition_and_no_second_rollout(tm
              "-p", f"env_id:={ENV}", "-p", "variant:=baseline", "-p", f"k:={K}", "-p", f"num_envs:={N_ENVS}",
              "-p", f"demos:={demos}", "-p", "num_demos:=4", "-p", f"c_max:={C_MAX}", "-p", f"steps:={3 * C_MAX}",
              "-p", f"algo_file:={algo}", "-p", "device:=cpu", "-p", f"run_dir:={run_dir}",
-             "-p", "regrant_s:=2.0", "-p", "torch_threads:=1"],
+             "-p", "regrant_s:=4.0", "-p", "torch_threads:=1"],
         )  # fmt: skip
         # the simulator publishes its first frames once someone listens: the learner must be matched by then,
         # or it would join mid-episode and reset an environment
@@ -183,8 +183,10 @@ def test_late_and_lost_actions_cost_no_stale_transition_and_no_second_rollout(tm
         rclpy.try_shutdown()
     first, second = rows(run_dir)[:2]
     assert [first["charts/stale_transitions"], second["charts/stale_transitions"]] == [0, 0], out
-    # the held action completed its transition: no grant, one rollout's worth of version-0 actions
-    assert first["charts/quota_grants"] == 0 and relay.count(0) == C_MAX, out
+    # the held action completed its transition: one rollout's worth of version-0 actions. (A grant may still come
+    # while the policy is starting and the simulator republishes its first frames; it only tops the quota up to
+    # what is missing, which the exact count checks.)
+    assert relay.count(0) == C_MAX, out
     # the dropped one was granted again, alone: c_max + 1 actions of version 1
-    assert second["charts/quota_grants"] == 1 and relay.count(1) == C_MAX + 1, out
+    assert second["charts/quota_grants"] - first["charts/quota_grants"] == 1 and relay.count(1) == C_MAX + 1, out
     assert "granting the policy the 1 missing step(s) of v=1 (per env [0, 1])" in out

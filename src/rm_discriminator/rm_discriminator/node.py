@@ -422,7 +422,7 @@ class LearnerNode(_RosNode):
             cfg.num_envs, cfg.k, (cfg.colors, cfg.size, cfg.size), self.action_dim, cfg.steps_per_env
         )
         self.buffer.set_version(self.version)
-        self._last_progress = time.monotonic()
+        self._mark_progress()
         self._last_grant = time.monotonic()
         self._stall_seen = False
         self._reset_sent: dict[int, float] = {}
@@ -623,9 +623,14 @@ class LearnerNode(_RosNode):
         self.bad_messages += 1
         self.get_logger().warning(f"rejected {what} ({self.bad_messages} bad messages so far): {exc}")
 
+    def _mark_progress(self) -> None:
+        """A transition completed (or an update ended): the stall clock and the frame count restart."""
+        self._last_progress = time.monotonic()
+        self._frames_at_progress = self.buffer.frames_received
+
     def _after_input(self, before: list[int]) -> None:
         if self.buffer.ready_counts() != before:
-            self._last_progress = time.monotonic()
+            self._mark_progress()
         if self.buffer.ready:
             self._wake.notify_all()
 
@@ -652,8 +657,13 @@ class LearnerNode(_RosNode):
         with self._lock:
             training = self._training
             unsynced = self.buffer.unsynced_envs()
+            # a stall: frames keep coming (the simulator republishes one it got no action for) and no
+            # transition completes; before any frame arrives the simulator or the policy is still starting
             stalled = (
-                not training and not self.buffer.ready and now - self._last_progress > self.config.regrant_s
+                not training
+                and not self.buffer.ready
+                and now - self._last_progress > self.config.regrant_s
+                and self.buffer.frames_received > self._frames_at_progress
             )
             counts = self.buffer.ready_counts()
             missing = self.buffer.missing_counts()
@@ -671,7 +681,7 @@ class LearnerNode(_RosNode):
                 f"granting the policy the {sum(missing)} missing step(s) of v={self.version} (per env {missing})"
             )
             self.publish_grant(missing)
-            self._last_progress = now
+            self._mark_progress()
         self._publish_metrics("progress", self._chart_values())
 
     def _chart_values(self) -> dict[str, Any]:
@@ -735,7 +745,7 @@ class LearnerNode(_RosNode):
                 self.global_step = self.learner.env_steps * cfg.world_size
                 self.buffer.set_version(self.version)
                 self._training = False
-                self._last_progress = time.monotonic()
+                self._mark_progress()
             if self._attention is not None:
                 self._refresh_attention()
             self.publish_weights()

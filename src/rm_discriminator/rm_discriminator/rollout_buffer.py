@@ -117,6 +117,12 @@ class RolloutBuffer:
             "duplicate_actions": 0,
         }
 
+    @property
+    def frames_received(self) -> int:
+        """Every frame given to :meth:`add_frame`: stored, republished or out of sync."""
+        c = self.counters
+        return c["frames"] + c["repeated_frames"] + c["unsynced"]
+
     # ------------------------------------------------------------------ inputs
     def set_version(self, version: int) -> None:
         """The learner's current policy version: completed transitions of other versions are dropped."""

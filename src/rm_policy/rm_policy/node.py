@@ -175,6 +175,7 @@ class PolicyNode(_RosNode):
             "swaps": 0,
             "resets_asked": 0,
             "grants": 0,
+            "repeated_weights": 0,
         }
 
         self._action_pub = self.create_publisher(JointState, self.topics.action, qos.LOCKSTEP)
@@ -279,6 +280,11 @@ class PolicyNode(_RosNode):
                 self.get_logger().error(f"policy inference failed: {type(exc).__name__}: {exc}")
 
     def _swap(self, version: int, state_dict: dict) -> None:
+        if self.agent.has_weights and version == self.agent.version:
+            # the same version again (a latched sample delivered twice, a restarted learner): its quota stands;
+            # only a grant adds to it
+            self.counters["repeated_weights"] += 1
+            return
         try:
             self.agent.load(state_dict, version)
         except MessageValidationError as exc:
