@@ -67,3 +67,15 @@ def spawn(ros_env):
             proc.communicate(timeout=10)
         except (subprocess.TimeoutExpired, ValueError):
             pass
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory) -> Path:
+    """Short InvertedPendulum-v5 demonstrations (a random policy, 4 episodes), so that a learner starts fast."""
+    out = tmp_path_factory.mktemp("demos") / "pendulum"
+    subprocess.run(
+        [sys.executable, "-m", "rm_sim.demos", "record", "--env", "InvertedPendulum-v5", "--episodes", "4",
+         "--expert", "random", "--out", str(out), "--no-progress"],
+        check=True, cwd=REPO, capture_output=True, timeout=300,
+    )  # fmt: skip
+    return out

@@ -8,8 +8,6 @@ buffer, version, step, episode returns) is unchanged.
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import threading
 from pathlib import Path
 
@@ -20,17 +18,6 @@ pytestmark = pytest.mark.ros
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = "InvertedPendulum-v5"
-
-
-@pytest.fixture(scope="module")
-def demos(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("demos") / "pendulum"
-    subprocess.run(
-        [sys.executable, "-m", "rm_sim.demos", "record", "--env", ENV, "--episodes", "2", "--expert", "random",
-         "--out", str(out), "--no-progress"],
-        check=True, cwd=REPO, capture_output=True, timeout=300,
-    )  # fmt: skip
-    return out
 
 
 def _statuses(n: int):

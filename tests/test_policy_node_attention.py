@@ -6,8 +6,6 @@ Every network with relational blocks publishes ``sensor_msgs/Image`` rgb8 overla
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -19,17 +17,6 @@ REPO = Path(__file__).resolve().parents[1]
 ENV = "InvertedPendulum-v5"
 
 pytestmark = pytest.mark.ros
-
-
-@pytest.fixture(scope="module")
-def demos(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("demos") / "pendulum"
-    subprocess.run(
-        [sys.executable, "-m", "rm_sim.demos", "record", "--env", ENV, "--episodes", "2", "--expert", "random",
-         "--out", str(out), "--no-progress"],
-        check=True, cwd=REPO, capture_output=True, timeout=300,
-    )  # fmt: skip
-    return out
 
 
 def test_run_system_flag_reaches_the_policy_and_the_learner(tmp_path) -> None:

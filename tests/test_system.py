@@ -26,18 +26,6 @@ RUN_SYSTEM = REPO / "run_system.py"
 pytestmark = pytest.mark.ros
 
 
-@pytest.fixture(scope="module")
-def demos(tmp_path_factory) -> Path:
-    """Short demonstrations (a random policy: 4 short episodes) so that the learner starts fast."""
-    out = tmp_path_factory.mktemp("demos") / "pendulum"
-    subprocess.run(
-        [sys.executable, "-m", "rm_sim.demos", "record", "--env", "InvertedPendulum-v5", "--episodes", "4",
-         "--expert", "random", "--out", str(out), "--no-progress"],
-        check=True, cwd=REPO, capture_output=True, timeout=300,
-    )  # fmt: skip
-    return out
-
-
 def small_config(path: Path, demos: Path, steps: int) -> Path:
     cfg = {
         "env": "InvertedPendulum-v5",

@@ -16,8 +16,6 @@ Neither iteration may discard a transition (``charts/stale_transitions`` stays 0
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -33,18 +31,6 @@ N_ENVS = 2
 C_MAX = 16  # 8 steps per env and version
 K = 2
 RELAY = "/relay/w0"
-
-
-@pytest.fixture(scope="module")
-def demos(tmp_path_factory) -> Path:
-    """Short demonstrations (a random policy: 4 short episodes) so that the learner starts fast."""
-    out = tmp_path_factory.mktemp("demos") / "pendulum"
-    subprocess.run(
-        [sys.executable, "-m", "rm_sim.demos", "record", "--env", ENV, "--episodes", "4",
-         "--expert", "random", "--out", str(out), "--no-progress"],
-        check=True, cwd=REPO, capture_output=True, timeout=300,
-    )  # fmt: skip
-    return out
 
 
 class Relay:
