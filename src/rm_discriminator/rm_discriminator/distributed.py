@@ -29,6 +29,7 @@ __all__ = [
     "LearnerGroup",
     "average_gradients",
     "broadcast_parameters",
+    "common_iteration",
     "init_learners",
     "is_distributed",
     "mean_metrics",
@@ -180,3 +181,26 @@ def mean_metrics(metrics: dict[str, float]) -> dict[str, float]:
     dist.all_reduce(t, op=dist.ReduceOp.SUM)
     t /= dist.get_world_size()
     return dict(zip(keys, t.tolist()))
+
+
+def common_iteration(iterations: Sequence[int]) -> int | None:
+    """The highest of ``iterations`` (this learner's checkpoints) that every learner holds, None if there is none.
+
+    One ``all_gather`` of the last ``MAX_CHECKPOINTS_COMPARED`` iterations of each learner; a learner's folder may
+    be on another host. Without a process group: the highest of ``iterations``.
+    """
+    mine = sorted({int(i) for i in iterations})[-MAX_CHECKPOINTS_COMPARED:]
+    if not is_distributed():
+        return mine[-1] if mine else None
+    device = "cuda" if dist.get_backend() == "nccl" else "cpu"
+    t = torch.full((MAX_CHECKPOINTS_COMPARED,), -1, dtype=torch.int64, device=device)  # (N,) -1 = none
+    if mine:
+        t[: len(mine)] = torch.tensor(mine, dtype=torch.int64)
+    gathered = [torch.empty_like(t) for _ in range(dist.get_world_size())]
+    dist.all_gather(gathered, t)
+    common = set.intersection(*({int(x) for x in g.tolist() if x >= 0} for g in gathered))
+    return max(common) if common else None
+
+
+MAX_CHECKPOINTS_COMPARED = 16
+"""How many of its latest checkpoint iterations each learner offers when they agree on where to resume."""

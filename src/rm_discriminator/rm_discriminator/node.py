@@ -108,6 +108,8 @@ class LearnerNodeConfig:
     """Query position of the attention maps: centre, max (the most attended position) or x,y (frame pixels)."""
     attention_scale: int = 3
     """Upscaling factor of the attention images (84 px -> 252 px by default)."""
+    collective_timeout_s: float = 300.0
+    """Seconds a learner waits in a gradient exchange (or for the others at start-up) before it fails."""
 
     def __post_init__(self) -> None:
         from rm_policy.variants import get_variant
@@ -145,6 +147,7 @@ class LearnerNodeConfig:
         from rm_policy.overlay import parse_query
 
         parse_query(self.attention_query, self.size)
+        check_range("collective_timeout_s", self.collective_timeout_s, 1.0)
         if self.c_max % self.num_envs:
             raise ConfigError(
                 f"invalid c_max {self.c_max}: expected a multiple of num_envs={self.num_envs} (a rollout holds "
@@ -406,7 +409,9 @@ class LearnerNode(_RosNode):
         spec = get_spec(cfg.env_id)
         self.action_dim = spec.action_dim
         device = resolve_device(cfg.device)
-        self.group = distributed.init_learners(cfg.worker, cfg.world_size, device=device)
+        self.group = distributed.init_learners(
+            cfg.worker, cfg.world_size, device=device, timeout_s=cfg.collective_timeout_s
+        )
         learner_cfg, ppo_cfg = algo_configs(cfg)
         self.learner = Learner(learner_cfg, self.action_dim, ppo=ppo_cfg, group=self.group)
         self.demos = self._load_demos()
@@ -503,17 +508,12 @@ class LearnerNode(_RosNode):
 
         if self.checkpoint_dir is None:
             return None
-        if self.config.world_size > 1:
-            # learners must resume from the same iteration: the latest one every worker has a checkpoint of
-            # (a Ctrl-C can stop one learner an iteration after another)
-            root = Path(self.config.run_dir)
-            folders = [root / "checkpoints"] + [
-                root / "workers" / f"w{w}" / "checkpoints" for w in range(1, self.config.world_size)
-            ]
-            common = set.intersection(*(set(checkpoint_iterations(f)) for f in folders))
-            path = checkpoint_path(self.checkpoint_dir, max(common)) if common else None
-        else:
-            path = latest_checkpoint(self.checkpoint_dir)
+        from rm_discriminator import distributed
+
+        # learners must resume from the same iteration: the latest one every learner has a checkpoint of (a Ctrl-C
+        # can stop one learner an iteration after another; on several hosts their folders are on different disks)
+        iteration = distributed.common_iteration(checkpoint_iterations(self.checkpoint_dir))
+        path = checkpoint_path(self.checkpoint_dir, iteration) if iteration is not None else None
         if path is None:
             return None
         extra = restore_learner(path, self.learner)

@@ -38,6 +38,7 @@ import argparse
 import collections
 import contextlib
 import ctypes
+import dataclasses
 import json
 import os
 import signal
@@ -51,6 +52,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from rm_discriminator.multihost import RESUME_OVERRIDES as MULTIHOST_OVERRIDES
+from rm_discriminator.multihost import HostLost, host_run_dir
 from rm_discriminator.system_config import (
     ALGO_SECTIONS,
     NODE_SECTIONS,
@@ -74,11 +77,12 @@ STOP_ORDER = ("learner", "policy", "sim")
 """The learner first (final checkpoint while the others still run), then the policy, then the simulator."""
 
 RESUME_OVERRIDES = (
-    "steps", "device", "max_restarts", "restart_window_s", "stop_timeout_s", "progress", "attention_hz"
+    "steps", "device", "max_restarts", "restart_window_s", "stop_timeout_s", "progress", "attention_hz",
+    *MULTIHOST_OVERRIDES,
 )
 """Flags a resumed run may change: none of them changes the learned state (a checkpoint loads on any device;
-attention maps are only drawn for a viewer). Any other flag given with ``--resume`` must equal the run's value,
-until the run's first checkpoint."""
+attention maps are only drawn for a viewer; a multi-host run may get new addresses). Any other flag given with
+``--resume`` must equal the run's value, until the run's first checkpoint."""
 SECTION_RESUME_OVERRIDES = {
     "policy": ("device", "torch_threads", "attention_hz"),
     "learner": ("device", "torch_threads", "attention_hz"),
@@ -87,6 +91,8 @@ SECTION_RESUME_OVERRIDES = {
 
 EXIT_OK, EXIT_CRASH_LOOP, EXIT_INTERRUPTED = 0, 3, 130
 """Exit statuses of run_system.py besides EXIT_CONFIG (2: failed at start; README.md, Exit status)."""
+EXIT_HOST_LOST = 4
+"""A multi-host run stopped because a host did not join, stopped answering or stopped (the line names it)."""
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -136,16 +142,19 @@ def make_plan(argv: list[str] | None = None) -> tuple[Plan, argparse.Namespace]:
     """Parse, compose and validate; raises ConfigError (the caller prints it and exits 2)."""
     parser = build_parser()
     ns = parser.parse_args(argv)
+    apply_torchrun_env(ns)
     changes: list[tuple[str, Any, Any]] = []
     restart = False
     if ns.resume:
-        run_dir = Path(ns.resume).expanduser()
+        run_dir = host_run_dir(Path(ns.resume).expanduser(), ns.node_rank or 0)
         keys, sections, changes, restart = resume_values(run_dir, ns)
         run = namespace_to_config(RunConfig, argparse.Namespace(), yaml_values=keys)
     else:
         keys, sections = read_config_file(ns.config) if ns.config is not None else ({}, {})
         run = namespace_to_config(RunConfig, ns, yaml_values=keys)
-        run_dir = Path(run.out).expanduser() if run.out else Path("runs") / run.default_name
+        run_dir = host_run_dir(
+            Path(run.out).expanduser() if run.out else Path("runs") / run.default_name, run.node_rank
+        )
         if (run_dir / "run_config.yaml").exists():
             again = (
                 f"continue that run with --resume {run_dir}"
@@ -235,6 +244,15 @@ def resume_values(
     keys["resume"] = str(run_dir)
     keys["out"] = str(run_dir)
     return keys, sections, changes, restart
+
+
+def apply_torchrun_env(ns: argparse.Namespace) -> None:
+    """Under torchrun, its variables stand in for --nnodes/--node-rank/--master-addr/--master-port not given."""
+    from rm_discriminator.multihost import torchrun_values
+
+    for key, value in torchrun_values(os.environ).items():
+        if getattr(ns, key, None) is None:
+            setattr(ns, key, value)
 
 
 def link_configs(group: dict[str, Any]) -> None:
@@ -374,7 +392,7 @@ def write_run_files(plan: Plan) -> dict[tuple[str, int], Path]:
     if any(plan.sections.get(s) for s in ALGO_SECTIONS):
         _atomic_write(algo_file_path(plan.run_dir), algo_yaml(plan.sections))
     params = {}
-    for w, group in enumerate(plan.workers):
+    for w, group in enumerate(plan.workers, plan.run.first_worker):
         for role in NODE_SECTIONS:
             path = plan.run_dir / "params" / f"{role}_w{w}.yaml"
             _atomic_write(path, ros_params_yaml(group[role]))
@@ -393,7 +411,7 @@ def show_config(plan: Plan) -> str:
     import yaml
 
     data: dict[str, Any] = {"run": to_dict(plan.run), "run_dir": str(plan.run_dir)}
-    for w, group in enumerate(plan.workers):
+    for w, group in enumerate(plan.workers, plan.run.first_worker):
         data[f"w{w}"] = {role: to_dict(cfg) for role, cfg in group.items()}
     return yaml.safe_dump(data, sort_keys=False)
 
@@ -487,6 +505,11 @@ class NodeProcess:
         return "\n".join(text[-lines:])
 
 
+def local_workers(plan: Plan) -> range:
+    """The indices of this host's workers."""
+    return range(plan.run.first_worker, plan.run.first_worker + len(plan.workers))
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -494,21 +517,18 @@ def _free_port() -> int:
 
 
 def make_processes(
-    plan: Plan, params: dict[tuple[str, int], Path], base_env: dict[str, str]
+    plan: Plan, params: dict[tuple[str, int], Path], base_env: dict[str, str], ifname: str | None = None
 ) -> list[NodeProcess]:
     """One NodeProcess per (worker, role), with its command line, environment and log file."""
+    from rm_discriminator.multihost import learner_env
+
     procs = []
     port = _free_port()
-    for w in range(len(plan.workers)):
+    for w in local_workers(plan):
         for role in START_ORDER:
             env = dict(base_env)
             if role == "learner":
-                env.update(
-                    MASTER_ADDR="127.0.0.1",
-                    MASTER_PORT=str(port),
-                    RANK=str(w),
-                    WORLD_SIZE=str(len(plan.workers)),
-                )
+                env.update(learner_env(plan.run, w, port, ifname))
             cmd = [
                 sys.executable,
                 "-c",
@@ -641,9 +661,10 @@ class Supervisor:
 # progress: a small rclpy node that listens to worker 0's metrics
 # ----------------------------------------------------------------------------------------------------------
 class Monitor:
-    """Subscribes to ``/rm/w0/metrics`` and keeps the latest values (for the progress bar)."""
+    """Subscribes to ``/rm/w{worker}/metrics`` (this host's first worker) and keeps the latest values (for the
+    progress bar)."""
 
-    def __init__(self) -> None:
+    def __init__(self, worker: int = 0) -> None:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.executors import SingleThreadedExecutor
@@ -656,7 +677,7 @@ class Monitor:
         self._context = rclpy.Context()
         rclpy.init(context=self._context, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
         self._node = rclpy.create_node("rm_run_system", context=self._context)
-        self._node.create_subscription(DiagnosticArray, Topics(0).metrics, self._on_metrics, qos.MONITOR)
+        self._node.create_subscription(DiagnosticArray, Topics(worker).metrics, self._on_metrics, qos.MONITOR)
         self._executor = SingleThreadedExecutor(context=self._context)
         self._executor.add_node(self._node)
         self._thread = threading.Thread(target=self._spin, name="monitor", daemon=True)
@@ -783,10 +804,10 @@ class Ending:
     """How a run ended: what the closing summary says, and the exit status."""
 
     kind: str
-    """'finished' (the budget is spent), 'interrupted' (Ctrl-C / SIGTERM), 'crash_loop' or 'failed_at_start'
-    (a node stopped with a configuration error)."""
+    """'finished' (the budget is spent), 'interrupted' (Ctrl-C / SIGTERM), 'crash_loop', 'failed_at_start'
+    (a node stopped with a configuration error) or 'host_lost' (another host of a multi-host run is missing)."""
     code: int
-    """Exit status: 0, 130, 3, 2 (README.md, Exit status)."""
+    """Exit status: 0, 130, 3, 2, 4 (README.md, Exit status)."""
     node: str = ""
     """The node that failed ('failed_at_start')."""
     last_line: str = ""
@@ -804,6 +825,8 @@ def summary(plan: Plan, plot: Path | None, ending: Ending) -> str:
         "crash_loop": f"run_system: stopped by a crash loop at step {step} of {budget} (see the message above).",
         "failed_at_start": f"run_system: failed at start: {ending.node} refused its configuration (its error is "
         "the last line below); nothing was restarted.",
+        "host_lost": f"run_system: stopped at step {step} of {budget}: a host of the run is missing (the line "
+        "above names it).",
     }[ending.kind]
     if ending.kind == "finished":
         go_on = f"  continue   : python run_system.py --resume {d} --steps N   (N > {budget})"
@@ -845,7 +868,12 @@ def main(argv: list[str] | None = None) -> int:
             preflight(plan)
             domain_id = stack.enter_context(free_domain_id())
             params = write_run_files(plan)
-            ending = supervise(plan, params, domain_id)
+            hosts = None
+            if plan.run.nnodes > 1:
+                hosts = join_hosts(plan)
+                if hosts is None:
+                    return EXIT_HOST_LOST
+            ending = supervise(plan, params, domain_id, hosts)
     except (ConfigError, DemoError) as exc:  # a DemoError is a ValueError, not a ConfigError
         print(f"run_system.py: error: {exc}", file=sys.stderr)
         return EXIT_CONFIG
@@ -856,8 +884,10 @@ def main(argv: list[str] | None = None) -> int:
     return ending.code
 
 
-def supervise(plan: Plan, params: dict[tuple[str, int], Path], domain_id: int) -> Ending:
-    """Start the nodes on ``domain_id``, supervise them until the run ends, stop them; how it ended."""
+def supervise(plan: Plan, params: dict[tuple[str, int], Path], domain_id: int, hosts=None) -> Ending:
+    """Start the nodes on ``domain_id``, supervise them until the run ends, stop them; how it ended. ``hosts``: this
+    host's multihost.HostGroup in a multi-host run (checked every pass; a missing host ends the run)."""
+    from rm_discriminator.multihost import discovery_range
     from rm_msgs_py.runtime import ros_environment
     from rm_msgs_py.topics import Topics
 
@@ -874,6 +904,7 @@ def supervise(plan: Plan, params: dict[tuple[str, int], Path], domain_id: int) -
     ending = Ending("finished", EXIT_OK)
     try:
         env = ros_environment(domain_id)
+        env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = discovery_range(plan.run.ros_discovery)
         os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
         print(f"run_system: run folder {plan.run_dir}", flush=True)
         if plan.changes:
@@ -885,20 +916,23 @@ def supervise(plan: Plan, params: dict[tuple[str, int], Path], domain_id: int) -
             )
         print(
             f"run_system: ROS_DOMAIN_ID={domain_id} (inspect with: ROS_DOMAIN_ID={domain_id} "
-            "ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ros2 topic list / echo / hz)",
+            f"ROS_AUTOMATIC_DISCOVERY_RANGE={env['ROS_AUTOMATIC_DISCOVERY_RANGE']} ros2 topic list / echo / hz)",
             flush=True,
         )
-        for w in range(len(plan.workers)):
+        for w in local_workers(plan):
             topics = Topics(w).all()
             print(f"run_system: worker {w} topics: " + ", ".join(topics.values()), flush=True)
-        procs = make_processes(plan, params, env)
-        sup = Supervisor(plan, procs, plan.run_dir / "status.json")
-        initial = _status_step(plan.run_dir / "status.json")
-        monitor = Monitor()
+        procs = make_processes(plan, params, env, hosts.ifname if hosts else None)
+        status_path = first_status_path(plan)
+        sup = Supervisor(plan, procs, status_path)
+        initial = _status_step(status_path)
+        monitor = Monitor(plan.run.first_worker)
         progress = Progress(plan.run.steps, plan.run.progress, initial=min(initial, plan.run.steps))
         sup.start_all()
         try:
             while not stop_requested.is_set():
+                if hosts is not None:
+                    check_hosts(hosts, sup)
                 if sup.check():
                     break
                 progress.update(monitor.snapshot())
@@ -916,15 +950,69 @@ def supervise(plan: Plan, params: dict[tuple[str, int], Path], domain_id: int) -
         except NodeConfigFailure as exc:
             print(f"\nrun_system: {exc.label} exited with a configuration error; stopping the run", flush=True)
             ending = Ending("failed_at_start", EXIT_CONFIG, node=exc.label, last_line=f"run_system: {exc}")
+        except HostLost as exc:
+            print(f"\nrun_system: {exc}", file=sys.stderr, flush=True)
+            ending = Ending("host_lost", EXIT_HOST_LOST)
+            # learners blocked in a gradient exchange with the lost host cannot finish: bounded stop
+            plan.run = dataclasses.replace(
+                plan.run, stop_timeout_s=min(plan.run.stop_timeout_s, plan.run.host_timeout_s)
+            )
         finally:
+            if hosts is not None and ending.kind not in ("finished", "host_lost"):
+                hosts.note_stop(ending.kind.replace("_", " "))
             progress.update(monitor.snapshot())
             progress.close()
             sup.stop_all(force_stop)
             monitor.close()
+            if hosts is not None:
+                hosts.finish(done=ending.kind == "finished")
     finally:
         signal.signal(signal.SIGINT, old_int)
         signal.signal(signal.SIGTERM, old_term)
     return ending
+
+
+# ----------------------------------------------------------------------------------------------------------
+# several hosts (rm_discriminator.multihost)
+# ----------------------------------------------------------------------------------------------------------
+def join_hosts(plan: Plan):
+    """Rendezvous with the other hosts; None (after printing the one line naming the missing host) on failure."""
+    from rm_discriminator.multihost import HostGroup, node_folder_note
+
+    run = plan.run
+    print(
+        f"run_system: host node {run.node_rank} of {run.nnodes}: workers {local_workers(plan).start}.."
+        f"{local_workers(plan).stop - 1} of {run.world_size}; rendezvous {run.master_addr}:{run.master_port} "
+        f"(waiting up to {run.rendezvous_timeout_s:g} s for every host)",
+        flush=True,
+    )
+    try:
+        hosts = HostGroup(run)
+        hosts.join()
+    except HostLost as exc:
+        print(f"run_system: {exc}", file=sys.stderr, flush=True)
+        return None
+    print(node_folder_note(plan.run_dir, run.node_rank), flush=True)
+    print("run_system: hosts: " + "; ".join(hosts.describe(r) for r in range(run.nnodes)), flush=True)
+    return hosts
+
+
+def check_hosts(hosts, sup: Supervisor) -> None:
+    """Raise HostLost when another host is missing, or when a local learner died (no restart across hosts: the
+    others would wait for it in the gradient exchange), naming the host that caused it."""
+    dead = [
+        f"{p.label} (exit code {p.poll()})"
+        for p in sup.procs
+        if p.role == "learner" and p.popen is not None and p.poll() is not None
+        and not (p.poll() == 0 and sup.learner_done())
+    ]  # fmt: skip
+    hosts.check(dead[0] if dead else None)
+
+
+def first_status_path(plan: Plan) -> Path:
+    """status.json of this host's first worker (the run's own one on host 0)."""
+    out = plan.workers[0]["learner"].out_dir
+    return (Path(out) if out else plan.run_dir) / "status.json"
 
 
 def _status_step(path: Path) -> int:

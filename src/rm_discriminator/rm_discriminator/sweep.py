@@ -46,6 +46,7 @@ REPO = Path(__file__).resolve().parents[3]
 """The checkout (run_system.py lives there)."""
 
 STATES = ("complete", "partial", "new")
+LAUNCHERS = ("local", "ray")
 
 
 # ------------------------------------------------------------------------------------------------ config
@@ -112,6 +113,15 @@ class SweepConfig:
     """Print the plan (state and command of every run) and exit."""
     retries: int = 1
     """Times a failed run is resumed again before the sweep gives up on it."""
+    launcher: str = "local"
+    """Where the runs execute: local (subprocesses here, --parallel at a time) or ray (each run one Ray task on
+    the cluster of --ray-address, which schedules them by the resources they ask for; needs
+    requirements-cluster.txt, the checkout at the same path on every node and a shared sweep folder)."""
+    ray_address: str = "auto"
+    """Ray cluster to submit to (ray.init address): auto (the cluster this machine belongs to, `ray start`),
+    host:port of its head, or ray://host:10001."""
+    cores_per_learner: int = 2
+    """CPU cores a run asks the scheduler for per learner (its simulator, policy and learner processes)."""
 
     def __post_init__(self) -> None:
         from rm_discriminator.system_config import VARIANTS
@@ -132,6 +142,8 @@ class SweepConfig:
         check_range("demo_rate_mismatch", self.demo_rate_mismatch, 0.0)
         check_range("eval_episodes", self.eval_episodes, 1)
         check_range("retries", self.retries, 0)
+        check_choice("launcher", self.launcher, LAUNCHERS)
+        check_range("cores_per_learner", self.cores_per_learner, 1, 256)
         if "/" in self.tag or "+" in self.tag:
             raise ConfigError(f"invalid tag {self.tag!r}: expected a label without '/' or '+'")
         if self.run_config and not Path(self.run_config).is_file():
@@ -409,13 +421,30 @@ class Pool:
         self.running = []
 
 
+def run_resources(cfg: SweepConfig, extra: Sequence[str] = ()) -> dict[str, float]:
+    """What one run asks the scheduler for: ``{"num_cpus": cores_per_learner * learners, "num_gpus": 1 or 0}``
+    (a GPU when the run's device is cuda), read from the run flags after ``--`` and the --run-config file."""
+    from rm_discriminator.rm_system import build_parser
+
+    ns, _ = build_parser().parse_known_args(list(extra))
+    keys: dict[str, Any] = {}
+    if cfg.run_config:
+        import yaml
+
+        keys = dict(yaml.safe_load(Path(cfg.run_config).read_text()) or {})
+    learners = int(ns.learners if ns.learners is not None else keys.get("learners", 1))
+    device = str(ns.device if ns.device is not None else keys.get("device", "auto"))
+    return {"num_cpus": float(cfg.cores_per_learner * learners), "num_gpus": 1.0 if device == "cuda" else 0.0}
+
+
 def execute(cfg: SweepConfig, extra: Sequence[str] = ()) -> int:
     """Run the sweep; returns 0 when every run is complete (and evaluated), 1 otherwise."""
     plan = plan_sweep(cfg)
     counts = {s: sum(r.state == s for r in plan) for s in STATES}
+    at_once = f"{cfg.parallel} at a time" if cfg.launcher == "local" else f"as Ray tasks on {cfg.ray_address}"
     print(
         f"sweep: {len(plan)} runs in {cfg.out}: {counts['complete']} complete, {counts['partial']} to resume, "
-        f"{counts['new']} to start ({cfg.parallel} at a time)",
+        f"{counts['new']} to start ({at_once})",
         flush=True,
     )
     if cfg.dry_run:
@@ -423,7 +452,12 @@ def execute(cfg: SweepConfig, extra: Sequence[str] = ()) -> int:
             cmd = "skip" if r.state == "complete" else " ".join(run_command(cfg, r, extra))
             print(f"  [{r.state:8s}] {r.folder} (step {r.step}): {cmd}")
         return 0
-    pool = Pool(cfg.parallel)
+    if cfg.launcher == "ray":
+        from rm_discriminator.sweep_ray import RayPool
+
+        pool = RayPool(cfg.ray_address, run_resources(cfg, extra), size=len(plan))
+    else:
+        pool = Pool(cfg.parallel)
     failures: dict[Path, int] = {}
     todo = [r for r in plan if r.state != "complete"]
     try:

@@ -73,7 +73,8 @@ class RunConfig:
     envs: int = 1
     """Environments per simulator process (the policy batches its inference over them)."""
     learners: int = 1
-    """Number of simulator+policy+learner groups; their learners average gradients with torch.distributed."""
+    """Number of simulator+policy+learner groups (on each host); their learners average gradients with
+    torch.distributed."""
     device: str = "auto"
     """Torch device of the policy and learner: auto (CUDA when present), cpu or cuda."""
     out: str = ""
@@ -96,6 +97,25 @@ class RunConfig:
     attention_hz: float = 0.0
     """Publish the policy, value and reward networks' attention maps on /rm/w{w}/attention/<net>/<block> at this
     rate (Hz; 1 is plenty to watch them); 0 = off."""
+    nnodes: int = 1
+    """Hosts taking part in the run (torchrun's --nnodes); each host runs --learners groups, and all their learners
+    average gradients. The same command runs on every host, only --node-rank differs."""
+    node_rank: int = 0
+    """This host's index, 0 .. nnodes - 1 (torchrun's --node-rank); host 0 serves the rendezvous and writes the
+    run's metrics, status and checkpoints, host r > 0 keeps its files in <out>/node<r>/."""
+    master_addr: str = ""
+    """Address of host 0 that every host reaches (torchrun's --master-addr); required with nnodes > 1."""
+    master_port: int = 29500
+    """TCP port of the rendezvous on host 0 (torchrun's --master-port); the learners' gradient exchange then uses
+    ports the hosts pick at start-up."""
+    rendezvous_timeout_s: float = 600.0
+    """Seconds the hosts wait for each other at start-up before stopping with the names of the missing ones."""
+    host_timeout_s: float = 300.0
+    """Seconds without a heartbeat from a host, and the longest wait in the learners' gradient exchange, before
+    every other host stops naming it (multi-host runs; the collective timeout also applies on one host)."""
+    ros_discovery: str = "localhost"
+    """ROS discovery range of the run's nodes: localhost, or subnet to watch the run from another machine of the
+    subnet (ros2 topic echo with the printed ROS_DOMAIN_ID)."""
 
     def __post_init__(self) -> None:
         check_choice("variant", self.variant, VARIANTS)
@@ -112,6 +132,20 @@ class RunConfig:
         check_range("restart_window_s", self.restart_window_s, 0.0)
         check_range("stop_timeout_s", self.stop_timeout_s, 1.0)
         check_range("attention_hz", self.attention_hz, 0.0, 1000.0)
+        check_range("nnodes", self.nnodes, 1, 1024)
+        check_range("node_rank", self.node_rank, 0, self.nnodes - 1)
+        check_range("master_port", self.master_port, 1, 65535)
+        check_range("rendezvous_timeout_s", self.rendezvous_timeout_s, 1.0)
+        check_range("host_timeout_s", self.host_timeout_s, 1.0)
+        check_choice("ros_discovery", self.ros_discovery, ("localhost", "subnet"))
+        if self.nnodes > 1:
+            from rm_discriminator.multihost import is_loopback
+
+            if not self.master_addr or is_loopback(self.master_addr):
+                raise ConfigError(
+                    f"invalid master_addr {self.master_addr!r}: with nnodes={self.nnodes} expected the address of "
+                    "host 0 that every host reaches, e.g. --master-addr 10.0.0.1 (not a loopback address)"
+                )
         if not self.env:
             raise ConfigError("invalid env '': expected an environment id such as Hopper-v5")
         if self.demos != "default" and not Path(self.demos).expanduser().exists():
@@ -125,6 +159,16 @@ class RunConfig:
         """Run name used when ``out`` is empty."""
         stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
         return f"{self.env}-{self.variant}-k{self.k}-s{self.seed}-{stamp}"
+
+    @property
+    def world_size(self) -> int:
+        """Learners of the whole run, all hosts together."""
+        return self.nnodes * self.learners
+
+    @property
+    def first_worker(self) -> int:
+        """Index of this host's first worker (host r runs workers r * learners .. (r + 1) * learners - 1)."""
+        return self.node_rank * self.learners
 
     def worker_seed(self, worker: int) -> int:
         """Seed of worker ``worker``: learners differ only by seed (the paper's gradient-averaging setup)."""
@@ -148,6 +192,7 @@ SHARED_ALIASES: dict[str, tuple[str, ...]] = {
     "attention_hz": ("attention_hz",),
     "worker": ("worker",),
     "run_dir": ("run_dir",),
+    "host_timeout_s": ("collective_timeout_s",),
 }
 
 
@@ -161,6 +206,7 @@ def load_node_class(node: str) -> type:
 def shared_values(run: RunConfig, worker: int, run_dir: Path) -> dict[str, Any]:
     """The run-level values every node may take, for one worker."""
     values = {k: getattr(run, k) for k in SHARED_ALIASES if hasattr(run, k)}
+    values["learners"] = run.world_size
     values["seed"] = run.worker_seed(worker)
     values["worker"] = worker
     values["run_dir"] = str(run_dir)
@@ -200,7 +246,7 @@ def compose(
     classes = {node: load_node_class(node) for node in NODE_SECTIONS}
     has_algo = any(sections.get(s) for s in ALGO_SECTIONS)
     workers = []
-    for w in range(run.learners):
+    for w in range(run.first_worker, run.first_worker + run.learners):
         shared = shared_values(run, w, run_dir)
         group = {}
         for node, cls in classes.items():
