@@ -21,6 +21,8 @@ import yaml
 REPO = Path(__file__).resolve().parents[1]
 
 pytestmark = pytest.mark.ros
+STEPS = 320
+"""Budget of each run: 10 iterations of 32 steps, so that the interruption lands in the middle of the second."""
 
 
 def _ray():
@@ -76,7 +78,7 @@ def test_ray_sweep_resubmits_the_unfinished_run_after_an_interruption(tmp_path, 
     cmd = [
         sys.executable, "-m", "rm_discriminator.sweep", "--launcher", "ray", "--ray-address", ray_head,
         "--variants", "baseline", "--envs", "InvertedPendulum-v5", "--seeds", "0..1", "--k", "4", "--demos", "4",
-        "--steps", "128", "--run-config", str(run_yaml), "--out", str(out),
+        "--steps", str(STEPS), "--run-config", str(run_yaml), "--out", str(out),
     ]  # fmt: skip
     first, second = (out / "InvertedPendulum-v5" / "baseline" / "k4" / f"seed{s}" for s in (0, 1))
     log1 = tmp_path / "sweep1.log"
@@ -96,7 +98,7 @@ def test_ray_sweep_resubmits_the_unfinished_run_after_an_interruption(tmp_path, 
     assert "each run asks Ray for {'num_cpus': 2.0, 'num_gpus': 0.0}" in text
     assert "interrupted" in text
     interrupted_at = json.loads((second / "status.json").read_text())
-    assert not interrupted_at["done"] and interrupted_at["global_step"] < 128
+    assert not interrupted_at["done"] and interrupted_at["global_step"] < STEPS
 
     again = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=400)
     assert again.returncode == 0, again.stdout + again.stderr
@@ -115,4 +117,4 @@ def _done(folder: Path) -> bool:
         status = json.loads((folder / "status.json").read_text())
     except (OSError, ValueError):
         return False
-    return bool(status.get("done")) and status.get("global_step", 0) >= 128
+    return bool(status.get("done")) and status.get("global_step", 0) >= STEPS
