@@ -64,6 +64,7 @@ class HostLost(RuntimeError):
 
 def host_run_dir(out: Path, node_rank: int) -> Path:
     """This host's run folder: ``out`` on host 0, ``out/node<r>`` on host ``r`` (also accepted given directly)."""
+    node_rank = int(node_rank)
     if node_rank == 0 or (out.name == f"node{node_rank}" and (out / "run_config.yaml").is_file()):
         return out
     return out / f"node{node_rank}"
@@ -297,14 +298,14 @@ class HostGroup:
                 self.store.set(self._key("done", self.rank), "1")
             except Exception:  # noqa: BLE001
                 pass
-        if self.rank == 0 and self.store is not None:
+        if done and self.rank == 0 and self.store is not None:  # a host that stops early has nobody to wait for
             deadline = time.monotonic() + self.run.host_timeout_s
             others = [r for r in range(self.nnodes) if r != 0]
             while time.monotonic() < deadline:
                 try:
                     if all(self._has(self._key("done", r)) or self._has(self._key("stop", r)) for r in others):
                         break
-                    if self._missing(self.run.host_timeout_s) is not None:
+                    if self._missing(3 * HEARTBEAT_S + 1.0) is not None:
                         break
                 except Exception:  # noqa: BLE001
                     break

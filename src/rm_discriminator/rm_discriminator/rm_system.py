@@ -146,7 +146,7 @@ def make_plan(argv: list[str] | None = None) -> tuple[Plan, argparse.Namespace]:
     changes: list[tuple[str, Any, Any]] = []
     restart = False
     if ns.resume:
-        run_dir = host_run_dir(Path(ns.resume).expanduser(), ns.node_rank or 0)
+        run_dir = host_run_dir(Path(ns.resume).expanduser(), int(ns.node_rank or 0))
         keys, sections, changes, restart = resume_values(run_dir, ns)
         run = namespace_to_config(RunConfig, argparse.Namespace(), yaml_values=keys)
     else:
