@@ -6,8 +6,10 @@ only the learners' gradient all-reduce crosses the veth). The run must give para
 identical to a one-host run with two learners and the same seeds. Then host 1 is killed during a resumed run: host
 0 must stop with one line naming it, keep its checkpoints, and the run must resume on both hosts to the end.
 
-Reproducibility needs a setting without the system's recovery paths (which react to timing): the frame
-republishing (sim action_timeout_s) and the weight re-sending (learner regrant_s) are set beyond the run's length.
+Reproducibility needs runs without the system's recovery paths (which react to timing): the frame republishing
+(sim action_timeout_s) and the step grants (learner regrant_s) are set beyond the run's length, and a run whose
+learner still had to grant missing steps (transitions lost at start-up, before every subscription matched: it
+happens in some runs, one host or two) is made again, up to ATTEMPTS times, before the parameters are compared.
 """
 
 from __future__ import annotations
@@ -28,6 +30,8 @@ from safetensors.torch import load_file
 REPO = Path(__file__).resolve().parents[1]
 RUN_SYSTEM = REPO / "run_system.py"
 ADDR = ("10.231.0.1", "10.231.0.2")
+ATTEMPTS = 4
+"""Runs made of each configuration at most, until one has no lost transition (see the module docstring)."""
 PORT = 29500
 
 pytestmark = pytest.mark.ros
@@ -146,6 +150,11 @@ def assert_same(a: Path, b: Path) -> None:
     assert not differ, f"{len(differ)} of {len(pa)} tensors differ between {a} and {b}, e.g. {differ[:3]}"
 
 
+def lost_transitions(run_dir: Path) -> bool:
+    """True when a learner of the run granted missing steps (a transition was lost, the data depend on timing)."""
+    return any("granting the policy" in log.read_text() for log in run_dir.rglob("learner_w*.log"))
+
+
 def ckpt(folder: Path, iteration: int) -> Path:
     return folder / "checkpoints" / f"iter_{iteration:07d}.safetensors"
 
@@ -154,20 +163,30 @@ def test_two_hosts_match_one_host_then_survive_a_lost_host(tmp_path, ros_env, ho
     cfg = config(tmp_path / "run.yaml", demos)
     env = {**ros_env, "OMP_NUM_THREADS": "1"}
     # one host, two learners (reference)
-    one = tmp_path / "one"
-    res = subprocess.run(
-        [sys.executable, str(RUN_SYSTEM), "--config", str(cfg), "--learners", "2", "--steps", "128",
-         "--out", str(one)],
-        cwd=REPO, env=env, capture_output=True, text=True, timeout=400,
-    )  # fmt: skip
-    assert res.returncode == 0, res.stdout + res.stderr
+    for attempt in range(ATTEMPTS):
+        one = tmp_path / f"one{attempt}"
+        res = subprocess.run(
+            [sys.executable, str(RUN_SYSTEM), "--config", str(cfg), "--learners", "2", "--steps", "128",
+             "--out", str(one)],
+            cwd=REPO, env=env, capture_output=True, text=True, timeout=400,
+        )  # fmt: skip
+        assert res.returncode == 0, res.stdout + res.stderr
+        if not lost_transitions(one):
+            break
+    else:
+        pytest.fail(f"every one of {ATTEMPTS} one-host runs lost transitions at start-up (see {one}/logs)")
 
     # two hosts, one learner each, the same --out (a shared file system): host 1 keeps its files in node1/
-    out = tmp_path / "two"
     logs = [tmp_path / f"host{r}.log" for r in (0, 1)]
-    common = ["--config", str(cfg), "--nnodes", "2", "--steps", "128", "--out", str(out)]
-    procs = [start_host(hosts[r], r, common, env, logs[r]) for r in (0, 1)]
-    assert wait_all(procs, logs, 400) == [0, 0], [log.read_text()[-3000:] for log in logs]
+    for attempt in range(ATTEMPTS):
+        out = tmp_path / f"two{attempt}"
+        common = ["--config", str(cfg), "--nnodes", "2", "--steps", "128", "--out", str(out)]
+        procs = [start_host(hosts[r], r, common, env, logs[r]) for r in (0, 1)]
+        assert wait_all(procs, logs, 400) == [0, 0], [log.read_text()[-3000:] for log in logs]
+        if not lost_transitions(out):
+            break
+    else:
+        pytest.fail(f"every one of {ATTEMPTS} two-host runs lost transitions at start-up (see {out}/logs)")
     host0, host1 = out, out / "node1" / "workers" / "w1"
     assert "node 1 of 2 (" in logs[0].read_text() and ADDR[1] in logs[0].read_text()
     assert json.loads((host0 / "status.json").read_text())["done"] is True
