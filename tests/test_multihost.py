@@ -106,7 +106,8 @@ def config(path: Path, demos: Path) -> Path:
         "checkpoint_every": 1,
         "progress": False,
         "device": "cpu",
-        "host_timeout_s": 300.0,
+        "host_timeout_s": 20.0,
+        "collective_timeout_s": 300.0,
         "rendezvous_timeout_s": 120.0,
         "sim": {"action_timeout_s": 30.0},
         "learner": {"c_max": 32, "regrant_s": 120.0, "torch_threads": 1},
@@ -212,7 +213,7 @@ def test_two_hosts_match_one_host_then_survive_a_lost_host(tmp_path, ros_env, ho
     assert code0 == 4, text[-3000:]
     assert len(lost) == 1 and "node 1 of 2" in lost[0] and ADDR[1] in lost[0], text[-3000:]
     assert "--resume" in lost[0]
-    assert waited < 300.0 + 120.0, f"host 0 took {waited:.0f} s to stop (host_timeout_s=300 plus the stop)"
+    assert waited < 20.0 + 20.0 + 60.0, f"host 0 took {waited:.0f} s to stop (host_timeout_s=20, twice, plus the stop)"
     kept = ckpt(host0, 3)
     assert kept.is_file()  # nothing checkpointed is lost
     procs[1].wait(timeout=30)

@@ -48,7 +48,7 @@ __all__ = [
 ]
 
 RESUME_OVERRIDES = ("node_rank", "master_addr", "master_port", "rendezvous_timeout_s", "host_timeout_s",
-                    "ros_discovery")  # fmt: skip
+                    "collective_timeout_s", "ros_discovery")  # fmt: skip
 """Multi-host settings a resumed run takes from the command line (a new allocation may change the addresses)."""
 
 HEARTBEAT_S = 1.0

@@ -110,9 +110,12 @@ class RunConfig:
     ports the hosts pick at start-up."""
     rendezvous_timeout_s: float = 600.0
     """Seconds the hosts wait for each other at start-up before stopping with the names of the missing ones."""
-    host_timeout_s: float = 300.0
-    """Seconds without a heartbeat from a host, and the longest wait in the learners' gradient exchange, before
-    every other host stops naming it (multi-host runs; the collective timeout also applies on one host)."""
+    host_timeout_s: float = 30.0
+    """Seconds without a heartbeat from a host before every other host stops naming it, and the longest a host
+    then waits for its learners to stop (multi-host runs)."""
+    collective_timeout_s: float = 300.0
+    """Longest wait of a learner in the gradient exchange (or for the others at start-up) before it fails (the
+    torch.distributed timeout; several learners, on one host or several)."""
     ros_discovery: str = "localhost"
     """ROS discovery range of the run's nodes: localhost, or subnet to watch the run from another machine of the
     subnet (ros2 topic echo with the printed ROS_DOMAIN_ID)."""
@@ -137,6 +140,7 @@ class RunConfig:
         check_range("master_port", self.master_port, 1, 65535)
         check_range("rendezvous_timeout_s", self.rendezvous_timeout_s, 1.0)
         check_range("host_timeout_s", self.host_timeout_s, 1.0)
+        check_range("collective_timeout_s", self.collective_timeout_s, 1.0)
         check_choice("ros_discovery", self.ros_discovery, ("localhost", "subnet"))
         if self.nnodes > 1:
             from rm_discriminator.multihost import is_loopback
@@ -192,7 +196,7 @@ SHARED_ALIASES: dict[str, tuple[str, ...]] = {
     "attention_hz": ("attention_hz",),
     "worker": ("worker",),
     "run_dir": ("run_dir",),
-    "host_timeout_s": ("collective_timeout_s",),
+    "collective_timeout_s": ("collective_timeout_s",),
 }
 
 
