@@ -22,7 +22,7 @@ import sys
 import time
 
 import pytest
-from test_multihost import (  # noqa: F401 - hosts and demos are fixtures
+from test_multihost import (  # noqa: F401 - hosts is a fixture (demos comes from conftest.py)
     ADDR,
     ATTEMPTS,
     REPO,
@@ -30,7 +30,6 @@ from test_multihost import (  # noqa: F401 - hosts and demos are fixtures
     assert_same,
     ckpt,
     config,
-    demos,
     hosts,
     lost_transitions,
     start_host,
@@ -40,7 +39,7 @@ from test_multihost import (  # noqa: F401 - hosts and demos are fixtures
 pytestmark = pytest.mark.ros
 
 
-def test_two_hosts_match_one_host_then_survive_a_lost_host(tmp_path, ros_env, hosts, demos):  # noqa: F811
+def test_two_hosts_match_one_host_then_survive_a_lost_host(tmp_path, ros_env, hosts, demos):  # noqa: F811 (hosts)
     cfg = config(tmp_path / "run.yaml", demos)
     env = {**ros_env, "OMP_NUM_THREADS": "1"}
     # one host, two learners (reference)

@@ -87,17 +87,6 @@ def hosts():
             _ip("netns", "del", ns)
 
 
-@pytest.fixture(scope="module")
-def demos(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("demos") / "pendulum"
-    subprocess.run(
-        [sys.executable, "-m", "rm_sim.demos", "record", "--env", "InvertedPendulum-v5", "--episodes", "4",
-         "--expert", "random", "--out", str(out), "--no-progress"],
-        check=True, cwd=REPO, capture_output=True, timeout=300,
-    )  # fmt: skip
-    return out
-
-
 def config(path: Path, demos: Path) -> Path:
     cfg = {
         "env": "InvertedPendulum-v5",

@@ -43,17 +43,6 @@ def ray_head():
         ray.shutdown()
 
 
-@pytest.fixture(scope="module")
-def demos(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("demos") / "pendulum"
-    subprocess.run(
-        [sys.executable, "-m", "rm_sim.demos", "record", "--env", "InvertedPendulum-v5", "--episodes", "4",
-         "--expert", "random", "--out", str(out), "--no-progress"],
-        check=True, cwd=REPO, capture_output=True, timeout=300,
-    )  # fmt: skip
-    return out
-
-
 def test_resources_follow_the_run_flags(tmp_path):
     from rm_discriminator.sweep import SweepConfig, run_resources
 
