@@ -5,5 +5,7 @@ set -euo pipefail
 cd "$(dirname "$0")"
 ./setup.sh
 PY=.venv/bin/python
+# the tests also cover the sweep's Ray launcher, an optional dependency the default set-up leaves out
+"$PY" -m pip install --quiet --disable-pip-version-check -r requirements-cluster.txt
 "$PY" -m ruff check .
 "$PY" -m pytest -n 2 --timeout 600 tests "$@"
