@@ -12,7 +12,7 @@ the settings in use, so README.md (The simulator) can say what each choice costs
 
     python bench/sim_throughput.py [--env Hopper-v5] [--frames 3000] [--breakdown] [--json]
 
-Targets (issue 3, 2-core CPU): raw >= 1,200 frames/s, env/raw >= 0.95, node/env >= 0.8.
+Targets (2-core CPU): raw >= 1,200 frames/s, env/raw >= 0.95, node/env >= 0.8.
 """
 
 from __future__ import annotations

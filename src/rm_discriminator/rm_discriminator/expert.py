@@ -46,7 +46,7 @@ ENV_IDS = ("InvertedPendulum-v5", "Reacher-v5", "Hopper-v5", "Walker2d-v5")
 """The environments of the paper's experiments, each with a tuned preset below."""
 
 TARGETS = {"InvertedPendulum-v5": 1000.0, "Reacher-v5": -5.0, "Hopper-v5": 3000.0, "Walker2d-v5": 4000.0}
-"""Mean evaluation return each shipped expert must reach (issue 5), within 3M environment steps."""
+"""Mean evaluation return each shipped expert must reach, within 3M environment steps."""
 
 PRESETS: dict[str, dict[str, Any]] = {
     "InvertedPendulum-v5": {"steps": 150_000, "stop_return": 1000.0, "eval_every": 10_240},
@@ -109,7 +109,7 @@ class TrainConfig:
     eval_every: int = 50_000
     """Evaluate the deterministic policy every this many environment steps (0: only at the end)."""
     eval_episodes: int = 10
-    """Episodes per evaluation (issue 5: 10)."""
+    """Episodes per evaluation."""
     stop_return: float | None = None
     """Stop training once an evaluation's mean return reaches this (None: train all the steps)."""
     threads: int = 1

@@ -76,7 +76,7 @@ class LearnerConfig:
     paper's RL comparison); empty: the variant's policy/value stacks."""
     reward_mode: str = "gail"
     """gail (Algorithm 1, learned reward), env (plain RL on the environment's reward), constant (the reward is
-    replaced by constant_reward: the survival-bias control of issue 8)."""
+    replaced by constant_reward: the survival-bias control)."""
     constant_reward: float = 1.0
     """The reward of every transition when reward_mode=constant (any positive constant rewards survival)."""
     k: int = 4
