@@ -405,23 +405,28 @@ def weights_to_msg(state_dict: Mapping[str, Any], version: int, metadata: Mappin
     return msg
 
 
+def _versioned_label(msg: Any, what: str, prefix: str, maker: str) -> tuple[str, int]:
+    """``layout.dim[0].label`` of a ``<prefix> v=<version>`` multi-array message and its integer version."""
+    if not msg.layout.dim or not msg.layout.dim[0].label.startswith(prefix + " v="):
+        raise MessageValidationError(
+            f"{what} message has no '{prefix} v=<version>' label in layout.dim[0]: expected a message made by "
+            f"rm_msgs_py.convert.{maker}"
+        )
+    label = msg.layout.dim[0].label
+    try:
+        return label, int(label.split("v=", 1)[1])
+    except ValueError:
+        raise MessageValidationError(
+            f"{what} label {label!r}: version is not an integer; expected '{prefix} v=<version>'"
+        ) from None
+
+
 def msg_to_weights(msg: UInt8MultiArray) -> tuple[int, dict[str, Any], dict[str, str]]:
     """std_msgs/UInt8MultiArray -> (version, state dict of CPU tensors, metadata). Safe: safetensors only."""
     from safetensors import SafetensorError
     from safetensors.torch import load
 
-    if not msg.layout.dim or not msg.layout.dim[0].label.startswith(WEIGHTS_LABEL_PREFIX + " v="):
-        raise MessageValidationError(
-            "weights message has no 'safetensors v=<version>' label in layout.dim[0]: expected a message made by "
-            "rm_msgs_py.convert.weights_to_msg"
-        )
-    label = msg.layout.dim[0].label
-    try:
-        version = int(label.split("v=", 1)[1])
-    except ValueError:
-        raise MessageValidationError(
-            f"weights label {label!r}: version is not an integer; expected 'safetensors v=<version>'"
-        ) from None
+    label, version = _versioned_label(msg, "weights", WEIGHTS_LABEL_PREFIX, "weights_to_msg")
     if version < 0:
         raise MessageValidationError(f"weights label {label!r}: version {version} is negative; expected >= 0")
     data = bytes(msg.data)
@@ -458,16 +463,7 @@ def grant_to_msg(version: int, missing: Sequence[int]) -> UInt32MultiArray:
 
 def msg_to_grant(msg: UInt32MultiArray, num_envs: int) -> tuple[int, list[int]]:
     """std_msgs/UInt32MultiArray -> (version, transitions still missing per environment), validated."""
-    if not msg.layout.dim or not msg.layout.dim[0].label.startswith(GRANT_LABEL_PREFIX + " v="):
-        raise MessageValidationError(
-            "grant message has no 'grant v=<version>' label in layout.dim[0]: expected a message made by "
-            "rm_msgs_py.convert.grant_to_msg"
-        )
-    label = msg.layout.dim[0].label
-    try:
-        version = int(label.split("v=", 1)[1])
-    except ValueError:
-        raise MessageValidationError(f"grant label {label!r}: version is not an integer") from None
+    label, version = _versioned_label(msg, "grant", GRANT_LABEL_PREFIX, "grant_to_msg")
     missing = [int(m) for m in msg.data]
     if len(missing) != num_envs:
         raise MessageValidationError(
