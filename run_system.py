@@ -3,7 +3,7 @@
 
 Starts the simulator, policy and learner nodes as separate processes on an isolated ROS_DOMAIN_ID, supervises
 them, shows progress and stops them cleanly (Ctrl-C or end of the budget) with a final checkpoint. The code
-lives in ``rm_discriminator.rm_system``; this file only makes sure the project's interpreter runs it (setting up
+lives in ``rm_discriminator.system.orchestrator``; this file only makes sure the project's interpreter runs it (setting up
 ``.venv`` first when it is missing or out of date).
 """
 
@@ -35,6 +35,6 @@ def _setup_then_reexec() -> None:
 
 if __name__ == "__main__":
     _setup_then_reexec()
-    from rm_discriminator.rm_system import main
+    from rm_discriminator.system.orchestrator import main
 
     raise SystemExit(main())

@@ -5,7 +5,7 @@
 Both trainers run the same number of environment steps on one torch thread, alternating (ours, SB3, ours, SB3,
 ...) so that a busy machine slows both alike; the best repeat of each counts. Three rows:
 
-- ``rm (shipped)``: ``rm_discriminator.expert.train`` with the env's shipped preset (8 envs in-process).
+- ``rm (shipped)``: ``rm_discriminator.experts.trainer.train`` with the env's shipped preset (8 envs in-process).
 - ``rm (SB3 setting)``: the same trainer with SB3's PPO defaults (1 env, 2048 steps, minibatch 64, 10 epochs).
 - ``sb3``: ``stable_baselines3.PPO("MlpPolicy")`` with its defaults on ``VecNormalize`` (obs + reward, as ours).
 
@@ -21,8 +21,8 @@ import time
 
 import torch
 
-from rm_discriminator.expert import PPO_EXPERT_DEFAULTS, PPO_PRESETS, PRESETS, TrainConfig, train
-from rm_discriminator.ppo import PPOConfig
+from rm_discriminator.core.ppo import PPOConfig
+from rm_discriminator.experts.trainer import PPO_EXPERT_DEFAULTS, PPO_PRESETS, PRESETS, TrainConfig, train
 
 
 def run_rm(env_id: str, steps: int, threads: int, sb3_setting: bool) -> float:

@@ -3,7 +3,7 @@
     python bench/learner.py [--variants baseline,rm-l-l,rm-l-nl,rm-nl-nl] [--modes fp32,cl,cl+bf16]
                             [--threads 2] [--c-max 1024] [--repeats 1] [--json] [--baseline-rev REV]
 
-One iteration = everything :meth:`rm_discriminator.learner.Learner.update` does on a rollout of ``c_max``
+One iteration = everything :meth:`rm_discriminator.core.learner.Learner.update` does on a rollout of ``c_max``
 transitions with the defaults of LearnerConfig and PPOConfig (paper / ppo-gail-pytorch): V(s_t) over the rollout,
 t_max = 1 round of (d_max = 4 discriminator updates on 128 agent + 128 expert stacks with the gradient penalty,
 the surrogate reward over the rollout, GAE, g_max = 32 PPO minibatch updates of 128 = 4 epochs). env-steps/s =
@@ -42,8 +42,8 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from rm_discriminator.learner import Learner, LearnerConfig, Rollout, StackSampler
-from rm_discriminator.ppo import PPOConfig
+from rm_discriminator.core.learner import Learner, LearnerConfig, Rollout, StackSampler
+from rm_discriminator.core.ppo import PPOConfig
 
 MODES = {"fp32": (False, "fp32"), "bf16": (False, "bf16"), "cl+bf16": (True, "bf16"), "cl": (True, "fp32")}
 """Mode name -> (channels_last, LearnerConfig.precision)."""
@@ -133,8 +133,8 @@ def bf16_gradient_agreement(variant: str, k: int, batch: int = 64) -> dict[str, 
     gradient penalty (same interpolation coefficients)."""
     from torch.nn.utils import parametrize
 
-    from rm_discriminator.gail import discriminator_loss, gradient_penalty
-    from rm_discriminator.ppo import policy_loss, value_loss
+    from rm_discriminator.core.gail import discriminator_loss, gradient_penalty
+    from rm_discriminator.core.ppo import policy_loss, value_loss
     from rm_policy.nets import autocast_context
 
     learner = Learner(LearnerConfig(variant=variant, k=k, device="cpu"), ACTION_DIM, PPOConfig())
@@ -182,7 +182,7 @@ def bf16_gradient_agreement(variant: str, k: int, batch: int = 64) -> dict[str, 
 def node_phases(learner: Learner, tmp: Path) -> dict[str, float]:
     """What the learner node does after an update: serialise the policy's weights for publishing, write a
     checkpoint of the whole learner (seconds of each)."""
-    from rm_discriminator.checkpoint import save_learner
+    from rm_discriminator.core.checkpoint import save_learner
     from rm_msgs_py.convert import weights_to_msg
 
     t0 = time.perf_counter()

@@ -4,7 +4,7 @@
 Each run is a normal ``run_system.py`` run (simulator, policy and learner processes over ROS, the shipped
 expert's 8 demonstrations, k=4) with a wall-clock budget: when it is spent the run is stopped with SIGINT (its
 final checkpoint is written), unless its step budget ends it first. The final checkpoint is then evaluated from
-pixels with ``rm_discriminator.evaluate`` (mean action, fresh environments, their own seeds). Printed per run:
+pixels with ``rm_discriminator.experiments.evaluate`` (mean action, fresh environments, their own seeds). Printed per run:
 the true evaluation return reached, the environment steps, the wall-clock, and the verdict against the target.
 
 Parts (``--parts``, default all, in this order):
@@ -20,7 +20,7 @@ Parts (``--parts``, default all, in this order):
   it starts).
   Measured from uniform random, half the gap is reached by merely not moving, which the untrained agent (mean
   action about 0) and the constant-reward control already do; from zero actions it takes reaching the target.
-- ``offset``: the offset probe (``rm_discriminator.offset``): InvertedPendulum-v5 with the offset expert's 8
+- ``offset``: the offset probe (``rm_discriminator.experts.offset``): InvertedPendulum-v5 with the offset expert's 8
   demonstrations, which hold the cart at x* = ``--target-x`` (default +0.5 m) while balancing; the task's reward
   and termination are unchanged, so surviving is not enough. Target: ``rm-nl-nl`` brings the mean |x - x*| of
   its evaluation episodes below 0.1 m with a return >= 800 within 60 minutes; the constant-reward control, same
@@ -29,7 +29,7 @@ Parts (``--parts``, default all, in this order):
 - ``hopper``: a longer Hopper-v5 run of the default configuration (``python run_system.py`` defaults), its
   curve in ``OUT/hopper/plots`` and in the report.
 
-At the end: ``OUT/learning_check.json`` (every number) and ``python -m rm_discriminator.report OUT`` is run
+At the end: ``OUT/learning_check.json`` (every number) and ``python -m rm_discriminator.experiments.report OUT`` is run
 into ``OUT/report`` (learning curves of the true return, CCDF table).
 
     nice -n 10 python bench/learning_check.py --parts pendulum --minutes 60 --out runs/learning_check \\
@@ -162,7 +162,7 @@ def ensure_demos(out: Path, env_id: str, episodes: int) -> Path:
     """``OUT/demos/<env>-e<episodes>``: the shipped expert's demonstrations (seed 0), recorded if missing."""
     path = (out / "demos" / f"{env_id}-e{episodes}").resolve()
     if not (path / "metadata.yaml").is_file():
-        cmd = [sys.executable, "-m", "rm_sim.demos", "record", "--env", env_id, "--episodes", str(episodes)]
+        cmd = [sys.executable, "-m", "rm_discriminator.experts.record", "--env", env_id, "--episodes", str(episodes)]
         cmd += ["--seed", "0", "--expert", "shipped", "--no-progress", "--out", str(path)]
         print(f"$ {' '.join(cmd)}", flush=True)
         subprocess.run(cmd, cwd=REPO, check=True)
@@ -184,7 +184,7 @@ def run_config_file(out: Path, spec: dict, extra: Path | None) -> Path | None:
     if augment != "none" and not (augment == "reward" and spec["reward"] != "gail"):
         data["algo"] = {"augment": augment, **(data.get("algo") or {})}
     if spec.get("target_x") is not None and "demos" not in data:
-        from rm_discriminator.offset import offset_demos
+        from rm_discriminator.experts.offset import offset_demos
 
         data["demos"] = str(offset_demos(spec["target_x"], progress=True))  # recorded on first use, cached
     if spec.get("demo_episodes") and "demos" not in data:
@@ -274,7 +274,7 @@ def evaluate(folder: Path, episodes: int, target_x: float | None = None) -> dict
     cmd = [
         sys.executable,
         "-m",
-        "rm_discriminator.evaluate",
+        "rm_discriminator.experiments.evaluate",
         str(folder),
         "--episodes",
         str(episodes),
@@ -305,10 +305,10 @@ def reference_returns(env_id: str, episodes: int) -> dict:
     """
     import numpy as np
 
-    from rm_discriminator.evaluate import DEFAULT_EVAL_SEED, evaluate_policy
-    from rm_discriminator.expert import evaluate_policy as evaluate_expert
-    from rm_discriminator.expert import load_expert
-    from rm_sim.envs import get_spec
+    from rm_discriminator.experiments.evaluate import DEFAULT_EVAL_SEED, evaluate_policy
+    from rm_discriminator.experts.trainer import evaluate_policy as evaluate_expert
+    from rm_discriminator.experts.trainer import load_expert
+    from rm_sim.specs import get_spec
 
     spec = get_spec(env_id)
     rng = np.random.default_rng(0)
@@ -338,8 +338,8 @@ def reference_returns(env_id: str, episodes: int) -> dict:
 
 def offset_references(target_x: float, episodes: int) -> dict:
     """The offset expert's and zero actions' true return and mean |x - x*| on the evaluation seeds."""
-    from rm_discriminator.evaluate import DEFAULT_EVAL_SEED
-    from rm_discriminator.offset import conditioned, evaluate_expert, load_offset_expert, zero_policy
+    from rm_discriminator.experiments.evaluate import DEFAULT_EVAL_SEED
+    from rm_discriminator.experts.offset import conditioned, evaluate_expert, load_offset_expert, zero_policy
 
     out = {}
     for name, policy in (
@@ -467,7 +467,7 @@ def main() -> int:
             f"{offset_refs['zero_action']:.1f}, |x - x*| {offset_refs['zero_action_abs_offset']:.3f} m"
         )
     subprocess.run(
-        [sys.executable, "-m", "rm_discriminator.report", str(args.out), "--out", str(args.out / "report")],
+        [sys.executable, "-m", "rm_discriminator.experiments.report", str(args.out), "--out", str(args.out / "report")],
         cwd=REPO,
         check=False,
     )

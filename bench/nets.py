@@ -6,7 +6,7 @@
 Every configuration is measured in the same run, the four modes alternating within each of ``--rounds`` rounds
 and the best round kept, so the printed ratios against fp32 hold up on a loaded machine; absolute samples/s
 depend on the load. A second part checks that bf16
-autocast does not distort the discriminator's gradient penalty (rm_discriminator.gail.gradient_penalty):
+autocast does not distort the discriminator's gradient penalty (rm_discriminator.core.gail.gradient_penalty):
 GP value, gradient norm at the interpolates and the GP's parameter gradients, fp32 vs bf16, on one batch.
 """
 
@@ -92,7 +92,7 @@ def bench_arch(name: str, in_channels: int, batches: list[int], seconds: float, 
 
 
 def gp_check(in_channels: int, batch: int = 32) -> None:
-    from rm_discriminator.gail import gradient_penalty
+    from rm_discriminator.core.gail import gradient_penalty
 
     torch.manual_seed(0)
     disc = build_discriminator("rm-l-l", in_channels).eval()  # eval: freeze the power iteration for both runs

@@ -34,7 +34,7 @@ import numpy as np
 def parse(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument(
-        "--env", default="Reacher-v5", help="environment with a shipped expert (rm_sim.envs.ENV_IDS)"
+        "--env", default="Reacher-v5", help="environment with a shipped expert (rm_sim.specs.ENV_IDS)"
     )
     p.add_argument("--demos", type=Path, required=True, help="demo folder (python -m rm_sim.demos record)")
     p.add_argument(
@@ -69,7 +69,7 @@ def parse(argv=None) -> argparse.Namespace:
 def rollouts(args, expert, alpha: float, rng: np.random.Generator) -> dict[str, np.ndarray]:
     """Stacked next states ``s^k_{t+1}`` and true rewards of ``args.episodes`` episodes of the alpha policy."""
     from rm_policy.framestack import FrameStack
-    from rm_sim.env import PixelEnv
+    from rm_sim.pixel_env import PixelEnv
 
     stacks, rewards, returns = [], [], []
     with PixelEnv(args.env, colors=args.colors) as env:
@@ -97,11 +97,11 @@ def main(argv=None) -> int:
     args = parse(argv)
     import torch
 
-    from rm_discriminator.expert import load_expert
-    from rm_discriminator.learner import Learner, LearnerConfig
+    from rm_discriminator.core.learner import Learner, LearnerConfig
+    from rm_discriminator.experts.trainer import load_expert
     from rm_msgs_py.runtime import set_random_seed
     from rm_sim.demos.dataset import DemoDataset
-    from rm_sim.envs import get_spec
+    from rm_sim.specs import get_spec
 
     set_random_seed(args.seed)
     if args.threads:

@@ -1,15 +1,15 @@
 """Side by side: SB3's PPO("CnnPolicy") on the registered pixel environment, and this project's plain RL
-(rm_discriminator.rl) with the Nature and Non-Local agents, on the same observations, steps and threads.
+(rm_discriminator.experiments.rl) with the Nature and Non-Local agents, on the same observations, steps and threads.
 
     pip install --no-deps --target .extra -r requirements-bench.txt   # SB3 is optional: not a dependency
     PYTHONPATH=$PYTHONPATH:.extra python bench/sb3_pixels.py --steps 20000 --threads 2
 
 Every agent trains from ``(k*C, 84, 84)`` uint8 stacks of one environment (``RelationalMimic/<Task>-pixels-v5``
-for SB3, ``rm_sim.env.PixelEnv`` + ``rm_sim.framestack.FrameStack`` in-process for rm_discriminator.rl: the same
+for SB3, ``rm_sim.pixel_env.PixelEnv`` + ``rm_sim.framestack.FrameStack`` in-process for rm_discriminator.experiments.rl: the same
 frames and stacks, tests/test_sim_gym.py), with the same PPO budget: rollouts of ``--c-max`` transitions, 4
 epochs of minibatches of 128, gamma 0.99, GAE lambda 0.95, clip 0.2, learning rate 2.5e-4 annealed, gradient
 norm 0.5 (PPOConfig's defaults; SB3 keeps its own value-loss weight, initial log-std and network). Then each is
-evaluated by the same ``rm_discriminator.evaluate.evaluate_policy`` (mean action, ``--eval-episodes`` episodes
+evaluated by the same ``rm_discriminator.experiments.evaluate.evaluate_policy`` (mean action, ``--eval-episodes`` episodes
 from seeds 1000, 1001, ...). env-steps/s = training steps / training wall-clock seconds (collection and updates).
 The agents run one after the other in this process; on a shared machine compare the ratios, not the values.
 """
@@ -34,7 +34,7 @@ def train_sb3(env_id: str, steps: int, k: int, c_max: int, seed: int) -> tuple[o
     from stable_baselines3 import PPO
 
     import rm_sim.gym  # registers the ids
-    from rm_discriminator.ppo import PPOConfig
+    from rm_discriminator.core.ppo import PPOConfig
 
     ppo = PPOConfig()
     env = gymnasium.make(rm_sim.gym.gym_id(env_id), k=k)
@@ -66,8 +66,8 @@ def train_sb3(env_id: str, steps: int, k: int, c_max: int, seed: int) -> tuple[o
 
 
 def train_project(arch: str, env_id: str, steps: int, k: int, c_max: int, seed: int, threads: int, out: Path):
-    from rm_discriminator.evaluate import actor_fn_of, load_policy
-    from rm_discriminator.rl import RLConfig, train
+    from rm_discriminator.experiments.evaluate import actor_fn_of, load_policy
+    from rm_discriminator.experiments.rl import RLConfig, train
 
     cfg = RLConfig(
         env=env_id, arch=arch, steps=steps, k=k, c_max=c_max, seed=seed, device="cpu", threads=threads,
@@ -82,7 +82,7 @@ def train_project(arch: str, env_id: str, steps: int, k: int, c_max: int, seed: 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--env", default="InvertedPendulum-v5", help="task (rm_sim.envs.ENV_IDS)")
+    p.add_argument("--env", default="InvertedPendulum-v5", help="task (rm_sim.specs.ENV_IDS)")
     p.add_argument("--agents", default=",".join(AGENTS), help=f"comma-separated subset of {', '.join(AGENTS)}")
     p.add_argument("--steps", type=int, default=20_000, help="training env-steps of each agent")
     p.add_argument("--c-max", type=int, default=1024, help="transitions per rollout (SB3's n_steps)")
@@ -104,7 +104,7 @@ def main(argv=None) -> int:
                 "stable-baselines3 is not installed: pip install --no-deps --target .extra -r "
                 "requirements-bench.txt, then PYTHONPATH=$PYTHONPATH:.extra (or --agents nature,nonlocal)"
             )
-    from rm_discriminator.evaluate import evaluate_policy
+    from rm_discriminator.experiments.evaluate import evaluate_policy
 
     torch.set_num_threads(args.threads)
     rows = []
@@ -117,7 +117,7 @@ def main(argv=None) -> int:
                 act, seconds = train_project(
                     agent, args.env, args.steps, args.k, args.c_max, args.seed, args.threads, Path(tmp) / agent
                 )
-                name = f"rm_discriminator.rl --arch {agent}"
+                name = f"rm_discriminator.experiments.rl --arch {agent}"
             # the step budget rounds up to whole rollouts: both count every transition they collected
             steps = -(-args.steps // args.c_max) * args.c_max
             result = evaluate_policy(act, args.env, args.eval_episodes, seed=1000, k=args.k)

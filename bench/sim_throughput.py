@@ -35,7 +35,7 @@ REPO = Path(__file__).resolve().parents[1]
 def episode_schedule(env_id: str, frames: int) -> list[tuple[int, np.ndarray, np.ndarray]]:
     """The episodes (b) runs: ``(length, qpos, qvel at reset)`` of zero-action PixelEnv episodes (seed 0) covering
     ``frames`` steps plus (a)'s warm-up, so that (a) simulates and renders exactly the states (b) does."""
-    from rm_sim.env import PixelEnv
+    from rm_sim.pixel_env import PixelEnv
 
     env = PixelEnv(env_id, seed=0, render=False)
     action = np.zeros(env.spec.action_dim)
@@ -64,8 +64,8 @@ def bench_raw(env_id: str, frames: int, colors: int) -> float:
     each of (b)'s episode starts the state is set to (b)'s reset state and its first frame is rendered."""
     import mujoco
 
-    from rm_sim.envs import get_spec, load_model
     from rm_sim.render import FrameRenderer
+    from rm_sim.specs import get_spec, load_model
 
     spec = get_spec(env_id)
     model = load_model(env_id)
@@ -95,7 +95,7 @@ def bench_raw(env_id: str, frames: int, colors: int) -> float:
 
 def bench_env(env_id: str, frames: int, colors: int) -> float:
     """(b) frames/s of PixelEnv.step (zero actions, automatic reset at episode end)."""
-    from rm_sim.env import PixelEnv
+    from rm_sim.pixel_env import PixelEnv
 
     env = PixelEnv(env_id, seed=0, colors=colors)
     action = np.zeros(env.spec.action_dim)
@@ -253,8 +253,8 @@ def probe_render(name: str, env_id: str, frames: int) -> float:
             env.unwrapped.do_simulation(np.zeros(env.action_space.shape), 4)
             env.render()
         return (time.perf_counter() - t0) / frames * 1e3
-    from rm_sim.envs import get_spec, load_model
     from rm_sim.render import FrameRenderer, RenderSettings
+    from rm_sim.specs import get_spec, load_model
 
     spec = get_spec(env_id)
     model = load_model(env_id)
@@ -307,8 +307,8 @@ def save_frames(folder: Path, steps: int = 20, scale: int = 4) -> list[Path]:
     """One grayscale frame per environment (after ``steps`` zero-action steps), upscaled, for the README."""
     import cv2
 
-    from rm_sim.env import PixelEnv
-    from rm_sim.envs import ENV_IDS
+    from rm_sim.pixel_env import PixelEnv
+    from rm_sim.specs import ENV_IDS
 
     folder.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -419,7 +419,7 @@ def main(argv=None) -> int:
         print(probe_render(args.probe, args.env, args.frames))
         return 0
     if args.null_sim:
-        from rm_sim.envs import get_spec
+        from rm_sim.specs import get_spec
 
         return null_sim_main(args.null_sim, args.executor, get_spec(args.env).action_dim)
 

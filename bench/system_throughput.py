@@ -6,8 +6,8 @@ Measured on the same machine, one after the other, with the same configuration:
 - ``ros``: ``run_system.py`` (simulator, policy and learner processes over ROS topics); environment steps per
   second of training from the learner's metrics rows (wall time between the end of the first iteration and
   the end of the last, so start-up and the first iteration's warm-up are excluded);
-- ``inproc``: the same :class:`~rm_discriminator.learner.Learner` (same LearnerConfig/PPOConfig) with the
-  in-process :class:`~rm_discriminator.learner.Collector` over the same PixelEnvs (no ROS), timed the same way
+- ``inproc``: the same :class:`~rm_discriminator.core.learner.Learner` (same LearnerConfig/PPOConfig) with the
+  in-process :class:`~rm_discriminator.core.learner.Collector` over the same PixelEnvs (no ROS), timed the same way
   (torch's default threads for acting and training; switching torch.set_num_threads between collection and
   update was tried and made the updates about 2x slower here);
 - ``round trip``: sim -> policy -> sim latency: the interval between frame t and frame t+1 of one environment
@@ -113,7 +113,7 @@ def default_run(tree: Path, steps: int, out: Path) -> dict:
 
 def learner_alone(tree: Path) -> float:
     """env-steps/s of bench/learner.py of checkout ``tree`` on the default configuration and its default mode."""
-    probe = "from rm_discriminator.learner import LearnerConfig as C; print(getattr(C, 'precision', 'fp32'))"
+    probe = "from rm_discriminator.core.learner import LearnerConfig as C; print(getattr(C, 'precision', 'fp32'))"
     precision = subprocess.run(
         [sys.executable, "-c", probe], env=tree_env(tree), capture_output=True, text=True, check=True
     ).stdout.strip()
@@ -237,12 +237,12 @@ def bench_ros(args, demos: Path, tmp: Path) -> dict:
 
 def bench_inproc(args, demos: Path) -> dict:
 
-    from rm_discriminator.learner import Collector, Learner, collect_rollout
-    from rm_discriminator.node import LearnerNodeConfig, algo_configs_from
+    from rm_discriminator.core.learner import Collector, Learner, collect_rollout
+    from rm_discriminator.node.learner_node import LearnerNodeConfig, algo_configs_from
     from rm_msgs_py.runtime import set_random_seed
     from rm_sim.demos import DemoDataset
-    from rm_sim.env import PixelEnv
-    from rm_sim.envs import get_spec
+    from rm_sim.pixel_env import PixelEnv
+    from rm_sim.specs import get_spec
 
     set_random_seed(0)
     node_cfg = LearnerNodeConfig(

@@ -1,11 +1,11 @@
-"""CCDF and area under it on hand-computed examples (rm_discriminator.ccdf)."""
+"""CCDF and area under it on hand-computed examples (rm_discriminator.experiments.ccdf)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from rm_discriminator.ccdf import (
+from rm_discriminator.experiments.ccdf import (
     CCDFError,
     area_on_grid,
     area_under_ccdf,

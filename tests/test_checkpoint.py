@@ -1,4 +1,4 @@
-"""rm_discriminator.checkpoint: resume equals the uninterrupted run; atomic writes; corrupt files fail clearly."""
+"""rm_discriminator.core.checkpoint: resume equals the uninterrupted run; atomic writes; corrupt files fail clearly."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 import torch
 from test_learner import ACTION_DIM, flat_params, random_rollout, random_sampler, tiny_config, tiny_ppo
 
-from rm_discriminator.checkpoint import (
+from rm_discriminator.core.checkpoint import (
     CheckpointError,
     load_checkpoint,
     load_learner,
@@ -19,7 +19,7 @@ from rm_discriminator.checkpoint import (
     save_checkpoint,
     save_learner,
 )
-from rm_discriminator.learner import Learner
+from rm_discriminator.core.learner import Learner
 
 
 def _optim_moments(learner: Learner) -> torch.Tensor:

@@ -19,14 +19,15 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from mcap_ros2.writer import Writer as Ros2Writer
 
+from rm_discriminator.experts.record import default_demos
 from rm_msgs_py.errors import ConfigError
-from rm_sim.demos import DemoDataset, DemoError, DemoWriter, default_demos, read_demo, read_info
+from rm_sim.demos import DemoDataset, DemoError, DemoWriter, read_demo, read_info
 from rm_sim.demos.bag_layout import message_definition
 from rm_sim.demos.defaults import render_fingerprint
 from rm_sim.demos.importer import ImportConfig, import_demos
 from rm_sim.demos.record import RecordConfig, record
-from rm_sim.env import PixelEnv
-from rm_sim.envs import get_spec
+from rm_sim.pixel_env import PixelEnv
+from rm_sim.specs import get_spec
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = "InvertedPendulum-v5"  # dt = 0.04 s: 25 Hz control rate; random-policy episodes are short
@@ -231,7 +232,7 @@ def test_an_error_while_writing_leaves_nothing(tmp_path):
 def test_an_interrupted_recording_leaves_no_folder_that_looks_complete(tmp_path, ros_env, sig):
     out = tmp_path / "killed"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "rm_sim.demos", "record", "--env", ENV, "--episodes", "8", "--out", str(out),
+        [sys.executable, "-m", "rm_discriminator.experts.record", "--env", ENV, "--episodes", "8", "--out", str(out),
          "--no-progress"],
         env=ros_env, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip

@@ -1,4 +1,4 @@
-"""rm_discriminator.distributed: 2 real learner processes (gloo, env:// rendezvous) with different seeds and
+"""rm_discriminator.core.distributed: 2 real learner processes (gloo, env:// rendezvous) with different seeds and
 different data keep identical parameters through Algorithm-1 updates; one learner needs no process group."""
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ import pytest
 import torch
 from test_learner import ACTION_DIM, flat_params, random_rollout, random_sampler, tiny_config, tiny_ppo
 
-from rm_discriminator import distributed
-from rm_discriminator.learner import Learner
+from rm_discriminator.core import distributed
+from rm_discriminator.core.learner import Learner
 from rm_msgs_py.errors import ConfigError
 
 WORKER = textwrap.dedent(
@@ -25,8 +25,8 @@ WORKER = textwrap.dedent(
     import torch
     sys.path.insert(0, sys.argv[4])
     from test_learner import ACTION_DIM, flat_params, random_rollout, random_sampler, tiny_config, tiny_ppo
-    from rm_discriminator import distributed
-    from rm_discriminator.learner import Learner
+    from rm_discriminator.core import distributed
+    from rm_discriminator.core.learner import Learner
 
     rank, port, out = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
     torch.set_num_threads(1)

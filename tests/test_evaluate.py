@@ -1,4 +1,4 @@
-"""Evaluation from pixels (rm_discriminator.evaluate): an expert-like pixel policy reaches the expert's return,
+"""Evaluation from pixels (rm_discriminator.experiments.evaluate): an expert-like pixel policy reaches the expert's return,
 occlusion reaches the agent's input, a real learner checkpoint is evaluated by the CLI (JSON, mp4, record)."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rm_discriminator.evaluate import EvaluationError, evaluate_policy, make_occlusion
+from rm_discriminator.experiments.evaluate import EvaluationError, evaluate_policy, make_occlusion
 
 ENV = "InvertedPendulum-v5"
 COLS = np.arange(84.0)
@@ -76,7 +76,7 @@ def test_actor_with_wrong_action_shape_is_refused():
 
 
 def _zero_action_returns(seed: int, episodes: int) -> list[float]:
-    from rm_sim.env import PixelEnv
+    from rm_sim.pixel_env import PixelEnv
 
     out = []
     for i in range(episodes):
@@ -95,8 +95,8 @@ def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A run folder with a real learner checkpoint whose policy's mean action is 0 (its head zeroed)."""
     import torch
 
-    from rm_discriminator.checkpoint import save_learner
-    from rm_discriminator.learner import Learner, LearnerConfig
+    from rm_discriminator.core.checkpoint import save_learner
+    from rm_discriminator.core.learner import Learner, LearnerConfig
 
     learner = Learner(
         LearnerConfig(variant="baseline", k=2, device="cpu", c_max=64, total_steps=64), action_dim=1
@@ -119,7 +119,7 @@ def test_cli_evaluates_a_checkpoint_with_json_video_and_record(run_dir: Path, tm
         [
             sys.executable,
             "-m",
-            "rm_discriminator.evaluate",
+            "rm_discriminator.experiments.evaluate",
             str(run_dir),
             "--episodes",
             "3",
@@ -155,7 +155,7 @@ def test_cli_evaluates_a_checkpoint_with_json_video_and_record(run_dir: Path, tm
 
 def test_cli_errors_are_clear(run_dir: Path, tmp_path: Path):
     proc = subprocess.run(
-        [sys.executable, "-m", "rm_discriminator.evaluate", str(tmp_path / "missing")],
+        [sys.executable, "-m", "rm_discriminator.experiments.evaluate", str(tmp_path / "missing")],
         capture_output=True,
         text=True,
         timeout=120,
@@ -167,7 +167,7 @@ def test_cli_errors_are_clear(run_dir: Path, tmp_path: Path):
         [
             sys.executable,
             "-m",
-            "rm_discriminator.evaluate",
+            "rm_discriminator.experiments.evaluate",
             str(loose),
             "--episodes",
             "1",
@@ -191,7 +191,7 @@ def test_cli_errors_are_clear(run_dir: Path, tmp_path: Path):
         [
             sys.executable,
             "-m",
-            "rm_discriminator.evaluate",
+            "rm_discriminator.experiments.evaluate",
             str(run_dir),
             "--occlusion-period",
             "4",
@@ -208,8 +208,8 @@ def test_cli_errors_are_clear(run_dir: Path, tmp_path: Path):
 @pytest.fixture(scope="module")
 def relational_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A run folder with a rm-nl-nl learner checkpoint (relational policy, value and reward networks)."""
-    from rm_discriminator.checkpoint import save_learner
-    from rm_discriminator.learner import Learner, LearnerConfig
+    from rm_discriminator.core.checkpoint import save_learner
+    from rm_discriminator.core.learner import Learner, LearnerConfig
 
     learner = Learner(LearnerConfig(variant="rm-nl-nl", k=2, device="cpu", c_max=64, total_steps=64), action_dim=1)
     run = tmp_path_factory.mktemp("runs") / "InvertedPendulum-v5-rm-nl-nl-k2-s0-test"
@@ -220,7 +220,7 @@ def relational_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_attention_video_is_frame_policy_and_reward_side_by_side(relational_run: Path, tmp_path: Path):
     import cv2
 
-    from rm_discriminator.evaluate import attention_video, load_network, load_policy
+    from rm_discriminator.experiments.evaluate import attention_video, load_network, load_policy
     from rm_policy.attention import attention_maps
     from rm_policy.overlay import attention_panels, parse_query
 
@@ -246,7 +246,7 @@ def test_attention_video_is_frame_policy_and_reward_side_by_side(relational_run:
 
     out = tmp_path / "attention.mp4"
     proc = subprocess.run(
-        [sys.executable, "-m", "rm_discriminator.evaluate", str(relational_run), "--episodes", "1", "--device",
+        [sys.executable, "-m", "rm_discriminator.experiments.evaluate", str(relational_run), "--episodes", "1", "--device",
          "cpu", "--max-steps", "4", "--video", str(out), "--attention", "--video-scale", "2"],
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
@@ -259,12 +259,12 @@ def test_attention_video_is_frame_policy_and_reward_side_by_side(relational_run:
 
 def test_attention_video_errors_are_clear(run_dir: Path, tmp_path: Path):
     proc = subprocess.run(
-        [sys.executable, "-m", "rm_discriminator.evaluate", str(run_dir), "--attention"],
+        [sys.executable, "-m", "rm_discriminator.experiments.evaluate", str(run_dir), "--attention"],
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert proc.returncode == 2 and "--attention draws into the evaluation video" in proc.stderr
     proc = subprocess.run(
-        [sys.executable, "-m", "rm_discriminator.evaluate", str(run_dir), "--episodes", "1", "--max-steps", "2",
+        [sys.executable, "-m", "rm_discriminator.experiments.evaluate", str(run_dir), "--episodes", "1", "--max-steps", "2",
          "--device", "cpu", "--video", str(tmp_path / "v.mp4"), "--attention"],
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip

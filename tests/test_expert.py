@@ -1,4 +1,4 @@
-"""rm_discriminator.expert: a real PPO learning test on InvertedPendulum-v5, the shipped experts' returns, the CLI,
+"""rm_discriminator.experts.trainer: a real PPO learning test on InvertedPendulum-v5, the shipped experts' returns, the CLI,
 the safe storage format and the error texts."""
 
 from __future__ import annotations
@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 from safetensors.torch import load_file
 
-from rm_discriminator.expert import (
+from rm_discriminator.core.ppo import PPOConfig
+from rm_discriminator.experts.offset import OFFSET_EXPERT
+from rm_discriminator.experts.trainer import (
     EXPERTS_DIR,
     PPO_EXPERT_DEFAULTS,
     TARGETS,
@@ -23,8 +25,6 @@ from rm_discriminator.expert import (
     main,
     train,
 )
-from rm_discriminator.offset import OFFSET_EXPERT
-from rm_discriminator.ppo import PPOConfig
 from rm_msgs_py.errors import ConfigError
 
 SHIPPED = sorted(p.stem for p in EXPERTS_DIR.glob("*.safetensors") if p.stem != OFFSET_EXPERT)
@@ -93,7 +93,7 @@ def test_every_target_env_has_a_shipped_expert():
 def test_shipped_expert_return(env_id):
     expert = load_expert(env_id)
     meta = expert.meta
-    assert meta["env"] == env_id and meta["command"].startswith("python -m rm_discriminator.expert train")
+    assert meta["env"] == env_id and meta["command"].startswith("python -m rm_discriminator.experts.trainer train")
     assert {"seed", "steps", "wall_clock_s", "evaluation", "independent_evaluation"} <= set(meta)
     assert meta["independent_evaluation"]["episodes"] == 10
     ev = evaluate_policy(expert, env_id, episodes=TEST_EPISODES, seed=meta["independent_evaluation"]["seed"])
@@ -115,7 +115,7 @@ def test_expert_policy_single_and_batch_observations_and_bounds():
 
 def test_missing_expert_error_names_the_fix(tmp_path):
     with pytest.raises(
-        FileNotFoundError, match=r"no expert for 'Ant-v5'.*python -m rm_discriminator.expert train"
+        FileNotFoundError, match=r"no expert for 'Ant-v5'.*python -m rm_discriminator.experts.trainer train"
     ):
         load_expert("Ant-v5", tmp_path)
 
@@ -130,7 +130,7 @@ def test_shipped_files_are_safetensors_and_json_only():
 
 def test_evaluate_cli_prints_json(tmp_path):
     out = subprocess.run(
-        [sys.executable, "-m", "rm_discriminator.expert", "evaluate", "--env", "InvertedPendulum-v5"]
+        [sys.executable, "-m", "rm_discriminator.experts.trainer", "evaluate", "--env", "InvertedPendulum-v5"]
         + ["--episodes", "2", "--json"],
         capture_output=True,
         text=True,

@@ -1,6 +1,6 @@
-"""rm_discriminator.offset, the offset probe task: the shipped x*-conditioned expert holds the cart within 0.1 m
+"""rm_discriminator.experts.offset, the offset probe task: the shipped x*-conditioned expert holds the cart within 0.1 m
 of x* (the default and another x*) while the pole stands, zero actions do not, the training environment, the
-probe metric from pixels (rm_discriminator.evaluate), the camera's view of the rail, and the demos of any x*
+probe metric from pixels (rm_discriminator.experiments.evaluate), the camera's view of the rail, and the demos of any x*
 recorded by one command (and cached on first use) as an ordinary demo folder."""
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from rm_discriminator.evaluate import EvaluateConfig, EvaluationError, evaluate_policy
-from rm_discriminator.offset import (
+from rm_discriminator.experiments.evaluate import EvaluateConfig, EvaluationError, evaluate_policy
+from rm_discriminator.experts.offset import (
     BASE_ENV,
     DEFAULT_TARGET_X,
     OFFSET_EXPERT,
@@ -34,7 +34,7 @@ from rm_discriminator.offset import (
 from rm_msgs_py.errors import ConfigError
 from rm_sim.demos import DemoDataset
 from rm_sim.demos.storage import read_info
-from rm_sim.env import PixelEnv
+from rm_sim.pixel_env import PixelEnv
 
 
 @pytest.mark.parametrize("target_x", [DEFAULT_TARGET_X, -0.4])
@@ -118,7 +118,7 @@ def test_the_fixed_camera_sees_cart_and_pole_anywhere_in_the_target_range():
 def test_record_cli_makes_an_ordinary_demo_folder_for_any_x_star(tmp_path):
     out = tmp_path / "offset-m04"
     proc = subprocess.run(
-        [sys.executable, "-m", "rm_discriminator.offset", "record", "--target-x", "-0.4", "--episodes", "1"]
+        [sys.executable, "-m", "rm_discriminator.experts.offset", "record", "--target-x", "-0.4", "--episodes", "1"]
         + ["--out", str(out), "--no-progress"],
         capture_output=True,
         text=True,
@@ -132,7 +132,7 @@ def test_record_cli_makes_an_ordinary_demo_folder_for_any_x_star(tmp_path):
     stacks = DemoDataset(out, k=4).sample(8, np.random.default_rng(0))
     assert stacks.shape == (8, 4, 84, 84) and stacks.dtype == np.uint8
     bad = subprocess.run(
-        [sys.executable, "-m", "rm_discriminator.offset", "record", "--target-x", "0.8", "--out", str(out)],
+        [sys.executable, "-m", "rm_discriminator.experts.offset", "record", "--target-x", "0.8", "--out", str(out)],
         capture_output=True,
         text=True,
         timeout=600,
@@ -153,7 +153,7 @@ def test_offset_demos_are_recorded_on_first_use_then_cached(tmp_path, monkeypatc
 
 def test_evaluate_cli_prints_expert_and_zero_numbers():
     proc = subprocess.run(
-        [sys.executable, "-m", "rm_discriminator.offset", "evaluate", "--target-x", "0.5", "--episodes", "2"]
+        [sys.executable, "-m", "rm_discriminator.experts.offset", "evaluate", "--target-x", "0.5", "--episodes", "2"]
         + ["--json"],
         capture_output=True,
         text=True,

@@ -1,4 +1,4 @@
-"""rm_discriminator.gail: discriminator loss, gradient penalty (closed forms), surrogate reward at extreme logits."""
+"""rm_discriminator.core.gail: discriminator loss, gradient penalty (closed forms), surrogate reward at extreme logits."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from rm_discriminator.gail import (
+from rm_discriminator.core.gail import (
     bernoulli_entropy,
     discriminator_loss,
     gradient_penalty,

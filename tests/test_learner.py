@@ -1,4 +1,4 @@
-"""rm_discriminator.learner: Algorithm 1 on tiny rollouts, every variant and reward mode, determinism, the
+"""rm_discriminator.core.learner: Algorithm 1 on tiny rollouts, every variant and reward mode, determinism, the
 discriminator separating expert from agent stacks, and the in-process collector on real PixelEnvs."""
 
 from __future__ import annotations
@@ -10,8 +10,15 @@ import numpy as np
 import pytest
 import torch
 
-from rm_discriminator.learner import Collector, Learner, LearnerConfig, Rollout, StackSampler, collect_rollout
-from rm_discriminator.ppo import PPOConfig
+from rm_discriminator.core.learner import (
+    Collector,
+    Learner,
+    LearnerConfig,
+    Rollout,
+    StackSampler,
+    collect_rollout,
+)
+from rm_discriminator.core.ppo import PPOConfig
 from rm_msgs_py.errors import ConfigError
 from rm_policy.variants import VARIANTS
 
@@ -250,7 +257,7 @@ def test_bad_configuration_and_inputs_give_clear_errors():
 
 
 def test_collector_on_real_pixel_envs_feeds_the_learner():
-    from rm_sim.env import PixelEnv
+    from rm_sim.pixel_env import PixelEnv
 
     envs = [PixelEnv("InvertedPendulum-v5", seed=i) for i in range(3)]
     try:

@@ -1,4 +1,4 @@
-"""rm_discriminator.augment: the random shift of stacked states (shape, dtype, one shift per stack, equal to
+"""rm_discriminator.core.augment: the random shift of stacked states (shape, dtype, one shift per stack, equal to
 replicate padding + crop), and its use in the learner: off by default, its own RNG stream, bit-identical results
 when off, and a real effect on the reward network (augment reward) and on PPO (augment all)."""
 
@@ -9,9 +9,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from rm_discriminator.augment import random_shift
-from rm_discriminator.checkpoint import load_learner, save_learner
-from rm_discriminator.learner import Learner, LearnerConfig
+from rm_discriminator.core.augment import random_shift
+from rm_discriminator.core.checkpoint import load_learner, save_learner
+from rm_discriminator.core.learner import Learner, LearnerConfig
 from rm_msgs_py.config import from_dict, to_dict
 from rm_msgs_py.errors import ConfigError
 from tests.test_learner import ACTION_DIM, flat_params, random_rollout, random_sampler, tiny_config, tiny_ppo

@@ -1,4 +1,4 @@
-"""python -m rm_discriminator.rl (plain RL from pixels, in-process): a tiny run writes metrics and a checkpoint,
+"""python -m rm_discriminator.experiments.rl (plain RL from pixels, in-process): a tiny run writes metrics and a checkpoint,
 --resume continues at the same step, and a bad option fails with the valid choices."""
 
 from __future__ import annotations
@@ -7,12 +7,12 @@ import json
 import subprocess
 import sys
 
-from rm_discriminator.checkpoint import read_meta
+from rm_discriminator.core.checkpoint import read_meta
 
 
 def run_rl(*args: str, timeout: float = 400) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "rm_discriminator.rl", *args],
+        [sys.executable, "-m", "rm_discriminator.experiments.rl", *args],
         capture_output=True,
         text=True,
         timeout=timeout,
@@ -35,7 +35,7 @@ def test_tiny_rl_run_writes_metrics_and_checkpoint_and_resumes(tmp_path):
     assert meta["learner_config"]["log_std_init"] == -1.5 and meta["learner_config"]["standardize_rewards"]
     assert meta["ppo_config"]["gamma"] == 0.9 and meta["ppo_config"]["target_kl"] == 0.05
     # the evaluation command reads the step count of a plain-RL checkpoint from the learner's counter
-    from rm_discriminator.evaluate import load_policy
+    from rm_discriminator.experiments.evaluate import load_policy
 
     assert load_policy(out / "checkpoint.safetensors").global_step == 32
     proc = run_rl(*common, "--steps", "48", "--resume")
@@ -69,7 +69,7 @@ def test_ctrl_c_ends_the_run_with_a_line_that_says_how_to_resume(tmp_path):
     args = ["--env", "InvertedPendulum-v5", "--arch", "nature", "--k", "2", "--c-max", "16", "--envs", "1"]
     args += ["--device", "cpu", "--threads", "1", "--no-progress", "--steps", "100000", "--out", str(out)]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "rm_discriminator.rl", *args],
+        [sys.executable, "-m", "rm_discriminator.experiments.rl", *args],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

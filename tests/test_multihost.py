@@ -181,7 +181,7 @@ def test_multihost_flags_are_checked_before_anything_starts(tmp_path, ros_env):
 
 
 def test_torchrun_environment_stands_in_for_the_flags():
-    from rm_discriminator.multihost import torchrun_values
+    from rm_discriminator.system.multihost import torchrun_values
     from rm_msgs_py.errors import ConfigError
 
     env = {"TORCHELASTIC_RUN_ID": "x", "GROUP_RANK": "1", "WORLD_SIZE": "3", "LOCAL_WORLD_SIZE": "1",

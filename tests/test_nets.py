@@ -1,4 +1,4 @@
-"""rm_policy.nets / variants / arch_table: shapes, attention, equivariance, gradients, spectral norm, table."""
+"""rm_policy.nets / variants, the reward network, the architecture table: shapes, attention, equivariance, gradients, spectral norm, table."""
 
 from __future__ import annotations
 
@@ -12,14 +12,14 @@ import pytest
 import torch
 from torch import nn
 
+from rm_discriminator.core.reward_net import Discriminator, build_discriminator
+from rm_discriminator.experiments import arch_table
 from rm_msgs_py.errors import ConfigError
-from rm_policy import arch_table
 from rm_policy.nets import (
     Actor,
     AgentStack,
     ChannelSpacePool,
     Critic,
-    Discriminator,
     InputShapeError,
     LargeImpala,
     MLPEncoder,
@@ -33,7 +33,6 @@ from rm_policy.variants import (
     VARIANTS,
     build_actor,
     build_critic,
-    build_discriminator,
     build_encoder,
     get_variant,
 )
@@ -462,7 +461,7 @@ def test_conv_depth_counts_the_longest_chain() -> None:
 
 def test_arch_table_cli_json() -> None:
     out = subprocess.run(
-        [sys.executable, "-m", "rm_policy.arch_table", "--json"],
+        [sys.executable, "-m", "rm_discriminator.experiments.arch_table", "--json"],
         capture_output=True,
         text=True,
         check=True,

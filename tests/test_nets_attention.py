@@ -7,6 +7,7 @@ import pytest
 import torch
 from torch import nn
 
+from rm_discriminator.core.reward_net import build_discriminator
 from rm_msgs_py.errors import ConfigError
 from rm_policy.attention import attention_maps, capture_inputs, relational_blocks
 from rm_policy.nets import RelationalBlock
@@ -20,7 +21,7 @@ from rm_policy.overlay import (
     query_index,
     received_mass,
 )
-from rm_policy.variants import build_actor, build_critic, build_discriminator
+from rm_policy.variants import build_actor, build_critic
 
 JET_LOW = np.array([0, 0, 128])  # cv2.COLORMAP_JET at level 0, as RGB
 JET_HIGH = np.array([128, 0, 0])  # ... at level 255

@@ -28,8 +28,8 @@ def checkpoint(tmp_path_factory) -> Path:
     """A baseline k=2 learner checkpoint whose mean action is 5.0 whatever the frames (outside [-3, 3])."""
     import torch
 
-    from rm_discriminator.checkpoint import save_learner
-    from rm_discriminator.learner import Learner, LearnerConfig
+    from rm_discriminator.core.checkpoint import save_learner
+    from rm_discriminator.core.learner import Learner, LearnerConfig
 
     learner = Learner(LearnerConfig(variant="baseline", k=2, device="cpu", c_max=64, total_steps=64), 1)
     with torch.no_grad():

@@ -20,7 +20,7 @@ pytestmark = pytest.mark.ros
 
 
 def test_run_system_flag_reaches_the_policy_and_the_learner(tmp_path) -> None:
-    from rm_discriminator.system_config import RunConfig, compose
+    from rm_discriminator.system.config import RunConfig, compose
 
     (group,) = compose(RunConfig(env=ENV, attention_hz=2.0), tmp_path)
     assert group["policy"].attention_hz == 2.0 and group["learner"].attention_hz == 2.0

@@ -1,4 +1,4 @@
-"""rm_discriminator.ppo: GAE, losses and statistics on hand-computed numbers; the update loop's contract."""
+"""rm_discriminator.core.ppo: GAE, losses and statistics on hand-computed numbers; the update loop's contract."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from rm_discriminator.ppo import (
+from rm_discriminator.core.ppo import (
     PPO,
     PPOConfig,
     approx_kl,

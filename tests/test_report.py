@@ -1,5 +1,5 @@
 """Report generation from a synthetic runs folder: plots exist and are PNGs, the table has the right rows,
-columns and hand-computed areas (rm_discriminator.report)."""
+columns and hand-computed areas (rm_discriminator.experiments.report)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rm_discriminator.report import (
+from rm_discriminator.experiments.report import (
     ReportError,
     find_run_dirs,
     learning_curve,
@@ -57,7 +57,7 @@ def sweep(tmp_path: Path) -> Path:
 def test_report_cli_writes_plots_and_paper_table(sweep: Path, tmp_path: Path):
     out = tmp_path / "report"
     proc = subprocess.run(
-        [sys.executable, "-m", "rm_discriminator.report", str(sweep), "--out", str(out)],
+        [sys.executable, "-m", "rm_discriminator.experiments.report", str(sweep), "--out", str(out)],
         capture_output=True,
         text=True,
         timeout=300,
@@ -96,7 +96,7 @@ def test_report_cli_writes_plots_and_paper_table(sweep: Path, tmp_path: Path):
 
 
 def test_step_budget_option_truncates_the_table(sweep: Path, tmp_path: Path):
-    from rm_discriminator.report import write_summary
+    from rm_discriminator.experiments.report import write_summary
 
     runs = [load_run(d) for d in find_run_dirs([sweep])]
     summary = write_summary(runs, tmp_path / "r", step_budget=1000)
@@ -155,7 +155,7 @@ def test_cli_no_runs_is_a_clear_error(tmp_path: Path):
         [
             sys.executable,
             "-m",
-            "rm_discriminator.report",
+            "rm_discriminator.experiments.report",
             str(tmp_path / "empty"),
             "--out",
             str(tmp_path / "o"),
@@ -182,8 +182,8 @@ def test_metrics_csv_is_read_like_jsonl(tmp_path: Path):
 
 
 def test_report_draws_attention_maps_at_the_runs_checkpoints(tmp_path: Path):
-    from rm_discriminator.checkpoint import save_learner
-    from rm_discriminator.learner import Learner, LearnerConfig
+    from rm_discriminator.core.checkpoint import save_learner
+    from rm_discriminator.core.learner import Learner, LearnerConfig
 
     run = write_run(tmp_path / "runs" / "InvertedPendulum-v5-rm-nl-nl-k2-s0-x", [64, 128], [5.0, 6.0])
     (run / "run_config.yaml").write_text("env: InvertedPendulum-v5\nvariant: rm-nl-nl\nk: 2\nseed: 0\n")
@@ -195,7 +195,7 @@ def test_report_draws_attention_maps_at_the_runs_checkpoints(tmp_path: Path):
     assert baseline.is_dir()
     out = tmp_path / "report"
     proc = subprocess.run(
-        [sys.executable, "-m", "rm_discriminator.report", str(tmp_path / "runs"), "--out", str(out)],
+        [sys.executable, "-m", "rm_discriminator.experiments.report", str(tmp_path / "runs"), "--out", str(out)],
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
@@ -204,7 +204,7 @@ def test_report_draws_attention_maps_at_the_runs_checkpoints(tmp_path: Path):
     assert (out / figures[0]).read_bytes()[:8] == PNG_MAGIC
     assert f"![{figures[0]}]({figures[0]})" in (out / "summary.md").read_text()
     proc = subprocess.run(
-        [sys.executable, "-m", "rm_discriminator.report", str(tmp_path / "runs"), "--out", str(tmp_path / "r2"),
+        [sys.executable, "-m", "rm_discriminator.experiments.report", str(tmp_path / "runs"), "--out", str(tmp_path / "r2"),
          "--no-attention"],
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip

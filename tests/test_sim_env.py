@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from rm_msgs_py.errors import ConfigError
-from rm_sim.env import ActionError, EpisodeOverError, Occlusion, PixelEnv
-from rm_sim.envs import ENV_IDS, CameraSpec, get_spec, load_model
+from rm_sim.pixel_env import ActionError, EpisodeOverError, Occlusion, PixelEnv
 from rm_sim.render import RenderSettings, prepare_model, resolve_backend
+from rm_sim.specs import ENV_IDS, CameraSpec, get_spec, load_model
 
 
 def random_actions(env_id: str, n: int, seed: int) -> np.ndarray:

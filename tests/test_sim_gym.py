@@ -14,10 +14,10 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from rm_msgs_py.errors import ConfigError
-from rm_sim.env import EpisodeOverError, Occlusion, PixelEnv
-from rm_sim.envs import ENV_IDS
 from rm_sim.framestack import FrameStack
 from rm_sim.gym import GYM_IDS, NAMESPACE, ROS_ID, RosPixelEnv, SimulatorTimeoutError, gym_id
+from rm_sim.pixel_env import EpisodeOverError, Occlusion, PixelEnv
+from rm_sim.specs import ENV_IDS
 
 SAFETY_S = 60.0  # only a guard against a hung simulator on a loaded CI machine; nothing here measures time
 NORMALIZE_HINT = "we recommend using a symmetric and normalized space"  # InvertedPendulum's [-3, 3], gymnasium's own

@@ -31,9 +31,9 @@ from rm_msgs_py.convert import (
     time_to_ns,
 )
 from rm_msgs_py.topics import Topics
-from rm_sim.env import PixelEnv
-from rm_sim.envs import get_spec
 from rm_sim.node import _Stepper
+from rm_sim.pixel_env import PixelEnv
+from rm_sim.specs import get_spec
 
 pytestmark = pytest.mark.ros
 

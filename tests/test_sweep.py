@@ -1,4 +1,4 @@
-"""Sweep planning and resume (rm_discriminator.sweep) on a synthetic folder tree of run folders."""
+"""Sweep planning and resume (rm_discriminator.experiments.sweep) on a synthetic folder tree of run folders."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from rm_discriminator.sweep import (
+from rm_discriminator.experiments.sweep import (
     SweepConfig,
     parse_occlusion,
     parse_seeds,
@@ -160,7 +160,7 @@ def test_dry_run_cli_prints_the_plan(tree: Path):
         [
             sys.executable,
             "-m",
-            "rm_discriminator.sweep",
+            "rm_discriminator.experiments.sweep",
             "--variants",
             "baseline",
             "rm-nl-nl",
@@ -184,7 +184,7 @@ def test_dry_run_cli_prints_the_plan(tree: Path):
     assert "4 runs in" in proc.stdout and "2 complete, 1 to resume, 1 to start" in proc.stdout
     assert f"[partial ] {tree}/InvertedPendulum-v5/rm-nl-nl/k4/seed0 (step 512)" in proc.stdout
     bad = subprocess.run(
-        [sys.executable, "-m", "rm_discriminator.sweep", "--seeds", "x", "--dry-run"],
+        [sys.executable, "-m", "rm_discriminator.experiments.sweep", "--seeds", "x", "--dry-run"],
         capture_output=True,
         text=True,
         timeout=120,
@@ -193,7 +193,7 @@ def test_dry_run_cli_prints_the_plan(tree: Path):
 
 
 def test_execute_starts_nothing_when_every_run_is_complete(tmp_path: Path, capsys):
-    from rm_discriminator.sweep import execute
+    from rm_discriminator.experiments.sweep import execute
 
     out = tmp_path / "sweep"
     for seed in (0, 1):
@@ -204,12 +204,12 @@ def test_execute_starts_nothing_when_every_run_is_complete(tmp_path: Path, capsy
     assert rc == 0
     text = capsys.readouterr().out
     assert "2 complete, 0 to resume, 0 to start" in text and "2/2 runs complete" in text
-    assert f"python -m rm_discriminator.report {out} --out {out}/report" in text
+    assert f"python -m rm_discriminator.experiments.report {out} --out {out}/report" in text
     assert not list(out.rglob("sweep.log"))
 
 
 def test_pool_runs_real_processes_with_logs(tmp_path: Path):
-    from rm_discriminator.sweep import Pool
+    from rm_discriminator.experiments.sweep import Pool
 
     pool = Pool(2)
     code = "import sys; print('hello', sys.argv[1]); raise SystemExit(int(sys.argv[1]))"

@@ -44,7 +44,7 @@ def ray_head():
 
 
 def test_resources_follow_the_run_flags(tmp_path):
-    from rm_discriminator.sweep import SweepConfig, run_resources
+    from rm_discriminator.experiments.sweep import SweepConfig, run_resources
 
     cfg = SweepConfig(launcher="ray", cores_per_learner=3)
     assert run_resources(cfg, ["--learners", "4", "--device", "cuda"]) == {"num_cpus": 12.0, "num_gpus": 1.0}
@@ -65,7 +65,7 @@ def test_ray_sweep_resubmits_the_unfinished_run_after_an_interruption(tmp_path, 
     )  # fmt: skip
     out = tmp_path / "sweep"
     cmd = [
-        sys.executable, "-m", "rm_discriminator.sweep", "--launcher", "ray", "--ray-address", ray_head,
+        sys.executable, "-m", "rm_discriminator.experiments.sweep", "--launcher", "ray", "--ray-address", ray_head,
         "--variants", "baseline", "--envs", "InvertedPendulum-v5", "--seeds", "0..1", "--k", "4", "--demos", "4",
         "--steps", str(STEPS), "--run-config", str(run_yaml), "--out", str(out),
     ]  # fmt: skip

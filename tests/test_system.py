@@ -297,7 +297,7 @@ def rewrite_checkpoint_device(path: Path, device: str) -> None:
     """Rewrite the device field of a checkpoint's learner configuration (as if it had been made on ``device``)."""
     from safetensors.torch import load_file
 
-    from rm_discriminator.checkpoint import read_meta, save_checkpoint
+    from rm_discriminator.core.checkpoint import read_meta, save_checkpoint
 
     meta, tensors = read_meta(path), load_file(str(path))
     meta.pop("format")

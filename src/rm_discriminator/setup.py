@@ -21,7 +21,7 @@ setup(
     license="MIT",
     entry_points={
         "console_scripts": [
-            "rm_discriminator = rm_discriminator.node:main"
+            "rm_discriminator = rm_discriminator.node.learner_node:main"
         ],
     },
 )

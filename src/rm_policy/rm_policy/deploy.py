@@ -18,8 +18,8 @@
 - Action limits for a robot driver: ``clip`` to the environment's action space, and ``max_delta``, the largest
   change of each component from one published action to the next (the first action is not rate-limited).
 
-The checkpoint is a learner checkpoint or run folder, read with ``rm_discriminator.evaluate.load_policy``
-(safetensors + JSON, nothing unpickled; imported at run time, like the demo recorder's experts).
+The checkpoint is a learner checkpoint or run folder, read with ``rm_policy.trained.load_policy``
+(safetensors + JSON, nothing unpickled).
 """
 
 from __future__ import annotations
@@ -131,15 +131,12 @@ class DeployNode(_RosNode):
         from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import CompressedImage, Image, JointState
 
-        from rm_discriminator.evaluate import (  # run-time import (module docstring)
-            EvaluationError,
-            load_policy,
-        )
         from rm_msgs_py import qos
         from rm_msgs_py.runtime import resolve_device, set_random_seed
         from rm_policy.agent import Agent
         from rm_policy.framestack import FrameStack
-        from rm_sim.envs import get_spec
+        from rm_policy.trained import PolicyLoadError, load_policy
+        from rm_sim.specs import get_spec
 
         self.config = cfg = config if config is not None else from_ros_parameters(self, DeployConfig)
         set_random_seed(cfg.seed)
@@ -147,7 +144,7 @@ class DeployNode(_RosNode):
             torch.set_num_threads(cfg.torch_threads)
         try:
             policy = load_policy(cfg.checkpoint, device="cpu", env_id=cfg.env_id)
-        except (EvaluationError, ValueError) as exc:
+        except (PolicyLoadError, ValueError) as exc:
             raise ConfigError(f"invalid checkpoint {cfg.checkpoint!r}: {exc}") from None
         spec = get_spec(policy.env_id)
         self.colors, self.k, self.env_id = policy.colors, policy.k, policy.env_id

@@ -1,4 +1,4 @@
-"""Every network of Relational Mimic, in one module.
+"""The networks of the agent and their building blocks (the reward network is built from them elsewhere).
 
 Pieces (see ``README.md (Networks)`` for the architecture table and the choices made where the paper is silent):
 
@@ -8,7 +8,7 @@ Pieces (see ``README.md (Networks)`` for the architecture table and the choices 
 * ``ResidualBlock``: pre-activation bottleneck 1x1 -> 3x3 -> 1x1 plus skip.
 * ``AgentStack``: the Local (``relational=False``) and Non-Local (``relational=True``) perception stacks.
 * ``NatureCNN`` and ``LargeImpala``: the two baselines.
-* ``Discriminator``: the (self-attentive) reward network, spectrally normalised everywhere.
+The reward network (``Discriminator``) is built from these blocks in ``rm_discriminator.core.reward_net``.
 
 Initialisation (documented, used everywhere): orthogonal weights, zero biases; gain ``sqrt(2)`` for hidden
 layers (ReLU / tanh torsos), ``0.01`` for the policy-mean head (the initial policy is near-zero mean, so the
@@ -502,61 +502,6 @@ class LargeImpala(PixelEncoder):
         layers += [nn.ReLU(), nn.Flatten()]
         self.convs = nn.Sequential(*layers)
         self._add_dense_head(features)
-
-
-class Discriminator(nn.Module):
-    """The reward network D_omega (paper, reward table): stacked state ``s^k_{t+1}`` -> one logit.
-
-    x/255 -> 5 x [Conv 4x4 s2 p1 + leaky ReLU 0.1] (84 -> 42 -> 21 -> 10 -> 5 -> 2) with a RelationalBlock after
-    the 3rd and after the 4th conv (``relational=True``; none for the Baseline) -> FC ``features`` + LayerNorm
-    (no affine: every parameterised layer is spectrally normalised) + leaky ReLU -> Linear -> 1 logit.
-    Spectral normalisation on every conv, every relational-block conv and both dense layers. ``forward``
-    returns ``logits_expert_is_high`` ``(B,)``: D = sigmoid(logit) is the probability the input is expert.
-    The paper gives no widths; ``channels`` defaults to (16, 32, 64, 128, 128) (README.md (Networks)).
-    """
-
-    def __init__(
-        self,
-        in_channels: int,
-        relational: bool = True,
-        channels: Sequence[int] = (16, 32, 64, 128, 128),
-        features: int = 256,
-        spectral_norm: bool = True,
-    ):
-        super().__init__()
-        channels = tuple(int(c) for c in channels)
-        if in_channels < 1:
-            raise ConfigError(f"Discriminator: in_channels={in_channels} must be >= 1 (#colors x k)")
-        if len(channels) != 5 or min(channels) < 2:
-            raise ConfigError(f"Discriminator: channels={channels} must be 5 widths >= 2 (one per 4x4 conv)")
-        self.in_channels, self.relational = in_channels, relational
-        gain = math.sqrt(2.0 / (1.0 + LEAKY_SLOPE**2))
-        layers: list[nn.Module] = []
-        width = in_channels
-        for i, c in enumerate(channels):
-            layers += [
-                maybe_sn(ortho_init(nn.Conv2d(width, c, 4, stride=2, padding=1), gain), spectral_norm),
-                nn.LeakyReLU(LEAKY_SLOPE),
-            ]
-            if relational and i in (2, 3):
-                # the gradient penalty differentiates the reward network's input gradient: explicit softmax
-                layers.append(RelationalBlock(c, spectral_norm=spectral_norm, fused=False))
-            width = c
-        layers.append(nn.Flatten())
-        self.convs = nn.Sequential(*layers)
-        flat = dry_out_shape(self.convs, in_channels).numel()
-        self.fc = nn.Sequential(
-            maybe_sn(ortho_init(nn.Linear(flat, features), gain), spectral_norm),
-            nn.LayerNorm(features, elementwise_affine=False),
-            nn.LeakyReLU(LEAKY_SLOPE),
-        )
-        self.logit = maybe_sn(ortho_init(nn.Linear(features, 1), VALUE_GAIN), spectral_norm)
-        self.flat_dim, self.out_dim = flat, 1
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """``(B, C*k, 84, 84)`` in [0, 255] -> ``logits_expert_is_high (B,)`` float32."""
-        check_pixels(x, self.in_channels, type(self).__name__)
-        return self.logit(self.fc(self.convs(scale_pixels(x)))).float().squeeze(-1)
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -85,7 +85,7 @@ class PolicyNodeConfig:
 
     def __post_init__(self) -> None:
         from rm_policy.variants import get_variant
-        from rm_sim.envs import check_env_id
+        from rm_sim.specs import check_env_id
 
         check_range("worker", self.worker, 0)
         check_env_id(self.env_id)
@@ -141,7 +141,7 @@ class PolicyNode(_RosNode):
         from rm_msgs_py.topics import Topics
         from rm_policy.agent import Agent
         from rm_policy.framestack import FrameStack
-        from rm_sim.envs import get_spec
+        from rm_sim.specs import get_spec
 
         self.config = cfg = config if config is not None else from_ros_parameters(self, PolicyNodeConfig)
         set_random_seed(cfg.seed)

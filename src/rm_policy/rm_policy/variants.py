@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from torch import nn
 
 from rm_msgs_py.errors import ConfigError
-from rm_policy.nets import Actor, AgentStack, Critic, Discriminator, LargeImpala, NatureCNN
+from rm_policy.nets import Actor, AgentStack, Critic, LargeImpala, NatureCNN
 
 
 @dataclass(frozen=True)
@@ -124,8 +124,3 @@ def build_actor(
 def build_critic(name: str, in_channels: int) -> Critic:
     """Value network (its own stack) for variant or architecture ``name`` (variants read ``value``)."""
     return Critic(build_encoder(_arch_for(name, "value"), in_channels))
-
-
-def build_discriminator(variant: str, in_channels: int, spectral_norm: bool = True) -> Discriminator:
-    """Reward network of ``variant``: relational blocks after the 3rd and 4th conv iff ``reward``."""
-    return Discriminator(in_channels, relational=get_variant(variant).reward, spectral_norm=spectral_norm)

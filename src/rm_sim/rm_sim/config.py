@@ -6,9 +6,9 @@ from dataclasses import dataclass
 
 from rm_msgs_py.config import check_choice, check_range
 from rm_msgs_py.runtime import EXECUTORS
-from rm_sim.env import Occlusion
-from rm_sim.envs import check_env_id
+from rm_sim.pixel_env import Occlusion
 from rm_sim.render import BACKENDS, COLORS
+from rm_sim.specs import check_env_id
 
 BACKEND_CHOICES = ("auto", *BACKENDS)
 

@@ -1,6 +1,6 @@
 """The gymnasium face: the pixel environments, and a running simulator node, as ``gymnasium.Env`` s.
 
-``import rm_sim.gym`` registers one id per task of :data:`rm_sim.envs.ENV_IDS` (``Hopper-v5`` ->
+``import rm_sim.gym`` registers one id per task of :data:`rm_sim.specs.ENV_IDS` (``Hopper-v5`` ->
 ``RelationalMimic/Hopper-pixels-v5``), plus ``RelationalMimic/Ros-pixels-v0`` for :class:`RosPixelEnv`::
 
     import gymnasium, rm_sim.gym
@@ -10,7 +10,7 @@
 
 gymnasium 1.x has no plugin entry points (1.0 removed them); its ``"module:id"`` form imports this module.
 
-:class:`PixelGymEnv` is a thin layer over :class:`rm_sim.env.PixelEnv` (task, reward, termination, time limit,
+:class:`PixelGymEnv` is a thin layer over :class:`rm_sim.pixel_env.PixelEnv` (task, reward, termination, time limit,
 seeding, rendering) and :class:`rm_sim.framestack.FrameStack` (the stacks, padded with the first frame at an
 episode start). :class:`RosPixelEnv` drives environment ``env_index`` of a simulator node over its topics, in
 lockstep by step tag, stacking the frames with the same ``FrameStack``: a gymnasium agent acts in the running
@@ -31,10 +31,10 @@ from gymnasium import spaces
 
 from rm_msgs_py.config import check_choice, check_range
 from rm_msgs_py.errors import ConfigError
-from rm_sim.env import EpisodeOverError, Occlusion, PixelEnv, check_action
-from rm_sim.envs import ENV_IDS, EnvSpec, check_env_id, get_spec, task_class
 from rm_sim.framestack import FrameStack
+from rm_sim.pixel_env import EpisodeOverError, Occlusion, PixelEnv, check_action
 from rm_sim.render import BACKENDS, COLORS
+from rm_sim.specs import ENV_IDS, EnvSpec, check_env_id, get_spec, task_class
 
 __all__ = [
     "GYM_IDS",
@@ -60,7 +60,7 @@ def gym_id(env_id: str) -> str:
 
 
 GYM_IDS: dict[str, str] = {gym_id(e): e for e in ENV_IDS}
-"""Registered id -> task id (rm_sim.envs.ENV_IDS)."""
+"""Registered id -> task id (rm_sim.specs.ENV_IDS)."""
 ROS_ID = f"{NAMESPACE}/Ros-pixels-v0"
 """Registered id of :class:`RosPixelEnv` (``gymnasium.make(ROS_ID, worker=0, env_index=0, env=...)``)."""
 
@@ -75,7 +75,7 @@ def _check_occlusion(value: Any) -> Occlusion | None:
             raise ConfigError(f"invalid occlusion keys {unknown}: expected some of {', '.join(names)}")
         return Occlusion(**value)
     raise ConfigError(
-        f"invalid occlusion {value!r}: expected None, an rm_sim.env.Occlusion or a dict of its fields "
+        f"invalid occlusion {value!r}: expected None, an rm_sim.pixel_env.Occlusion or a dict of its fields "
         "(period, duration, size, value, top, left)"
     )
 
@@ -89,7 +89,7 @@ class PixelGymConfig:
     colors: int = 1
     """Channels per frame: 1 = grayscale (ITU-R 601 luma), 3 = RGB."""
     occlusion: Occlusion | None = None
-    """Robustness study: an rm_sim.env.Occlusion (or a dict of its fields) painted on the frames; None = none."""
+    """Robustness study: an rm_sim.pixel_env.Occlusion (or a dict of its fields) painted on the frames; None = none."""
     size: int = 84
     """Frame height and width in pixels."""
     render_mode: str | None = None
@@ -155,7 +155,7 @@ class _StackedPixels(gymnasium.Env):
 
     def _setup(self, spec: EnvSpec, k: int, colors: int, size: int, render_mode: str | None) -> None:
         self.task_spec = spec
-        """The task's rm_sim.envs.EnvSpec."""
+        """The task's rm_sim.specs.EnvSpec."""
         self.render_mode = render_mode
         self.metadata = {**type(self).metadata, "render_fps": 1.0 / spec.dt}
         self._stack = FrameStack(1, k, (colors, size, size))

@@ -33,7 +33,7 @@ import mujoco
 import numpy as np
 
 from rm_msgs_py.errors import ConfigError
-from rm_sim.envs import CameraSpec
+from rm_sim.specs import CameraSpec
 
 BACKENDS = ("egl", "osmesa")
 """Headless OpenGL backends: 'egl' (default; a GPU if the driver has one, else Mesa llvmpipe) or 'osmesa'."""

@@ -27,7 +27,7 @@ from rm_msgs_py.convert import ActionTag, action_to_msg, parse_frame_tag, time_t
 from rm_msgs_py.errors import ConfigError
 from rm_msgs_py.runtime import EXECUTORS, request_stop, run_node
 from rm_msgs_py.topics import Topics
-from rm_sim.envs import check_env_id, get_spec
+from rm_sim.specs import check_env_id, get_spec
 
 ACTIONS = ("zeros", "random", "high")
 

@@ -1,11 +1,13 @@
 """``python -m rm_sim.demos record|import|info``: the demonstrations command line.
 
-    python -m rm_sim.demos record --env Hopper-v5 --episodes 8 --out demos/hopper
+    python -m rm_sim.demos record --env Hopper-v5 --episodes 8 --out demos/random --expert random
     python -m rm_sim.demos import camera_bag/ clip.mp4 demos/mine --env Hopper-v5 [--topic /cam/image_raw]
     python -m rm_sim.demos info demos/hopper [--json]
 
 Each sub-command's flags come from its config dataclass (``--help`` lists them with their docstrings;
 ``--config FILE.yaml`` supplies values). Bad input ends with one line ``error: ...`` and exit status 2.
+Recording with an expert (the shipped one, a trained one) is ``python -m rm_discriminator.experts.record`` with
+the same flags: the experts live in rm_discriminator.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
-"""Default demonstrations that just work: made from the shipped expert on first use, then cached.
+"""Where the default demonstrations are cached, and the lock that makes them once.
 
-``default_demos(env_id, colors)`` returns ``$RM_CACHE_DIR/demos/<env_id>-c<colors>-e8-s0-r<render>``
+``rm_discriminator.experts.record.default_demos(env_id, colors)`` (it needs the shipped expert) returns ``$RM_CACHE_DIR/demos/<env_id>-c<colors>-e8-s0-r<render>``
 (``RM_CACHE_DIR`` defaults to ``~/.cache/relational_mimic``; ``<render>`` is a fingerprint of the camera and the
 default render settings, so demos cached before a rendering change are not reused), recording it first with the
 shipped expert (8 episodes, seed 0) when it is missing. A file lock makes concurrent callers (several learners
@@ -35,8 +35,8 @@ def cache_root() -> Path:
 
 def render_fingerprint(env_id: str) -> str:
     """8 hex digits naming how ``env_id``'s frames are rendered by default (camera, markers, render settings)."""
-    from rm_sim.envs import get_spec
     from rm_sim.render import RenderSettings
+    from rm_sim.specs import get_spec
 
     spec = get_spec(env_id)
     what = {
@@ -52,23 +52,6 @@ def default_demos_path(env_id: str, colors: int = 1) -> Path:
     """Where the default demos of ``env_id`` live (whether or not they exist yet)."""
     name = f"{env_id}-c{colors}-e{DEFAULT_EPISODES}-s{DEFAULT_SEED}-r{render_fingerprint(env_id)}"
     return cache_root() / "demos" / name
-
-
-def default_demos(env_id: str, colors: int = 1, *, progress: bool = False) -> Path:
-    """The default demo folder of ``env_id``; records it from the shipped expert if it is missing."""
-    from rm_sim.demos.record import RecordConfig, record
-
-    path = default_demos_path(env_id, colors)
-    cfg = RecordConfig(
-        env=env_id,
-        out=str(path),
-        episodes=DEFAULT_EPISODES,
-        seed=DEFAULT_SEED,
-        colors=colors,
-        expert="shipped",
-        progress=progress,
-    )  # validates env_id/colors before anything is made
-    return cached_demos(path, lambda: record(cfg))
 
 
 def cached_demos(path: Path, make: Callable[[], object]) -> Path:

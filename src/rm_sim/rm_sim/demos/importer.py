@@ -78,7 +78,7 @@ class ImportConfig:
     """Show a progress bar on stderr."""
 
     def __post_init__(self) -> None:
-        from rm_sim.envs import check_env_id
+        from rm_sim.specs import check_env_id
 
         if not self.sources:
             raise ConfigError(
@@ -390,7 +390,7 @@ def read_source(path: Path, cfg: ImportConfig) -> SourceEpisodes:
 
 def import_demos(cfg: ImportConfig) -> DemoInfo:
     """Read and convert every source, match the frame rate, then write the demo folder ``cfg.out``."""
-    from rm_sim.envs import get_spec
+    from rm_sim.specs import get_spec
 
     spec = get_spec(cfg.env)
     control_hz = 1.0 / spec.dt

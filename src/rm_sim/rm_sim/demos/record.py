@@ -1,6 +1,10 @@
-"""``python -m rm_sim.demos record``: run an expert in its environment and save what the agent would see.
+"""Demonstration recording: run a policy in its environment and save what the agent would see.
 
-Every visited state is rendered by :class:`rm_sim.env.PixelEnv` exactly as the simulator node renders it for the
+``python -m rm_sim.demos record --expert random`` records uniform random actions; the experts (the shipped ones,
+trained ones, the offset probe's) live in rm_discriminator, which records with them through :func:`record`
+(``python -m rm_discriminator.experts.record``).
+
+Every visited state is rendered by :class:`rm_sim.pixel_env.PixelEnv` exactly as the simulator node renders it for the
 agent (same renderer, same default render settings, same camera, 84x84, grayscale or RGB), one frame per
 environment step: the reset frame ``t = 0`` and one frame after each step, the last one tagged ``terminated`` or
 ``truncated``. Episode i is reset with seed ``seed + i``; the ``random`` expert draws uniform actions from
@@ -53,7 +57,7 @@ class RecordConfig:
     """Show a progress bar on stderr."""
 
     def __post_init__(self) -> None:
-        from rm_sim.envs import check_env_id
+        from rm_sim.specs import check_env_id
 
         check_env_id(self.env)
         if not self.out:
@@ -74,23 +78,14 @@ class RecordConfig:
         return None if self.backend == "auto" else self.backend
 
 
-def make_policy(
-    expert: str, env: Any, rng: np.random.Generator
-) -> tuple[Callable[[np.ndarray], np.ndarray], dict]:
-    """(policy(proprio_obs) -> action, description) for ``expert`` ('shipped', 'random' or a folder)."""
-    spec = env.spec
-    if expert == "random":
-        low, high = np.asarray(spec.action_low), np.asarray(spec.action_high)
-        return (lambda _obs: rng.uniform(low, high)), {"expert": "random"}
-    from rm_discriminator.expert import load_expert  # lazily: rm_sim must not import rm_discriminator eagerly
+EXPERT_COMMAND = "python -m rm_discriminator.experts.record"
+"""Records with an expert (the shipped one or a trained folder): the experts live in rm_discriminator."""
 
-    directory = None if expert == "shipped" else expert
-    try:
-        policy = load_expert(spec.env_id, directory)
-    except FileNotFoundError as exc:
-        raise DemoError(str(exc)) from None
-    meta = {k: v for k, v in policy.meta.items() if isinstance(v, str | int | float | bool)}
-    return policy, {"expert": expert, "expert_meta": meta}
+
+def random_policy(env: Any, rng: np.random.Generator) -> Callable[[np.ndarray], np.ndarray]:
+    """policy(proprio_obs) -> uniform random action within the environment's bounds, drawn from ``rng``."""
+    low, high = np.asarray(env.spec.action_low), np.asarray(env.spec.action_high)
+    return lambda _obs: rng.uniform(low, high)
 
 
 def render_description(env: Any) -> dict[str, Any]:
@@ -119,17 +114,22 @@ def record(
 ) -> DemoInfo:
     """Record ``cfg.episodes`` episodes of the expert into ``cfg.out``; returns the demo's description.
 
-    ``policy(proprio_obs) -> action`` records that policy instead of ``cfg.expert`` (a caller that owns the
-    policy, e.g. the offset probe's x*-conditioned expert in rm_discriminator, passes it in); ``who`` then
-    describes it in the demo's source metadata."""
+    ``policy(proprio_obs) -> action`` records that policy (the caller that owns it, ``rm_discriminator.experts``,
+    passes the shipped, a trained or the offset probe's expert in); ``who`` then describes it in the demo's source
+    metadata. Without ``policy`` only ``cfg.expert == 'random'`` is recorded here."""
     from tqdm import tqdm
 
-    from rm_sim.env import PixelEnv
+    from rm_sim.pixel_env import PixelEnv
 
     rng = set_random_seed(cfg.seed)
     with PixelEnv(cfg.env, seed=cfg.seed, colors=cfg.colors, backend=cfg.render_backend) as env:
         if policy is None:
-            policy, who = make_policy(cfg.expert, env, rng)
+            if cfg.expert != "random":
+                raise DemoError(
+                    f"expert {cfg.expert!r} needs the experts of rm_discriminator: record with `{EXPERT_COMMAND} "
+                    f"--env {cfg.env} --out {cfg.out} --expert {cfg.expert}` (same flags); here only --expert random"
+                )
+            policy, who = random_policy(env, rng), {"expert": "random"}
         source = {"kind": "record", "seed": cfg.seed, **(who or {"expert": "given policy"})}
         writer = DemoWriter(
             cfg.out,

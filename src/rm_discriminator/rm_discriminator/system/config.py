@@ -3,7 +3,7 @@
 The source of truth for every default and help text is the node's own dataclass:
 
 - ``rm_sim.config.SimConfig`` (simulator), ``rm_policy.node.PolicyNodeConfig`` (policy),
-  ``rm_discriminator.node.LearnerNodeConfig`` (learner/discriminator node);
+  ``rm_discriminator.node.learner_node.LearnerNodeConfig`` (learner/discriminator node);
 - :class:`RunConfig` (below) holds only what the user chooses for the run as a whole (environment, variant,
   k, demonstrations, budget, seed, ...) and the orchestrator's own settings (supervision, output folder).
 
@@ -37,14 +37,14 @@ DEVICES = ("auto", "cpu", "cuda")
 NODE_SECTIONS = ("sim", "policy", "learner")
 """The per-node sections a ``--config`` YAML file may contain, besides RunConfig's own keys."""
 ALGO_SECTIONS = ("algo", "ppo")
-"""Sections for the learner's algorithm: ``algo:`` = rm_discriminator.learner.LearnerConfig keys, ``ppo:`` =
-rm_discriminator.ppo.PPOConfig keys (written to ``params/algo.yaml``, the learner node's ``algo_file``)."""
+"""Sections for the learner's algorithm: ``algo:`` = rm_discriminator.core.learner.LearnerConfig keys, ``ppo:`` =
+rm_discriminator.core.ppo.PPOConfig keys (written to ``params/algo.yaml``, the learner node's ``algo_file``)."""
 SECTIONS = NODE_SECTIONS + ALGO_SECTIONS
 
 NODE_CONFIGS = {
     "sim": ("rm_sim.config", "SimConfig"),
     "policy": ("rm_policy.node", "PolicyNodeConfig"),
-    "learner": ("rm_discriminator.node", "LearnerNodeConfig"),
+    "learner": ("rm_discriminator.node.learner_node", "LearnerNodeConfig"),
 }
 """Node -> (module, dataclass) of its configuration (the node's source of truth)."""
 
@@ -143,7 +143,7 @@ class RunConfig:
         check_range("collective_timeout_s", self.collective_timeout_s, 1.0)
         check_choice("ros_discovery", self.ros_discovery, ("localhost", "subnet"))
         if self.nnodes > 1:
-            from rm_discriminator.multihost import is_loopback
+            from rm_discriminator.system.multihost import is_loopback
 
             if not self.master_addr or is_loopback(self.master_addr):
                 raise ConfigError(
@@ -259,7 +259,7 @@ def compose(
                 values.setdefault("algo_file", str(algo_file_path(run_dir)))
             group[node] = from_dict(cls, values, source=f"the {node} configuration")
         if has_algo:
-            from rm_discriminator.node import algo_configs_from
+            from rm_discriminator.node.learner_node import algo_configs_from
 
             algo_configs_from(group["learner"], sections.get("algo") or {}, sections.get("ppo") or {})
         workers.append(group)
@@ -283,7 +283,7 @@ def algo_yaml(sections: Mapping[str, Mapping[str, Any]]) -> str:
 def _check_env_and_variant(run: RunConfig) -> None:
     """Check env and variant against the simulator's and the networks' own registries."""
     try:
-        envs_mod = importlib.import_module("rm_sim.envs")
+        envs_mod = importlib.import_module("rm_sim.specs")
     except ImportError:
         envs_mod = None
     if envs_mod is not None:

@@ -1,4 +1,4 @@
-"""Assembles on-policy transitions from the frame and action streams into :class:`~rm_discriminator.learner.Rollout`s.
+"""Assembles on-policy transitions from the frame and action streams into :class:`~rm_discriminator.core.learner.Rollout`s.
 
 Inputs (from the learner node's callbacks, in any interleaving of the two topics):
 
@@ -270,7 +270,7 @@ class RolloutBuffer:
 
     def pop_rollout(self):
         """The next Rollout (T = steps_per_env per env), gathered from the ring; None when not ready."""
-        from rm_discriminator.learner import Rollout
+        from rm_discriminator.core.learner import Rollout
 
         if not self.ready:
             return None

@@ -1,6 +1,7 @@
 """Checkpoints of the whole learner state: written atomically, loaded without unpickling.
 
-One checkpoint is ONE safetensors file: every tensor (policy, value and reward networks with their spectral-norm
+The file itself (save / read / load, format tag, atomic replace) is ``rm_msgs_py.run_folder``'s; this module maps
+a :class:`~rm_discriminator.core.learner.Learner` onto it. One checkpoint is ONE safetensors file: every tensor (policy, value and reward networks with their spectral-norm
 vectors, optimiser moments, torch RNG states) as a safetensors tensor, and everything else (configuration,
 counters, optimiser hyperparameters, Python / NumPy RNG states, caller's extra state such as normalisation
 statistics) as JSON in the file's header metadata under the key ``rm_checkpoint``. One file means one
@@ -14,20 +15,21 @@ the JSON part without reading the tensors.
 
 from __future__ import annotations
 
-import json
-import os
 import random
-import struct
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
 
 from rm_msgs_py.config import from_dict, to_dict
+from rm_msgs_py.run_folder import CHECKPOINT_FORMAT as FORMAT
+from rm_msgs_py.run_folder import (
+    CheckpointError,
+    load_checkpoint,
+    read_meta,
+    save_checkpoint,
+)
 from rm_policy.loading import StateDictMismatch, check_state_dict
 
 __all__ = [
@@ -42,91 +44,6 @@ __all__ = [
     "save_checkpoint",
     "save_learner",
 ]
-
-FORMAT = "relational-mimic-learner/1"
-"""Format tag stored in every checkpoint; a file with another tag is refused."""
-META_KEY = "rm_checkpoint"
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that cannot be read or does not fit the learner it is loaded into."""
-
-
-# ------------------------------------------------------------------------------------------------ raw file
-
-
-def save_checkpoint(path: str | Path, tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> Path:
-    """Write ``tensors`` + JSON-serialisable ``meta`` to ``path`` atomically; returns the path."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    flat = {k: v.detach().to("cpu").contiguous() for k, v in tensors.items()}
-    header = {META_KEY: json.dumps({"format": FORMAT, **meta}, sort_keys=True)}
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        save_file(flat, tmp, metadata=header)
-        with open(tmp, "rb+") as f:
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    try:
-        dir_fd = os.open(path.parent, os.O_RDONLY)
-    except OSError:
-        return path
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
-    return path
-
-
-def read_meta(path: str | Path) -> dict[str, Any]:
-    """The JSON part of the checkpoint at ``path`` (reads only the header)."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint {path} does not exist: expected a file written by save_learner")
-    size = path.stat().st_size
-    try:
-        with open(path, "rb") as f:
-            raw = f.read(8)
-            if len(raw) < 8:
-                raise ValueError(f"only {size} bytes, shorter than the 8-byte safetensors header length")
-            (n,) = struct.unpack("<Q", raw)
-            if n > size - 8:
-                raise ValueError(f"header of {n} bytes announced but the file has {size} bytes")
-            header = json.loads(f.read(n))
-        meta = json.loads(header["__metadata__"][META_KEY])
-    except (ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
-        raise CheckpointError(
-            f"checkpoint {path} is corrupt or truncated ({exc}); expected a safetensors file written by "
-            "save_learner: use an older checkpoint or start a new run"
-        ) from None
-    if meta.get("format") != FORMAT:
-        raise CheckpointError(
-            f"checkpoint {path} has format {meta.get('format')!r}; expected {FORMAT!r} (written by this version "
-            "of rm_discriminator.checkpoint)"
-        )
-    return meta
-
-
-def load_checkpoint(
-    path: str | Path, device: torch.device | str = "cpu"
-) -> tuple[dict[str, torch.Tensor], dict]:
-    """``(tensors, meta)`` of the checkpoint at ``path``; :class:`CheckpointError` if it is unreadable."""
-    path = Path(path)
-    meta = read_meta(path)
-    try:
-        tensors = load_file(str(path), device=str(device))
-    except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
-        raise CheckpointError(
-            f"checkpoint {path} is corrupt or truncated ({exc}); expected a safetensors file written by "
-            "save_learner: use an older checkpoint or start a new run"
-        ) from None
-    return tensors, meta
-
 
 # ------------------------------------------------------------------------------------------------ pieces
 
@@ -235,7 +152,7 @@ def _check_rng_state(tensors: dict[str, torch.Tensor], meta: dict) -> None:
 
 
 def save_learner(path: str | Path, learner, extra: dict[str, Any] | None = None) -> Path:
-    """Checkpoint everything of a :class:`~rm_discriminator.learner.Learner` (+ JSON ``extra``) to ``path``."""
+    """Checkpoint everything of a :class:`~rm_discriminator.core.learner.Learner` (+ JSON ``extra``) to ``path``."""
     tensors: dict[str, torch.Tensor] = {}
     meta: dict[str, Any] = {
         "learner_config": to_dict(learner.config),
@@ -272,7 +189,7 @@ def restore_learner(path: str | Path, learner) -> dict[str, Any]:
     whatever device it was built for: a checkpoint written on a GPU loads on a CPU-only machine and the other way
     round (the checkpoint's own ``device`` field is not used)."""
     tensors, meta = load_checkpoint(path, device="cpu")  # map_location: CPU, then onto the learner's device
-    from rm_discriminator.learner import LearnerConfig
+    from rm_discriminator.core.learner import LearnerConfig
 
     saved = from_dict(LearnerConfig, meta["learner_config"], source=str(path))
     for key in ("variant", "arch", "reward_mode", "k", "colors", "disc_spectral_norm"):
@@ -320,12 +237,12 @@ def restore_learner(path: str | Path, learner) -> dict[str, Any]:
 
 
 def load_learner(path: str | Path, device: str | None = None, group=None):
-    """A new :class:`~rm_discriminator.learner.Learner` built from the checkpoint's configuration and state.
+    """A new :class:`~rm_discriminator.core.learner.Learner` built from the checkpoint's configuration and state.
 
     ``device`` overrides the saved device (e.g. resume a GPU run on CPU). Returns ``(learner, extra)``.
     """
-    from rm_discriminator.learner import Learner, LearnerConfig
-    from rm_discriminator.ppo import PPOConfig
+    from rm_discriminator.core.learner import Learner, LearnerConfig
+    from rm_discriminator.core.ppo import PPOConfig
 
     meta = read_meta(path)
     values = dict(meta["learner_config"])

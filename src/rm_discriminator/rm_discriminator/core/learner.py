@@ -11,7 +11,7 @@ policy and an expert sampler over the video demonstrations:
         r_t <- softplus(logit_omega(s^k_{t+1})) = -log(1 - D_omega(s^k_{t+1}))  for every transition of C
         advantages, returns <- GAE(r, V(s_t), V(s_{t+1}), terminated, truncated)
         for g in 1..g_max:   # policy and value
-            PPO minibatch update of theta, phi (rm_discriminator.ppo)
+            PPO minibatch update of theta, phi (rm_discriminator.core.ppo)
 
 The paper's Algorithm 1 writes the reward into ``C`` at collection time; here it is recomputed from the current
 discriminator after each round of D updates (the same ``r_omega(s^k_{t+1})`` with a fresher omega, and the
@@ -37,15 +37,16 @@ import numpy as np
 import torch
 from torch.nn.utils import parametrize
 
-from rm_discriminator import distributed
-from rm_discriminator.augment import AUGMENT_CHOICES, random_shift
-from rm_discriminator.gail import discriminator_loss, gradient_penalty, reward_stats, surrogate_reward
-from rm_discriminator.ppo import PPO, PPOConfig, compute_gae, normalize
+from rm_discriminator.core import distributed
+from rm_discriminator.core.augment import AUGMENT_CHOICES, random_shift
+from rm_discriminator.core.gail import discriminator_loss, gradient_penalty, reward_stats, surrogate_reward
+from rm_discriminator.core.ppo import PPO, PPOConfig, compute_gae, normalize
+from rm_discriminator.core.reward_net import build_discriminator
 from rm_msgs_py.config import check_choice
 from rm_msgs_py.errors import ConfigError
 from rm_msgs_py.runtime import resolve_device
 from rm_policy.nets import PRECISIONS, autocast_context, configure_speed, resolve_precision
-from rm_policy.variants import ARCHS, VARIANTS, build_actor, build_critic, build_discriminator
+from rm_policy.variants import ARCHS, VARIANTS, build_actor, build_critic
 
 __all__ = [
     "REWARD_MODES",
@@ -66,7 +67,7 @@ reward (survival-bias control)."""
 @dataclass
 class LearnerConfig:
     """Algorithm 1's hyperparameters and the learner's networks. PPO's own hyperparameters are a separate
-    :class:`~rm_discriminator.ppo.PPOConfig` (its ``update_epochs`` / ``num_minibatch_updates`` are replaced here
+    :class:`~rm_discriminator.core.ppo.PPOConfig` (its ``update_epochs`` / ``num_minibatch_updates`` are replaced here
     by ``t_max`` rounds of ``g_max`` minibatch updates)."""
 
     variant: str = "rm-nl-nl"
@@ -141,7 +142,7 @@ class LearnerConfig:
     seed: int = 0
     """Seed of the networks' initialisation and of the learner's minibatch / interpolation / action RNGs."""
     augment: str = "none"
-    """Random-shift augmentation (beyond the paper; rm_discriminator.augment): none; reward = the reward
+    """Random-shift augmentation (beyond the paper; rm_discriminator.core.augment): none; reward = the reward
     network's inputs (agent and expert stacks, before the gradient penalty); all = also PPO's minibatches."""
 
     def __post_init__(self) -> None:
@@ -421,7 +422,7 @@ class Learner:
         return {k: v.detach().to("cpu").contiguous().clone() for k, v in self.actor.state_dict().items()}
 
     def augment(self, stacks: torch.Tensor) -> torch.Tensor:
-        """``rm_discriminator.augment.random_shift`` of ``(B, C*k, 84, 84)`` stacks, from the augment stream."""
+        """``rm_discriminator.core.augment.random_shift`` of ``(B, C*k, 84, 84)`` stacks, from the augment stream."""
         return random_shift(stacks, self.augment_generator)
 
     # ---------------------------------------------------------------------------------------- no-grad passes
@@ -654,11 +655,11 @@ class EpisodeRecord:
 
 @dataclass
 class Collector:
-    """Drives N :class:`rm_sim.env.PixelEnv` in-process (no ROS) with reset-aware frame stacks
+    """Drives N :class:`rm_sim.pixel_env.PixelEnv` in-process (no ROS) with reset-aware frame stacks
     (:class:`rm_policy.framestack.FrameStack`) and gathers :class:`Rollout` s; episodes continue across calls."""
 
     envs: Sequence
-    """The environments (``rm_sim.env.PixelEnv`` with render=True), all of the same env id and colours."""
+    """The environments (``rm_sim.pixel_env.PixelEnv`` with render=True), all of the same env id and colours."""
     k: int
     """Frames per stacked state."""
     seed: int = 0
@@ -670,7 +671,7 @@ class Collector:
         from rm_policy.framestack import FrameStack
 
         if len(self.envs) == 0:
-            raise ValueError("Collector: no environments; pass a list of rm_sim.env.PixelEnv")
+            raise ValueError("Collector: no environments; pass a list of rm_sim.pixel_env.PixelEnv")
         first = [env.reset(seed=self.seed + e)[0] for e, env in enumerate(self.envs)]
         if first[0] is None:
             raise ValueError("Collector: the environments were made with render=False; pixels are needed")

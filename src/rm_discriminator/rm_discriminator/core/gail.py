@@ -1,5 +1,5 @@
 """Adversarial reward learning from state-only video: the discriminator's loss, its gradient penalty, and the
-surrogate reward (pure functions; the Algorithm-1 loop that calls them is :mod:`rm_discriminator.learner`).
+surrogate reward (pure functions; the Algorithm-1 loop that calls them is :mod:`rm_discriminator.core.learner`).
 
 Sign conventions (DEVELOPERS.md): the discriminator outputs a logit with ``logits_expert_is_high``; its
 probability ``D = sigmoid(logit)`` is the probability that a stacked state comes from the expert, and the

@@ -1,4 +1,4 @@
-"""The sweep's runs as Ray tasks: ``python -m rm_discriminator.sweep ... --launcher ray [--ray-address ADDR]``.
+"""The sweep's runs as Ray tasks: ``python -m rm_discriminator.experiments.sweep ... --launcher ray [--ray-address ADDR]``.
 
 Each run (a ``run_system.py`` command, a resume for a partial run) becomes one Ray task that asks for the run's
 resources (``num_cpus`` = cores per learner x learners, ``num_gpus`` = 1 with ``--device cuda``); Ray queues the
@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from rm_discriminator.rm_system import _child_setup
+from rm_discriminator.system.orchestrator import _child_setup
 from rm_msgs_py.errors import ConfigError
 
 STOP_TIMEOUT_S = 900.0

@@ -1,4 +1,4 @@
-"""LearnerNode: Algorithm 1 (rm_discriminator.learner) behind ROS topics.
+"""LearnerNode: Algorithm 1 (rm_discriminator.core.learner) behind ROS topics.
 
 Subscribes (worker ``w``): ``/rm/w{w}/frame`` (simulator), ``/rm/w{w}/action`` (policy: action, version, log-prob),
 ``/rm/w{w}/episode`` (true returns, for monitoring only). Publishes: ``/rm/w{w}/policy_weights`` (safetensors +
@@ -10,7 +10,7 @@ requests on ``/rm/w{w}/reset`` for environments whose episode start it has not s
 Threads: the ROS callbacks only validate messages and hand them to the :class:`RolloutBuffer` (under a lock).
 The Algorithm-1 update runs in a training thread; the executor keeps draining the subscriptions meanwhile.
 Iteration ``i``: the buffer fills with ``c_max`` transitions made by policy version ``i`` (stale ones are
-discarded, see rm_discriminator.rollout_buffer), the training thread runs ``Learner.update``, then publishes
+discarded, see rm_discriminator.core.rollout_buffer), the training thread runs ``Learner.update``, then publishes
 version ``i + 1``. When the policy node's per-version quota is spent and a transition went missing for good (a lost
 message, a restarted simulator, a reset), the learner publishes a *grant* on ``/rm/w{w}/grant`` after
 ``regrant_s`` seconds without progress: the number of transitions of the current version each environment still
@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from rm_msgs_py import run_folder
 from rm_msgs_py.config import check_choice, check_range, from_ros_parameters
 from rm_msgs_py.errors import ConfigError, MessageValidationError
 
@@ -84,7 +85,7 @@ class LearnerNodeConfig:
     reward_mode: str = "gail"
     """gail (learned reward, Algorithm 1), env (plain RL: needs true rewards, not sent over ROS) or constant."""
     algo_file: str = ""
-    """YAML file with sections learner: (rm_discriminator.learner.LearnerConfig) and ppo: (PPOConfig) for the
+    """YAML file with sections learner: (rm_discriminator.core.learner.LearnerConfig) and ppo: (PPOConfig) for the
     remaining hyperparameters; empty = their defaults."""
     seed: int = 0
     """Seed of the networks and the learner's random draws."""
@@ -113,7 +114,7 @@ class LearnerNodeConfig:
 
     def __post_init__(self) -> None:
         from rm_policy.variants import get_variant
-        from rm_sim.envs import check_env_id
+        from rm_sim.specs import check_env_id
 
         check_range("worker", self.worker, 0)
         check_range("world_size", self.world_size, 1)
@@ -174,7 +175,7 @@ class LearnerNodeConfig:
         if not self.run_dir:
             return None
         root = Path(self.run_dir)
-        return root if self.worker == 0 else root / "workers" / f"w{self.worker}"
+        return run_folder.worker_dir(root, self.worker)
 
 
 def algo_configs(cfg: LearnerNodeConfig):
@@ -207,8 +208,8 @@ OWNED_BY_NODE = ("variant", "k", "colors", "c_max", "reward_mode", "total_steps"
 
 def algo_configs_from(cfg: LearnerNodeConfig, learner_values: dict[str, Any], ppo_values: dict[str, Any]):
     """(LearnerConfig, PPOConfig): the node's values for OWNED_BY_NODE, the given sections for the rest."""
-    from rm_discriminator.learner import LearnerConfig
-    from rm_discriminator.ppo import PPOConfig
+    from rm_discriminator.core.learner import LearnerConfig
+    from rm_discriminator.core.ppo import PPOConfig
     from rm_msgs_py.config import from_dict
 
     clash = sorted(set(OWNED_BY_NODE) & set(learner_values))
@@ -235,30 +236,8 @@ def algo_configs_from(cfg: LearnerNodeConfig, learner_values: dict[str, Any], pp
 
 
 # ----------------------------------------------------------------------------------------------------------
-# checkpoint files: checkpoints/iter_<iteration>.safetensors (rm_discriminator.checkpoint format)
+# checkpoint files: checkpoints/iter_<iteration>.safetensors (rm_discriminator.core.checkpoint format)
 # ----------------------------------------------------------------------------------------------------------
-CHECKPOINT_GLOB = "iter_*.safetensors"
-KEEP_CHECKPOINTS = 3
-
-
-def checkpoint_path(folder: Path, iteration: int) -> Path:
-    """The checkpoint file of ``iteration`` in ``folder``."""
-    return Path(folder) / f"iter_{int(iteration):07d}.safetensors"
-
-
-def checkpoint_iterations(folder: Path) -> list[int]:
-    """Iterations of the checkpoints in ``folder``, ascending."""
-    if not Path(folder).is_dir():
-        return []
-    return sorted(int(p.stem.split("_")[1]) for p in Path(folder).glob(CHECKPOINT_GLOB))
-
-
-def latest_checkpoint(folder: Path) -> Path | None:
-    """The checkpoint of the highest iteration in ``folder``, or None."""
-    files = sorted(Path(folder).glob(CHECKPOINT_GLOB)) if Path(folder).is_dir() else []
-    return files[-1] if files else None
-
-
 # ----------------------------------------------------------------------------------------------------------
 # metrics files
 # ----------------------------------------------------------------------------------------------------------
@@ -268,17 +247,17 @@ class MetricsLog:
     def __init__(self, folder: Path, keep_until_iteration: int) -> None:
         self.folder = folder
         folder.mkdir(parents=True, exist_ok=True)
-        self.jsonl = folder / "metrics.jsonl"
-        self.csv = folder / "metrics.csv"
+        self.jsonl = folder / run_folder.METRICS_JSONL
+        self.csv = folder / run_folder.METRICS_CSV
         self.rows = [
-            r for r in _read_jsonl(self.jsonl) if r.get("charts/iteration", 0) <= keep_until_iteration
+            r for r in run_folder.read_jsonl(self.jsonl) if r.get("charts/iteration", 0) <= keep_until_iteration
         ]
-        _atomic_write(self.jsonl, "".join(json.dumps(r) + "\n" for r in self.rows))
+        run_folder.atomic_write(self.jsonl, "".join(json.dumps(r) + "\n" for r in self.rows))
         self._write_csv()
         from torch.utils.tensorboard import SummaryWriter
 
         step = int(self.rows[-1]["charts/global_step"]) if self.rows else 0
-        self.tb = SummaryWriter(str(folder / "tensorboard"), purge_step=step + 1 if self.rows else None)
+        self.tb = SummaryWriter(str(folder / run_folder.TENSORBOARD), purge_step=step + 1 if self.rows else None)
 
     def append(self, row: dict[str, Any]) -> None:
         self.rows.append(row)
@@ -306,24 +285,6 @@ class MetricsLog:
 
     def close(self) -> None:
         self.tb.close()
-
-
-def _read_jsonl(path: Path) -> list[dict[str, Any]]:
-    if not path.is_file():
-        return []
-    rows = []
-    for line in path.read_text().splitlines():
-        try:
-            rows.append(json.loads(line))
-        except ValueError:
-            continue  # a torn last line from a killed process
-    return rows
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def _check_episode_values(values: dict[str, Any]) -> None:
@@ -396,11 +357,11 @@ class LearnerNode(_RosNode):
     def _build(self) -> None:
         import torch
 
-        from rm_discriminator import distributed
-        from rm_discriminator.learner import Learner
-        from rm_discriminator.rollout_buffer import RolloutBuffer
+        from rm_discriminator.core import distributed
+        from rm_discriminator.core.learner import Learner
+        from rm_discriminator.core.rollout_buffer import RolloutBuffer
         from rm_msgs_py.runtime import resolve_device, set_random_seed
-        from rm_sim.envs import get_spec
+        from rm_sim.specs import get_spec
 
         cfg = self.config
         set_random_seed(cfg.seed)
@@ -420,7 +381,7 @@ class LearnerNode(_RosNode):
         self.started = time.monotonic()
         self.last_checkpoint_iteration = -1
         out = cfg.out_dir
-        self.checkpoint_dir = out / "checkpoints" if out else None
+        self.checkpoint_dir = out / run_folder.CHECKPOINTS if out else None
         resumed = self._resume()
         self.metrics_log = MetricsLog(out, self.learner.iteration) if out else None
         self.buffer = RolloutBuffer(
@@ -490,7 +451,8 @@ class LearnerNode(_RosNode):
                 pub.publish(inputs, stack[0], 0, stamp_ns, frame_id)
 
     def _load_demos(self):
-        from rm_sim.demos import DemoDataset, default_demos
+        from rm_discriminator.experts.record import default_demos
+        from rm_sim.demos import DemoDataset
 
         cfg = self.config
         path = (
@@ -504,16 +466,16 @@ class LearnerNode(_RosNode):
 
     # ------------------------------------------------------------------ checkpoints
     def _resume(self) -> str | None:
-        from rm_discriminator.checkpoint import restore_learner
+        from rm_discriminator.core.checkpoint import restore_learner
 
         if self.checkpoint_dir is None:
             return None
-        from rm_discriminator import distributed
+        from rm_discriminator.core import distributed
 
         # learners must resume from the same iteration: the latest one every learner has a checkpoint of (a Ctrl-C
         # can stop one learner an iteration after another; on several hosts their folders are on different disks)
-        iteration = distributed.common_iteration(checkpoint_iterations(self.checkpoint_dir))
-        path = checkpoint_path(self.checkpoint_dir, iteration) if iteration is not None else None
+        iteration = distributed.common_iteration(run_folder.checkpoint_iterations(self.checkpoint_dir))
+        path = run_folder.checkpoint_path(self.checkpoint_dir, iteration) if iteration is not None else None
         if path is None:
             return None
         extra = restore_learner(path, self.learner)
@@ -523,19 +485,18 @@ class LearnerNode(_RosNode):
         return str(path)
 
     def save_checkpoint(self) -> Path | None:
-        """Checkpoint the learner's state (atomic write; rm_discriminator.checkpoint), keep the last 3."""
-        from rm_discriminator.checkpoint import save_learner
+        """Checkpoint the learner's state (atomic write; rm_discriminator.core.checkpoint), keep the last 3."""
+        from rm_discriminator.core.checkpoint import save_learner
 
         if self.checkpoint_dir is None or self.learner.iteration == self.last_checkpoint_iteration:
             return None
         self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
         extra = {"version": self.version, "global_step": self.global_step, "env_id": self.config.env_id}
         path = save_learner(
-            checkpoint_path(self.checkpoint_dir, self.learner.iteration), self.learner, extra=extra
+            run_folder.checkpoint_path(self.checkpoint_dir, self.learner.iteration), self.learner, extra=extra
         )
         self.last_checkpoint_iteration = self.learner.iteration
-        for old in sorted(self.checkpoint_dir.glob(CHECKPOINT_GLOB))[:-KEEP_CHECKPOINTS]:
-            old.unlink(missing_ok=True)
+        run_folder.prune_checkpoints(self.checkpoint_dir)
         self._write_status(done=self.global_step >= self.config.steps)
         return path
 
@@ -551,7 +512,7 @@ class LearnerNode(_RosNode):
             "checkpoint_iteration": self.last_checkpoint_iteration,
             "time": time.time(),
         }
-        _atomic_write(out / "status.json", json.dumps(status, indent=1))
+        run_folder.atomic_write(out / run_folder.STATUS, json.dumps(status, indent=1))
 
     # ------------------------------------------------------------------ publishing
     def publish_weights(self) -> None:
@@ -711,7 +672,7 @@ class LearnerNode(_RosNode):
 
     # ------------------------------------------------------------------ training thread
     def _train_loop(self) -> None:
-        from rm_discriminator import distributed
+        from rm_discriminator.core import distributed
 
         cfg = self.config
         chunk = VALUE_CHUNK if cfg.values_during_collection else 0
@@ -779,14 +740,14 @@ class LearnerNode(_RosNode):
         finally:
             if self.metrics_log is not None:
                 self.metrics_log.close()
-            from rm_discriminator import distributed
+            from rm_discriminator.core import distributed
 
             distributed.shutdown_learners()
 
 
 def main(args=None) -> int:
     """Console script ``rm_discriminator`` / ``python -m rm_discriminator``: run the learner node."""
-    from rm_discriminator.checkpoint import CheckpointError
+    from rm_discriminator.core.checkpoint import CheckpointError
     from rm_msgs_py.runtime import run_node
     from rm_sim.demos.errors import DemoError
 

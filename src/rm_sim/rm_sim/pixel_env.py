@@ -22,8 +22,8 @@ import mujoco
 import numpy as np
 
 from rm_msgs_py.errors import ConfigError
-from rm_sim.envs import EnvSpec, get_spec, load_model, task_class
 from rm_sim.render import COLORS, FrameRenderer, RenderSettings
+from rm_sim.specs import EnvSpec, get_spec, load_model, task_class
 
 __all__ = ["ActionError", "EpisodeOverError", "Occlusion", "PixelEnv", "check_action"]
 
@@ -145,7 +145,7 @@ class PixelEnv:
     ) -> None:
         """
         Args:
-            env_id: one of ``rm_sim.envs.ENV_IDS``.
+            env_id: one of ``rm_sim.specs.ENV_IDS``.
             seed: seed of the first ``reset`` (None: fresh entropy, as gymnasium).
             colors: 1 (grayscale, ITU-R 601 luma) or 3 (RGB).
             size: frame height and width in pixels.

@@ -241,7 +241,7 @@ def set_learning_rate(optimizers: Sequence[torch.optim.Optimizer], lr: float) ->
 
 GradHook = Callable[[Sequence[nn.Module]], None]
 """Called as ``grad_hook([actor, critic])`` after ``backward()`` and before gradient clipping and the optimiser
-steps (gradient averaging across learners lives there, in rm_discriminator.distributed)."""
+steps (gradient averaging across learners lives there, in rm_discriminator.core.distributed)."""
 
 
 def _log_prob_and_entropy(actor: nn.Module, obs: torch.Tensor, actions: torch.Tensor):

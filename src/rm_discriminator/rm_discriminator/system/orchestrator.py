@@ -7,7 +7,7 @@ localhost: ``MASTER_ADDR``, ``MASTER_PORT``, ``RANK``, ``WORLD_SIZE``).
 Life of a run:
 
 1. The configuration is read (flags > ``--config`` YAML > dataclass defaults) and composed into one config per
-   node (rm_discriminator.system_config). Every config is built before any process starts, so a bad value
+   node (rm_discriminator.system.config). Every config is built before any process starts, so a bad value
    exits with status 2 and the valid choices, leaving nothing running. A resume (``--resume DIR``) reads the
    run's ``run_config.yaml`` back; a flag that would change the learned state is refused (until the run's first
    checkpoint, when there is none yet, every flag may change).
@@ -52,9 +52,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from rm_discriminator.multihost import RESUME_OVERRIDES as MULTIHOST_OVERRIDES
-from rm_discriminator.multihost import HostLost, host_run_dir
-from rm_discriminator.system_config import (
+from rm_discriminator.system.config import (
     ALGO_SECTIONS,
     NODE_SECTIONS,
     RunConfig,
@@ -65,11 +63,13 @@ from rm_discriminator.system_config import (
     ros_params_yaml,
     run_config_yaml,
 )
+from rm_discriminator.system.multihost import RESUME_OVERRIDES as MULTIHOST_OVERRIDES
+from rm_discriminator.system.multihost import HostLost, host_run_dir
 from rm_msgs_py.config import add_arguments, namespace_to_config, to_dict
 from rm_msgs_py.errors import ConfigError
 from rm_msgs_py.runtime import EXIT_CONFIG
 
-NODE_MODULES = {"sim": "rm_sim.node", "policy": "rm_policy.node", "learner": "rm_discriminator.node"}
+NODE_MODULES = {"sim": "rm_sim.node", "policy": "rm_policy.node", "learner": "rm_discriminator.node.learner_node"}
 """Role -> module whose ``main()`` runs that node."""
 START_ORDER = ("learner", "sim", "policy")
 """The learner first (it publishes the latched initial weights), then the simulator, then the policy."""
@@ -175,7 +175,7 @@ def make_plan(argv: list[str] | None = None) -> tuple[Plan, argparse.Namespace]:
 
 def has_learned_state(run_dir: Path) -> bool:
     """True when the run folder holds a learner checkpoint (of any worker)."""
-    from rm_discriminator.node import CHECKPOINT_GLOB
+    from rm_msgs_py.run_folder import CHECKPOINT_GLOB
 
     folders = [run_dir / "checkpoints", *sorted(run_dir.glob("workers/w*/checkpoints"))]
     return any(any(f.glob(CHECKPOINT_GLOB)) for f in folders if f.is_dir())
@@ -248,7 +248,7 @@ def resume_values(
 
 def apply_torchrun_env(ns: argparse.Namespace) -> None:
     """Under torchrun, its variables stand in for --nnodes/--node-rank/--master-addr/--master-port not given."""
-    from rm_discriminator.multihost import torchrun_values
+    from rm_discriminator.system.multihost import torchrun_values
 
     for key, value in torchrun_values(os.environ).items():
         if getattr(ns, key, None) is None:
@@ -269,12 +269,13 @@ def resolve_demos(plan: Plan) -> None:
     """Make the default demonstrations now (with a progress bar), not inside the learner, and check the folder.
 
     ``demos: default`` becomes the cached folder of the shipped expert's demos (recorded on first use by
-    rm_sim.demos.default_demos); every learner config then names that folder. A folder that is not a valid demo,
+    rm_discriminator.experts.record.default_demos); every learner config then names that folder. A folder that is not a valid demo,
     or whose environment, colours or frame size do not fit the learners, fails here, before any process starts.
     """
     import dataclasses
 
-    from rm_sim.demos import default_demos, read_info
+    from rm_discriminator.experts.record import default_demos
+    from rm_sim.demos import read_info
 
     run = plan.run
     if run.demos == "default":
@@ -520,7 +521,7 @@ def make_processes(
     plan: Plan, params: dict[tuple[str, int], Path], base_env: dict[str, str], ifname: str | None = None
 ) -> list[NodeProcess]:
     """One NodeProcess per (worker, role), with its command line, environment and log file."""
-    from rm_discriminator.multihost import learner_env
+    from rm_discriminator.system.multihost import learner_env
 
     procs = []
     port = _free_port()
@@ -887,7 +888,7 @@ def main(argv: list[str] | None = None) -> int:
 def supervise(plan: Plan, params: dict[tuple[str, int], Path], domain_id: int, hosts=None) -> Ending:
     """Start the nodes on ``domain_id``, supervise them until the run ends, stop them; how it ended. ``hosts``: this
     host's multihost.HostGroup in a multi-host run (checked every pass; a missing host ends the run)."""
-    from rm_discriminator.multihost import discovery_range
+    from rm_discriminator.system.multihost import discovery_range
     from rm_msgs_py.runtime import ros_environment
     from rm_msgs_py.topics import Topics
 
@@ -973,11 +974,11 @@ def supervise(plan: Plan, params: dict[tuple[str, int], Path], domain_id: int, h
 
 
 # ----------------------------------------------------------------------------------------------------------
-# several hosts (rm_discriminator.multihost)
+# several hosts (rm_discriminator.system.multihost)
 # ----------------------------------------------------------------------------------------------------------
 def join_hosts(plan: Plan):
     """Rendezvous with the other hosts; None (after printing the one line naming the missing host) on failure."""
-    from rm_discriminator.multihost import HostGroup, node_folder_note
+    from rm_discriminator.system.multihost import HostGroup, node_folder_note
 
     run = plan.run
     print(

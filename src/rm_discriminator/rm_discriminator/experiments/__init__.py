@@ -1,0 +1,1 @@
+"""Experiments on trained runs: evaluation, sweeps, reports, CCDFs, plain RL from pixels."""

@@ -1,0 +1,1 @@
+"""Proprioceptive experts: the trainer, the offset probe expert, the shipped expert files, demos recorded with them."""

@@ -1,0 +1,1 @@
+"""The learner (discriminator) ROS node and its configuration."""

@@ -1,0 +1,1 @@
+"""The orchestrator behind run_system.py: run configuration, hosts, processes and supervision."""
