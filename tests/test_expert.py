@@ -93,7 +93,9 @@ def test_every_target_env_has_a_shipped_expert():
 def test_shipped_expert_return(env_id):
     expert = load_expert(env_id)
     meta = expert.meta
-    assert meta["env"] == env_id and meta["command"].startswith("python -m rm_discriminator.experts.trainer train")
+    assert meta["env"] == env_id and meta["command"].startswith(
+        ("python -m rm_discriminator.expert train", "python -m rm_discriminator.experts.trainer train")
+    )  # made before or after the move (the old command still runs)
     assert {"seed", "steps", "wall_clock_s", "evaluation", "independent_evaluation"} <= set(meta)
     assert meta["independent_evaluation"]["episodes"] == 10
     ev = evaluate_policy(expert, env_id, episodes=TEST_EPISODES, seed=meta["independent_evaluation"]["seed"])

@@ -16,9 +16,8 @@ and reports mean/std/min/max of the true return and of the episode length::
 ``--video`` writes the evaluation episodes as the agent sees them (occlusion included), upscaled with
 nearest-neighbour interpolation, at the environment's control rate, through OpenCV's ``VideoWriter`` (mp4v).
 
-:func:`evaluate_policy` is the reusable core (the learner node and the benchmarks call it with any
-``actor_fn(stacks (B, C*k, H, W) uint8) -> actions (B, A)``); :func:`eval_metrics` turns its result into
-namespaced metrics (``charts/eval_return`` ...).
+:func:`evaluate_policy` is the reusable core (the report and the benchmarks call it with any
+``actor_fn(stacks (B, C*k, H, W) uint8) -> actions (B, A)``).
 """
 
 from __future__ import annotations
@@ -195,20 +194,6 @@ def return_stats(
         "min_length": float(n.min()),
         "max_length": float(n.max()),
     }
-
-
-def eval_metrics(result: dict[str, Any]) -> dict[str, float]:
-    """Namespaced metrics of an evaluation (what a learner logs at an evaluation point)."""
-    metrics = {
-        "charts/eval_return": result["mean_return"],
-        "charts/eval_return_std": result["std_return"],
-        "charts/eval_return_min": result["min_return"],
-        "charts/eval_return_max": result["max_return"],
-        "charts/eval_length": result["mean_length"],
-    }
-    if "mean_abs_offset" in result:
-        metrics["charts/eval_abs_offset"] = result["mean_abs_offset"]
-    return metrics
 
 
 def write_video(path: str | Path, episodes: Sequence[np.ndarray], fps: float, scale: int = 4) -> Path:

@@ -46,8 +46,8 @@ RETURN_KEYS = (
     "charts/episode_return",
     "charts/true_return",
 )
-"""Metric keys of the true return, in order of preference: the evaluation return (mean action, fresh envs,
-``rm_discriminator.experiments.evaluate.eval_metrics``) when the run logged one, else the mean true return of the recent
+"""Metric keys of the true return, in order of preference: the evaluation return (mean action, fresh envs)
+when the run logged one, else the mean true return of the recent
 training episodes (``charts/episode_return``, what the learner node logs every iteration)."""
 
 STEP_KEYS = ("charts/global_step", "charts/env_steps", "env_steps", "global_step", "step", "steps")
