@@ -65,6 +65,7 @@ from rm_discriminator.system.config import (
 )
 from rm_discriminator.system.multihost import RESUME_OVERRIDES as MULTIHOST_OVERRIDES
 from rm_discriminator.system.multihost import HostLost, host_run_dir
+from rm_msgs_py import run_folder
 from rm_msgs_py.config import add_arguments, namespace_to_config, to_dict
 from rm_msgs_py.errors import ConfigError
 from rm_msgs_py.runtime import EXIT_CONFIG
@@ -155,7 +156,7 @@ def make_plan(argv: list[str] | None = None) -> tuple[Plan, argparse.Namespace]:
         run_dir = host_run_dir(
             Path(run.out).expanduser() if run.out else Path("runs") / run.default_name, run.node_rank
         )
-        if (run_dir / "run_config.yaml").exists():
+        if (run_dir / run_folder.RUN_CONFIG).exists():
             again = (
                 f"continue that run with --resume {run_dir}"
                 if has_learned_state(run_dir)
@@ -177,7 +178,7 @@ def has_learned_state(run_dir: Path) -> bool:
     """True when the run folder holds a learner checkpoint (of any worker)."""
     from rm_msgs_py.run_folder import CHECKPOINT_GLOB
 
-    folders = [run_dir / "checkpoints", *sorted(run_dir.glob("workers/w*/checkpoints"))]
+    folders = [run_dir / run_folder.CHECKPOINTS, *sorted(run_dir.glob(f"workers/w*/{run_folder.CHECKPOINTS}"))]
     return any(any(f.glob(CHECKPOINT_GLOB)) for f in folders if f.is_dir())
 
 
@@ -195,7 +196,7 @@ def resume_values(
     flag given with a different value raises ConfigError naming it and the run's value. Without one (the run
     failed before its first checkpoint: nothing is learned) everything may change (``restart`` is True).
     """
-    saved = run_dir / "run_config.yaml"
+    saved = run_dir / run_folder.RUN_CONFIG
     if not saved.is_file():
         raise ConfigError(
             f"invalid resume {str(run_dir)!r}: {saved} does not exist; expected the folder of a run started by "
@@ -385,26 +386,20 @@ def preflight(plan: Plan) -> None:
 def write_run_files(plan: Plan) -> dict[tuple[str, int], Path]:
     """run_config.yaml, params/<role>_w<w>.yaml, logs/; returns the parameter file of each (role, worker)."""
     plan.run_dir.mkdir(parents=True, exist_ok=True)
-    (plan.run_dir / "logs").mkdir(exist_ok=True)
-    (plan.run_dir / "params").mkdir(exist_ok=True)
+    (plan.run_dir / run_folder.LOGS).mkdir(exist_ok=True)
+    (plan.run_dir / run_folder.PARAMS).mkdir(exist_ok=True)
     if not plan.resuming or plan.changes:
         saved = RunConfig(**{**to_dict(plan.run), "out": str(plan.run_dir), "resume": ""})
-        _atomic_write(plan.run_dir / "run_config.yaml", run_config_yaml(saved, plan.sections))
+        run_folder.atomic_write(plan.run_dir / run_folder.RUN_CONFIG, run_config_yaml(saved, plan.sections))
     if any(plan.sections.get(s) for s in ALGO_SECTIONS):
-        _atomic_write(algo_file_path(plan.run_dir), algo_yaml(plan.sections))
+        run_folder.atomic_write(algo_file_path(plan.run_dir), algo_yaml(plan.sections))
     params = {}
     for w, group in enumerate(plan.workers, plan.run.first_worker):
         for role in NODE_SECTIONS:
-            path = plan.run_dir / "params" / f"{role}_w{w}.yaml"
-            _atomic_write(path, ros_params_yaml(group[role]))
+            path = run_folder.params_path(plan.run_dir, f"{role}_w{w}")
+            run_folder.atomic_write(path, ros_params_yaml(group[role]))
             params[(role, w)] = path
     return params
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def show_config(plan: Plan) -> str:
@@ -538,7 +533,7 @@ def make_processes(
                 "--params-file",
                 str(params[(role, w)]),
             ]
-            procs.append(NodeProcess(role, w, cmd, env, plan.run_dir / "logs" / f"{role}_w{w}.log"))
+            procs.append(NodeProcess(role, w, cmd, env, run_folder.log_path(plan.run_dir, f"{role}_w{w}")))
     return procs
 
 
@@ -573,7 +568,7 @@ class Supervisor:
     def write_pids(self) -> None:
         """``pids.json``: the process id of every node (``kill -9`` one to see the supervision at work)."""
         pids = {p.label: p.popen.pid for p in self.procs if p.popen is not None}
-        _atomic_write(self.plan.run_dir / "pids.json", json.dumps(pids, indent=1))
+        run_folder.atomic_write(self.plan.run_dir / run_folder.PIDS, json.dumps(pids, indent=1))
 
     def learner_done(self) -> bool:
         try:
@@ -756,22 +751,9 @@ class Progress:
 # ----------------------------------------------------------------------------------------------------------
 # plots and the closing summary
 # ----------------------------------------------------------------------------------------------------------
-def read_metrics(path: Path) -> list[dict[str, Any]]:
-    """Rows of a metrics JSONL file (a torn last line is skipped)."""
-    rows = []
-    if not path.is_file():
-        return rows
-    for line in path.read_text().splitlines():
-        try:
-            rows.append(json.loads(line))
-        except ValueError:
-            continue
-    return rows
-
-
 def plot_run(run_dir: Path) -> Path | None:
     """``plots/learning_curve.png``: true return and discriminator accuracy against environment steps."""
-    rows = read_metrics(run_dir / "metrics.jsonl")
+    rows = run_folder.read_jsonl(run_dir / run_folder.METRICS_JSONL)
     if not rows:
         return None
     import matplotlib
@@ -818,8 +800,8 @@ class Ending:
 def summary(plan: Plan, plot: Path | None, ending: Ending) -> str:
     """The closing lines: how the run ended, where its files are, and how to go on."""
     d = plan.run_dir
-    ckpt = d / "checkpoints"
-    step, budget = _status_step(d / "status.json"), plan.run.steps
+    ckpt = d / run_folder.CHECKPOINTS
+    step, budget = run_folder.status_step(d / run_folder.STATUS), plan.run.steps
     headline = {
         "finished": f"run_system: done: the budget of {budget} steps is spent.",
         "interrupted": f"run_system: stopped by Ctrl-C (or SIGTERM) at step {step} of {budget}.",
@@ -926,7 +908,7 @@ def supervise(plan: Plan, params: dict[tuple[str, int], Path], domain_id: int, h
         procs = make_processes(plan, params, env, hosts.ifname if hosts else None)
         status_path = first_status_path(plan)
         sup = Supervisor(plan, procs, status_path)
-        initial = _status_step(status_path)
+        initial = run_folder.status_step(status_path)
         monitor = Monitor(plan.run.first_worker)
         progress = Progress(plan.run.steps, plan.run.progress, initial=min(initial, plan.run.steps))
         sup.start_all()
@@ -1013,11 +995,6 @@ def check_hosts(hosts, sup: Supervisor) -> None:
 def first_status_path(plan: Plan) -> Path:
     """status.json of this host's first worker (the run's own one on host 0)."""
     out = plan.workers[0]["learner"].out_dir
-    return (Path(out) if out else plan.run_dir) / "status.json"
+    return (Path(out) if out else plan.run_dir) / run_folder.STATUS
 
 
-def _status_step(path: Path) -> int:
-    try:
-        return int(json.loads(path.read_text()).get("global_step", 0))
-    except (OSError, ValueError):
-        return 0
