@@ -26,7 +26,8 @@ import numpy as np
 
 def make_checkpoint(folder: Path, variant: str, k: int) -> Path:
     from rm_discriminator.core.checkpoint import save_learner
-    from rm_discriminator.core.learner import Learner, LearnerConfig
+    from rm_discriminator.core.config import LearnerConfig
+    from rm_discriminator.core.learner import Learner
 
     learner = Learner(LearnerConfig(variant=variant, k=k, device="cpu", c_max=64, total_steps=64), 3)
     return save_learner(folder / "checkpoints" / "iter_0000001.safetensors", learner, extra={"env_id": "Hopper-v5"})

@@ -21,7 +21,7 @@ import time
 
 import torch
 
-from rm_discriminator.core.ppo import PPOConfig
+from rm_discriminator.core.config import PPOConfig
 from rm_discriminator.experts.trainer import PPO_EXPERT_DEFAULTS, PPO_PRESETS, PRESETS, TrainConfig, train
 
 

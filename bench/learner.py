@@ -42,8 +42,8 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from rm_discriminator.core.learner import Learner, LearnerConfig, Rollout, StackSampler
-from rm_discriminator.core.ppo import PPOConfig
+from rm_discriminator.core.config import LearnerConfig, PPOConfig
+from rm_discriminator.core.learner import Learner, Rollout, StackSampler
 
 MODES = {"fp32": (False, "fp32"), "bf16": (False, "bf16"), "cl+bf16": (True, "bf16"), "cl": (True, "fp32")}
 """Mode name -> (channels_last, LearnerConfig.precision)."""

@@ -97,7 +97,8 @@ def main(argv=None) -> int:
     args = parse(argv)
     import torch
 
-    from rm_discriminator.core.learner import Learner, LearnerConfig
+    from rm_discriminator.core.config import LearnerConfig
+    from rm_discriminator.core.learner import Learner
     from rm_discriminator.experts.trainer import load_expert
     from rm_msgs_py.runtime import set_random_seed
     from rm_sim.demos.dataset import DemoDataset

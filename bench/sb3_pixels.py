@@ -34,7 +34,7 @@ def train_sb3(env_id: str, steps: int, k: int, c_max: int, seed: int) -> tuple[o
     from stable_baselines3 import PPO
 
     import rm_sim.gym  # registers the ids
-    from rm_discriminator.core.ppo import PPOConfig
+    from rm_discriminator.core.config import PPOConfig
 
     ppo = PPOConfig()
     env = gymnasium.make(rm_sim.gym.gym_id(env_id), k=k)

@@ -113,7 +113,7 @@ def default_run(tree: Path, steps: int, out: Path) -> dict:
 
 def learner_alone(tree: Path) -> float:
     """env-steps/s of bench/learner.py of checkout ``tree`` on the default configuration and its default mode."""
-    probe = "from rm_discriminator.core.learner import LearnerConfig as C; print(getattr(C, 'precision', 'fp32'))"
+    probe = "from rm_discriminator.core.config import LearnerConfig as C; print(getattr(C, 'precision', 'fp32'))"
     precision = subprocess.run(
         [sys.executable, "-c", probe], env=tree_env(tree), capture_output=True, text=True, check=True
     ).stdout.strip()
@@ -238,7 +238,7 @@ def bench_ros(args, demos: Path, tmp: Path) -> dict:
 def bench_inproc(args, demos: Path) -> dict:
 
     from rm_discriminator.core.learner import Collector, Learner, collect_rollout
-    from rm_discriminator.node.learner_node import LearnerNodeConfig, algo_configs_from
+    from rm_discriminator.node.config import LearnerNodeConfig, algo_configs_from
     from rm_msgs_py.runtime import set_random_seed
     from rm_sim.demos import DemoDataset
     from rm_sim.pixel_env import PixelEnv

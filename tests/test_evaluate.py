@@ -96,7 +96,8 @@ def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     import torch
 
     from rm_discriminator.core.checkpoint import save_learner
-    from rm_discriminator.core.learner import Learner, LearnerConfig
+    from rm_discriminator.core.config import LearnerConfig
+    from rm_discriminator.core.learner import Learner
 
     learner = Learner(
         LearnerConfig(variant="baseline", k=2, device="cpu", c_max=64, total_steps=64), action_dim=1
@@ -209,7 +210,8 @@ def test_cli_errors_are_clear(run_dir: Path, tmp_path: Path):
 def relational_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A run folder with a rm-nl-nl learner checkpoint (relational policy, value and reward networks)."""
     from rm_discriminator.core.checkpoint import save_learner
-    from rm_discriminator.core.learner import Learner, LearnerConfig
+    from rm_discriminator.core.config import LearnerConfig
+    from rm_discriminator.core.learner import Learner
 
     learner = Learner(LearnerConfig(variant="rm-nl-nl", k=2, device="cpu", c_max=64, total_steps=64), action_dim=1)
     run = tmp_path_factory.mktemp("runs") / "InvertedPendulum-v5-rm-nl-nl-k2-s0-test"

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from safetensors.torch import load_file
 
-from rm_discriminator.core.ppo import PPOConfig
+from rm_discriminator.core.config import PPOConfig
 from rm_discriminator.experts.offset import OFFSET_EXPERT
 from rm_discriminator.experts.trainer import (
     EXPERTS_DIR,

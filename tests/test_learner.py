@@ -10,15 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from rm_discriminator.core.learner import (
-    Collector,
-    Learner,
-    LearnerConfig,
-    Rollout,
-    StackSampler,
-    collect_rollout,
-)
-from rm_discriminator.core.ppo import PPOConfig
+from rm_discriminator.core.config import LearnerConfig, PPOConfig
+from rm_discriminator.core.learner import Collector, Learner, Rollout, StackSampler, collect_rollout
 from rm_msgs_py.errors import ConfigError
 from rm_policy.variants import VARIANTS
 

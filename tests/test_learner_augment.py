@@ -11,7 +11,8 @@ import torch.nn.functional as F
 
 from rm_discriminator.core.augment import random_shift
 from rm_discriminator.core.checkpoint import load_learner, save_learner
-from rm_discriminator.core.learner import Learner, LearnerConfig
+from rm_discriminator.core.config import LearnerConfig
+from rm_discriminator.core.learner import Learner
 from rm_msgs_py.config import from_dict, to_dict
 from rm_msgs_py.errors import ConfigError
 from tests.test_learner import ACTION_DIM, flat_params, random_rollout, random_sampler, tiny_config, tiny_ppo

@@ -190,7 +190,7 @@ def test_lost_frame_desynchronises_until_next_episode():
 
 
 def test_learner_node_config_errors_name_the_field_and_the_fix():
-    from rm_discriminator.node.learner_node import LearnerNodeConfig
+    from rm_discriminator.node.config import LearnerNodeConfig
 
     with pytest.raises(ConfigError, match=r"invalid c_max 100: expected a multiple of num_envs=3"):
         LearnerNodeConfig(env_id="InvertedPendulum-v5", num_envs=3, c_max=100)
@@ -205,7 +205,7 @@ def test_learner_node_config_errors_name_the_field_and_the_fix():
 
 
 def test_algo_sections_cannot_override_run_level_values(tmp_path):
-    from rm_discriminator.node.learner_node import LearnerNodeConfig, algo_configs_from
+    from rm_discriminator.node.config import LearnerNodeConfig, algo_configs_from
 
     cfg = LearnerNodeConfig(env_id="InvertedPendulum-v5", c_max=64, steps=640, seed=3)
     learner_cfg, ppo_cfg = algo_configs_from(cfg, {"t_max": 2}, {"minibatch_size": 16})

@@ -70,7 +70,8 @@ def rig(ros_env, demos):
     import rclpy
     from rclpy.executors import MultiThreadedExecutor
 
-    from rm_discriminator.node.learner_node import LearnerNode, LearnerNodeConfig
+    from rm_discriminator.node.config import LearnerNodeConfig
+    from rm_discriminator.node.learner_node import LearnerNode
 
     rclpy.init()
     peer = Peer(rclpy)

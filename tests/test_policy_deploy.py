@@ -29,7 +29,8 @@ def checkpoint(tmp_path_factory) -> Path:
     import torch
 
     from rm_discriminator.core.checkpoint import save_learner
-    from rm_discriminator.core.learner import Learner, LearnerConfig
+    from rm_discriminator.core.config import LearnerConfig
+    from rm_discriminator.core.learner import Learner
 
     learner = Learner(LearnerConfig(variant="baseline", k=2, device="cpu", c_max=64, total_steps=64), 1)
     with torch.no_grad():

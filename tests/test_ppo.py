@@ -7,9 +7,9 @@ import math
 import pytest
 import torch
 
+from rm_discriminator.core.config import PPOConfig
 from rm_discriminator.core.ppo import (
     PPO,
-    PPOConfig,
     approx_kl,
     clip_fraction,
     compute_gae,

@@ -183,7 +183,8 @@ def test_metrics_csv_is_read_like_jsonl(tmp_path: Path):
 
 def test_report_draws_attention_maps_at_the_runs_checkpoints(tmp_path: Path):
     from rm_discriminator.core.checkpoint import save_learner
-    from rm_discriminator.core.learner import Learner, LearnerConfig
+    from rm_discriminator.core.config import LearnerConfig
+    from rm_discriminator.core.learner import Learner
 
     run = write_run(tmp_path / "runs" / "InvertedPendulum-v5-rm-nl-nl-k2-s0-x", [64, 128], [5.0, 6.0])
     (run / "run_config.yaml").write_text("env: InvertedPendulum-v5\nvariant: rm-nl-nl\nk: 2\nseed: 0\n")

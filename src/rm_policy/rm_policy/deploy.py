@@ -26,80 +26,23 @@ from __future__ import annotations
 
 import threading
 import time
-from dataclasses import dataclass
 
 import numpy as np
+import torch
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import CompressedImage, Image, JointState
 
-from rm_msgs_py.config import check_choice, check_range, from_ros_parameters
+from rm_msgs_py import qos
+from rm_msgs_py.config import from_ros_parameters
+from rm_msgs_py.convert import ActionTag, action_to_msg, camera_pixels, time_to_ns, to_agent_frame
 from rm_msgs_py.errors import ConfigError, MessageValidationError
-from rm_msgs_py.topics import DEPLOY_ACTION
-
-TRANSPORTS = ("auto", "raw", "compressed")
-
-
-@dataclass
-class DeployConfig:
-    """Deployed policy: any camera topic in, one action per frame out (JointState), not lockstep."""
-
-    mode: str = "deploy"
-    """Run mode of python -m rm_policy: deploy (this node); the training node is the default without it."""
-    checkpoint: str = ""
-    """Learner checkpoint (checkpoints/iter_*.safetensors) or run folder (its latest checkpoint)."""
-    image_topic: str = "/camera/image_raw"
-    """Camera topic: sensor_msgs/Image, or sensor_msgs/CompressedImage (a topic ending in /compressed)."""
-    image_transport: str = "auto"
-    """Message type of image_topic: auto (compressed when the topic ends in /compressed), raw or compressed."""
-    camera_reliable: bool = False
-    """Subscribe with reliable QoS (a reliable camera publisher); False = best effort (matches every camera)."""
-    action_topic: str = DEPLOY_ACTION
-    """Topic of the actions (sensor_msgs/JointState, effort = action)."""
-    env_id: str = ""
-    """Environment the policy acts for (actuator names, action space); empty = the checkpoint's."""
-    crop: tuple[int, ...] = ()
-    """Crop 'x y w h' in camera pixels before resizing to 84x84 (as python -m rm_sim.demos import --crop)."""
-    deterministic: bool = True
-    """Publish the mean action; False samples from the Gaussian policy."""
-    reset_gap_s: float = 0.5
-    """A gap longer than this between two frames (seconds) starts a new frame stack."""
-    clip: bool = True
-    """Clip each action to the environment's action space (the actuators' control range)."""
-    max_delta: float = 0.0
-    """Largest change of each action component from one action to the next; 0 = unlimited."""
-    device: str = "auto"
-    """Torch device for inference: auto (CUDA when present), cpu or cuda."""
-    torch_threads: int = 1
-    """CPU threads for inference (torch.set_num_threads); 0 leaves torch's default."""
-    seed: int = 0
-    """Seed of the action noise (deterministic False)."""
-
-    def __post_init__(self) -> None:
-        check_choice("mode", self.mode, ("deploy",))
-        if not self.checkpoint:
-            raise ConfigError(
-                "invalid checkpoint '': expected a learner checkpoint file or a run folder, e.g. "
-                "-p checkpoint:=runs/<name>"
-            )
-        if not self.image_topic.startswith("/"):
-            raise ConfigError(f"invalid image_topic {self.image_topic!r}: expected an absolute topic name")
-        if not self.action_topic.startswith("/"):
-            raise ConfigError(f"invalid action_topic {self.action_topic!r}: expected an absolute topic name")
-        check_choice("image_transport", self.image_transport, TRANSPORTS)
-        if self.crop and (len(self.crop) != 4 or min(self.crop[:2]) < 0 or min(self.crop[2:]) < 1):
-            raise ConfigError(
-                f"invalid crop {self.crop!r}: expected 4 integers 'x y w h' with x, y >= 0 and w, h >= 1"
-            )
-        check_range("reset_gap_s", self.reset_gap_s, 0.0)
-        check_range("max_delta", self.max_delta, 0.0)
-        check_choice("device", self.device, ("auto", "cpu", "cuda"))
-        check_range("torch_threads", self.torch_threads, 0, 256)
-        check_range("seed", self.seed, 0)
-
-    @property
-    def compressed(self) -> bool:
-        """Whether image_topic carries sensor_msgs/CompressedImage."""
-        if self.image_transport == "auto":
-            return self.image_topic.rstrip("/").endswith("/compressed")
-        return self.image_transport == "compressed"
+from rm_msgs_py.runtime import resolve_device, run_node, set_random_seed
+from rm_policy.agent import Agent
+from rm_policy.config import DeployConfig
+from rm_policy.framestack import FrameStack
+from rm_policy.trained import PolicyLoadError, load_policy
+from rm_sim.specs import get_spec
 
 
 def limit_action(
@@ -116,27 +59,12 @@ def limit_action(
     return a
 
 
-try:
-    from rclpy.node import Node as _RosNode
-except ImportError:  # pragma: no cover - rclpy is part of the set-up
-    _RosNode = object
-
-
-class DeployNode(_RosNode):
+class DeployNode(Node):
     """ROS 2 node running a trained policy on a camera topic; see the module docstring."""
 
     def __init__(self, config: DeployConfig | None = None, **node_kwargs) -> None:
         super().__init__("rm_deploy", **node_kwargs)
-        import torch
-        from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-        from sensor_msgs.msg import CompressedImage, Image, JointState
 
-        from rm_msgs_py import qos
-        from rm_msgs_py.runtime import resolve_device, set_random_seed
-        from rm_policy.agent import Agent
-        from rm_policy.framestack import FrameStack
-        from rm_policy.trained import PolicyLoadError, load_policy
-        from rm_sim.specs import get_spec
 
         self.config = cfg = config if config is not None else from_ros_parameters(self, DeployConfig)
         set_random_seed(cfg.seed)
@@ -203,7 +131,6 @@ class DeployNode(_RosNode):
                 self.get_logger().error(f"deploy inference failed: {type(exc).__name__}: {exc}")
 
     def _act(self, msg, arrival_ns: int) -> None:
-        from rm_msgs_py.convert import ActionTag, action_to_msg, camera_pixels, time_to_ns, to_agent_frame
 
         cfg = self.config
         try:
@@ -261,7 +188,6 @@ def wants_deploy(argv: list[str]) -> bool:
 
 def main(args=None) -> int:
     """Console script ``rm_deploy`` / ``python -m rm_policy.deploy``: run the deployed policy until SIGINT/SIGTERM."""
-    from rm_msgs_py.runtime import run_node
 
     return run_node(DeployNode, args, on_shutdown=lambda node: node.stop())
 

@@ -29,6 +29,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from rm_msgs_py.errors import ConfigError
+from rm_policy.config import PRECISIONS
 
 HIDDEN_GAIN = math.sqrt(2.0)
 """Orthogonal-init gain of hidden layers."""
@@ -514,11 +515,6 @@ def configure_speed(module: nn.Module, channels_last: bool = False) -> nn.Module
     if channels_last:
         module.to(memory_format=torch.channels_last)
     return module
-
-
-PRECISIONS = ("auto", "fp32", "bf16")
-"""Arithmetic of the networks' passes: ``fp32``; ``bf16`` autocast (parameters, losses and optimiser steps stay
-float32); ``auto`` = bf16 where the device computes it natively, else fp32."""
 
 
 def native_bf16(device: torch.device | str) -> bool:

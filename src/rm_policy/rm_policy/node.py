@@ -34,114 +34,41 @@ from __future__ import annotations
 import contextlib
 import threading
 import time
-from dataclasses import dataclass
 
 import numpy as np
+import torch
+from rclpy.node import Node
+from sensor_msgs.msg import Image, JointState
+from std_msgs.msg import Int32, UInt8MultiArray, UInt32MultiArray
 
-from rm_msgs_py.config import check_choice, check_range, from_ros_parameters
-from rm_msgs_py.errors import ConfigError, MessageValidationError
-
-DEVICES = ("auto", "cpu", "cuda")
-
-
-@dataclass
-class PolicyNodeConfig:
-    """Policy node: k-frame stacks per environment, batched inference, versioned actions."""
-
-    worker: int = 0
-    """Worker index: the node uses the topics under /rm/w{worker}/."""
-    env_id: str = "Hopper-v5"
-    """Environment id (fixes the action size and the actuator names of the action messages)."""
-    variant: str = "rm-nl-nl"
-    """Network variant (rm_policy.variants): baseline, rm-l-l, rm-l-nl or rm-nl-nl."""
-    k: int = 4
-    """Number of stacked frames in a state."""
-    colors: int = 1
-    """Colour channels per frame: 1 (grayscale, mono8) or 3 (RGB, rgb8)."""
-    size: int = 84
-    """Frame height and width in pixels."""
-    num_envs: int = 1
-    """Number of environments of the simulator this policy serves."""
-    seed: int = 0
-    """Seed of the action-sampling noise."""
-    device: str = "auto"
-    """Torch device for inference: auto (CUDA when present), cpu or cuda."""
-    deterministic: bool = False
-    """Evaluation mode: publish the mean action instead of a sample."""
-    steps_per_version: int = 0
-    """Transitions to produce per policy version over all envs (the learner's c_max), then wait for new weights; 0 = no limit."""
-    wait_for_weights: bool = True
-    """Act only after the first weights arrived from the learner; False acts at once with fresh weights (version 0)."""
-    batch_wait_ms: float = 2.0
-    """How long a batch waits for the frames of the other environments once one arrived (milliseconds)."""
-    torch_threads: int = 1
-    """CPU threads for inference (torch.set_num_threads); 0 leaves torch's default."""
-    attention_hz: float = 0.0
-    """Publish the policy's attention maps on /rm/w{worker}/attention/policy/<block> at this rate (Hz); 0 = off."""
-    attention_query: str = "centre"
-    """Query position of the attention maps: centre, max (the most attended position) or x,y (frame pixels)."""
-    attention_scale: int = 3
-    """Upscaling factor of the attention images (84 px -> 252 px by default)."""
-
-    def __post_init__(self) -> None:
-        from rm_policy.variants import get_variant
-        from rm_sim.specs import check_env_id
-
-        check_range("worker", self.worker, 0)
-        check_env_id(self.env_id)
-        get_variant(self.variant)
-        check_range("k", self.k, 1, 64)
-        check_choice("colors", self.colors, (1, 3))
-        check_range("size", self.size, 8, 1024)
-        check_range("num_envs", self.num_envs, 1, 256)
-        check_range("seed", self.seed, 0)
-        check_choice("device", self.device, DEVICES)
-        check_range("steps_per_version", self.steps_per_version, 0)
-        check_range("batch_wait_ms", self.batch_wait_ms, 0.0, 1000.0)
-        check_range("torch_threads", self.torch_threads, 0, 256)
-        check_range("attention_hz", self.attention_hz, 0.0, 1000.0)
-        check_range("attention_scale", self.attention_scale, 1, 16)
-        from rm_policy.overlay import parse_query
-
-        parse_query(self.attention_query, self.size)
-        if self.steps_per_version % self.num_envs:
-            raise ConfigError(
-                f"invalid steps_per_version {self.steps_per_version}: expected a multiple of num_envs="
-                f"{self.num_envs} (each environment contributes the same number of steps per version)"
-            )
-
-    @property
-    def in_channels(self) -> int:
-        """Channels of a stacked state, C * k."""
-        return self.colors * self.k
-
-    @property
-    def steps_per_env(self) -> int:
-        """Actions per environment per policy version (0 = no limit)."""
-        return self.steps_per_version // self.num_envs
+from rm_msgs_py import qos
+from rm_msgs_py.config import from_ros_parameters
+from rm_msgs_py.convert import (
+    ActionTag,
+    action_to_msg,
+    image_to_frame,
+    msg_to_grant,
+    msg_to_weights,
+    parse_frame_tag,
+    time_to_ns,
+)
+from rm_msgs_py.errors import MessageValidationError
+from rm_msgs_py.runtime import resolve_device, run_node, set_random_seed
+from rm_msgs_py.topics import Topics
+from rm_policy.agent import Agent
+from rm_policy.attention import AttentionPublisher
+from rm_policy.config import PolicyNodeConfig
+from rm_policy.framestack import FrameStack
+from rm_policy.overlay import parse_query
+from rm_sim.specs import get_spec
 
 
-try:  # the node class needs rclpy; the config above does not (run_system.py --help, validation)
-    from rclpy.node import Node as _RosNode
-except ImportError:  # pragma: no cover - rclpy is part of the set-up
-    _RosNode = object
-
-
-class PolicyNode(_RosNode):
+class PolicyNode(Node):
     """ROS 2 node serving the policy; see the module docstring for the protocol."""
 
     def __init__(self, config: PolicyNodeConfig | None = None, **node_kwargs) -> None:
         super().__init__("rm_policy", **node_kwargs)
-        import torch
-        from sensor_msgs.msg import Image, JointState
-        from std_msgs.msg import Int32, UInt8MultiArray, UInt32MultiArray
 
-        from rm_msgs_py import qos
-        from rm_msgs_py.runtime import resolve_device, set_random_seed
-        from rm_msgs_py.topics import Topics
-        from rm_policy.agent import Agent
-        from rm_policy.framestack import FrameStack
-        from rm_sim.specs import get_spec
 
         self.config = cfg = config if config is not None else from_ros_parameters(self, PolicyNodeConfig)
         set_random_seed(cfg.seed)
@@ -187,8 +114,6 @@ class PolicyNode(_RosNode):
         self.create_subscription(UInt32MultiArray, self.topics.grant, self._on_grant, qos.BY_STREAM["grant"])
         self._attention = None
         if cfg.attention_hz > 0:
-            from rm_policy.attention import AttentionPublisher
-            from rm_policy.overlay import parse_query
 
             self._attention = AttentionPublisher(
                 self, cfg.worker, "policy", self.agent.actor, cfg.attention_hz,
@@ -203,7 +128,6 @@ class PolicyNode(_RosNode):
 
     # ------------------------------------------------------------------ callbacks: queue only
     def _on_frame(self, msg) -> None:
-        from rm_msgs_py.convert import parse_frame_tag
 
         try:
             tag = parse_frame_tag(msg.header.frame_id)
@@ -220,7 +144,6 @@ class PolicyNode(_RosNode):
             self._lock.notify_all()
 
     def _on_weights(self, msg) -> None:
-        from rm_msgs_py.convert import msg_to_weights
 
         try:
             version, state_dict, _meta = msg_to_weights(msg)
@@ -233,7 +156,6 @@ class PolicyNode(_RosNode):
             self._lock.notify_all()
 
     def _on_grant(self, msg) -> None:
-        from rm_msgs_py.convert import msg_to_grant
 
         try:
             grant = msg_to_grant(msg, self.config.num_envs)
@@ -313,7 +235,6 @@ class PolicyNode(_RosNode):
         )
 
     def _stack(self, tag, msg) -> None:
-        from rm_msgs_py.convert import image_to_frame, time_to_ns
 
         e = tag.env
         if tag.key == self._last_key[e]:
@@ -346,7 +267,6 @@ class PolicyNode(_RosNode):
         self._waiting[e] = (tag, time_to_ns(msg.header.stamp))
 
     def _ask_reset(self, env: int) -> None:
-        from std_msgs.msg import Int32
 
         now = time.monotonic()
         if now - self._reset_asked[env] > 2.0:
@@ -356,7 +276,6 @@ class PolicyNode(_RosNode):
             self.get_logger().info(f"env {env}: episode start not seen (joined mid-episode): reset requested")
 
     def _answer(self) -> None:
-        from rm_msgs_py.convert import ActionTag, action_to_msg, time_to_ns
 
         cfg = self.config
         if not self._waiting or (cfg.wait_for_weights and not self.agent.has_weights):
@@ -392,7 +311,6 @@ class PolicyNode(_RosNode):
 
 def main(args=None) -> int:
     """Console script ``rm_policy`` / ``python -m rm_policy``: run the node until SIGINT/SIGTERM."""
-    from rm_msgs_py.runtime import run_node
 
     return run_node(PolicyNode, args, on_shutdown=lambda node: node.stop())
 

@@ -21,66 +21,14 @@ Plain-RL architectures (paper, RL comparison): ``nature``, ``impala``, ``local``
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 from torch import nn
 
 from rm_msgs_py.errors import ConfigError
+from rm_policy.config import ARCHS, VARIANTS, Variant, get_variant
 from rm_policy.nets import Actor, AgentStack, Critic, LargeImpala, NatureCNN
 
-
-@dataclass(frozen=True)
-class Variant:
-    """Which modules of Relational Mimic use relational (self-attention) blocks."""
-
-    name: str
-    """The variant's name, as selected on the command line / ROS parameter / config file."""
-    reward: bool
-    """Relational blocks in the reward network (discriminator)."""
-    policy: bool
-    """Non-Local (relational) agent stack for the policy; Local otherwise."""
-    value: bool
-    """Non-Local (relational) agent stack for the value network; Local otherwise."""
-
-    @property
-    def policy_arch(self) -> str:
-        """Architecture name of the policy's stack (``local`` / ``nonlocal``)."""
-        return "nonlocal" if self.policy else "local"
-
-    @property
-    def value_arch(self) -> str:
-        """Architecture name of the value network's stack (``local`` / ``nonlocal``)."""
-        return "nonlocal" if self.value else "local"
-
-
-VARIANTS: dict[str, Variant] = {
-    v.name: v
-    for v in (
-        Variant("baseline", reward=False, policy=False, value=False),
-        Variant("rm-l-l", reward=True, policy=False, value=False),
-        Variant("rm-l-nl", reward=True, policy=False, value=True),
-        Variant("rm-nl-nl", reward=True, policy=True, value=True),
-    )
-}
-"""The paper's four named configurations, by name."""
-
-ARCHS: dict[str, str] = {
-    "nature": "Nature CNN (Mnih et al. 2015): 3 convs, FC 512",
-    "impala": "Large IMPALA CNN (Espeholt et al. 2018): 15 convs, FC 256",
-    "local": "Local agent (paper): 13 convs with feature pooling, FC 256",
-    "nonlocal": "Non-Local agent (paper): Local agent + a relational block, FC 256",
-}
-"""Perception stacks for the plain-RL comparison, by name (value: one-line description)."""
-
-
-def get_variant(name: str) -> Variant:
-    """The variant called ``name``; ``ConfigError`` listing the valid names otherwise."""
-    if name not in VARIANTS:
-        raise ConfigError(
-            f"unknown variant {name!r}: expected one of {', '.join(VARIANTS)} "
-            f"(paper table: which of reward / policy / value use relational blocks)"
-        )
-    return VARIANTS[name]
+__all__ = ["ARCHS", "VARIANTS", "Variant", "build_actor", "build_critic", "build_encoder", "get_variant"]
 
 
 def build_encoder(arch: str, in_channels: int) -> nn.Module:

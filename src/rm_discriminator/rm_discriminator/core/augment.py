@@ -15,9 +15,6 @@ from __future__ import annotations
 
 import torch
 
-AUGMENT_CHOICES = ("none", "reward", "all")
-"""What ``LearnerConfig.augment`` may say: none, the reward network's inputs, or those and PPO's minibatches."""
-
 DEFAULT_PAD = 4
 """Pixels of replicate padding (DrQ / RAD on 84x84 frames: 4)."""
 

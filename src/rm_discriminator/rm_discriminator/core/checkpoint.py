@@ -189,7 +189,7 @@ def restore_learner(path: str | Path, learner) -> dict[str, Any]:
     whatever device it was built for: a checkpoint written on a GPU loads on a CPU-only machine and the other way
     round (the checkpoint's own ``device`` field is not used)."""
     tensors, meta = load_checkpoint(path, device="cpu")  # map_location: CPU, then onto the learner's device
-    from rm_discriminator.core.learner import LearnerConfig
+    from rm_discriminator.core.config import LearnerConfig
 
     saved = from_dict(LearnerConfig, meta["learner_config"], source=str(path))
     for key in ("variant", "arch", "reward_mode", "k", "colors", "disc_spectral_norm"):
@@ -241,8 +241,8 @@ def load_learner(path: str | Path, device: str | None = None, group=None):
 
     ``device`` overrides the saved device (e.g. resume a GPU run on CPU). Returns ``(learner, extra)``.
     """
-    from rm_discriminator.core.learner import Learner, LearnerConfig
-    from rm_discriminator.core.ppo import PPOConfig
+    from rm_discriminator.core.config import LearnerConfig, PPOConfig
+    from rm_discriminator.core.learner import Learner
 
     meta = read_meta(path)
     values = dict(meta["learner_config"])

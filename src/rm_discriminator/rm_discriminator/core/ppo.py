@@ -16,81 +16,15 @@ Episodic handling (the paper's absorbing terminal states, gymnasium's ``terminat
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 
 import torch
 from torch import nn
 
-from rm_msgs_py.errors import ConfigError
+from rm_discriminator.core.config import PPOConfig
 from rm_policy.nets import autocast_context
 
 BATCH_KEYS = ("obs", "actions", "old_log_prob", "advantages", "returns", "values")
 """The keys of the flat batch :meth:`PPO.update` takes, each a tensor with the same leading dimension."""
-
-
-@dataclass
-class PPOConfig:
-    """Hyperparameters of PPO. Defaults: lionelblonde/ppo-gail-pytorch (tasks/train_mujoco_gail.yaml), the first
-    author's public code, unless a field says otherwise."""
-
-    learning_rate: float = 2.5e-4
-    """Adam learning rate of the policy and of the value network (ppo-gail-pytorch: 2.5e-4 for both)."""
-    anneal_lr: bool = True
-    """Decay the learning rate linearly to 0 over training (ppo-gail-pytorch: linear decay); the caller passes
-    the training progress in [0, 1] to :meth:`PPO.update`."""
-    clip_coef: float = 0.2
-    """PPO clipping epsilon of the probability ratio (ppo-gail-pytorch, Schulman 2017: 0.2)."""
-    update_epochs: int = 4
-    """Passes over the batch per update (ppo-gail-pytorch: 4)."""
-    minibatch_size: int = 128
-    """Transitions per minibatch (ppo-gail-pytorch: 128)."""
-    gamma: float = 0.99
-    """Discount factor (ppo-gail-pytorch: 0.99)."""
-    gae_lambda: float = 0.95
-    """GAE lambda (ppo-gail-pytorch, Schulman 2016: 0.95)."""
-    max_grad_norm: float = 0.5
-    """Gradient-norm clip, applied to the policy and the value network separately (ppo-gail-pytorch: 0.5)."""
-    ent_coef: float = 0.0
-    """Entropy bonus weight (ppo-gail-pytorch: 0; its Gaussian log-std is a fixed-init learned parameter)."""
-    vf_coef: float = 1.0
-    """Weight of the value loss in the summed loss. With separate networks and optimisers (the default here and
-    in ppo-gail-pytorch) it only rescales the value gradient before clipping; 1.0 keeps it as is."""
-    clip_value_loss: bool = False
-    """Clip the value prediction around the old value like the ratio (Schulman's baselines). Off: Andrychowicz
-    et al. 2021 ('What matters in on-policy RL') found it does not help and can hurt."""
-    normalize_advantages: bool = True
-    """Normalise the advantages to zero mean, unit std within each minibatch (baselines, ppo-gail-pytorch)."""
-    target_kl: float | None = None
-    """Stop the update early once a minibatch's approx-KL (k3 estimator) exceeds this, before its step
-    (Stable-Baselines3's convention); None: never stop early (ppo-gail-pytorch)."""
-    num_minibatch_updates: int = 0
-    """If > 0: do exactly this many minibatch updates (Algorithm 1's g_max), drawing fresh permutations of the
-    batch as needed, instead of ``update_epochs`` full passes; 0: ``update_epochs`` passes."""
-
-    def __post_init__(self) -> None:
-        positive = {
-            "learning_rate": self.learning_rate,
-            "clip_coef": self.clip_coef,
-            "update_epochs": self.update_epochs,
-            "minibatch_size": self.minibatch_size,
-            "max_grad_norm": self.max_grad_norm,
-        }
-        for name, value in positive.items():
-            if not value > 0:
-                raise ConfigError(f"PPOConfig.{name}={value!r}: expected a value > 0")
-        for name, value in {"gamma": self.gamma, "gae_lambda": self.gae_lambda}.items():
-            if not 0.0 <= value <= 1.0:
-                raise ConfigError(f"PPOConfig.{name}={value!r}: expected a value in [0, 1]")
-        for name, value in {"ent_coef": self.ent_coef, "vf_coef": self.vf_coef}.items():
-            if value < 0:
-                raise ConfigError(f"PPOConfig.{name}={value!r}: expected a value >= 0")
-        if self.target_kl is not None and not self.target_kl > 0:
-            raise ConfigError(f"PPOConfig.target_kl={self.target_kl!r}: expected None (no early stop) or > 0")
-        if self.num_minibatch_updates < 0:
-            raise ConfigError(
-                f"PPOConfig.num_minibatch_updates={self.num_minibatch_updates!r}: expected 0 "
-                "(update_epochs full passes) or a positive number of minibatch updates"
-            )
 
 
 # ----------------------------------------------------------------------------------------------- GAE

@@ -297,7 +297,7 @@ def load_network(path: str | Path, net: str, device: str = "cpu"):
     the checkpoint has none (no reward network for plain RL or reward_mode constant)."""
     import torch
 
-    from rm_discriminator.core.learner import LearnerConfig
+    from rm_discriminator.core.config import LearnerConfig
     from rm_discriminator.core.reward_net import build_discriminator
     from rm_msgs_py.config import check_choice, from_dict
     from rm_policy.variants import build_critic

@@ -20,7 +20,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from rm_discriminator.core.ppo import PPOConfig
+from rm_discriminator.core.config import PPOConfig
 from rm_msgs_py.config import check_choice, parse_args, to_dict
 from rm_msgs_py.errors import ConfigError
 
@@ -90,7 +90,7 @@ class RLConfig:
 
     def learner_config(self):
         """The :class:`~rm_discriminator.core.learner.LearnerConfig` of the run: plain RL on the environment's reward."""
-        from rm_discriminator.core.learner import LearnerConfig
+        from rm_discriminator.core.config import LearnerConfig
 
         return LearnerConfig(
             variant="baseline",

@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from rm_discriminator.core.ppo import PPOConfig
+from rm_discriminator.core.config import PPOConfig
 from rm_discriminator.experts import trainer as expert_mod
 from rm_msgs_py.config import add_arguments, check_choice, check_range, namespace_to_config, to_dict
 from rm_msgs_py.errors import ConfigError

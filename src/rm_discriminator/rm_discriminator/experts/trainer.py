@@ -31,7 +31,8 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from rm_discriminator.core.ppo import PPO, PPOConfig, compute_gae
+from rm_discriminator.core.config import PPOConfig
+from rm_discriminator.core.ppo import PPO, compute_gae
 from rm_msgs_py.config import add_arguments, check_choice, namespace_to_config, to_dict
 from rm_msgs_py.errors import ConfigError
 from rm_msgs_py.runtime import DEVICES, resolve_device, set_random_seed

@@ -25,6 +25,7 @@ exactly that state).
 
 from __future__ import annotations
 
+import copy
 import csv
 import json
 import math
@@ -32,212 +33,50 @@ import os
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.node import Node
+from sensor_msgs.msg import Image, JointState
+from std_msgs.msg import Int32, UInt8MultiArray, UInt32MultiArray
+from torch.utils.tensorboard import SummaryWriter
 
-from rm_msgs_py import run_folder
-from rm_msgs_py.config import check_choice, check_range, from_ros_parameters
+from rm_discriminator.core import distributed
+from rm_discriminator.core.checkpoint import CheckpointError, restore_learner, save_learner
+from rm_discriminator.core.learner import Learner
+from rm_discriminator.core.rollout_buffer import RolloutBuffer
+from rm_discriminator.experts.record import default_demos
+from rm_discriminator.node.config import LearnerNodeConfig, algo_configs
+from rm_msgs_py import qos, run_folder
+from rm_msgs_py.config import from_ros_parameters
+from rm_msgs_py.convert import (
+    diagnostic_to_stats,
+    grant_to_msg,
+    image_to_frame,
+    msg_to_action,
+    parse_frame_tag,
+    stats_to_diagnostic,
+    time_to_ns,
+    weights_to_msg,
+)
 from rm_msgs_py.errors import ConfigError, MessageValidationError
+from rm_msgs_py.runtime import resolve_device, run_node, set_random_seed
+from rm_msgs_py.topics import Topics
+from rm_policy.attention import AttentionPublisher
+from rm_policy.framestack import FrameStack
+from rm_policy.overlay import parse_query
+from rm_sim.demos import DemoDataset
+from rm_sim.demos.errors import DemoError
+from rm_sim.specs import get_spec
 
-DEVICES = ("auto", "cpu", "cuda")
 VALUE_CHUNK = 64
 """Completed transitions per critic pass while a rollout is collected (values_during_collection): small, so that
 the pass left when the rollout completes is short."""
 
 
-@dataclass
-class LearnerNodeConfig:
-    """Learner/discriminator node: rollouts from the topics, Algorithm 1, versioned weights and metrics."""
-
-    worker: int = 0
-    """Worker index: the node uses the topics under /rm/w{worker}/ and is learner rank {worker}."""
-    world_size: int = 1
-    """Number of learners averaging gradients (torch.distributed, env:// rendezvous: MASTER_ADDR/MASTER_PORT)."""
-    env_id: str = "Hopper-v5"
-    """Environment id (action size; the default demonstrations)."""
-    variant: str = "rm-nl-nl"
-    """Network variant: baseline, rm-l-l, rm-l-nl or rm-nl-nl."""
-    k: int = 4
-    """Frames per stacked state."""
-    colors: int = 1
-    """Colour channels per frame: 1 grayscale or 3 RGB."""
-    size: int = 84
-    """Frame height and width in pixels."""
-    num_envs: int = 1
-    """Environments of this worker's simulator."""
-    demos: str = "default"
-    """Demonstration folder, or 'default' for the shipped expert's demos of env_id (generated on first use)."""
-    num_demos: int = 8
-    """Demonstration episodes used (the first N)."""
-    demo_frame_offset: int = 0
-    """robustness study (time misalignment): the demos start this many control steps late (> 0 drops each
-    episode's first frames, < 0 repeats the first frame); 0 = aligned"""
-    demo_rate_mismatch: float = 0.0
-    """robustness study (frame-rate mismatch): play the demos this many times faster than the agent's control
-    rate (frames floor(j * r)); 0 or 1 = matched"""
-    steps: int = 20_480
-    """Training budget in environment steps, all learners together; the node exits when it is spent."""
-    c_max: int = 1024
-    """Transitions per rollout (Algorithm 1's c_max), all environments of this worker together."""
-    reward_mode: str = "gail"
-    """gail (learned reward, Algorithm 1), env (plain RL: needs true rewards, not sent over ROS) or constant."""
-    algo_file: str = ""
-    """YAML file with sections learner: (rm_discriminator.core.learner.LearnerConfig) and ppo: (PPOConfig) for the
-    remaining hyperparameters; empty = their defaults."""
-    seed: int = 0
-    """Seed of the networks and the learner's random draws."""
-    device: str = "auto"
-    """Torch device: auto (CUDA when present), cpu or cuda."""
-    run_dir: str = ""
-    """Run folder for metrics, TensorBoard, checkpoints and status; empty = write nothing (tests, monitoring)."""
-    checkpoint_every: int = 5
-    """Checkpoint every N iterations (and on shutdown)."""
-    regrant_s: float = 5.0
-    """Seconds without a new transition (not training, rollout incomplete) before the policy is granted the missing steps."""
-    torch_threads: int = 0
-    """CPU threads of the learner (torch.set_num_threads); 0 = torch's default."""
-    values_during_collection: bool = True
-    """Evaluate the critic's V(s_t) on completed transitions while the rollout is still being collected (the
-    critic does not change then), so that the update starts without that pass; off: the update computes them."""
-    attention_hz: float = 0.0
-    """Publish the value and reward networks' attention maps on /rm/w{worker}/attention/<net>/<block> at this rate
-    (Hz), on env 0's latest stacked state; 0 = off."""
-    attention_query: str = "centre"
-    """Query position of the attention maps: centre, max (the most attended position) or x,y (frame pixels)."""
-    attention_scale: int = 3
-    """Upscaling factor of the attention images (84 px -> 252 px by default)."""
-    collective_timeout_s: float = 300.0
-    """Seconds a learner waits in a gradient exchange (or for the others at start-up) before it fails."""
-
-    def __post_init__(self) -> None:
-        from rm_policy.variants import get_variant
-        from rm_sim.specs import check_env_id
-
-        check_range("worker", self.worker, 0)
-        check_range("world_size", self.world_size, 1)
-        if self.worker >= self.world_size:
-            raise ConfigError(
-                f"invalid worker {self.worker}: expected 0 <= worker < world_size={self.world_size}"
-            )
-        check_env_id(self.env_id)
-        get_variant(self.variant)
-        check_range("k", self.k, 1, 64)
-        check_choice("colors", self.colors, (1, 3))
-        check_range("size", self.size, 8, 1024)
-        check_range("num_envs", self.num_envs, 1, 256)
-        check_range("num_demos", self.num_demos, 1)
-        check_range("demo_rate_mismatch", self.demo_rate_mismatch, 0.0)
-        check_range("steps", self.steps, 1)
-        check_range("c_max", self.c_max, 1)
-        check_choice("reward_mode", self.reward_mode, ("gail", "env", "constant"))
-        if self.reward_mode == "env":
-            raise ConfigError(
-                "invalid reward_mode 'env' for the learner node: the true reward is not sent to the learner over "
-                "ROS (imitation never sees it); expected gail or constant"
-            )
-        check_range("seed", self.seed, 0)
-        check_choice("device", self.device, DEVICES)
-        check_range("checkpoint_every", self.checkpoint_every, 1)
-        check_range("regrant_s", self.regrant_s, 0.1)
-        check_range("torch_threads", self.torch_threads, 0, 256)
-        check_range("attention_hz", self.attention_hz, 0.0, 1000.0)
-        check_range("attention_scale", self.attention_scale, 1, 16)
-        from rm_policy.overlay import parse_query
-
-        parse_query(self.attention_query, self.size)
-        check_range("collective_timeout_s", self.collective_timeout_s, 1.0)
-        if self.c_max % self.num_envs:
-            raise ConfigError(
-                f"invalid c_max {self.c_max}: expected a multiple of num_envs={self.num_envs} (a rollout holds "
-                "the same number of steps of every environment)"
-            )
-        if self.demos != "default" and not Path(self.demos).expanduser().exists():
-            raise ConfigError(
-                f"invalid demos {self.demos!r}: no such folder; expected a demo folder or 'default'"
-            )
-
-    @property
-    def steps_per_env(self) -> int:
-        """Steps of each environment in one rollout, T = c_max / num_envs."""
-        return self.c_max // self.num_envs
-
-    @property
-    def rollout_steps(self) -> int:
-        """Transitions per policy version: the policy node's steps_per_version."""
-        return self.c_max
-
-    @property
-    def out_dir(self) -> Path | None:
-        """This worker's folder inside run_dir (worker 0: run_dir itself), or None."""
-        if not self.run_dir:
-            return None
-        root = Path(self.run_dir)
-        return run_folder.worker_dir(root, self.worker)
-
-
-def algo_configs(cfg: LearnerNodeConfig):
-    """(LearnerConfig, PPOConfig) from the node config and its algo_file."""
-    learner_values: dict[str, Any] = {}
-    ppo_values: dict[str, Any] = {}
-    if cfg.algo_file:
-        import yaml
-
-        path = Path(cfg.algo_file)
-        if not path.is_file():
-            raise ConfigError(
-                f"invalid algo_file {cfg.algo_file!r}: no such file; expected a YAML file with sections learner: "
-                "and ppo:, or empty"
-            )
-        data = yaml.safe_load(path.read_text()) or {}
-        unknown = sorted(set(data) - {"learner", "ppo"})
-        if unknown:
-            raise ConfigError(
-                f"algo_file {cfg.algo_file}: unknown section(s) {', '.join(unknown)}; expected learner: and ppo:"
-            )
-        learner_values = dict(data.get("learner") or {})
-        ppo_values = dict(data.get("ppo") or {})
-    return algo_configs_from(cfg, learner_values, ppo_values)
-
-
-OWNED_BY_NODE = ("variant", "k", "colors", "c_max", "reward_mode", "total_steps", "device", "seed")
-"""LearnerConfig keys that come from the node (run) configuration, not from the algo section."""
-
-
-def algo_configs_from(cfg: LearnerNodeConfig, learner_values: dict[str, Any], ppo_values: dict[str, Any]):
-    """(LearnerConfig, PPOConfig): the node's values for OWNED_BY_NODE, the given sections for the rest."""
-    from rm_discriminator.core.learner import LearnerConfig
-    from rm_discriminator.core.ppo import PPOConfig
-    from rm_msgs_py.config import from_dict
-
-    clash = sorted(set(OWNED_BY_NODE) & set(learner_values))
-    if clash:
-        raise ConfigError(
-            f"algo keys {', '.join(clash)} are set by the run configuration (run_system.py flags or the learner: "
-            "section: steps, c_max, reward_mode, ...); remove them from the algo: section"
-        )
-    values = dict(learner_values)
-    values.update(
-        variant=cfg.variant,
-        k=cfg.k,
-        colors=cfg.colors,
-        c_max=cfg.c_max,
-        reward_mode=cfg.reward_mode,
-        total_steps=max(1, cfg.steps // cfg.world_size),
-        device=cfg.device,
-        seed=cfg.seed,
-    )
-    return (
-        from_dict(LearnerConfig, values, source="the algo: section (LearnerConfig)"),
-        from_dict(PPOConfig, dict(ppo_values), source="the ppo: section (PPOConfig)"),
-    )
-
-
-# ----------------------------------------------------------------------------------------------------------
-# checkpoint files: checkpoints/iter_<iteration>.safetensors (rm_discriminator.core.checkpoint format)
-# ----------------------------------------------------------------------------------------------------------
 # ----------------------------------------------------------------------------------------------------------
 # metrics files
 # ----------------------------------------------------------------------------------------------------------
@@ -254,7 +93,6 @@ class MetricsLog:
         ]
         run_folder.atomic_write(self.jsonl, "".join(json.dumps(r) + "\n" for r in self.rows))
         self._write_csv()
-        from torch.utils.tensorboard import SummaryWriter
 
         step = int(self.rows[-1]["charts/global_step"]) if self.rows else 0
         self.tb = SummaryWriter(str(folder / run_folder.TENSORBOARD), purge_step=step + 1 if self.rows else None)
@@ -301,23 +139,12 @@ def _check_episode_values(values: dict[str, Any]) -> None:
 # ----------------------------------------------------------------------------------------------------------
 # the node
 # ----------------------------------------------------------------------------------------------------------
-try:
-    from rclpy.node import Node as _RosNode
-except ImportError:  # pragma: no cover
-    _RosNode = object
-
-
-class LearnerNode(_RosNode):
+class LearnerNode(Node):
     """ROS 2 node running Algorithm 1 on the transitions of one simulator/policy worker."""
 
     def __init__(self, config: LearnerNodeConfig | None = None, **node_kwargs) -> None:
         super().__init__("rm_learner", **node_kwargs)
-        from diagnostic_msgs.msg import DiagnosticArray
-        from sensor_msgs.msg import Image, JointState
-        from std_msgs.msg import Int32, UInt8MultiArray, UInt32MultiArray
 
-        from rm_msgs_py import qos
-        from rm_msgs_py.topics import Topics
 
         self.config = cfg = config if config is not None else from_ros_parameters(self, LearnerNodeConfig)
         self.topics = t = Topics(cfg.worker)
@@ -355,13 +182,7 @@ class LearnerNode(_RosNode):
 
     # ------------------------------------------------------------------ construction
     def _build(self) -> None:
-        import torch
 
-        from rm_discriminator.core import distributed
-        from rm_discriminator.core.learner import Learner
-        from rm_discriminator.core.rollout_buffer import RolloutBuffer
-        from rm_msgs_py.runtime import resolve_device, set_random_seed
-        from rm_sim.specs import get_spec
 
         cfg = self.config
         set_random_seed(cfg.seed)
@@ -401,11 +222,7 @@ class LearnerNode(_RosNode):
     def _build_attention(self) -> dict[str, Any]:
         """Copies of the value and reward networks (refreshed after each update, so that drawing a map never
         touches the networks being trained) with their attention publishers, and env 0's own frame stack."""
-        import copy
 
-        from rm_policy.attention import AttentionPublisher
-        from rm_policy.framestack import FrameStack
-        from rm_policy.overlay import parse_query
 
         cfg = self.config
         query = parse_query(cfg.attention_query, cfg.size)
@@ -434,7 +251,6 @@ class LearnerNode(_RosNode):
 
     def _on_attention_timer(self) -> None:
         """Draw and publish the value/reward maps on env 0's latest stacked state (one sample: a few ms)."""
-        import torch
 
         att = self._attention
         with att["lock"]:
@@ -451,8 +267,6 @@ class LearnerNode(_RosNode):
                 pub.publish(inputs, stack[0], 0, stamp_ns, frame_id)
 
     def _load_demos(self):
-        from rm_discriminator.experts.record import default_demos
-        from rm_sim.demos import DemoDataset
 
         cfg = self.config
         path = (
@@ -466,11 +280,9 @@ class LearnerNode(_RosNode):
 
     # ------------------------------------------------------------------ checkpoints
     def _resume(self) -> str | None:
-        from rm_discriminator.core.checkpoint import restore_learner
 
         if self.checkpoint_dir is None:
             return None
-        from rm_discriminator.core import distributed
 
         # learners must resume from the same iteration: the latest one every learner has a checkpoint of (a Ctrl-C
         # can stop one learner an iteration after another; on several hosts their folders are on different disks)
@@ -486,7 +298,6 @@ class LearnerNode(_RosNode):
 
     def save_checkpoint(self) -> Path | None:
         """Checkpoint the learner's state (atomic write; rm_discriminator.core.checkpoint), keep the last 3."""
-        from rm_discriminator.core.checkpoint import save_learner
 
         if self.checkpoint_dir is None or self.learner.iteration == self.last_checkpoint_iteration:
             return None
@@ -516,7 +327,6 @@ class LearnerNode(_RosNode):
 
     # ------------------------------------------------------------------ publishing
     def publish_weights(self) -> None:
-        from rm_msgs_py.convert import weights_to_msg
 
         msg = weights_to_msg(self.learner.policy_state_dict(), self.version, {"variant": self.config.variant})
         self._weights_pub.publish(msg)
@@ -524,14 +334,12 @@ class LearnerNode(_RosNode):
 
     def publish_grant(self, missing: list[int]) -> None:
         """Grant the policy ``missing[e]`` more steps of the current version for environment e."""
-        from rm_msgs_py.convert import grant_to_msg
 
         self._grant_pub.publish(grant_to_msg(self.version, missing))
         self.grants_sent += 1
         self._last_grant = time.monotonic()
 
     def _publish_metrics(self, name: str, values: dict[str, Any]) -> None:
-        from rm_msgs_py.convert import stats_to_diagnostic
 
         self._metrics_pub.publish(
             stats_to_diagnostic(
@@ -541,7 +349,6 @@ class LearnerNode(_RosNode):
 
     # ------------------------------------------------------------------ callbacks (no heavy work)
     def _on_frame(self, msg) -> None:
-        from rm_msgs_py.convert import image_to_frame, parse_frame_tag
 
         cfg = self.config
         try:
@@ -557,14 +364,12 @@ class LearnerNode(_RosNode):
             self.buffer.add_frame(tag.env, tag.ep, tag.t, tag.status, frame)
             self._after_input(before)
         if self._attention is not None and tag.env == 0:
-            from rm_msgs_py.convert import time_to_ns
 
             with self._attention["lock"]:
                 self._attention["stack"].observe(0, frame, tag.t)
                 self._attention["last"] = (time_to_ns(msg.header.stamp), msg.header.frame_id)
 
     def _on_action(self, msg) -> None:
-        from rm_msgs_py.convert import msg_to_action
 
         try:
             tag, action = msg_to_action(msg, self.action_dim)
@@ -596,7 +401,6 @@ class LearnerNode(_RosNode):
             self._wake.notify_all()
 
     def _on_episode(self, msg) -> None:
-        from rm_msgs_py.convert import diagnostic_to_stats
 
         try:
             _name, values = diagnostic_to_stats(msg)
@@ -612,7 +416,6 @@ class LearnerNode(_RosNode):
             self.episodes_seen += 1
 
     def _on_timer(self) -> None:
-        from std_msgs.msg import Int32
 
         now = time.monotonic()
         with self._lock:
@@ -672,7 +475,6 @@ class LearnerNode(_RosNode):
 
     # ------------------------------------------------------------------ training thread
     def _train_loop(self) -> None:
-        from rm_discriminator.core import distributed
 
         cfg = self.config
         chunk = VALUE_CHUNK if cfg.values_during_collection else 0
@@ -740,16 +542,11 @@ class LearnerNode(_RosNode):
         finally:
             if self.metrics_log is not None:
                 self.metrics_log.close()
-            from rm_discriminator.core import distributed
-
             distributed.shutdown_learners()
 
 
 def main(args=None) -> int:
     """Console script ``rm_discriminator`` / ``python -m rm_discriminator``: run the learner node."""
-    from rm_discriminator.core.checkpoint import CheckpointError
-    from rm_msgs_py.runtime import run_node
-    from rm_sim.demos.errors import DemoError
 
     # an unusable demo or checkpoint fails every start the same way: exit as for a configuration error
     return run_node(

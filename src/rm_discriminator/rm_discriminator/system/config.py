@@ -26,6 +26,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import yaml
+
+from rm_discriminator.system.multihost import is_loopback
 from rm_msgs_py.config import check_choice, check_range, from_dict, to_dict
 from rm_msgs_py.errors import ConfigError
 
@@ -43,10 +46,11 @@ SECTIONS = NODE_SECTIONS + ALGO_SECTIONS
 
 NODE_CONFIGS = {
     "sim": ("rm_sim.config", "SimConfig"),
-    "policy": ("rm_policy.node", "PolicyNodeConfig"),
-    "learner": ("rm_discriminator.node.learner_node", "LearnerNodeConfig"),
+    "policy": ("rm_policy.config", "PolicyNodeConfig"),
+    "learner": ("rm_discriminator.node.config", "LearnerNodeConfig"),
 }
-"""Node -> (module, dataclass) of its configuration (the node's source of truth)."""
+"""Node -> (module, dataclass) of its configuration (the node's source of truth), imported when a run is composed:
+they validate against the simulator's and the networks' registries (MuJoCo, OpenCV), which ``--help`` needs not."""
 
 
 @dataclass
@@ -143,7 +147,6 @@ class RunConfig:
         check_range("collective_timeout_s", self.collective_timeout_s, 1.0)
         check_choice("ros_discovery", self.ros_discovery, ("localhost", "subnet"))
         if self.nnodes > 1:
-            from rm_discriminator.system.multihost import is_loopback
 
             if not self.master_addr or is_loopback(self.master_addr):
                 raise ConfigError(
@@ -201,7 +204,7 @@ SHARED_ALIASES: dict[str, tuple[str, ...]] = {
 
 
 def load_node_class(node: str) -> type:
-    """The config dataclass of ``node`` (imported on demand)."""
+    """The config dataclass of ``node``."""
     check_choice("node", node, NODE_CONFIGS)
     module, name = NODE_CONFIGS[node]
     return getattr(importlib.import_module(module), name)
@@ -259,7 +262,8 @@ def compose(
                 values.setdefault("algo_file", str(algo_file_path(run_dir)))
             group[node] = from_dict(cls, values, source=f"the {node} configuration")
         if has_algo:
-            from rm_discriminator.node.learner_node import algo_configs_from
+            # with the node configs (see NODE_CONFIGS): only when a run is composed, never for --help
+            from rm_discriminator.node.config import algo_configs_from
 
             algo_configs_from(group["learner"], sections.get("algo") or {}, sections.get("ppo") or {})
         workers.append(group)
@@ -273,7 +277,6 @@ def algo_file_path(run_dir: Path) -> Path:
 
 def algo_yaml(sections: Mapping[str, Mapping[str, Any]]) -> str:
     """The learner's ``algo_file``: sections ``learner:`` (from ``algo:``) and ``ppo:``."""
-    import yaml
 
     return yaml.safe_dump(
         {"learner": dict(sections.get("algo") or {}), "ppo": dict(sections.get("ppo") or {})}, sort_keys=False
@@ -291,7 +294,7 @@ def _check_env_and_variant(run: RunConfig) -> None:
         if ids:
             check_choice("env", run.env, ids)
     try:
-        variants_mod = importlib.import_module("rm_policy.variants")
+        variants_mod = importlib.import_module("rm_policy.config")
     except ImportError:
         variants_mod = None
     if variants_mod is not None:
@@ -312,7 +315,6 @@ def _registry_names(module: Any, candidates: tuple[str, ...]) -> tuple[str, ...]
 
 def read_config_file(path: str | Path) -> tuple[dict[str, Any], dict[str, dict[str, Any]]]:
     """Split a ``--config`` YAML file into RunConfig keys and per-node sections."""
-    import yaml
 
     p = Path(path)
     if not p.is_file():
@@ -336,7 +338,6 @@ def read_config_file(path: str | Path) -> tuple[dict[str, Any], dict[str, dict[s
 
 def ros_params_yaml(config: Any) -> str:
     """A ROS 2 parameter file (``/**: ros__parameters: ...``) holding every field of ``config``."""
-    import yaml
 
     params = {}
     for key, value in to_dict(config).items():
@@ -348,7 +349,6 @@ def ros_params_yaml(config: Any) -> str:
 
 def run_config_yaml(run: RunConfig, sections: Mapping[str, Mapping[str, Any]]) -> str:
     """The run's full configuration as one YAML file (RunConfig keys + node sections), for --resume."""
-    import yaml
 
     data: dict[str, Any] = to_dict(run)
     for node, sec in sections.items():

@@ -52,6 +52,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import yaml
+
 from rm_discriminator.system.config import (
     ALGO_SECTIONS,
     NODE_SECTIONS,
@@ -64,11 +66,20 @@ from rm_discriminator.system.config import (
     run_config_yaml,
 )
 from rm_discriminator.system.multihost import RESUME_OVERRIDES as MULTIHOST_OVERRIDES
-from rm_discriminator.system.multihost import HostLost, host_run_dir
+from rm_discriminator.system.multihost import (
+    HostGroup,
+    HostLost,
+    discovery_range,
+    host_run_dir,
+    learner_env,
+    node_folder_note,
+    torchrun_values,
+)
 from rm_msgs_py import run_folder
 from rm_msgs_py.config import add_arguments, namespace_to_config, to_dict
 from rm_msgs_py.errors import ConfigError
-from rm_msgs_py.runtime import EXIT_CONFIG
+from rm_msgs_py.run_folder import CHECKPOINT_GLOB
+from rm_msgs_py.runtime import EXIT_CONFIG, free_domain_id, resolve_device, ros_environment
 
 NODE_MODULES = {"sim": "rm_sim.node", "policy": "rm_policy.node", "learner": "rm_discriminator.node.learner_node"}
 """Role -> module whose ``main()`` runs that node."""
@@ -176,7 +187,6 @@ def make_plan(argv: list[str] | None = None) -> tuple[Plan, argparse.Namespace]:
 
 def has_learned_state(run_dir: Path) -> bool:
     """True when the run folder holds a learner checkpoint (of any worker)."""
-    from rm_msgs_py.run_folder import CHECKPOINT_GLOB
 
     folders = [run_dir / run_folder.CHECKPOINTS, *sorted(run_dir.glob(f"workers/w*/{run_folder.CHECKPOINTS}"))]
     return any(any(f.glob(CHECKPOINT_GLOB)) for f in folders if f.is_dir())
@@ -249,7 +259,6 @@ def resume_values(
 
 def apply_torchrun_env(ns: argparse.Namespace) -> None:
     """Under torchrun, its variables stand in for --nnodes/--node-rank/--master-addr/--master-port not given."""
-    from rm_discriminator.system.multihost import torchrun_values
 
     for key, value in torchrun_values(os.environ).items():
         if getattr(ns, key, None) is None:
@@ -258,7 +267,6 @@ def apply_torchrun_env(ns: argparse.Namespace) -> None:
 
 def link_configs(group: dict[str, Any]) -> None:
     """Values one node needs from another's config: the policy acts c_max steps per learner version."""
-    import dataclasses
 
     learner, policy = group["learner"], group["policy"]
     per_version = getattr(learner, "rollout_steps", 0)
@@ -273,7 +281,6 @@ def resolve_demos(plan: Plan) -> None:
     rm_discriminator.experts.record.default_demos); every learner config then names that folder. A folder that is not a valid demo,
     or whose environment, colours or frame size do not fit the learners, fails here, before any process starts.
     """
-    import dataclasses
 
     from rm_discriminator.experts.record import default_demos
     from rm_sim.demos import read_info
@@ -338,7 +345,6 @@ def check_out(run_dir: Path) -> None:
 
 def check_devices(plan: Plan) -> None:
     """Every torch device the nodes will use exists here (``cuda`` without a GPU fails now, not in each node)."""
-    from rm_msgs_py.runtime import resolve_device
 
     for group in plan.workers:
         for role in ("policy", "learner"):
@@ -404,7 +410,6 @@ def write_run_files(plan: Plan) -> dict[tuple[str, int], Path]:
 
 def show_config(plan: Plan) -> str:
     """Every node's composed configuration, as YAML."""
-    import yaml
 
     data: dict[str, Any] = {"run": to_dict(plan.run), "run_dir": str(plan.run_dir)}
     for w, group in enumerate(plan.workers, plan.run.first_worker):
@@ -516,7 +521,6 @@ def make_processes(
     plan: Plan, params: dict[tuple[str, int], Path], base_env: dict[str, str], ifname: str | None = None
 ) -> list[NodeProcess]:
     """One NodeProcess per (worker, role), with its command line, environment and log file."""
-    from rm_discriminator.system.multihost import learner_env
 
     procs = []
     port = _free_port()
@@ -665,7 +669,7 @@ class Monitor:
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.executors import SingleThreadedExecutor
 
-        from rm_msgs_py import qos
+        from rm_msgs_py import qos  # rclpy: never for --help
         from rm_msgs_py.topics import Topics
 
         self.latest: dict[str, Any] = {}
@@ -839,7 +843,6 @@ def summary(plan: Plan, plot: Path | None, ending: Ending) -> str:
 # main
 # ----------------------------------------------------------------------------------------------------------
 def main(argv: list[str] | None = None) -> int:
-    from rm_msgs_py.runtime import free_domain_id
     from rm_sim.demos.errors import DemoError
 
     try:
@@ -870,8 +873,6 @@ def main(argv: list[str] | None = None) -> int:
 def supervise(plan: Plan, params: dict[tuple[str, int], Path], domain_id: int, hosts=None) -> Ending:
     """Start the nodes on ``domain_id``, supervise them until the run ends, stop them; how it ended. ``hosts``: this
     host's multihost.HostGroup in a multi-host run (checked every pass; a missing host ends the run)."""
-    from rm_discriminator.system.multihost import discovery_range
-    from rm_msgs_py.runtime import ros_environment
     from rm_msgs_py.topics import Topics
 
     stop_requested = threading.Event()
@@ -960,7 +961,6 @@ def supervise(plan: Plan, params: dict[tuple[str, int], Path], domain_id: int, h
 # ----------------------------------------------------------------------------------------------------------
 def join_hosts(plan: Plan):
     """Rendezvous with the other hosts; None (after printing the one line naming the missing host) on failure."""
-    from rm_discriminator.system.multihost import HostGroup, node_folder_note
 
     run = plan.run
     print(
