@@ -16,7 +16,6 @@ from rm_discriminator.core.ppo import (
     explained_variance,
     linear_lr,
     policy_loss,
-    ppo_stats,
     value_loss,
 )
 from rm_msgs_py.errors import ConfigError
@@ -118,7 +117,7 @@ def test_value_loss_hand_computed_plain_and_clipped():
     assert value_loss(new, ret, old, 0.2).item() == pytest.approx(0.5 * (3.24 + 9.0) / 2)
 
 
-def test_approx_kl_clip_fraction_explained_variance_and_stats():
+def test_approx_kl_clip_fraction_explained_variance_and_the_loss_statistics():
     old = torch.log(torch.tensor([0.2, 0.5, 0.3]))
     new = torch.log(torch.tensor([0.3, 0.4, 0.3]))
     r = torch.tensor([1.5, 0.8, 1.0])
@@ -129,9 +128,9 @@ def test_approx_kl_clip_fraction_explained_variance_and_stats():
     # Var[returns] = 14/9, Var[returns - values] = Var([0, 0, 1]) = 2/9
     assert explained_variance(values, returns).item() == pytest.approx(1 - (2 / 9) / (14 / 9))
     assert math.isnan(explained_variance(values, torch.ones(3)).item())
-    stats = ppo_stats(new, old, 0.3, values, returns, entropy=torch.tensor([1.0, 3.0]))
-    assert set(stats) == {"approx_kl", "clip_fraction", "explained_variance", "entropy"}
-    assert stats["entropy"] == 2.0 and all(isinstance(v, float) for v in stats.values())
+    _loss, stats = policy_loss(new, old, torch.ones(3), 0.3)  # the loss reports the same statistics
+    assert stats["approx_kl"] == approx_kl(new, old).item()
+    assert stats["clip_fraction"] == clip_fraction(new, old, 0.3).item()
 
 
 def test_linear_lr():

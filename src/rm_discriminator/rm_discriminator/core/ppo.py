@@ -110,8 +110,8 @@ def policy_loss(
     loss = torch.max(-advantages * ratio, -advantages * ratio.clamp(1.0 - clip_coef, 1.0 + clip_coef)).mean()
     with torch.no_grad():
         stats = {
-            "approx_kl": float(((ratio - 1.0) - log_ratio).mean()),
-            "clip_fraction": float(((ratio - 1.0).abs() > clip_coef).float().mean()),
+            "approx_kl": float(approx_kl(new_log_prob, old_log_prob)),
+            "clip_fraction": float(clip_fraction(new_log_prob, old_log_prob, clip_coef)),
             "ratio_mean": float(ratio.mean()),
         }
     return loss, stats
@@ -130,27 +130,6 @@ def value_loss(
         return 0.5 * unclipped.mean()
     clipped_values = old_values + (new_values - old_values).clamp(-clip_coef, clip_coef)
     return 0.5 * torch.max(unclipped, (clipped_values - returns).pow(2)).mean()
-
-
-def ppo_stats(
-    new_log_prob: torch.Tensor,
-    old_log_prob: torch.Tensor,
-    clip_coef: float,
-    values: torch.Tensor | None = None,
-    returns: torch.Tensor | None = None,
-    entropy: torch.Tensor | None = None,
-) -> dict[str, float]:
-    """approx_kl (k3), clip_fraction, and if given explained_variance(values, returns) and the mean entropy."""
-    with torch.no_grad():
-        stats = {
-            "approx_kl": float(approx_kl(new_log_prob, old_log_prob)),
-            "clip_fraction": float(clip_fraction(new_log_prob, old_log_prob, clip_coef)),
-        }
-        if values is not None and returns is not None:
-            stats["explained_variance"] = float(explained_variance(values, returns))
-        if entropy is not None:
-            stats["entropy"] = float(entropy.mean())
-    return stats
 
 
 def normalize(x: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
