@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from rm_msgs_py import run_folder
 from rm_msgs_py.config import check_range, parse_args
 from rm_msgs_py.errors import ConfigError
 from rm_msgs_py.run_folder import load_checkpoint
@@ -482,7 +483,7 @@ def run(cfg: EvaluateConfig) -> dict[str, Any]:
                     f"--record auto: {policy.checkpoint} is not inside a run folder (<run>/checkpoints/); "
                     "pass --record FILE.json"
                 )
-            out = policy.run_dir / "evaluations" / f"{policy.checkpoint.stem}_{cfg.condition}.json"
+            out = policy.run_dir / run_folder.EVALUATIONS / f"{policy.checkpoint.stem}_{cfg.condition}.json"
         else:
             out = Path(cfg.record)
         out.parent.mkdir(parents=True, exist_ok=True)

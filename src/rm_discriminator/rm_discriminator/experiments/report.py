@@ -33,10 +33,11 @@ from typing import Any
 import numpy as np
 
 from rm_discriminator.experiments.ccdf import area_under_ccdf, ccdf_points, common_step_budget, pool_returns
+from rm_msgs_py import run_folder
 from rm_msgs_py.config import check_range, parse_args
 from rm_msgs_py.errors import ConfigError
 
-METRICS_FILES = ("metrics.jsonl", "metrics.csv")
+METRICS_FILES = (run_folder.METRICS_JSONL, run_folder.METRICS_CSV)
 """A folder holding one of these is a run folder (JSONL preferred when both exist)."""
 
 RETURN_KEYS = (
@@ -222,7 +223,7 @@ def _reward_mode(run_dir: Path) -> str:
 
     Runs with another reward (the constant-reward survival-bias control) are their own method in the report.
     """
-    f = run_dir / "run_config.yaml"
+    f = run_dir / run_folder.RUN_CONFIG
     if not f.is_file():
         return "gail"
     data = _yaml(f)
@@ -240,7 +241,7 @@ def _yaml(path: Path) -> Any:
 def read_evaluations(run_dir: Path) -> list[dict[str, Any]]:
     """The evaluation records of a run (``evaluations/*.json`` from ``rm_discriminator.experiments.evaluate --record``)."""
     out = []
-    for f in sorted((run_dir / "evaluations").glob("*.json")):
+    for f in sorted((run_dir / run_folder.EVALUATIONS).glob("*.json")):
         try:
             rec = json.loads(f.read_text())
         except json.JSONDecodeError as exc:
@@ -453,18 +454,17 @@ def plot_attention(run: RunRecord, path: Path, points: int = ATTENTION_POINTS) -
     import torch
 
     from rm_discriminator.experiments.evaluate import DEFAULT_EVAL_SEED, load_network, load_policy
-    from rm_msgs_py.run_folder import checkpoint_iterations, checkpoint_path
     from rm_policy.attention import attention_maps
     from rm_policy.overlay import Query, attention_panels
 
-    folder = run.path / "checkpoints"
-    iterations = checkpoint_iterations(folder)
+    folder = run.path / run_folder.CHECKPOINTS
+    iterations = run_folder.checkpoint_iterations(folder)
     if not iterations:
         return False
     picks = sorted({iterations[round(i)] for i in np.linspace(0, len(iterations) - 1, min(points, len(iterations)))})
     rows, state = [], None
     for it in picks:
-        ckpt = checkpoint_path(folder, it)
+        ckpt = run_folder.checkpoint_path(folder, it)
         policy = load_policy(ckpt, env_id=run.env)
         if state is None:
             state = attention_state(policy.env_id, policy.k, policy.colors, DEFAULT_EVAL_SEED)

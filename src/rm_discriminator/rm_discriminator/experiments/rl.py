@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from rm_discriminator.core.config import PPOConfig
+from rm_msgs_py import run_folder
 from rm_msgs_py.config import check_choice, parse_args, to_dict
 from rm_msgs_py.errors import ConfigError
 
@@ -142,7 +143,7 @@ def train(cfg: RLConfig) -> Path:
 
         bar = tqdm(total=cfg.steps, initial=learner.env_steps, unit="step", dynamic_ncols=True)
     try:
-        with open(out / "metrics.jsonl", "a") as log:
+        with open(out / run_folder.METRICS_JSONL, "a") as log:
             while learner.env_steps < cfg.steps:
                 seen = len(collector.episodes)
                 t0 = time.perf_counter()

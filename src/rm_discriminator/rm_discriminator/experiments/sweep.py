@@ -39,6 +39,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from rm_msgs_py import run_folder
 from rm_msgs_py.config import check_choice, check_range, parse_args
 from rm_msgs_py.errors import ConfigError
 
@@ -225,40 +226,30 @@ class PlannedRun:
 
 def run_state(folder: Path, steps: int) -> tuple[str, int]:
     """``(state, steps done)`` of a run folder for a budget of ``steps`` (see the module docstring)."""
-    status = folder / "status.json"
+    status = run_folder.read_status(folder / run_folder.STATUS)
     step = 0
     done = None
-    if status.is_file():
+    if status is not None:
         try:
-            data = json.loads(status.read_text())
-            step = int(data.get("global_step", 0))
-            done = bool(data.get("done", False))
-        except (ValueError, TypeError, AttributeError):
-            done = None  # torn or foreign file: fall back to checkpoint + metrics
+            step = int(status.get("global_step", 0))
+            done = bool(status.get("done", False))
+        except (ValueError, TypeError):
+            done = None  # a foreign file: fall back to checkpoint + metrics
     if done is None:
-        step = _last_metrics_step(folder / "metrics.jsonl")
-        has_ckpt = (
-            any((folder / "checkpoints").glob("*.safetensors"))
-            if (folder / "checkpoints").is_dir()
-            else False
-        )
+        step = _last_metrics_step(folder / run_folder.METRICS_JSONL)
+        checkpoints = folder / run_folder.CHECKPOINTS
+        has_ckpt = any(checkpoints.glob("*.safetensors")) if checkpoints.is_dir() else False
         done = has_ckpt and step >= steps
     if done and step >= steps:
         return "complete", step
-    if (folder / "run_config.yaml").is_file():
+    if (folder / run_folder.RUN_CONFIG).is_file():
         return "partial", step
     return "new", step
 
 
 def _last_metrics_step(path: Path) -> int:
-    if not path.is_file():
-        return 0
     last = 0
-    for line in path.read_text().splitlines():
-        try:
-            row = json.loads(line)
-        except ValueError:
-            continue
+    for row in run_folder.read_jsonl(path):
         if isinstance(row, dict) and isinstance(row.get("charts/global_step"), int | float):
             last = max(last, int(row["charts/global_step"]))
     return last
@@ -337,14 +328,12 @@ def eval_commands(cfg: SweepConfig, run: PlannedRun) -> list[list[str]]:
         p, d, s = parse_occlusion(occ)
         flags = ["--occlusion-period", str(p), "--occlusion-duration", str(d), "--occlusion-size", str(s)]
         conditions.append((f"occ-p{p}-d{d}-s{s}", flags))
-    from rm_msgs_py.run_folder import latest_checkpoint
-
-    ckpt = latest_checkpoint(run.folder / "checkpoints")
+    ckpt = run_folder.latest_checkpoint(run.folder / run_folder.CHECKPOINTS)
     if ckpt is None:
         return []
     cmds = []
     for name, flags in conditions:
-        if (run.folder / "evaluations" / f"{ckpt.stem}_{name}.json").is_file():
+        if (run.folder / run_folder.EVALUATIONS / f"{ckpt.stem}_{name}.json").is_file():
             continue
         cmds.append(
             [

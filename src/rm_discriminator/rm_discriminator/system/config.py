@@ -29,6 +29,7 @@ from typing import Any
 import yaml
 
 from rm_discriminator.system.multihost import is_loopback
+from rm_msgs_py import run_folder
 from rm_msgs_py.config import check_choice, check_range, from_dict, to_dict
 from rm_msgs_py.errors import ConfigError
 
@@ -272,7 +273,7 @@ def compose(
 
 def algo_file_path(run_dir: Path) -> Path:
     """Where the learner's algorithm sections are written for the learner node."""
-    return Path(run_dir) / "params" / "algo.yaml"
+    return run_folder.params_path(run_dir, "algo")
 
 
 def algo_yaml(sections: Mapping[str, Mapping[str, Any]]) -> str:

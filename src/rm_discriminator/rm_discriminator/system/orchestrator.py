@@ -765,7 +765,7 @@ def plot_run(run_dir: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    out = run_dir / "plots"
+    out = run_dir / run_folder.PLOTS
     out.mkdir(exist_ok=True)
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
     for ax, key, label in (
@@ -780,7 +780,7 @@ def plot_run(run_dir: Path) -> Path | None:
         ax.set_title(label)
         ax.grid(alpha=0.3)
     fig.tight_layout()
-    path = out / "learning_curve.png"
+    path = out / run_folder.LEARNING_CURVE
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
