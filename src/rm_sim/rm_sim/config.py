@@ -32,6 +32,9 @@ class SimConfig:
     action_timeout_s: float = 1.0
     """If no valid action arrives for an environment's current frame within this many wall-clock seconds, the
     frame is published again (counted as frames_republished); 0 disables."""
+    frame_subscribers: int = 1
+    """Publish the first frames only once /rm/w{worker}/frame has this many subscribers (run_system.py: 2, the
+    policy and the learner of the group), so that none of them misses an episode start."""
     backend: str = "auto"
     """Headless GL backend: auto ($MUJOCO_GL, else egl), egl or osmesa."""
     publish_state: bool = True
@@ -63,6 +66,7 @@ class SimConfig:
         check_range("size", self.size, 8, 4096)
         check_range("worker", self.worker, 0)
         check_range("action_timeout_s", self.action_timeout_s, 0.0)
+        check_range("frame_subscribers", self.frame_subscribers, 1, 64)
         check_choice("backend", self.backend, BACKEND_CHOICES)
         check_choice("executor", self.executor, EXECUTORS)
         check_range("occlusion_period", self.occlusion_period, 0)

@@ -4,8 +4,11 @@ The simulator is the time master. Environment ``e`` steps exactly once per actio
 equals its current frame's; anything else is ignored and counted: a *duplicate* (the action just applied, e.g.
 sent twice or answering a republished frame) or *out of date* (an older frame, or one that does not exist yet).
 Nothing is driven by ROS-time timers: a step happens when its action arrives. One steady-clock watchdog
-publishes each environment's first frame once a subscriber is there, and republishes a frame whose action has
-not arrived within ``action_timeout_s`` (counted; recovers from a lost message).
+publishes each environment's first frame once ``frame_subscribers`` subscribers listen (run_system.py: the policy
+and the learner, so that the learner sees the episode start too: a learner that misses it loses that episode's
+transitions, and the policy's steps must be granted again), and republishes a frame whose action has not arrived
+within ``action_timeout_s`` (counted; recovers from a lost message). A learner or policy that restarts later
+finds the simulator mid-episode and asks for a reset (``/rm/w{w}/reset``).
 
 At an episode end the frame carries ``status=terminated`` or ``status=truncated`` and takes no action: the node
 publishes the episode statistics, resets the environment and publishes ``t=0`` of the next episode. A reset
@@ -81,6 +84,9 @@ COUNTERS = (
     "episodes",
 )
 """Counters kept by the node (attribute ``counters``, logged at shutdown, copied into every episode message)."""
+
+FIRST_FRAME_NOTE_S = 60.0
+"""Seconds without enough frame subscribers after which the node says once that it is still waiting for them."""
 
 EPISODE_STATUS_NAME = "rm_sim/episode"
 """``DiagnosticStatus.name`` of the episode statistics messages."""
@@ -187,6 +193,8 @@ class SimNode(Node):
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         period = 0.05 if cfg.action_timeout_s == 0 else min(0.05, cfg.action_timeout_s / 4)
         self._watchdog = self.create_timer(period, self._on_watchdog, clock=steady)
+        self._started = time.monotonic()
+        self._waiting_logged = False
         self.get_logger().info(
             f"{cfg.env} x{cfg.num_envs} on {t.ns}: {cfg.colors}x{cfg.size}x{cfg.size} frames, "
             f"backend {first._renderer.backend}, {self.spec.camera.description}; dt {self.spec.dt} s, "
@@ -421,7 +429,19 @@ class SimNode(Node):
     def _on_watchdog(self) -> None:
         now = time.monotonic()
         timeout = self.config.action_timeout_s
-        listening = self._frame_pub.get_subscription_count() > 0
+        subscribers = self._frame_pub.get_subscription_count()
+        listening = subscribers >= self.config.frame_subscribers
+        if (
+            not listening
+            and not self._waiting_logged
+            and now - self._started > FIRST_FRAME_NOTE_S
+            and any(slot.published_at is None for slot in self._slots)
+        ):
+            self._waiting_logged = True
+            self.get_logger().info(
+                f"waiting for {self.config.frame_subscribers} subscribers of {self.topics.frame} before the first "
+                f"frame ({subscribers} so far; frame_subscribers sets the number)"
+            )
         with self._lock:
             for slot in self._slots:
                 if slot.published_at is None:  # the first frame, once someone listens

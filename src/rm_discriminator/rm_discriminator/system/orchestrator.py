@@ -266,12 +266,15 @@ def apply_torchrun_env(ns: argparse.Namespace) -> None:
 
 
 def link_configs(group: dict[str, Any]) -> None:
-    """Values one node needs from another's config: the policy acts c_max steps per learner version."""
+    """Values one node needs from another's config: the policy acts c_max steps per learner version; the
+    simulator publishes its first frames once both the policy and the learner subscribe to them."""
 
-    learner, policy = group["learner"], group["policy"]
+    learner, policy, sim = group["learner"], group["policy"], group["sim"]
     per_version = getattr(learner, "rollout_steps", 0)
     if per_version and policy.steps_per_version != per_version:
         group["policy"] = dataclasses.replace(policy, steps_per_version=int(per_version))
+    if sim.frame_subscribers < 2:
+        group["sim"] = dataclasses.replace(sim, frame_subscribers=2)
 
 
 def resolve_demos(plan: Plan) -> None:
