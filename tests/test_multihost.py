@@ -1,23 +1,21 @@
 """run_system.py on two hosts: two Linux network namespaces joined by a veth pair, real TCP between them.
 
-The parity run (two hosts against one host with two learners, then a lost host and a resume) is
-``tests/multihost_parity_check.py``: 5-10 minutes, and not yet reliable (see its docstring), so the suite
-does not collect it; run it with ``python -m pytest -p no:xdist tests/multihost_parity_check.py``.
-
 Each namespace is one "host" with one address; run_system.py runs in each with --nnodes 2 --node-rank r, one
 learner per host, on that host's own ROS domain (loopback only: the lockstep traffic stays inside the namespace,
 only the learners' gradient all-reduce crosses the veth). The run must give parameters identical on both hosts and
 identical to a one-host run with two learners and the same seeds. Then host 1 is killed during a resumed run: host
-0 must stop with one line naming it, keep its checkpoints, and the run must resume on both hosts to the end.
+0 must stop with one line naming it (exit status 4), keep its checkpoints, and the run must resume on both hosts to
+the end. The namespaces need root (CI runs as root); without it the tests fail and say so, they are not skipped.
 
 Reproducibility needs runs without the system's recovery paths (which react to timing): the frame republishing
-(sim action_timeout_s) and the step grants (learner regrant_s) are set beyond the run's length, and a run whose
-learner still had to grant missing steps (transitions lost at start-up, before every subscription matched: it
-happens in some runs, one host or two) is made again, up to ATTEMPTS times, before the parameters are compared.
+(sim action_timeout_s) and the step grants (learner regrant_s) are set beyond the run's length, and every learner
+must see every transition from the first frame on (the simulator waits for the policy and the learner before it
+publishes its first frame); a run whose learner still had to grant missing steps fails the test.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -33,8 +31,6 @@ from safetensors.torch import load_file
 REPO = Path(__file__).resolve().parents[1]
 RUN_SYSTEM = REPO / "run_system.py"
 ADDR = ("10.231.0.1", "10.231.0.2")
-ATTEMPTS = 4
-"""Runs made of each configuration at most, until one has no lost transition (see the module docstring)."""
 PORT = 29500
 
 pytestmark = pytest.mark.ros
@@ -136,20 +132,102 @@ def params(path: Path) -> dict[str, torch.Tensor]:
     return {k: v for k, v in load_file(path).items() if not k.startswith("rng.")}
 
 
+def max_abs_difference(a: Path, b: Path) -> float:
+    """The largest absolute difference between two checkpoints' tensors (RNG states left out)."""
+    pa, pb = params(a), params(b)
+    assert pa.keys() == pb.keys(), sorted(set(pa) ^ set(pb))
+    return max((pa[k].double() - pb[k].double()).abs().max().item() for k in pa)
+
+
 def assert_same(a: Path, b: Path) -> None:
     pa, pb = params(a), params(b)
     assert pa.keys() == pb.keys()
     differ = [k for k in pa if not torch.equal(pa[k], pb[k])]
-    assert not differ, f"{len(differ)} of {len(pa)} tensors differ between {a} and {b}, e.g. {differ[:3]}"
+    assert not differ, (
+        f"{len(differ)} of {len(pa)} tensors differ between {a} and {b} (max abs difference "
+        f"{max_abs_difference(a, b):.3g}), e.g. {differ[:3]}"
+    )
 
 
-def lost_transitions(run_dir: Path) -> bool:
-    """True when a learner of the run granted missing steps (a transition was lost, the data depend on timing)."""
-    return any("granting the policy" in log.read_text() for log in run_dir.rglob("learner_w*.log"))
+def assert_no_lost_transitions(run_dir: Path) -> None:
+    """Every learner of the run got every transition: none had to grant missing steps, none saw frames of an
+    episode whose start it missed (the data would then depend on timing)."""
+    logs = run_dir.rglob("learner_w*.log")
+    granted = [log.name for log in logs if "granting the policy" in log.read_text()]
+    unsynced = {
+        str(path.relative_to(run_dir)): rows[-1]["charts/unsynced_frames"]
+        for path in run_dir.rglob("metrics.jsonl")
+        if (rows := [json.loads(line) for line in path.read_text().splitlines() if line.strip()])
+        and rows[-1].get("charts/unsynced_frames")
+    }
+    assert not granted and not unsynced, (
+        f"learners lost transitions in {run_dir}: granted missing steps {granted}, frames before their first "
+        f"episode start {unsynced}; the simulator must publish its first frame only once the policy and the "
+        "learner subscribe (sim frame_subscribers, set by run_system.py)"
+    )
 
 
 def ckpt(folder: Path, iteration: int) -> Path:
     return folder / "checkpoints" / f"iter_{iteration:07d}.safetensors"
+
+
+def test_two_hosts_match_one_host_then_survive_a_lost_host(tmp_path, ros_env, hosts, demos):
+    cfg = config(tmp_path / "run.yaml", demos)
+    env = {**ros_env, "OMP_NUM_THREADS": "1"}
+    # one host, two learners (the reference)
+    one = tmp_path / "one"
+    res = subprocess.run(
+        [sys.executable, str(RUN_SYSTEM), "--config", str(cfg), "--learners", "2", "--steps", "128",
+         "--out", str(one)],
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=400,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert_no_lost_transitions(one)
+
+    # two hosts, one learner each, the same --out (a shared file system): host 1 keeps its files in node1/
+    logs = [tmp_path / f"host{r}.log" for r in (0, 1)]
+    out = tmp_path / "two"
+    common = ["--config", str(cfg), "--nnodes", "2", "--steps", "128", "--out", str(out)]
+    procs = [start_host(hosts[r], r, common, env, logs[r]) for r in (0, 1)]
+    assert wait_all(procs, logs, 400) == [0, 0], [log.read_text()[-3000:] for log in logs]
+    assert_no_lost_transitions(out)
+    host0, host1 = out, out / "node1" / "workers" / "w1"
+    assert "node 1 of 2 (" in logs[0].read_text() and ADDR[1] in logs[0].read_text()
+    assert json.loads((host0 / "status.json").read_text())["done"] is True
+    assert (host0 / "metrics.jsonl").is_file() and not (out / "node1" / "metrics.jsonl").exists()
+    for iteration in (1, 2):
+        # identical on both hosts, and identical to one host with two learners
+        assert_same(ckpt(host0, iteration), ckpt(host1, iteration))
+        assert_same(ckpt(host0, iteration), ckpt(one, iteration))
+        assert_same(ckpt(host1, iteration), ckpt(one / "workers" / "w1", iteration))
+
+    # resume both hosts with a larger budget; kill host 1 (its orchestrator, -9) once iteration 3 is saved
+    resume = ["--resume", str(out), "--steps", "256"]
+    procs = [start_host(hosts[r], r, resume, env, logs[r]) for r in (0, 1)]
+    deadline = time.monotonic() + 300
+    while not ckpt(host0, 3).is_file():
+        assert time.monotonic() < deadline, logs[0].read_text()[-3000:]
+        assert procs[0].poll() is None, logs[0].read_text()[-3000:]
+        time.sleep(0.2)
+    procs[1].send_signal(signal.SIGKILL)
+    t_kill = time.monotonic()
+    code0 = wait_all(procs[:1], logs[:1], 200)[0]
+    waited = time.monotonic() - t_kill
+    text = logs[0].read_text()
+    lost = [line for line in text.splitlines() if "host lost:" in line]
+    assert code0 == 4, text[-3000:]
+    assert len(lost) == 1 and "node 1 of 2" in lost[0] and ADDR[1] in lost[0], text[-3000:]
+    assert "--resume" in lost[0]
+    assert waited < 20.0 + 20.0 + 60.0, f"host 0 took {waited:.0f} s to stop"
+    assert ckpt(host0, 3).is_file()  # nothing checkpointed is lost
+    procs[1].wait(timeout=30)
+
+    # both hosts resume the whole run to its end; they agree on the newest iteration both hold
+    procs = [start_host(hosts[r], r, resume, env, logs[r]) for r in (0, 1)]
+    assert wait_all(procs, logs, 400) == [0, 0], [log.read_text()[-3000:] for log in logs]
+    status = json.loads((host0 / "status.json").read_text())
+    assert status["done"] is True and status["global_step"] >= 256
+    assert_same(ckpt(host0, status["iteration"]), ckpt(host1, status["iteration"]))
 
 
 def test_rendezvous_timeout_names_the_missing_host(tmp_path, ros_env, hosts, demos):

@@ -274,6 +274,35 @@ def test_lost_action_the_frame_is_republished(spawn):
         h.close()
 
 
+def test_first_frame_waits_for_frame_subscribers(spawn):
+    """With frame_subscribers 2 (run_system.py: the policy and the learner) one subscriber gets no frame; once the
+    second one subscribes, both get the episode's first frame, t=0."""
+    env_id = "InvertedPendulum-v5"
+    proc = start_sim(spawn, "--env", env_id, "--frame-subscribers", "2", "--action-timeout-s", "0.3")
+    h = Harness(proc, env_id)
+    try:
+        frame_topic = Topics(0).frame
+        deadline = time.monotonic() + SAFETY_S
+        sub = next(s for s in h.node.subscriptions if s.topic_name == frame_topic)
+        while sub.get_publisher_count() == 0:  # the simulator's frame publisher reaches us
+            assert proc.poll() is None and time.monotonic() < deadline, h.output()
+            h.executor.spin_once(timeout_sec=0.05)
+        quiet = time.monotonic() + 2.0  # 40 watchdog periods, 6 republish timeouts
+        while time.monotonic() < quiet:
+            h.executor.spin_once(timeout_sec=0.05)
+        assert len(h.frames) == 0, f"{len(h.frames)} frame(s) published with one subscriber of two"
+        second: deque[Image] = deque()
+        h.node.create_subscription(Image, frame_topic, lambda m: second.append(m), qos.LOCKSTEP)
+        tag, _ = h.frame()
+        assert (tag.ep, tag.t) == (0, 0)
+        while not second:
+            assert time.monotonic() < deadline, "the second subscriber got no frame"
+            h.executor.spin_once(timeout_sec=0.05)
+        assert parse_frame_tag(second[0].header.frame_id) == tag
+    finally:
+        h.close()
+
+
 def test_responder_process_drives_the_node(spawn):
     """The benchmark's responder (another process) drives several episodes of two environments."""
     proc = start_sim(spawn, "--env", "Reacher-v5", "--num-envs", "2", "--colors", "3")
