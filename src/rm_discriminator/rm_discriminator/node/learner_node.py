@@ -63,7 +63,7 @@ from rm_msgs_py.convert import (
     weights_to_msg,
 )
 from rm_msgs_py.errors import ConfigError, MessageValidationError
-from rm_msgs_py.runtime import resolve_device, run_node, set_random_seed
+from rm_msgs_py.runtime import request_stop, resolve_device, run_node, set_random_seed
 from rm_msgs_py.topics import Topics
 from rm_policy.attention import AttentionPublisher
 from rm_policy.framestack import FrameStack
@@ -527,7 +527,9 @@ class LearnerNode(Node):
                 self.get_logger().info(f"budget of {cfg.steps} steps spent: stopping")
                 with self._wake:
                     self._stop = True
-                self.context.try_shutdown()
+                # run_node's spin loop stops and shuts down; shutting the context down from this thread instead
+                # races with the executor building its wait set (RCLError, exit status 1: a needless restart)
+                request_stop()
                 return
 
     def shutdown(self) -> None:
