@@ -201,8 +201,9 @@ def test_two_hosts_match_one_host_then_survive_a_lost_host(tmp_path, ros_env, ho
         assert_same(ckpt(host0, iteration), ckpt(one, iteration))
         assert_same(ckpt(host1, iteration), ckpt(one / "workers" / "w1", iteration))
 
-    # resume both hosts with a larger budget; kill host 1 (its orchestrator, -9) once iteration 3 is saved
-    resume = ["--resume", str(out), "--steps", "256"]
+    # resume both hosts with a larger budget; kill host 1 (its orchestrator, -9) once iteration 3 is saved (its
+    # nodes then get SIGTERM: its learner may still finish iteration 4, never iteration 5, so host 0 cannot finish)
+    resume = ["--resume", str(out), "--steps", "320"]
     procs = [start_host(hosts[r], r, resume, env, logs[r]) for r in (0, 1)]
     deadline = time.monotonic() + 300
     while not ckpt(host0, 3).is_file():
@@ -226,7 +227,7 @@ def test_two_hosts_match_one_host_then_survive_a_lost_host(tmp_path, ros_env, ho
     procs = [start_host(hosts[r], r, resume, env, logs[r]) for r in (0, 1)]
     assert wait_all(procs, logs, 400) == [0, 0], [log.read_text()[-3000:] for log in logs]
     status = json.loads((host0 / "status.json").read_text())
-    assert status["done"] is True and status["global_step"] >= 256
+    assert status["done"] is True and status["global_step"] >= 320
     assert_same(ckpt(host0, status["iteration"]), ckpt(host1, status["iteration"]))
 
 
