@@ -195,6 +195,11 @@ def test_two_hosts_match_one_host_then_survive_a_lost_host(tmp_path, ros_env, ho
     assert "node 1 of 2 (" in logs[0].read_text() and ADDR[1] in logs[0].read_text()
     assert json.loads((host0 / "status.json").read_text())["done"] is True
     assert (host0 / "metrics.jsonl").is_file() and not (out / "node1" / "metrics.jsonl").exists()
+    pairs = {"host 0 vs host 1": (host0, host1), "host 0 vs one-host worker 0": (host0, one),
+             "host 1 vs one-host worker 1": (host1, one / "workers" / "w1")}  # fmt: skip
+    diffs = {f"iteration {i}: {name}": max_abs_difference(ckpt(a, i), ckpt(b, i))
+             for i in (1, 2) for name, (a, b) in pairs.items()}  # fmt: skip
+    (tmp_path / "parity.json").write_text(json.dumps(diffs, indent=1))  # the max abs differences, for the record
     for iteration in (1, 2):
         # identical on both hosts, and identical to one host with two learners
         assert_same(ckpt(host0, iteration), ckpt(host1, iteration))
@@ -204,6 +209,7 @@ def test_two_hosts_match_one_host_then_survive_a_lost_host(tmp_path, ros_env, ho
     # resume both hosts with a larger budget; kill host 1 (its orchestrator, -9) once iteration 3 is saved (its
     # nodes then get SIGTERM: its learner may still finish iteration 4, never iteration 5, so host 0 cannot finish)
     resume = ["--resume", str(out), "--steps", "320"]
+    logs = [tmp_path / f"host{r}_lost.log" for r in (0, 1)]  # each phase keeps its own logs
     procs = [start_host(hosts[r], r, resume, env, logs[r]) for r in (0, 1)]
     deadline = time.monotonic() + 300
     while not ckpt(host0, 3).is_file():
@@ -224,6 +230,7 @@ def test_two_hosts_match_one_host_then_survive_a_lost_host(tmp_path, ros_env, ho
     procs[1].wait(timeout=30)
 
     # both hosts resume the whole run to its end; they agree on the newest iteration both hold
+    logs = [tmp_path / f"host{r}_end.log" for r in (0, 1)]
     procs = [start_host(hosts[r], r, resume, env, logs[r]) for r in (0, 1)]
     assert wait_all(procs, logs, 400) == [0, 0], [log.read_text()[-3000:] for log in logs]
     status = json.loads((host0 / "status.json").read_text())
