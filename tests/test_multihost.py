@@ -199,7 +199,8 @@ def test_two_hosts_match_one_host_then_survive_a_lost_host(tmp_path, ros_env, ho
              "host 1 vs one-host worker 1": (host1, one / "workers" / "w1")}  # fmt: skip
     diffs = {f"iteration {i}: {name}": max_abs_difference(ckpt(a, i), ckpt(b, i))
              for i in (1, 2) for name, (a, b) in pairs.items()}  # fmt: skip
-    (tmp_path / "parity.json").write_text(json.dumps(diffs, indent=1))  # the max abs differences, for the record
+    # the max abs differences, for the record
+    (tmp_path / "parity.json").write_text(json.dumps(diffs, indent=1))
     for iteration in (1, 2):
         # identical on both hosts, and identical to one host with two learners
         assert_same(ckpt(host0, iteration), ckpt(host1, iteration))
