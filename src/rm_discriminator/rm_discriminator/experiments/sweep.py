@@ -43,7 +43,7 @@ from rm_msgs_py import run_folder
 from rm_msgs_py.config import check_choice, check_range, parse_args
 from rm_msgs_py.errors import ConfigError
 
-REPO = Path(__file__).resolve().parents[3]
+REPO = Path(__file__).resolve().parents[4]
 """The checkout (run_system.py lives there)."""
 
 STATES = ("complete", "partial", "new")
