@@ -11,7 +11,7 @@ Parts (``--parts``, default all, in this order):
 
 - ``pendulum``: InvertedPendulum-v5, ``rm-nl-nl`` and ``baseline`` (target: rm-nl-nl mean evaluation return
   >= 800, expert 1000, within 60 minutes on a 2-core CPU), and the survival-bias control: ``rm-nl-nl`` with the
-  surrogate reward replaced by a constant (``learner reward_mode: constant``; -log(1 - D) > 0 rewards survival
+  surrogate reward replaced by a constant (``algo: {reward_mode: constant}``; -log(1 - D) > 0 rewards survival
   on a task that ends when the pole falls, Kostrikov et al. 2019), reported beside them.
 - ``reacher``: Reacher-v5 (no early termination, so survival earns nothing): ``rm-nl-nl`` must close at least
   half of the gap between the random policy and the expert, the constant-reward control must not. The lower
@@ -170,14 +170,14 @@ def ensure_demos(out: Path, env_id: str, episodes: int) -> Path:
 
 
 def run_config_file(out: Path, spec: dict, extra: Path | None) -> Path | None:
-    """The --config YAML of a run: the user's file plus ``learner: {reward_mode: constant}`` for the control and
+    """The --config YAML of a run: the user's file plus ``algo: {reward_mode: constant}`` for the control and
     the run's own ``algo:`` settings (LearnerConfig keys)."""
     import yaml
 
     data = yaml.safe_load(extra.read_text()) if extra else {}
     data = dict(data or {})
     if spec["reward"] != "gail":
-        data["learner"] = {**(data.get("learner") or {}), "reward_mode": spec["reward"]}
+        data["algo"] = {**(data.get("algo") or {}), "reward_mode": spec["reward"]}
     if spec.get("algo"):
         data["algo"] = {**spec["algo"], **(data.get("algo") or {})}  # the user's file wins
     augment = spec.get("augment", "none")

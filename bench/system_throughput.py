@@ -237,8 +237,9 @@ def bench_ros(args, demos: Path, tmp: Path) -> dict:
 
 def bench_inproc(args, demos: Path) -> dict:
 
+    from rm_discriminator.core.config import LearnerConfig
     from rm_discriminator.core.learner import Collector, Learner, collect_rollout
-    from rm_discriminator.node.config import LearnerNodeConfig, algo_configs_from
+    from rm_discriminator.node.config import LearnerNodeConfig
     from rm_msgs_py.runtime import set_random_seed
     from rm_sim.demos import DemoDataset
     from rm_sim.pixel_env import PixelEnv
@@ -247,10 +248,9 @@ def bench_inproc(args, demos: Path) -> dict:
     set_random_seed(0)
     node_cfg = LearnerNodeConfig(
         env_id=args.env, variant=args.variant, k=args.k, num_envs=args.envs, c_max=args.c_max,
-        steps=args.c_max * args.iterations, device=args.device,
+        steps=args.c_max * args.iterations, device=args.device, algo=LearnerConfig(t_max=args.t_max),
     )  # fmt: skip
-    learner_cfg, ppo_cfg = algo_configs_from(node_cfg, {"t_max": args.t_max}, {})
-    learner = Learner(learner_cfg, get_spec(args.env).action_dim, ppo=ppo_cfg)
+    learner = Learner(node_cfg.algo, get_spec(args.env).action_dim, ppo=node_cfg.ppo)
     dataset = DemoDataset(demos, args.k, 4)
     envs = [PixelEnv(args.env, seed=e) for e in range(args.envs)]
     collector = Collector(envs, k=args.k, seed=0)

@@ -196,7 +196,7 @@ def test_learner_node_config_errors_name_the_field_and_the_fix():
         LearnerNodeConfig(env_id="InvertedPendulum-v5", num_envs=3, c_max=100)
     with pytest.raises(ConfigError, match=r"reward_mode 'env' .* expected gail or constant"):
         LearnerNodeConfig(reward_mode="env")
-    with pytest.raises(ConfigError, match=r"unknown variant 'x'"):
+    with pytest.raises(ConfigError, match=r"invalid variant 'x': expected one of baseline, rm-l-l"):
         LearnerNodeConfig(variant="x")
     with pytest.raises(ConfigError, match=r"invalid worker 2: expected 0 <= worker < world_size=2"):
         LearnerNodeConfig(worker=2, world_size=2)
@@ -204,22 +204,28 @@ def test_learner_node_config_errors_name_the_field_and_the_fix():
     assert cfg.steps_per_env == 16 and cfg.rollout_steps == 64
 
 
-def test_algo_sections_cannot_override_run_level_values(tmp_path):
-    from rm_discriminator.node.config import LearnerNodeConfig, algo_configs_from
+def test_algo_section_takes_the_node_values():
+    """The learner node's algo.* section gets variant, k, c_max, seed, ... from the node's own parameters (they are
+    no options of the section) and is validated with them."""
+    from rm_discriminator.core.config import LearnerConfig, PPOConfig
+    from rm_discriminator.node.config import LearnerNodeConfig
+    from rm_msgs_py.config import from_dict
 
-    cfg = LearnerNodeConfig(env_id="InvertedPendulum-v5", c_max=64, steps=640, seed=3)
-    learner_cfg, ppo_cfg = algo_configs_from(cfg, {"t_max": 2}, {"minibatch_size": 16})
-    assert (learner_cfg.c_max, learner_cfg.total_steps, learner_cfg.seed, learner_cfg.t_max) == (
-        64,
-        640,
-        3,
-        2,
-    )
-    assert ppo_cfg.minibatch_size == 16
-    with pytest.raises(ConfigError, match=r"algo keys c_max are set by the run configuration"):
-        algo_configs_from(cfg, {"c_max": 8}, {})
-    with pytest.raises(ConfigError, match=r"unknown key\(s\) nope"):
-        algo_configs_from(cfg, {}, {"nope": 1})
+    cfg = LearnerNodeConfig(
+        env_id="InvertedPendulum-v5", c_max=64, steps=640, seed=3, algo=LearnerConfig(t_max=2),
+        ppo=PPOConfig(minibatch_size=16),
+    )  # fmt: skip
+    assert (cfg.algo.c_max, cfg.algo.total_steps, cfg.algo.seed, cfg.algo.t_max) == (64, 640, 3, 2)
+    assert cfg.ppo.minibatch_size == 16
+    with pytest.raises(ConfigError, match=r"algo.c_max in the test: no option of section algo: it is set from "
+                       r"the option c_max; set it there instead"):  # fmt: skip
+        from_dict(LearnerNodeConfig, {"algo": {"c_max": 8}}, source="the test")
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) ppo.nope"):
+        from_dict(LearnerNodeConfig, {"ppo": {"nope": 1}})
+    with pytest.raises(ConfigError, match=r"invalid algo.augment 'reward' with reward_mode 'constant'"):
+        LearnerNodeConfig(reward_mode="constant", algo=LearnerConfig(augment="reward"))
+    cfg = from_dict(LearnerNodeConfig, {"reward_mode": "constant", "algo": {"arch": "nature"}})
+    assert (cfg.algo.arch, cfg.algo.reward_mode) == ("nature", "constant")  # checked with the node's reward_mode
 
 
 def test_metrics_rows_past_the_checkpoint_are_dropped_on_resume(tmp_path):

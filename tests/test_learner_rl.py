@@ -56,7 +56,7 @@ def test_bad_arch_fails_with_the_valid_choices(tmp_path):
     assert not (tmp_path / "y").exists()
     proc = run_rl("--gamma", "1.5", "--out", str(tmp_path / "z"), timeout=120)
     assert proc.returncode == 2
-    assert "PPOConfig.gamma=1.5: expected a value in [0, 1]" in proc.stderr
+    assert "invalid gamma 1.5: expected a value in [0.0, 1.0]" in proc.stderr
     assert not (tmp_path / "z").exists()
 
 

@@ -141,11 +141,11 @@ def test_linear_lr():
 
 
 def test_config_errors_name_field_value_and_expectation():
-    with pytest.raises(ConfigError, match=r"PPOConfig.clip_coef=-0.1: expected a value > 0"):
+    with pytest.raises(ConfigError, match=r"invalid clip_coef -0.1: expected a value > 0"):
         PPOConfig(clip_coef=-0.1)
-    with pytest.raises(ConfigError, match=r"PPOConfig.gamma=1.5: expected a value in \[0, 1\]"):
+    with pytest.raises(ConfigError, match=r"invalid gamma 1.5: expected a value in \[0.0, 1.0\]"):
         PPOConfig(gamma=1.5)
-    with pytest.raises(ConfigError, match=r"target_kl=0.0: expected None \(no early stop\) or > 0"):
+    with pytest.raises(ConfigError, match=r"invalid target_kl 0.0: expected None \(no early stop\) or a value > 0"):
         PPOConfig(target_kl=0.0)
 
 

@@ -123,6 +123,10 @@ def test_identity_from_config_file_and_run_name(tmp_path: Path):
         "env: Reacher-v5\nvariant: rm-nl-nl\nk: 4\nseed: 0\nlearner:\n  reward_mode: constant\n"
     )
     assert read_run_identity(control)["method"] == "rm-nl-nl+constant-reward"
+    (control / "run_config.yaml").write_text(  # the tree of this version: reward_mode lives in algo:
+        "env: Reacher-v5\nvariant: rm-nl-nl\nk: 4\nseed: 0\nlearner:\n  c_max: 1024\nalgo:\n  reward_mode: constant\n"
+    )
+    assert read_run_identity(control)["method"] == "rm-nl-nl+constant-reward"
 
 
 def test_learning_curve_falls_back_to_training_returns(tmp_path: Path):

@@ -133,7 +133,8 @@ def test_invalid_configuration_fails_before_any_process(tmp_path, ros_env):
             ["--env", "Pong-v5"],
             "invalid env 'Pong-v5': expected one of Hopper-v5, Walker2d-v5, InvertedPendulum-v5, Reacher-v5",
         ),
-        (["--config", str(bad_yaml)], "unknown key(s) no_such_key in the policy configuration"),
+        (["--config", str(bad_yaml)], f"unknown key(s) policy.no_such_key in {bad_yaml}: expected keys of "
+         "PolicyNodeConfig"),
         (["--resume", str(tmp_path / "nothing")], "run_config.yaml does not exist"),
     ]
     for args, message in cases:

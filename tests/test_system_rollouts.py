@@ -21,7 +21,6 @@ import time
 from pathlib import Path
 
 import pytest
-import yaml
 
 pytestmark = pytest.mark.ros
 
@@ -115,9 +114,6 @@ def test_late_and_lost_actions_cost_no_stale_transition_and_no_second_rollout(tm
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
 
-    algo = tmp_path / "algo.yaml"
-    algo.write_text(yaml.safe_dump({"learner": {"t_max": 1, "d_max": 1, "disc_batch_size": 16},
-                                    "ppo": {"minibatch_size": 16}}))  # fmt: skip
     run_dir = tmp_path / "run"
     rclpy.init()
     executor = SingleThreadedExecutor()  # one thread: the relay forwards in the order it receives
@@ -131,7 +127,8 @@ def test_late_and_lost_actions_cost_no_stale_transition_and_no_second_rollout(tm
              "-r", f"/rm/w0/frame:={RELAY}/frame", "-r", f"/rm/w0/action:={RELAY}/action",
              "-p", f"env_id:={ENV}", "-p", "variant:=baseline", "-p", f"k:={K}", "-p", f"num_envs:={N_ENVS}",
              "-p", f"demos:={demos}", "-p", "num_demos:=4", "-p", f"c_max:={C_MAX}", "-p", f"steps:={3 * C_MAX}",
-             "-p", f"algo_file:={algo}", "-p", "device:=cpu", "-p", f"run_dir:={run_dir}",
+             "-p", "algo.t_max:=1", "-p", "algo.d_max:=1", "-p", "algo.disc_batch_size:=16",
+             "-p", "ppo.minibatch_size:=16", "-p", "device:=cpu", "-p", f"run_dir:={run_dir}",
              "-p", "regrant_s:=4.0", "-p", "torch_threads:=1"],
         )  # fmt: skip
         # the simulator publishes its first frames once someone listens: the learner must be matched by then,

@@ -9,6 +9,7 @@ from rm_msgs_py.config import check_choice, check_range
 from rm_msgs_py.errors import ConfigError
 from rm_msgs_py.topics import DEPLOY_ACTION
 from rm_policy.overlay import parse_query
+from rm_sim.framestack import check_k
 from rm_sim.specs import check_env_id
 
 PRECISIONS = ("auto", "fp32", "bf16")
@@ -116,7 +117,7 @@ class PolicyNodeConfig:
         check_range("worker", self.worker, 0)
         check_env_id(self.env_id)
         get_variant(self.variant)
-        check_range("k", self.k, 1, 64)
+        check_k(self.k)
         check_choice("colors", self.colors, (1, 3))
         check_range("size", self.size, 8, 1024)
         check_range("num_envs", self.num_envs, 1, 256)

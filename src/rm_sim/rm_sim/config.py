@@ -42,13 +42,9 @@ class SimConfig:
     publish_clock: bool = True
     """Publish simulation time on /clock (only worker 0 ever does, so that several workers do not fight)."""
     executor: str = "events"
-    """rclpy executor of the node: events (the C++ EventsExecutor of rclpy.experimental: a fraction of the
-    per-message cost, README.md (The simulator)), single (SingleThreadedExecutor) or multi."""
+    """rclpy executor of the node: events (rclpy.experimental's EventsExecutor, the fastest), single or multi."""
     step_thread: bool = False
-    """Step, render and publish in a thread of their own (MuJoCo releases the GIL), so that the executor thread
-    receives the next action meanwhile; false (default): inline in the action callback. On 2 cores, where the
-    policy or responder takes the other core, the thread measured slower: N=1 550 vs 663 frames/s, N=4 1145 vs
-    1200 (README.md (The simulator)); it can pay off with cores to spare."""
+    """Step, render and publish in a thread of their own instead of inline in the action callback."""
     occlusion_period: int = 0
     """Robustness study: steps between two occlusions of the frames; 0 = no occlusion."""
     occlusion_duration: int = 1

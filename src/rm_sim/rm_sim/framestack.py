@@ -18,7 +18,16 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from rm_msgs_py.config import check_range
 from rm_msgs_py.errors import MessageValidationError
+
+MAX_K = 64
+"""The most frames a stacked state may hold."""
+
+
+def check_k(k: int) -> None:
+    """The one rule for k (frames per stacked state), used by every config that has a k: ConfigError otherwise."""
+    check_range("k", k, 1, MAX_K)
 
 
 class FrameStack:

@@ -1,7 +1,8 @@
-"""The learning algorithm's configuration, without torch: ``LearnerConfig`` (Algorithm 1) and ``PPOConfig``.
+"""The learner's algorithm configs, without torch: :class:`LearnerConfig` (Algorithm 1) and :class:`PPOConfig`.
 
-The orchestrator, the learner node's configuration and ``--help`` import only this module; ``core.learner`` and
-``core.ppo`` read these dataclasses.
+They are sections of the run's configuration (``--algo.nu 5``, ``--ppo.learning-rate 3e-4``; YAML ``algo:`` /
+``ppo:``) and of the learner node's ROS parameters (``algo.nu``, ``ppo.learning_rate``). Where the defaults come
+from, and the measurements behind them: docs/benchmarks.md (Configuration defaults).
 """
 
 from __future__ import annotations
@@ -9,98 +10,72 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from rm_msgs_py.config import check_choice
+from rm_msgs_py.config import check_choice, check_range
 from rm_msgs_py.errors import ConfigError
+from rm_msgs_py.runtime import DEVICES
 from rm_policy.config import ARCHS, PRECISIONS, VARIANTS
-
-AUGMENT_CHOICES = ("none", "reward", "all")
-"""What ``LearnerConfig.augment`` may say: none, the reward network's inputs, or those and PPO's minibatches."""
+from rm_sim.framestack import check_k
 
 REWARD_MODES = ("gail", "env", "constant")
 """``gail``: Algorithm 1's learned reward; ``env``: the environment's reward (plain RL); ``constant``: a constant
 reward (survival-bias control)."""
+AUGMENT_CHOICES = ("none", "reward", "all")
+"""Random-shift augmentation (rm_discriminator.core.augment): none, the reward network's inputs, or also PPO's
+minibatches."""
 
 
 @dataclass
 class LearnerConfig:
-    """Algorithm 1's hyperparameters and the learner's networks. PPO's own hyperparameters are a separate
-    :class:`~rm_discriminator.core.ppo.PPOConfig` (its ``update_epochs`` / ``num_minibatch_updates`` are replaced here
-    by ``t_max`` rounds of ``g_max`` minibatch updates)."""
+    """Algorithm 1's hyperparameters and the learner's networks (PPO's own: PPOConfig)."""
 
     variant: str = "rm-nl-nl"
-    """Which networks use relational blocks (paper's table): baseline, rm-l-l, rm-l-nl, rm-nl-nl."""
+    """Which networks use relational blocks: baseline, rm-l-l, rm-l-nl or rm-nl-nl."""
     arch: str = ""
-    """Plain RL only (reward_mode=env): the policy and value stack, one of nature, impala, local, nonlocal (the
-    paper's RL comparison); empty: the variant's policy/value stacks."""
+    """Plain RL only: policy and value stack, one of nature, impala, local, nonlocal; empty: the variant's."""
     reward_mode: str = "gail"
-    """gail (Algorithm 1, learned reward), env (plain RL on the environment's reward), constant (the reward is
-    replaced by constant_reward: the survival-bias control)."""
+    """gail (learned reward), env (plain RL on the environment's reward) or constant (survival-bias control)."""
     constant_reward: float = 1.0
-    """The reward of every transition when reward_mode=constant (any positive constant rewards survival)."""
+    """The reward of every transition when reward_mode is constant."""
     k: int = 4
-    """Frames per stacked state (paper: k=4 in most experiments)."""
+    """Frames per stacked state."""
     colors: int = 1
-    """Channels per frame: 1 grayscale (paper), 3 RGB."""
+    """Channels per frame: 1 grayscale, 3 RGB."""
     c_max: int = 1024
-    """Transitions per rollout, all environments together (ppo-gail-pytorch rollout_len: 1024)."""
+    """Transitions per rollout, all environments together."""
     t_max: int = 1
-    """Rounds of (d_max discriminator updates, then g_max PPO updates) per rollout (Algorithm 1's t loop; the
-    paper gives no value). 1: every PPO update of the iteration uses the rewards of the freshly updated
-    discriminator, and the rewards are computed once per rollout (each round costs a discriminator pass over
-    the whole rollout: README.md (Learning))."""
+    """Rounds of (d_max discriminator updates, then g_max PPO updates) per rollout."""
     d_max: int = 4
-    """Discriminator minibatch updates per round (the paper gives no value). 4 x 128 agent stacks = half the
-    rollout seen once per iteration while PPO sees it 4 times: 8 agent samples for PPO per discriminator sample,
-    about ppo-gail-pytorch's ratio (g_steps 3 rollouts x 4 epochs per discriminator pass, d_steps 1). The
-    discriminator with its gradient penalty is the most expensive network of an iteration (README.md (Learning))."""
+    """Discriminator minibatch updates per round."""
     g_max: int = 0
-    """PPO minibatch updates per round; 0: PPOConfig.update_epochs passes over the rollout spread over the t_max
-    rounds, i.e. ceil(update_epochs x (c_max // minibatch_size) / t_max) (= 4 x 1024 / 128 = 32 with the
-    defaults: ppo-gail-pytorch's 4 epochs of minibatches of 128)."""
+    """PPO minibatch updates per round; 0: ppo.update_epochs passes over the rollout, spread over the t_max rounds."""
     disc_lr: float = 5e-4
-    """Adam learning rate of the reward network, constant (ppo-gail-pytorch d_lr: 5e-4)."""
+    """Adam learning rate of the reward network (constant)."""
     disc_batch_size: int = 128
-    """Agent stacked states per discriminator minibatch, and as many expert ones (ppo-gail-pytorch uses its
-    batch_size 128 for both sides)."""
+    """Agent stacked states per discriminator minibatch, and as many expert ones."""
     nu: float = 10.0
-    """Weight of the gradient penalty (Gulrajani et al. 2017: 10; ppo-gail-pytorch: 10)."""
+    """Weight of the gradient penalty."""
     disc_entropy_coef: float = 0.001
-    """Weight of the Bernoulli-entropy bonus of the discriminator (ppo-gail-pytorch d_ent_reg_scale: 0.001)."""
+    """Weight of the Bernoulli-entropy bonus of the discriminator."""
     disc_spectral_norm: bool = True
-    """Spectral normalisation on every layer of the reward network (paper; Miyato et al. 2018)."""
+    """Spectral normalisation on every layer of the reward network."""
     total_steps: int = 1_000_000
-    """Environment steps of the whole training run: PPO's learning rates decay linearly to 0 over it
-    (ppo-gail-pytorch lr_schedule: linear); also the budget of the run_system default."""
+    """Environment steps of this learner's training: PPO's learning rates decay linearly to 0 over it."""
     eval_batch_size: int = 256
-    """Chunk size of the no-grad passes over a rollout (values, rewards): memory only, no effect on results."""
+    """Chunk size of the no-grad passes over a rollout (memory only, no effect on results)."""
     precision: str = "auto"
-    """Arithmetic of every network pass: auto (bf16 autocast where the device computes bf16 natively: CPUs with
-    AMX or AVX512-BF16, CUDA GPUs; else fp32), fp32, or bf16. Parameters, losses and optimiser steps stay fp32."""
+    """Arithmetic of every network pass: auto (bf16 where the device computes it natively, else fp32), fp32 or bf16."""
     channels_last: bool = True
-    """channels_last (NHWC) memory format for the networks and their inputs: the same float32 arithmetic, laid out
-    for oneDNN's fast CPU kernels. Measured by bench/learner.py (2 threads, c_max 256, quiet machine): baseline
-    100 -> 174 env-steps/s, rm-nl-nl 55 -> 75. Off only to compare."""
+    """channels_last (NHWC) memory format for the networks and their inputs (same arithmetic, faster on CPUs)."""
     log_std_init: float = math.log(0.6)
-    """Initial log standard deviation of the Gaussian policy (a learned state-independent vector): log(0.6) by
-    default. Lower it where the expert's torques are small against 0.6: the agent's exploration noise then shows
-    in every frame, and the discriminator separates the two by the jitter alone (Reacher: the shipped expert's
-    mean |action| is 0.04; bench/learning_check.py uses log(0.15) there)."""
+    """Initial log standard deviation of the Gaussian policy."""
     standardize_rewards: bool = False
-    """Standardise the rewards of each rollout, (r - mean) / std, before GAE (off by default, as in the paper).
-    The discriminator's logits drift as a whole from one iteration to the next (measured on Reacher: the mean
-    surrogate reward moved between 0.5 and 1.0 while its spread within a rollout was 0.04-0.16), and with
-    bootstrapped time limits the value targets are about r / (1 - gamma) = 60: the critic spent the first 30k
-    steps chasing that level (explained variance 0) instead of the differences between states. Removing the
-    rollout's mean changes no policy on a task without early termination (Reacher-v5), but on a task that ends
-    when the agent falls it turns below-average rewards into a reason to fall: keep it off there. Applies to
-    every reward_mode (a constant reward becomes 0); the reward/ metrics are those before standardising."""
+    """Standardise the rewards of each rollout, (r - mean) / std, before GAE (keep off where episodes end early)."""
     device: str = "auto"
     """auto (CUDA when present), cpu or cuda."""
     seed: int = 0
-    """Seed of the networks' initialisation and of the learner's minibatch / interpolation / action RNGs."""
+    """Seed of the networks' initialisation and of the learner's random draws."""
     augment: str = "none"
-    """Random-shift augmentation (beyond the paper; rm_discriminator.core.augment): none; reward = the reward
-    network's inputs (agent and expert stacks, before the gradient penalty); all = also PPO's minibatches."""
+    """Random-shift augmentation: none, reward (the reward network's inputs) or all (also PPO's minibatches)."""
 
     def __post_init__(self) -> None:
         check_choice("variant", self.variant, VARIANTS)
@@ -118,21 +93,21 @@ class LearnerConfig:
                     f"invalid arch {self.arch!r} with reward_mode gail: arch selects the plain-RL stacks "
                     "(reward_mode env or constant); for imitation choose the networks with variant"
                 )
+        check_k(self.k)
         check_choice("colors", self.colors, (1, 3))
-        check_choice("device", self.device, ("auto", "cpu", "cuda"))
+        check_choice("device", self.device, DEVICES)
         check_choice("precision", self.precision, PRECISIONS)
-        for name in ("k", "c_max", "t_max", "disc_batch_size", "total_steps", "eval_batch_size"):
+        for name in ("c_max", "t_max", "disc_batch_size", "total_steps", "eval_batch_size"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"invalid {name} {getattr(self, name)!r}: expected an integer >= 1")
         for name in ("d_max", "g_max", "seed"):
             if int(getattr(self, name)) < 0:
                 raise ConfigError(f"invalid {name} {getattr(self, name)!r}: expected an integer >= 0")
-        for name in ("disc_lr",):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"invalid {name} {getattr(self, name)!r}: expected a value > 0")
         for name in ("nu", "disc_entropy_coef"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"invalid {name} {getattr(self, name)!r}: expected a value >= 0")
+        if not self.disc_lr > 0:
+            raise ConfigError(f"invalid disc_lr {self.disc_lr!r}: expected a value > 0")
         if not (math.isfinite(self.log_std_init) and -10.0 <= self.log_std_init <= 2.0):
             raise ConfigError(
                 f"invalid log_std_init {self.log_std_init!r}: expected a finite value in [-10, 2] (log of the "
@@ -159,64 +134,45 @@ class LearnerConfig:
 
 @dataclass
 class PPOConfig:
-    """Hyperparameters of PPO. Defaults: lionelblonde/ppo-gail-pytorch (tasks/train_mujoco_gail.yaml), the first
-    author's public code, unless a field says otherwise."""
+    """Hyperparameters of PPO (defaults: lionelblonde/ppo-gail-pytorch, the first author's public code)."""
 
     learning_rate: float = 2.5e-4
-    """Adam learning rate of the policy and of the value network (ppo-gail-pytorch: 2.5e-4 for both)."""
+    """Adam learning rate of the policy and of the value network."""
     anneal_lr: bool = True
-    """Decay the learning rate linearly to 0 over training (ppo-gail-pytorch: linear decay); the caller passes
-    the training progress in [0, 1] to :meth:`PPO.update`."""
+    """Decay the learning rate linearly to 0 over training."""
     clip_coef: float = 0.2
-    """PPO clipping epsilon of the probability ratio (ppo-gail-pytorch, Schulman 2017: 0.2)."""
+    """PPO clipping epsilon of the probability ratio."""
     update_epochs: int = 4
-    """Passes over the batch per update (ppo-gail-pytorch: 4)."""
+    """Passes over the batch per update."""
     minibatch_size: int = 128
-    """Transitions per minibatch (ppo-gail-pytorch: 128)."""
+    """Transitions per minibatch."""
     gamma: float = 0.99
-    """Discount factor (ppo-gail-pytorch: 0.99)."""
+    """Discount factor."""
     gae_lambda: float = 0.95
-    """GAE lambda (ppo-gail-pytorch, Schulman 2016: 0.95)."""
+    """GAE lambda."""
     max_grad_norm: float = 0.5
-    """Gradient-norm clip, applied to the policy and the value network separately (ppo-gail-pytorch: 0.5)."""
+    """Gradient-norm clip, applied to the policy and the value network separately."""
     ent_coef: float = 0.0
-    """Entropy bonus weight (ppo-gail-pytorch: 0; its Gaussian log-std is a fixed-init learned parameter)."""
+    """Entropy bonus weight."""
     vf_coef: float = 1.0
-    """Weight of the value loss in the summed loss. With separate networks and optimisers (the default here and
-    in ppo-gail-pytorch) it only rescales the value gradient before clipping; 1.0 keeps it as is."""
+    """Weight of the value loss in the summed loss (with separate optimisers it only rescales before clipping)."""
     clip_value_loss: bool = False
-    """Clip the value prediction around the old value like the ratio (Schulman's baselines). Off: Andrychowicz
-    et al. 2021 ('What matters in on-policy RL') found it does not help and can hurt."""
+    """Clip the value prediction around the old value like the ratio."""
     normalize_advantages: bool = True
-    """Normalise the advantages to zero mean, unit std within each minibatch (baselines, ppo-gail-pytorch)."""
+    """Normalise the advantages to zero mean, unit std within each minibatch."""
     target_kl: float | None = None
-    """Stop the update early once a minibatch's approx-KL (k3 estimator) exceeds this, before its step
-    (Stable-Baselines3's convention); None: never stop early (ppo-gail-pytorch)."""
+    """Stop the update early once a minibatch's approx-KL exceeds this; None: never stop early."""
     num_minibatch_updates: int = 0
-    """If > 0: do exactly this many minibatch updates (Algorithm 1's g_max), drawing fresh permutations of the
-    batch as needed, instead of ``update_epochs`` full passes; 0: ``update_epochs`` passes."""
+    """If > 0: exactly this many minibatch updates instead of update_epochs full passes."""
 
     def __post_init__(self) -> None:
-        positive = {
-            "learning_rate": self.learning_rate,
-            "clip_coef": self.clip_coef,
-            "update_epochs": self.update_epochs,
-            "minibatch_size": self.minibatch_size,
-            "max_grad_norm": self.max_grad_norm,
-        }
-        for name, value in positive.items():
+        for name in ("learning_rate", "clip_coef", "update_epochs", "minibatch_size", "max_grad_norm"):
+            value = getattr(self, name)
             if not value > 0:
-                raise ConfigError(f"PPOConfig.{name}={value!r}: expected a value > 0")
-        for name, value in {"gamma": self.gamma, "gae_lambda": self.gae_lambda}.items():
-            if not 0.0 <= value <= 1.0:
-                raise ConfigError(f"PPOConfig.{name}={value!r}: expected a value in [0, 1]")
-        for name, value in {"ent_coef": self.ent_coef, "vf_coef": self.vf_coef}.items():
-            if value < 0:
-                raise ConfigError(f"PPOConfig.{name}={value!r}: expected a value >= 0")
+                raise ConfigError(f"invalid {name} {value!r}: expected a value > 0")
+        for name in ("gamma", "gae_lambda"):
+            check_range(name, getattr(self, name), 0.0, 1.0)
+        for name in ("ent_coef", "vf_coef", "num_minibatch_updates"):
+            check_range(name, getattr(self, name), 0)
         if self.target_kl is not None and not self.target_kl > 0:
-            raise ConfigError(f"PPOConfig.target_kl={self.target_kl!r}: expected None (no early stop) or > 0")
-        if self.num_minibatch_updates < 0:
-            raise ConfigError(
-                f"PPOConfig.num_minibatch_updates={self.num_minibatch_updates!r}: expected 0 "
-                "(update_epochs full passes) or a positive number of minibatch updates"
-            )
+            raise ConfigError(f"invalid target_kl {self.target_kl!r}: expected None (no early stop) or a value > 0")

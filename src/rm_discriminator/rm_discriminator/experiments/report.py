@@ -219,7 +219,8 @@ def read_run_identity(run_dir: Path) -> dict[str, Any]:
 
 
 def _reward_mode(run_dir: Path) -> str:
-    """The learner's reward mode of a run_system.py run (``learner: {reward_mode: ...}``); gail by default.
+    """The learner's reward mode of a run_system.py run (``algo: {reward_mode: ...}``; ``learner:`` in the files of
+    earlier versions); gail by default.
 
     Runs with another reward (the constant-reward survival-bias control) are their own method in the report.
     """
@@ -227,9 +228,12 @@ def _reward_mode(run_dir: Path) -> str:
     if not f.is_file():
         return "gail"
     data = _yaml(f)
-    learner = data.get("learner") if isinstance(data, dict) else None
-    mode = learner.get("reward_mode") if isinstance(learner, dict) else None
-    return str(mode) if mode else "gail"
+    for section in ("algo", "learner"):
+        values = data.get(section) if isinstance(data, dict) else None
+        mode = values.get("reward_mode") if isinstance(values, dict) else None
+        if mode:
+            return str(mode)
+    return "gail"
 
 
 def _yaml(path: Path) -> Any:

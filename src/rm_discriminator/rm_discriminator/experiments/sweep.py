@@ -125,7 +125,7 @@ class SweepConfig:
     """CPU cores a run asks the scheduler for per learner (its simulator, policy and learner processes)."""
 
     def __post_init__(self) -> None:
-        from rm_discriminator.system.config import VARIANTS
+        from rm_policy.config import VARIANTS
 
         for v in self.variants:
             check_choice("variants", v, VARIANTS)

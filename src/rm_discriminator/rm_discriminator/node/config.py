@@ -1,23 +1,22 @@
-"""The learner node's configuration, without torch or rclpy: ``LearnerNodeConfig`` and the algorithm configs it
-composes (``algo_configs``)."""
+"""The learner node's configuration, without torch or rclpy: ``LearnerNodeConfig``, with its ``algo`` and ``ppo``
+sections (ROS parameters ``algo.*`` and ``ppo.*``)."""
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
-
-import yaml
 
 from rm_discriminator.core.config import LearnerConfig, PPOConfig
 from rm_msgs_py import run_folder
-from rm_msgs_py.config import check_choice, check_range, from_dict
+from rm_msgs_py.config import check_choice, check_range, qualify, section
 from rm_msgs_py.errors import ConfigError
-from rm_policy.config import get_variant
+from rm_msgs_py.runtime import DEVICES
 from rm_policy.overlay import parse_query
 from rm_sim.specs import check_env_id
 
-DEVICES = ("auto", "cpu", "cuda")
+ALGO_LINKED = ("variant", "k", "colors", "c_max", "reward_mode", "total_steps", "device", "seed")
+"""LearnerConfig fields the learner node fills in from its own parameters (total_steps = steps / world_size)."""
 
 
 @dataclass
@@ -56,9 +55,6 @@ class LearnerNodeConfig:
     """Transitions per rollout (Algorithm 1's c_max), all environments of this worker together."""
     reward_mode: str = "gail"
     """gail (learned reward, Algorithm 1), env (plain RL: needs true rewards, not sent over ROS) or constant."""
-    algo_file: str = ""
-    """YAML file with sections learner: (rm_discriminator.core.learner.LearnerConfig) and ppo: (PPOConfig) for the
-    remaining hyperparameters; empty = their defaults."""
     seed: int = 0
     """Seed of the networks and the learner's random draws."""
     device: str = "auto"
@@ -83,6 +79,10 @@ class LearnerNodeConfig:
     """Upscaling factor of the attention images (84 px -> 252 px by default)."""
     collective_timeout_s: float = 300.0
     """Seconds a learner waits in a gradient exchange (or for the others at start-up) before it fails."""
+    algo: LearnerConfig = section(LearnerConfig, linked=ALGO_LINKED, note="the learner node's own parameters")
+    """Algorithm 1's hyperparameters (ROS parameters algo.*); variant, k, colors, c_max, ... come from the node's."""
+    ppo: PPOConfig = section(PPOConfig)
+    """PPO's hyperparameters (ROS parameters ppo.*)."""
 
     def __post_init__(self) -> None:
 
@@ -93,9 +93,6 @@ class LearnerNodeConfig:
                 f"invalid worker {self.worker}: expected 0 <= worker < world_size={self.world_size}"
             )
         check_env_id(self.env_id)
-        get_variant(self.variant)
-        check_range("k", self.k, 1, 64)
-        check_choice("colors", self.colors, (1, 3))
         check_range("size", self.size, 8, 1024)
         check_range("num_envs", self.num_envs, 1, 256)
         check_range("num_demos", self.num_demos, 1)
@@ -127,6 +124,17 @@ class LearnerNodeConfig:
             raise ConfigError(
                 f"invalid demos {self.demos!r}: no such folder; expected a demo folder or 'default'"
             )
+        values = {
+            "variant": self.variant, "k": self.k, "colors": self.colors, "c_max": self.c_max,
+            "reward_mode": self.reward_mode, "total_steps": max(1, self.steps // self.world_size),
+            "device": self.device, "seed": self.seed,
+        }  # fmt: skip
+        try:  # validates variant, k, colors, ... (LearnerConfig's rules) and the algo.* parameters together
+            self.algo = dataclasses.replace(self.algo, **values)
+        except ConfigError as exc:
+            if any(str(exc).startswith(f"invalid {name} ") for name in values):
+                raise
+            raise qualify(exc, LearnerConfig, "algo.") from None
 
     @property
     def steps_per_env(self) -> int:
@@ -145,56 +153,3 @@ class LearnerNodeConfig:
             return None
         root = Path(self.run_dir)
         return run_folder.worker_dir(root, self.worker)
-
-
-def algo_configs(cfg: LearnerNodeConfig):
-    """(LearnerConfig, PPOConfig) from the node config and its algo_file."""
-    learner_values: dict[str, Any] = {}
-    ppo_values: dict[str, Any] = {}
-    if cfg.algo_file:
-
-        path = Path(cfg.algo_file)
-        if not path.is_file():
-            raise ConfigError(
-                f"invalid algo_file {cfg.algo_file!r}: no such file; expected a YAML file with sections learner: "
-                "and ppo:, or empty"
-            )
-        data = yaml.safe_load(path.read_text()) or {}
-        unknown = sorted(set(data) - {"learner", "ppo"})
-        if unknown:
-            raise ConfigError(
-                f"algo_file {cfg.algo_file}: unknown section(s) {', '.join(unknown)}; expected learner: and ppo:"
-            )
-        learner_values = dict(data.get("learner") or {})
-        ppo_values = dict(data.get("ppo") or {})
-    return algo_configs_from(cfg, learner_values, ppo_values)
-
-
-OWNED_BY_NODE = ("variant", "k", "colors", "c_max", "reward_mode", "total_steps", "device", "seed")
-"""LearnerConfig keys that come from the node (run) configuration, not from the algo section."""
-
-
-def algo_configs_from(cfg: LearnerNodeConfig, learner_values: dict[str, Any], ppo_values: dict[str, Any]):
-    """(LearnerConfig, PPOConfig): the node's values for OWNED_BY_NODE, the given sections for the rest."""
-
-    clash = sorted(set(OWNED_BY_NODE) & set(learner_values))
-    if clash:
-        raise ConfigError(
-            f"algo keys {', '.join(clash)} are set by the run configuration (run_system.py flags or the learner: "
-            "section: steps, c_max, reward_mode, ...); remove them from the algo: section"
-        )
-    values = dict(learner_values)
-    values.update(
-        variant=cfg.variant,
-        k=cfg.k,
-        colors=cfg.colors,
-        c_max=cfg.c_max,
-        reward_mode=cfg.reward_mode,
-        total_steps=max(1, cfg.steps // cfg.world_size),
-        device=cfg.device,
-        seed=cfg.seed,
-    )
-    return (
-        from_dict(LearnerConfig, values, source="the algo: section (LearnerConfig)"),
-        from_dict(PPOConfig, dict(ppo_values), source="the ppo: section (PPOConfig)"),
-    )

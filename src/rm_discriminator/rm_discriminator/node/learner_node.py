@@ -49,7 +49,7 @@ from rm_discriminator.core.checkpoint import CheckpointError, restore_learner, s
 from rm_discriminator.core.learner import Learner
 from rm_discriminator.core.rollout_buffer import RolloutBuffer
 from rm_discriminator.experts.record import default_demos
-from rm_discriminator.node.config import LearnerNodeConfig, algo_configs
+from rm_discriminator.node.config import LearnerNodeConfig
 from rm_msgs_py import qos, run_folder
 from rm_msgs_py.config import from_ros_parameters
 from rm_msgs_py.convert import (
@@ -194,8 +194,7 @@ class LearnerNode(Node):
         self.group = distributed.init_learners(
             cfg.worker, cfg.world_size, device=device, timeout_s=cfg.collective_timeout_s
         )
-        learner_cfg, ppo_cfg = algo_configs(cfg)
-        self.learner = Learner(learner_cfg, self.action_dim, ppo=ppo_cfg, group=self.group)
+        self.learner = Learner(cfg.algo, self.action_dim, ppo=cfg.ppo, group=self.group)
         self.demos = self._load_demos()
         self.version = 0
         self.global_step = 0

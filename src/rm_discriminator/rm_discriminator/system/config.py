@@ -1,58 +1,41 @@
-"""Configuration of a whole run (``python run_system.py``) and its composition into one config per node.
+"""Configuration of a whole run (``python run_system.py``): one tree, and its composition into one config per node.
 
-The source of truth for every default and help text is the node's own dataclass:
+:class:`RunConfig` holds what the user chooses for the run as a whole (environment, variant, k, demonstrations,
+budget, seed, ...), the orchestrator's own settings (supervision, output folder, hosts), and one section per part:
+``sim`` (rm_sim.config.SimConfig), ``policy`` (rm_policy.node.PolicyNodeConfig), ``learner``
+(rm_discriminator.node.learner_node.LearnerNodeConfig), ``algo`` (LearnerConfig) and ``ppo`` (PPOConfig). Every option of the
+tree is a flag (``--ppo.learning-rate 3e-4``), a YAML key (``ppo: {learning_rate: 3e-4}``) and, in the node that
+uses it, a ROS parameter (``ppo.learning_rate``); ``run_system.py --show-config`` prints the tree.
 
-- ``rm_sim.config.SimConfig`` (simulator), ``rm_policy.node.PolicyNodeConfig`` (policy),
-  ``rm_discriminator.node.learner_node.LearnerNodeConfig`` (learner/discriminator node);
-- :class:`RunConfig` (below) holds only what the user chooses for the run as a whole (environment, variant,
-  k, demonstrations, budget, seed, ...) and the orchestrator's own settings (supervision, output folder).
-
-:func:`compose` maps the run's choices onto every node config that has a field of that meaning (e.g. ``env``
--> ``env_id``, ``envs`` -> ``num_envs``), then applies the per-node sections of the YAML file (``sim:``,
-``policy:``, ``learner:``; ``algo:`` and ``ppo:`` for the learner's hyperparameters), and builds each dataclass, so that its ``__post_init__`` validates the values
-before any process starts. The composed configs are written to the run folder as ROS parameter files
-(``params/<node>_w<worker>.yaml``), which the node processes read with ``--ros-args --params-file``.
-
-This module imports nothing heavy at import time: ``python run_system.py --help`` must always work.
+The fields of a section that the run sets for every node alike (the environment, k, the seed of each worker, ...)
+are *linked*: they are no options of the section, and :func:`compose` fills them in, per worker, from the run's
+own fields, in one explicit function per node. The composed configs are written to the run folder as ROS
+parameter files (``params/<node>_w<worker>.yaml``; the learner's holds its ``algo.*`` and ``ppo.*``), which the
+node processes read with ``--ros-args --params-file``.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import datetime as _dt
-import importlib
-from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import yaml
-
+from rm_discriminator.core.config import LearnerConfig, PPOConfig
+from rm_discriminator.node.config import ALGO_LINKED, LearnerNodeConfig
 from rm_discriminator.system.multihost import is_loopback
-from rm_msgs_py import run_folder
-from rm_msgs_py.config import check_choice, check_range, from_dict, to_dict
+from rm_msgs_py.config import check_choice, check_range, section, to_ros_parameters
 from rm_msgs_py.errors import ConfigError
+from rm_msgs_py.runtime import DEVICES
+from rm_policy.config import VARIANTS, PolicyNodeConfig
+from rm_sim.config import SimConfig
+from rm_sim.framestack import check_k
+from rm_sim.specs import ENV_IDS
 
-VARIANTS = ("baseline", "rm-l-l", "rm-l-nl", "rm-nl-nl")
-"""The paper's named configurations (the authoritative list is rm_policy.variants; compose checks both)."""
-
-DEVICES = ("auto", "cpu", "cuda")
-
-NODE_SECTIONS = ("sim", "policy", "learner")
-"""The per-node sections a ``--config`` YAML file may contain, besides RunConfig's own keys."""
-ALGO_SECTIONS = ("algo", "ppo")
-"""Sections for the learner's algorithm: ``algo:`` = rm_discriminator.core.learner.LearnerConfig keys, ``ppo:`` =
-rm_discriminator.core.ppo.PPOConfig keys (written to ``params/algo.yaml``, the learner node's ``algo_file``)."""
-SECTIONS = NODE_SECTIONS + ALGO_SECTIONS
-
-NODE_CONFIGS = {
-    "sim": ("rm_sim.config", "SimConfig"),
-    "policy": ("rm_policy.config", "PolicyNodeConfig"),
-    "learner": ("rm_discriminator.node.config", "LearnerNodeConfig"),
-}
-"""Node -> (module, dataclass) of its configuration (the node's source of truth), imported when a run is composed:
-they validate against the simulator's and the networks' registries (MuJoCo, OpenCV), which ``--help`` needs not."""
-
+NODES = ("sim", "policy", "learner")
+"""The node sections of the tree, one node process each per worker."""
+RUN_NOTE = "the run's own options (run_system.py --help: --env, --variant, --k, --colors, --envs, --seed, ...)"
 
 @dataclass
 class RunConfig:
@@ -71,8 +54,7 @@ class RunConfig:
     num_demos: int = 8
     """Number of demonstration episodes to learn from (the first N of the folder; the paper uses 8)."""
     steps: int = 20_480
-    """Budget in environment steps used for training, all workers together (default: 20 iterations of c_max=1024,
-    meant to take about 15 minutes on 2 free cores; see README.md (The running system) for the speed measured here)."""
+    """Budget in environment steps used for training, all workers together (default: 20 iterations of c_max=1024)."""
     seed: int = 0
     """Random seed of the run (worker w uses seed + 1000 * w)."""
     envs: int = 1
@@ -124,12 +106,36 @@ class RunConfig:
     ros_discovery: str = "localhost"
     """ROS discovery range of the run's nodes: localhost, or subnet to watch the run from another machine of the
     subnet (ros2 topic echo with the printed ROS_DOMAIN_ID)."""
+    sim: SimConfig = section(SimConfig, linked=("env", "num_envs", "seed", "colors", "worker"), note=RUN_NOTE)
+    """The simulator node (rm_sim.config.SimConfig)."""
+    policy: PolicyNodeConfig = section(
+        PolicyNodeConfig,
+        linked=("worker", "env_id", "variant", "k", "colors", "num_envs", "seed", "device", "steps_per_version",
+                "attention_hz"),
+        note=RUN_NOTE + "; steps_per_version is learner.c_max",
+    )  # fmt: skip
+    """The policy node (rm_policy.node.PolicyNodeConfig)."""
+    learner: LearnerNodeConfig = section(
+        LearnerNodeConfig,
+        linked=("worker", "world_size", "env_id", "variant", "k", "colors", "num_envs", "demos", "num_demos", "steps",
+                "seed", "device", "run_dir", "checkpoint_every", "attention_hz", "collective_timeout_s",
+                "reward_mode", "algo", "ppo"),
+        note=RUN_NOTE + "; reward_mode is algo.reward_mode; algo and ppo are sections of their own",
+    )  # fmt: skip
+    """The learner node (rm_discriminator.node.learner_node.LearnerNodeConfig)."""
+    algo: LearnerConfig = section(
+        LearnerConfig, linked=tuple(n for n in ALGO_LINKED if n != "reward_mode"), note=RUN_NOTE + " and learner.c_max"
+    )
+    """Algorithm 1's hyperparameters (LearnerConfig); the learner node's ROS parameters algo.*."""
+    ppo: PPOConfig = section(PPOConfig)
+    """PPO's hyperparameters (PPOConfig); the learner node's ROS parameters ppo.*."""
 
     def __post_init__(self) -> None:
+        check_choice("env", self.env, ENV_IDS)
         check_choice("variant", self.variant, VARIANTS)
+        check_k(self.k)
         check_choice("device", self.device, DEVICES)
         check_choice("colors", self.colors, (1, 3))
-        check_range("k", self.k, 1, 64)
         check_range("num_demos", self.num_demos, 1)
         check_range("steps", self.steps, 1)
         check_range("seed", self.seed, 0)
@@ -148,14 +154,11 @@ class RunConfig:
         check_range("collective_timeout_s", self.collective_timeout_s, 1.0)
         check_choice("ros_discovery", self.ros_discovery, ("localhost", "subnet"))
         if self.nnodes > 1:
-
             if not self.master_addr or is_loopback(self.master_addr):
                 raise ConfigError(
                     f"invalid master_addr {self.master_addr!r}: with nnodes={self.nnodes} expected the address of "
                     "host 0 that every host reaches, e.g. --master-addr 10.0.0.1 (not a loopback address)"
                 )
-        if not self.env:
-            raise ConfigError("invalid env '': expected an environment id such as Hopper-v5")
         if self.demos != "default" and not Path(self.demos).expanduser().exists():
             raise ConfigError(
                 f"invalid demos {self.demos!r}: no such folder; expected a demonstration folder written by "
@@ -183,176 +186,48 @@ class RunConfig:
         return self.seed + 1000 * worker
 
 
-# Run-level meanings -> the field names node configs may use for them (first match wins).
-SHARED_ALIASES: dict[str, tuple[str, ...]] = {
-    "env": ("env_id", "env"),
-    "variant": ("variant",),
-    "k": ("k", "stack"),
-    "colors": ("colors", "num_colors"),
-    "demos": ("demos", "demos_path"),
-    "num_demos": ("num_demos",),
-    "steps": ("steps", "total_steps"),
-    "seed": ("seed",),
-    "envs": ("num_envs", "envs"),
-    "learners": ("world_size", "learners"),
-    "device": ("device",),
-    "checkpoint_every": ("checkpoint_every",),
-    "attention_hz": ("attention_hz",),
-    "worker": ("worker",),
-    "run_dir": ("run_dir",),
-    "collective_timeout_s": ("collective_timeout_s",),
-}
+def sim_config(run: RunConfig, worker: int) -> SimConfig:
+    """The simulator config of ``worker``: the sim: section with the run's values filled in; its first frames wait
+    for both the policy and the learner to subscribe."""
+    return dataclasses.replace(
+        run.sim, env=run.env, num_envs=run.envs, seed=run.worker_seed(worker), colors=run.colors, worker=worker,
+        frame_subscribers=max(run.sim.frame_subscribers, 2),
+    )  # fmt: skip
 
 
-def load_node_class(node: str) -> type:
-    """The config dataclass of ``node``."""
-    check_choice("node", node, NODE_CONFIGS)
-    module, name = NODE_CONFIGS[node]
-    return getattr(importlib.import_module(module), name)
+def policy_config(run: RunConfig, worker: int) -> PolicyNodeConfig:
+    """The policy config of ``worker``: the policy: section with the run's values; it acts c_max steps per
+    learner version."""
+    return dataclasses.replace(
+        run.policy, worker=worker, env_id=run.env, variant=run.variant, k=run.k, colors=run.colors,
+        num_envs=run.envs, seed=run.worker_seed(worker), device=run.device, steps_per_version=run.learner.c_max,
+        attention_hz=run.attention_hz,
+    )  # fmt: skip
 
 
-def shared_values(run: RunConfig, worker: int, run_dir: Path) -> dict[str, Any]:
-    """The run-level values every node may take, for one worker."""
-    values = {k: getattr(run, k) for k in SHARED_ALIASES if hasattr(run, k)}
-    values["learners"] = run.world_size
-    values["seed"] = run.worker_seed(worker)
-    values["worker"] = worker
-    values["run_dir"] = str(run_dir)
-    return values
+def learner_config(run: RunConfig, worker: int, run_dir: Path | str) -> LearnerNodeConfig:
+    """The learner config of ``worker``: the learner: section with the run's values and the algo:/ppo: sections."""
+    return dataclasses.replace(
+        run.learner, worker=worker, world_size=run.world_size, env_id=run.env, variant=run.variant, k=run.k,
+        colors=run.colors, num_envs=run.envs, demos=run.demos, num_demos=run.num_demos, steps=run.steps,
+        reward_mode=run.algo.reward_mode,
+        seed=run.worker_seed(worker), device=run.device, run_dir=str(run_dir), checkpoint_every=run.checkpoint_every,
+        attention_hz=run.attention_hz, collective_timeout_s=run.collective_timeout_s, algo=run.algo, ppo=run.ppo,
+    )  # fmt: skip
 
 
-def node_values(cls: type, shared: Mapping[str, Any], section: Mapping[str, Any] | None) -> dict[str, Any]:
-    """Values for dataclass ``cls``: the shared ones it has a field for, then its YAML section on top."""
-    names = {f.name for f in dataclasses.fields(cls)}
-    values: dict[str, Any] = {}
-    for meaning, aliases in SHARED_ALIASES.items():
-        if meaning not in shared:
-            continue
-        for alias in aliases:
-            if alias in names:
-                values[alias] = shared[meaning]
-                break
-    values.update(section or {})
-    return values
-
-
-def compose(
-    run: RunConfig, run_dir: Path, sections: Mapping[str, Mapping[str, Any]] | None = None
-) -> list[dict[str, Any]]:
-    """One ``{"sim": cfg, "policy": cfg, "learner": cfg}`` per worker, every config built (= validated).
-
-    The ``algo:`` / ``ppo:`` sections are validated here too (against each learner's config) and are passed to
-    the learner as ``algo_file = <run_dir>/params/algo.yaml`` (written by run_system before the nodes start).
-    """
-    sections = dict(sections or {})
-    unknown = sorted(set(sections) - set(SECTIONS))
-    if unknown:
-        raise ConfigError(
-            f"unknown section(s) {', '.join(unknown)} in the configuration: expected {', '.join(SECTIONS)}"
-        )
-    _check_env_and_variant(run)
-    classes = {node: load_node_class(node) for node in NODE_SECTIONS}
-    has_algo = any(sections.get(s) for s in ALGO_SECTIONS)
-    workers = []
-    for w in range(run.first_worker, run.first_worker + run.learners):
-        shared = shared_values(run, w, run_dir)
-        group = {}
-        for node, cls in classes.items():
-            values = node_values(cls, shared, sections.get(node))
-            if node == "learner" and has_algo:
-                values.setdefault("algo_file", str(algo_file_path(run_dir)))
-            group[node] = from_dict(cls, values, source=f"the {node} configuration")
-        if has_algo:
-            # with the node configs (see NODE_CONFIGS): only when a run is composed, never for --help
-            from rm_discriminator.node.config import algo_configs_from
-
-            algo_configs_from(group["learner"], sections.get("algo") or {}, sections.get("ppo") or {})
-        workers.append(group)
-    return workers
-
-
-def algo_file_path(run_dir: Path) -> Path:
-    """Where the learner's algorithm sections are written for the learner node."""
-    return run_folder.params_path(run_dir, "algo")
-
-
-def algo_yaml(sections: Mapping[str, Mapping[str, Any]]) -> str:
-    """The learner's ``algo_file``: sections ``learner:`` (from ``algo:``) and ``ppo:``."""
-
-    return yaml.safe_dump(
-        {"learner": dict(sections.get("algo") or {}), "ppo": dict(sections.get("ppo") or {})}, sort_keys=False
-    )
-
-
-def _check_env_and_variant(run: RunConfig) -> None:
-    """Check env and variant against the simulator's and the networks' own registries."""
-    try:
-        envs_mod = importlib.import_module("rm_sim.specs")
-    except ImportError:
-        envs_mod = None
-    if envs_mod is not None:
-        ids = _registry_names(envs_mod, ("ENV_IDS", "ENVS", "SPECS", "ENV_SPECS"))
-        if ids:
-            check_choice("env", run.env, ids)
-    try:
-        variants_mod = importlib.import_module("rm_policy.config")
-    except ImportError:
-        variants_mod = None
-    if variants_mod is not None:
-        names = _registry_names(variants_mod, ("VARIANTS", "VARIANT_NAMES", "NAMES"))
-        if names:
-            check_choice("variant", run.variant, names)
-
-
-def _registry_names(module: Any, candidates: tuple[str, ...]) -> tuple[str, ...]:
-    for name in candidates:
-        reg = getattr(module, name, None)
-        if isinstance(reg, Mapping):
-            return tuple(reg)
-        if isinstance(reg, list | tuple | frozenset | set):
-            return tuple(reg)
-    return ()
-
-
-def read_config_file(path: str | Path) -> tuple[dict[str, Any], dict[str, dict[str, Any]]]:
-    """Split a ``--config`` YAML file into RunConfig keys and per-node sections."""
-
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"config file {p} does not exist: expected a YAML file of key: value pairs")
-    try:
-        data = yaml.safe_load(p.read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"config file {p} is not valid YAML: {exc}") from None
-    if not isinstance(data, dict):
-        raise ConfigError(
-            f"config file {p}: expected a mapping of key: value pairs, got {type(data).__name__}"
-        )
-    sections = {}
-    for node in SECTIONS:
-        sec = data.pop(node, None) or {}
-        if not isinstance(sec, dict):
-            raise ConfigError(f"config file {p}: section {node!r} must be a mapping of key: value pairs")
-        sections[node] = sec
-    return data, sections
+def compose(run: RunConfig, run_dir: Path) -> list[dict[str, Any]]:
+    """One ``{"sim": cfg, "policy": cfg, "learner": cfg}`` per worker of this host, every config built (=
+    validated) before any process starts."""
+    return [
+        {"sim": sim_config(run, w), "policy": policy_config(run, w), "learner": learner_config(run, w, run_dir)}
+        for w in range(run.first_worker, run.first_worker + run.learners)
+    ]
 
 
 def ros_params_yaml(config: Any) -> str:
-    """A ROS 2 parameter file (``/**: ros__parameters: ...``) holding every field of ``config``."""
+    """A ROS 2 parameter file (``/**: ros__parameters: ...``) holding every option of ``config`` (sections nested:
+    ROS reads ``algo: {nu: 5}`` as the parameter ``algo.nu``)."""
+    import yaml
 
-    params = {}
-    for key, value in to_dict(config).items():
-        if value is None or value == []:
-            value = ""  # ROS has no null / empty untyped array (rm_msgs_py.config declares them as "")
-        params[key] = value
-    return yaml.safe_dump({"/**": {"ros__parameters": params}}, sort_keys=False)
-
-
-def run_config_yaml(run: RunConfig, sections: Mapping[str, Mapping[str, Any]]) -> str:
-    """The run's full configuration as one YAML file (RunConfig keys + node sections), for --resume."""
-
-    data: dict[str, Any] = to_dict(run)
-    for node, sec in sections.items():
-        if sec:
-            data[node] = dict(sec)
-    return yaml.safe_dump(data, sort_keys=False)
+    return yaml.safe_dump({"/**": {"ros__parameters": to_ros_parameters(config, linked=False)}}, sort_keys=False)

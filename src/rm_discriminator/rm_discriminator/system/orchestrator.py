@@ -52,19 +52,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import yaml
-
-from rm_discriminator.system.config import (
-    ALGO_SECTIONS,
-    NODE_SECTIONS,
-    RunConfig,
-    algo_file_path,
-    algo_yaml,
-    compose,
-    read_config_file,
-    ros_params_yaml,
-    run_config_yaml,
-)
+from rm_discriminator.system.config import NODES, RunConfig, compose, ros_params_yaml
 from rm_discriminator.system.multihost import RESUME_OVERRIDES as MULTIHOST_OVERRIDES
 from rm_discriminator.system.multihost import (
     HostGroup,
@@ -76,7 +64,16 @@ from rm_discriminator.system.multihost import (
     torchrun_values,
 )
 from rm_msgs_py import run_folder
-from rm_msgs_py.config import add_arguments, namespace_to_config, to_dict
+from rm_msgs_py.config import (
+    add_arguments,
+    add_config_arguments,
+    deep_update,
+    dump_yaml,
+    from_dict,
+    given_values,
+    read_yaml,
+    to_dict,
+)
 from rm_msgs_py.errors import ConfigError
 from rm_msgs_py.run_folder import CHECKPOINT_GLOB
 from rm_msgs_py.runtime import EXIT_CONFIG, free_domain_id, resolve_device, ros_environment
@@ -90,16 +87,11 @@ STOP_ORDER = ("learner", "policy", "sim")
 
 RESUME_OVERRIDES = (
     "steps", "device", "max_restarts", "restart_window_s", "stop_timeout_s", "progress", "attention_hz",
-    *MULTIHOST_OVERRIDES,
+    *MULTIHOST_OVERRIDES, "policy.torch_threads", "learner.torch_threads",
 )
-"""Flags a resumed run may change: none of them changes the learned state (a checkpoint loads on any device;
-attention maps are only drawn for a viewer; a multi-host run may get new addresses). Any other flag given with
+"""Options a resumed run may change: none of them changes the learned state (a checkpoint loads on any device;
+attention maps are only drawn for a viewer; a multi-host run may get new addresses). Any other option given with
 ``--resume`` must equal the run's value, until the run's first checkpoint."""
-SECTION_RESUME_OVERRIDES = {
-    "policy": ("device", "torch_threads", "attention_hz"),
-    "learner": ("device", "torch_threads", "attention_hz"),
-}
-"""Keys of the ``--config`` sections a resumed run may change (same reason)."""
 
 EXIT_OK, EXIT_CRASH_LOOP, EXIT_INTERRUPTED = 0, 3, 130
 """Exit statuses of run_system.py besides EXIT_CONFIG (2: failed at start; README.md, Exit status)."""
@@ -111,22 +103,15 @@ EXIT_HOST_LOST = 4
 # configuration
 # ----------------------------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
-    """The command line: RunConfig's fields as flags (help = field docstrings), plus --config/--show-config."""
+    """The command line: every option of the RunConfig tree as a flag (help = field docstrings; the sections'
+    options as --sim.*, --policy.*, --learner.*, --algo.*, --ppo.*), plus --config/--show-config."""
     parser = argparse.ArgumentParser(
         prog="run_system.py",
         description=(RunConfig.__doc__ or "").strip()
-        + " Node-specific settings go in the sections sim:, policy:, learner: of the --config YAML file "
-        "(see --show-config for every key, its value and where it comes from).",
+        + " Every option is also a key of the --config YAML file (sections nested: ppo: {learning_rate: 3e-4});"
+        " --show-config prints the whole tree.",
     )
-    parser.add_argument(
-        "--config",
-        type=Path,
-        default=None,
-        help="YAML file: RunConfig keys and sections sim:, policy:, learner:",
-    )
-    parser.add_argument(
-        "--show-config", action="store_true", help="print the composed configuration of every node and exit"
-    )
+    add_config_arguments(parser)
     add_arguments(parser, RunConfig)
     return parser
 
@@ -136,12 +121,11 @@ class Plan:
     """Everything decided before a process starts."""
 
     run: RunConfig
-    sections: dict[str, dict[str, Any]]
     run_dir: Path
     workers: list[dict[str, Any]]
     """Per worker: role -> composed node config (a dataclass instance)."""
     changes: list[tuple[str, Any, Any]] = field(default_factory=list)
-    """A resume's changed values: (key, value in the run, new value); run_config.yaml is rewritten with them."""
+    """A resume's changed values: (option, value in the run, new value); run_config.yaml is rewritten with them."""
     restart: bool = False
     """A resume of a run without a checkpoint: it starts from nothing again, in the same folder."""
 
@@ -159,11 +143,13 @@ def make_plan(argv: list[str] | None = None) -> tuple[Plan, argparse.Namespace]:
     restart = False
     if ns.resume:
         run_dir = host_run_dir(Path(ns.resume).expanduser(), int(ns.node_rank or 0))
-        keys, sections, changes, restart = resume_values(run_dir, ns)
-        run = namespace_to_config(RunConfig, argparse.Namespace(), yaml_values=keys)
+        values, changes, restart = resume_values(run_dir, ns)
+        run = from_dict(RunConfig, values, source=str(run_dir / run_folder.RUN_CONFIG))
     else:
-        keys, sections = read_config_file(ns.config) if ns.config is not None else ({}, {})
-        run = namespace_to_config(RunConfig, ns, yaml_values=keys)
+        file_values = read_yaml(ns.config) if ns.config is not None else {}
+        run = from_dict(
+            RunConfig, deep_update(file_values, given_values(RunConfig, ns)), source=str(ns.config or "the flags")
+        )
         run_dir = host_run_dir(
             Path(run.out).expanduser() if run.out else Path("runs") / run.default_name, run.node_rank
         )
@@ -177,10 +163,8 @@ def make_plan(argv: list[str] | None = None) -> tuple[Plan, argparse.Namespace]:
             raise ConfigError(
                 f"invalid out {str(run_dir)!r}: this folder already holds a run; expected a new folder, or {again}"
             )
-    workers = compose(run, run_dir.resolve(), sections)
-    for group in workers:
-        link_configs(group)
-    plan = Plan(run=run, sections=sections, run_dir=run_dir.resolve(), workers=workers)
+    workers = compose(run, run_dir.resolve())
+    plan = Plan(run=run, run_dir=run_dir.resolve(), workers=workers)
     plan.changes, plan.restart = changes, restart
     return plan, ns
 
@@ -196,15 +180,25 @@ def _flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
-def resume_values(
-    run_dir: Path, ns: argparse.Namespace
-) -> tuple[dict[str, Any], dict[str, dict[str, Any]], list[tuple[str, Any, Any]], bool]:
-    """The configuration of ``--resume run_dir``: the run's run_config.yaml, with what the command line (flags
-    and ``--config``) may change. Returns (RunConfig keys, sections, changes, restart).
+def _flat(tree: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``{"ppo": {"gamma": 0.9}}`` -> ``{"ppo.gamma": 0.9}``."""
+    out: dict[str, Any] = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[prefix + key] = value
+    return out
 
-    With a checkpoint, only :data:`RESUME_OVERRIDES` and :data:`SECTION_RESUME_OVERRIDES` may change: another
-    flag given with a different value raises ConfigError naming it and the run's value. Without one (the run
-    failed before its first checkpoint: nothing is learned) everything may change (``restart`` is True).
+
+def resume_values(run_dir: Path, ns: argparse.Namespace) -> tuple[dict[str, Any], list[tuple[str, Any, Any]], bool]:
+    """The configuration of ``--resume run_dir``: the run's run_config.yaml, with what the command line (flags
+    and ``--config``) may change. Returns (the tree as a nested mapping, changes, restart).
+
+    With a checkpoint, only :data:`RESUME_OVERRIDES` may change: another option given with a different value
+    raises ConfigError naming it and the run's value. Without one (the run failed before its first checkpoint:
+    nothing is learned) everything may change (``restart`` is True). A run_config.yaml of an earlier version
+    (top-level keys and only the sections it set) reads the same way: what it leaves out has its default.
     """
     saved = run_dir / run_folder.RUN_CONFIG
     if not saved.is_file():
@@ -212,11 +206,13 @@ def resume_values(
             f"invalid resume {str(run_dir)!r}: {saved} does not exist; expected the folder of a run started by "
             "run_system.py (it holds run_config.yaml, checkpoints/ and metrics.jsonl)"
         )
-    keys, sections = read_config_file(saved)
-    file_keys, file_sections = read_config_file(ns.config) if ns.config is not None else ({}, {})
-    typed = namespace_to_config(RunConfig, ns, yaml_values={**keys, **file_keys})  # flags as typed values
-    names = set(file_keys) | {n for n in RunConfig.__dataclass_fields__ if getattr(ns, n, None) is not None}
-    given = {name: getattr(typed, name) for name in RunConfig.__dataclass_fields__ if name in names}
+    keys = read_yaml(saved)
+    old = to_dict(from_dict(RunConfig, keys, source=str(saved)), linked=False)
+    from_flags = given_values(RunConfig, ns)
+    from_file = read_yaml(ns.config) if ns.config is not None else {}
+    typed = to_dict(from_dict(RunConfig, deep_update(deep_update(keys, from_file), from_flags)), linked=False)
+    flagged, filed = set(_flat(from_flags)), set(_flat(from_file))
+    given = {name: value for name, value in _flat(typed).items() if name in flagged | filed}
     given.pop("resume", None)
     out = given.pop("out", None)
     if out and Path(out).expanduser().resolve() != run_dir.resolve():
@@ -226,35 +222,25 @@ def resume_values(
         )
     restart = not has_learned_state(run_dir)
     changes: list[tuple[str, Any, Any]] = []
-    allowed = ", ".join(_flag(n) for n in RESUME_OVERRIDES) + " and the torch_threads of the policy:/learner: sections"
+    allowed = ", ".join(_flag(n) for n in RESUME_OVERRIDES)
+    old_flat = _flat(old)
     for name, value in given.items():
-        old = keys.get(name)
-        if value == old:
+        before = old_flat.get(name)
+        if value == before:
             continue
         if not restart and name not in RESUME_OVERRIDES:
+            where = _flag(name) if name in flagged else f"{name} {value!r} in {ns.config}"
+            what = f"{_flag(name)} {value!r}" if name in flagged else where
             raise ConfigError(
-                f"invalid {_flag(name)} {value!r} with --resume: the run {run_dir} has {name}={old!r}, and it cannot "
-                f"change once the run has a checkpoint (only {allowed} may); start a new run with "
-                f"{_flag(name)} {value} --out NEW_FOLDER instead"
+                f"invalid {what} with --resume: the run {run_dir} has {name}={before!r}, and it cannot change once "
+                f"the run has a checkpoint (only {allowed} may); start a new run with {_flag(name)} {value} --out "
+                "NEW_FOLDER instead"
             )
-        keys[name] = value
-        changes.append((name, old, value))
-    for section, values in file_sections.items():
-        for key, value in values.items():
-            old = sections.get(section, {}).get(key, "(not set: the node's default)")
-            if value == old:
-                continue
-            if not restart and key not in SECTION_RESUME_OVERRIDES.get(section, ()):
-                raise ConfigError(
-                    f"invalid {section}.{key} {value!r} in {ns.config} with --resume: the run {run_dir} has "
-                    f"{section}.{key}={old!r}, and it cannot change once the run has a checkpoint (only {allowed} "
-                    "may); start a new run with --config and --out NEW_FOLDER instead"
-                )
-            sections.setdefault(section, {})[key] = value
-            changes.append((f"{section}.{key}", old, value))
-    keys["resume"] = str(run_dir)
-    keys["out"] = str(run_dir)
-    return keys, sections, changes, restart
+        changes.append((name, before, value))
+    tree = deep_update(keys, deep_update(from_file, from_flags))
+    tree["resume"] = str(run_dir)
+    tree["out"] = str(run_dir)
+    return tree, changes, restart
 
 
 def apply_torchrun_env(ns: argparse.Namespace) -> None:
@@ -263,18 +249,6 @@ def apply_torchrun_env(ns: argparse.Namespace) -> None:
     for key, value in torchrun_values(os.environ).items():
         if getattr(ns, key, None) is None:
             setattr(ns, key, value)
-
-
-def link_configs(group: dict[str, Any]) -> None:
-    """Values one node needs from another's config: the policy acts c_max steps per learner version; the
-    simulator publishes its first frames once both the policy and the learner subscribe to them."""
-
-    learner, policy, sim = group["learner"], group["policy"], group["sim"]
-    per_version = getattr(learner, "rollout_steps", 0)
-    if per_version and policy.steps_per_version != per_version:
-        group["policy"] = dataclasses.replace(policy, steps_per_version=int(per_version))
-    if sim.frame_subscribers < 2:
-        group["sim"] = dataclasses.replace(sim, frame_subscribers=2)
 
 
 def resolve_demos(plan: Plan) -> None:
@@ -398,13 +372,11 @@ def write_run_files(plan: Plan) -> dict[tuple[str, int], Path]:
     (plan.run_dir / run_folder.LOGS).mkdir(exist_ok=True)
     (plan.run_dir / run_folder.PARAMS).mkdir(exist_ok=True)
     if not plan.resuming or plan.changes:
-        saved = RunConfig(**{**to_dict(plan.run), "out": str(plan.run_dir), "resume": ""})
-        run_folder.atomic_write(plan.run_dir / run_folder.RUN_CONFIG, run_config_yaml(saved, plan.sections))
-    if any(plan.sections.get(s) for s in ALGO_SECTIONS):
-        run_folder.atomic_write(algo_file_path(plan.run_dir), algo_yaml(plan.sections))
+        saved = dataclasses.replace(plan.run, out=str(plan.run_dir), resume="")
+        run_folder.atomic_write(plan.run_dir / run_folder.RUN_CONFIG, dump_yaml(saved))
     params = {}
     for w, group in enumerate(plan.workers, plan.run.first_worker):
-        for role in NODE_SECTIONS:
+        for role in NODES:
             path = run_folder.params_path(plan.run_dir, f"{role}_w{w}")
             run_folder.atomic_write(path, ros_params_yaml(group[role]))
             params[(role, w)] = path
@@ -412,12 +384,8 @@ def write_run_files(plan: Plan) -> dict[tuple[str, int], Path]:
 
 
 def show_config(plan: Plan) -> str:
-    """Every node's composed configuration, as YAML."""
-
-    data: dict[str, Any] = {"run": to_dict(plan.run), "run_dir": str(plan.run_dir)}
-    for w, group in enumerate(plan.workers, plan.run.first_worker):
-        data[f"w{w}"] = {role: to_dict(cfg) for role, cfg in group.items()}
-    return yaml.safe_dump(data, sort_keys=False)
+    """The composed configuration tree as YAML: what ``--config`` reads back into the same run."""
+    return dump_yaml(plan.run)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -846,13 +814,17 @@ def summary(plan: Plan, plot: Path | None, ending: Ending) -> str:
 # main
 # ----------------------------------------------------------------------------------------------------------
 def main(argv: list[str] | None = None) -> int:
+    try:
+        plan, ns = make_plan(argv)  # --help ends here, before anything heavy is imported
+    except ConfigError as exc:
+        print(f"run_system.py: error: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    if ns.show_config:
+        print(show_config(plan), end="")
+        return EXIT_OK
     from rm_sim.demos.errors import DemoError
 
     try:
-        plan, ns = make_plan(argv)
-        if ns.show_config:
-            print(show_config(plan))
-            return EXIT_OK
         with contextlib.ExitStack() as stack:
             preflight(plan)
             domain_id = stack.enter_context(free_domain_id())
