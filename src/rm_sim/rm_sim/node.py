@@ -71,6 +71,7 @@ from rm_msgs_py.runtime import run_node
 from rm_msgs_py.topics import Topics
 from rm_sim.config import SimConfig
 from rm_sim.pixel_env import ActionError, PixelEnv
+from rm_sim.lockstep import DUPLICATE, OLDER, TAKE, match_action
 
 __all__ = ["SimConfig", "SimNode", "main"]
 
@@ -348,7 +349,7 @@ class SimNode(Node):
             return
         key = (tag.ep, tag.t)
         with self._lock:
-            take = key == (slot.ep, slot.t) and slot.accepting
+            take = match_action(key, (slot.ep, slot.t), slot.accepting, slot.last_applied) == TAKE
             if take:
                 slot.accepting = False
         if not take:
@@ -382,7 +383,9 @@ class SimNode(Node):
         what = f"ignored action env={index} ep={key[0]} t={key[1]}"
         with self._lock:
             current = (slot.ep, slot.t)
-            duplicate = key == slot.last_applied or (key == current and not slot.accepting)
+            # TAKE here (the frame arrived after the action was turned away) is reported as a future frame
+            verdict = match_action(key, current, slot.accepting, slot.last_applied)
+            duplicate = verdict == DUPLICATE
             kind = "actions_duplicate" if duplicate else "actions_out_of_date"
             self.counters[kind] += 1
             n = self.counters[kind]
@@ -392,7 +395,7 @@ class SimNode(Node):
                 f"{what}: the action for this frame was already applied (actions_duplicate={n})",
                 throttle_duration_sec=1.0,
             )
-        elif key < current:
+        elif verdict == OLDER:
             log.warning(
                 f"{what}: the frame is older than the current one ep={current[0]} t={current[1]} "
                 f"(actions_out_of_date={n})",
