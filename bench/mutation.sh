@@ -54,6 +54,8 @@ for m in "${modules[@]}"; do
   {
     echo "[mutmut]"
     echo "source_paths = src"
+    # a mutant gets (its tests' time + 1 s) * 2 * multiplier of CPU time: 2 keeps an endless loop to ~1 minute
+    echo "timeout_multiplier = 2.0"
     echo "only_mutate = src/$pkg/$file"
     echo "pytest_add_cli_args_test_selection ="
     for t in "${tests[@]}"; do echo "    tests/$(basename "$t")"; done
