@@ -18,10 +18,10 @@ ROOT=$PWD
 EXTRA="${EXTRA:-$ROOT/.extra}"
 # module -> "package-dir file-inside-package"
 declare -A SRC=(
-  [ccdf]="src/rm_discriminator/rm_discriminator ccdf.py"
-  [gail]="src/rm_discriminator/rm_discriminator gail.py"
-  [ppo]="src/rm_discriminator/rm_discriminator ppo.py"
-  [rollout_buffer]="src/rm_discriminator/rm_discriminator rollout_buffer.py"
+  [ccdf]="src/rm_discriminator/rm_discriminator experiments/ccdf.py"
+  [gail]="src/rm_discriminator/rm_discriminator core/gail.py"
+  [ppo]="src/rm_discriminator/rm_discriminator core/ppo.py"
+  [rollout_buffer]="src/rm_discriminator/rm_discriminator core/rollout_buffer.py"
   [convert]="src/rm_msgs_py/rm_msgs_py convert.py"
   [lockstep]="src/rm_sim/rm_sim lockstep.py"
 )

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rm_discriminator.ccdf import (
+from rm_discriminator.experiments.ccdf import (
     CCDFError,
     area_on_grid,
     area_under_ccdf,

@@ -9,7 +9,7 @@ import pytest
 import torch
 from torch import nn
 
-from rm_discriminator.gail import discriminator_loss, gradient_penalty
+from rm_discriminator.core.gail import discriminator_loss, gradient_penalty
 
 
 def _softplus(x: float) -> float:

@@ -9,7 +9,7 @@ import pytest
 import torch
 from torch import nn
 
-from rm_discriminator.ppo import (
+from rm_discriminator.core.ppo import (
     PPO,
     PPOConfig,
     clip_fraction,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rm_discriminator.rollout_buffer import RolloutBuffer
+from rm_discriminator.core.rollout_buffer import RolloutBuffer
 
 SHAPE = (1, 2, 2)
 

@@ -70,8 +70,8 @@ from rm_msgs_py.errors import MessageValidationError
 from rm_msgs_py.runtime import run_node
 from rm_msgs_py.topics import Topics
 from rm_sim.config import SimConfig
-from rm_sim.pixel_env import ActionError, PixelEnv
 from rm_sim.lockstep import DUPLICATE, OLDER, TAKE, match_action
+from rm_sim.pixel_env import ActionError, PixelEnv
 
 __all__ = ["SimConfig", "SimNode", "main"]
 
