@@ -115,6 +115,8 @@ def test_normalize_is_zero_mean_unit_population_std():
     s = math.sqrt(2.0 / 3.0)
     torch.testing.assert_close(normalize(torch.tensor([1.0, 2.0, 3.0])), torch.tensor([-1 / s, 0.0, 1 / s]))
     assert normalize(torch.tensor([5.0])).tolist() == [0.0]  # a minibatch of one gives zeros
+    # a spread close to eps: mean 1e-8, std 1e-8 -> (x - mean) / (std + 1e-8) = -/+ 0.5
+    torch.testing.assert_close(normalize(torch.tensor([0.0, 2e-8])), torch.tensor([-0.5, 0.5]), rtol=1e-3, atol=0.0)
 
 
 # -------------------------------------------------------------------------------------------- update

@@ -137,3 +137,73 @@ def test_an_overwritten_ring_is_an_error_that_names_the_fix():
         match=r"^RolloutBuffer: frame ring of 3 frames overwritten before the rollout was taken; raise capacity$",
     ):
         buf.pop_rollout()
+
+
+def test_counters_count_every_event():
+    buf = RolloutBuffer(num_envs=1, k=1, frame_shape=SHAPE, action_dim=1, steps_per_env=8)
+    buf.set_version(1)
+    step(buf, 0, 0, 0, 0, version=0)  # stale once frame t=1 completes it
+    buf.add_frame(0, 0, 0, "running", frame(0))  # repeated
+    buf.add_frame(0, 0, 0, "running", frame(0))  # repeated
+    step(buf, 0, 0, 1, 1, version=0)  # stale once frame t=2 completes it
+    step(buf, 0, 0, 2, 2, version=1)
+    buf.add_frame(0, 0, 3, "running", frame(3))
+    buf.add_action(0, 0, 2, 1, -0.5, np.array([2.0]))  # duplicate: (0, 2) is complete
+    buf.add_action(0, 0, 1, 0, -0.5, np.array([1.0]))  # duplicate: (0, 1) was used (stale)
+    c = buf.counters
+    assert (c["frames"], c["repeated_frames"], c["stale"], c["duplicate_actions"]) == (4, 2, 2, 2)
+    assert buf.ready_counts() == [1]
+
+
+def test_the_oldest_waiting_action_is_forgotten_first():
+    buf = RolloutBuffer(num_envs=1, k=1, frame_shape=SHAPE, action_dim=1, steps_per_env=3, late_window=3)
+    for t in range(4):  # four actions arrive before their frames: the one for t=0 is dropped
+        buf.add_action(0, 0, t, 0, -0.5, np.array([float(t)]))
+    assert buf.counters["orphans"] == 1
+    for t in range(5):
+        buf.add_frame(0, 0, t, "running", frame(t))
+    np.testing.assert_array_equal(buf.pop_rollout().actions[:, 0, 0], [1.0, 2.0, 3.0])
+
+
+def test_a_restart_forgets_the_actions_of_the_old_process():
+    buf = RolloutBuffer(num_envs=1, k=1, frame_shape=SHAPE, action_dim=1, steps_per_env=1)
+    buf.add_frame(0, 0, 0, "running", frame(1))
+    buf.add_frame(0, 0, 1, "running", frame(2))
+    buf.add_action(0, 0, 1, 0, -1.0, np.array([0.0]))  # its next frame never comes from the old process
+    buf.add_frame(0, 0, 0, "running", frame(7))  # ep 0 starts again (not a newer episode): another process
+    buf.add_frame(0, 0, 1, "running", frame(8))
+    buf.add_frame(0, 0, 2, "running", frame(9))
+    assert buf.ready_counts() == [0]  # the old action must not pair the new process's frames 8 -> 9
+
+
+def test_rollout_dtypes():
+    buf = RolloutBuffer(num_envs=1, k=1, frame_shape=SHAPE, action_dim=1, steps_per_env=1)
+    step(buf, 0, 0, 0, 1)
+    buf.add_frame(0, 0, 1, "running", frame(2))
+    refs, _ = buf.unvalued(1)
+    buf.set_values(refs, np.array([[0.25]]))  # any shape with one value per transition
+    r = buf.pop_rollout()
+    assert r.obs.dtype == np.uint8 and r.next_obs.dtype == np.uint8
+    assert r.actions.dtype == np.float32 and r.log_probs.dtype == np.float32 and r.env_rewards.dtype == np.float32
+    assert r.terminated.dtype == np.bool_ and r.truncated.dtype == np.bool_ and r.values.dtype == np.float32
+    assert r.values.tolist() == [[0.25]]
+
+
+def test_set_values_takes_a_row_of_values():
+    buf = RolloutBuffer(num_envs=1, k=1, frame_shape=SHAPE, action_dim=1, steps_per_env=3)
+    for t in range(3):
+        step(buf, 0, 0, t, t)
+    buf.add_frame(0, 0, 3, "running", frame(3))
+    refs, _ = buf.unvalued(3)
+    buf.set_values(refs, np.array([[1.0, 2.0, 3.0]]))  # (1, 3)
+    np.testing.assert_array_equal(buf.pop_rollout().values[:, 0], [1.0, 2.0, 3.0])
+
+
+def test_a_ring_filled_exactly_still_gives_its_rollout():
+    # ring of 3 frames, frames 0, 1, 2: the oldest stack (frame 0) is still in the ring
+    buf = RolloutBuffer(num_envs=1, k=1, frame_shape=SHAPE, action_dim=1, steps_per_env=2, capacity=3, late_window=8)
+    step(buf, 0, 0, 0, 0)
+    step(buf, 0, 0, 1, 1)
+    buf.add_frame(0, 0, 2, "running", frame(2))
+    r = buf.pop_rollout()
+    assert [stack_values(r.obs[t, 0]) for t in range(2)] == [[0], [1]]
