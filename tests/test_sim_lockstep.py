@@ -27,5 +27,8 @@ CASES = [
 
 @pytest.mark.parametrize("key, current, accepting, last_applied, verdict", CASES)
 def test_match_action_verdicts(key, current, accepting, last_applied, verdict):
-    assert match_action(key, current, accepting, last_applied) == verdict
+    def fresh(k):  # a new tuple, as the node builds from each message: equal, never the same object
+        return None if k is None else (k[0] + 0, k[1] + 0)
+
+    assert match_action(fresh(key), fresh(current), accepting, fresh(last_applied)) == verdict
 
