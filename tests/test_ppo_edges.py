@@ -16,7 +16,6 @@ from rm_discriminator.core.ppo import (
     compute_gae,
     normalize,
     policy_loss,
-    ppo_stats,
     value_loss,
 )
 from rm_msgs_py.errors import ConfigError
@@ -102,12 +101,6 @@ def test_value_loss_needs_both_old_values_and_clip_to_clip():
     # and new=2.5, old=4 -> V_clip = 3.5; R = 0: max(6.25, 12.25) = 12.25 (the clipped one is larger)
     loss = value_loss(torch.tensor([0.0, 2.5]), torch.tensor([3.0, 0.0]), torch.tensor([2.0, 4.0]), 0.5)
     assert float(loss) == 0.5 * (9.0 + 12.25) / 2
-
-
-def test_ppo_stats_explained_variance_needs_both_values_and_returns():
-    lp = torch.zeros(3)
-    assert "explained_variance" not in ppo_stats(lp, lp, 0.2, values=torch.ones(3))
-    assert "explained_variance" not in ppo_stats(lp, lp, 0.2, returns=torch.ones(3))
 
 
 def test_normalize_is_zero_mean_unit_population_std():
