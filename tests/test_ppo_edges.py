@@ -26,22 +26,17 @@ from rm_msgs_py.errors import ConfigError
 @pytest.mark.parametrize(
     "field, value, text",
     [
-        ("learning_rate", 0.0, r"^PPOConfig\.learning_rate=0\.0: expected a value > 0$"),
-        ("clip_coef", -0.1, r"^PPOConfig\.clip_coef=-0\.1: expected a value > 0$"),
-        ("update_epochs", 0, r"^PPOConfig\.update_epochs=0: expected a value > 0$"),
-        ("minibatch_size", 0, r"^PPOConfig\.minibatch_size=0: expected a value > 0$"),
-        ("max_grad_norm", 0.0, r"^PPOConfig\.max_grad_norm=0\.0: expected a value > 0$"),
-        ("gamma", 1.5, r"^PPOConfig\.gamma=1\.5: expected a value in \[0, 1\]$"),
-        ("gae_lambda", -0.5, r"^PPOConfig\.gae_lambda=-0\.5: expected a value in \[0, 1\]$"),
-        ("ent_coef", -0.1, r"^PPOConfig\.ent_coef=-0\.1: expected a value >= 0$"),
-        ("vf_coef", -1.0, r"^PPOConfig\.vf_coef=-1\.0: expected a value >= 0$"),
-        ("target_kl", 0.0, r"^PPOConfig\.target_kl=0\.0: expected None \(no early stop\) or > 0$"),
-        (
-            "num_minibatch_updates",
-            -1,
-            r"^PPOConfig\.num_minibatch_updates=-1: expected 0 \(update_epochs full passes\) or a positive "
-            r"number of minibatch updates$",
-        ),
+        ("learning_rate", 0.0, r"^invalid learning_rate 0\.0: expected a value > 0$"),
+        ("clip_coef", -0.1, r"^invalid clip_coef -0\.1: expected a value > 0$"),
+        ("update_epochs", 0, r"^invalid update_epochs 0: expected a value > 0$"),
+        ("minibatch_size", 0, r"^invalid minibatch_size 0: expected a value > 0$"),
+        ("max_grad_norm", 0.0, r"^invalid max_grad_norm 0\.0: expected a value > 0$"),
+        ("gamma", 1.5, r"^invalid gamma 1\.5: expected a value in \[0\.0, 1\.0\]$"),
+        ("gae_lambda", -0.5, r"^invalid gae_lambda -0\.5: expected a value in \[0\.0, 1\.0\]$"),
+        ("ent_coef", -0.1, r"^invalid ent_coef -0\.1: expected a value in \[0, inf\]$"),
+        ("vf_coef", -1.0, r"^invalid vf_coef -1\.0: expected a value in \[0, inf\]$"),
+        ("target_kl", 0.0, r"^invalid target_kl 0\.0: expected None \(no early stop\) or a value > 0$"),
+        ("num_minibatch_updates", -1, r"^invalid num_minibatch_updates -1: expected a value in \[0, inf\]$"),
     ],
 )
 def test_config_errors_name_the_field_the_value_and_the_range(field, value, text):
