@@ -8,7 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from rm_sim.demos.record import RecordConfig, record
+from rm_discriminator.experts.record import record_demos
+from rm_sim.demos.record import RecordConfig
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = "InvertedPendulum-v5"
@@ -21,7 +22,7 @@ def probe(*args: str) -> subprocess.CompletedProcess:
 
 def test_tiny_probe_reports_every_alpha_group(tmp_path):
     demos = tmp_path / "demos"
-    record(RecordConfig(env=ENV, out=str(demos), episodes=2, expert="shipped", seed=3, progress=False))
+    record_demos(RecordConfig(env=ENV, out=str(demos), episodes=2, expert="shipped", seed=3, progress=False))
     common = ["--env", ENV, "--demos", str(demos), "--variant", "baseline", "--k", "2", "--threads", "1"]
     proc = probe(
         *common,
