@@ -23,6 +23,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from rm_msgs_py import qos
+from rm_msgs_py.convert import frame_to_image
+from rm_msgs_py.topics import Topics
 from rm_policy.nets import RelationalBlock
 from rm_policy.overlay import Query, attention_panels
 
@@ -120,8 +123,6 @@ class AttentionPublisher:
                  scale: int) -> None:  # fmt: skip
         from sensor_msgs.msg import Image
 
-        from rm_msgs_py import qos
-        from rm_msgs_py.topics import Topics
 
         self.net, self.query, self.colors, self.scale = net, query, colors, scale
         self.period_s = 1.0 / float(hz)
@@ -153,7 +154,6 @@ class AttentionPublisher:
                 frame_id: str) -> None:  # fmt: skip
         """Draw sample ``index`` of the captured ``inputs`` over ``stack (C*k, H, W)`` (that sample's state) and
         publish one rgb8 image per block; ``header`` = the frame's stamp and tag."""
-        from rm_msgs_py.convert import frame_to_image
 
         maps = maps_from_inputs(self.blocks, inputs, index)
         for name, image in overlays(stack, self.colors, maps, self.query, self.scale).items():

@@ -29,8 +29,11 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
+from rm_msgs_py import qos
 from rm_msgs_py.config import check_choice, check_range
+from rm_msgs_py.convert import ActionTag, action_to_msg, image_to_frame, parse_frame_tag, time_to_ns
 from rm_msgs_py.errors import ConfigError
+from rm_msgs_py.topics import Topics
 from rm_sim.framestack import FrameStack
 from rm_sim.pixel_env import EpisodeOverError, Occlusion, PixelEnv, check_action
 from rm_sim.render import BACKENDS, COLORS
@@ -236,8 +239,6 @@ class RosPixelEnv(_StackedPixels):
         from sensor_msgs.msg import Image, JointState
         from std_msgs.msg import Int32
 
-        from rm_msgs_py import qos
-        from rm_msgs_py.topics import Topics
 
         cfg = self.config = _config(RosPixelConfig, "RosPixelEnv", options)
         self.spec = dataclasses.replace(gymnasium.spec(ROS_ID), kwargs=dataclasses.asdict(cfg))
@@ -269,7 +270,6 @@ class RosPixelEnv(_StackedPixels):
     # callbacks (run inside _wait, in the caller's thread)
     # ------------------------------------------------------------------------------------------------------
     def _on_frame(self, msg) -> None:
-        from rm_msgs_py.convert import parse_frame_tag
 
         tag = parse_frame_tag(msg.header.frame_id)
         if tag.env != self.config.env_index:
@@ -279,7 +279,6 @@ class RosPixelEnv(_StackedPixels):
             self._latest = tag
 
     def _on_state(self, msg) -> None:
-        from rm_msgs_py.convert import parse_frame_tag
 
         tag = parse_frame_tag(msg.header.frame_id)
         if tag.env == self.config.env_index:
@@ -366,7 +365,6 @@ class RosPixelEnv(_StackedPixels):
 
     def _take(self, ep: int, t: int) -> tuple[Any, np.ndarray]:
         """The frame (ep, t) of env_index as (tag, frame); earlier frames are dropped."""
-        from rm_msgs_py.convert import image_to_frame, time_to_ns
 
         tag, msg = self._frames[(ep, t)]
         for key in [k for k in self._frames if k <= (ep, t)]:
@@ -407,7 +405,6 @@ class RosPixelEnv(_StackedPixels):
         return self._observe(frame, 0), {"t": 0, "ep": tag.ep, "episode_return": 0.0}
 
     def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict]:
-        from rm_msgs_py.convert import ActionTag, action_to_msg
 
         self._check_open()
         tag = self._tag

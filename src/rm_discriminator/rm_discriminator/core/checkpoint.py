@@ -22,6 +22,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from rm_discriminator.core.config import LearnerConfig, PPOConfig
+from rm_discriminator.core.learner import Learner
 from rm_msgs_py.config import from_dict, to_dict
 from rm_msgs_py.run_folder import CHECKPOINT_FORMAT as FORMAT
 from rm_msgs_py.run_folder import (
@@ -189,7 +191,6 @@ def restore_learner(path: str | Path, learner) -> dict[str, Any]:
     whatever device it was built for: a checkpoint written on a GPU loads on a CPU-only machine and the other way
     round (the checkpoint's own ``device`` field is not used)."""
     tensors, meta = load_checkpoint(path, device="cpu")  # map_location: CPU, then onto the learner's device
-    from rm_discriminator.core.config import LearnerConfig
 
     saved = from_dict(LearnerConfig, meta["learner_config"], source=str(path))
     for key in ("variant", "arch", "reward_mode", "k", "colors", "disc_spectral_norm"):
@@ -241,8 +242,6 @@ def load_learner(path: str | Path, device: str | None = None, group=None):
 
     ``device`` overrides the saved device (e.g. resume a GPU run on CPU). Returns ``(learner, extra)``.
     """
-    from rm_discriminator.core.config import LearnerConfig, PPOConfig
-    from rm_discriminator.core.learner import Learner
 
     meta = read_meta(path)
     values = dict(meta["learner_config"])

@@ -45,6 +45,7 @@ from rm_discriminator.core.ppo import PPO, compute_gae, normalize
 from rm_discriminator.core.reward_net import build_discriminator
 from rm_msgs_py.errors import ConfigError
 from rm_msgs_py.runtime import resolve_device
+from rm_policy.framestack import FrameStack
 from rm_policy.nets import autocast_context, configure_speed, resolve_precision
 from rm_policy.variants import build_actor, build_critic
 
@@ -525,7 +526,6 @@ class Collector:
     """Every finished episode so far."""
 
     def __post_init__(self) -> None:
-        from rm_policy.framestack import FrameStack
 
         if len(self.envs) == 0:
             raise ValueError("Collector: no environments; pass a list of rm_sim.pixel_env.PixelEnv")

@@ -38,6 +38,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rm_discriminator.core.learner import Rollout
+
 
 @dataclass
 class _Transition:
@@ -270,7 +272,6 @@ class RolloutBuffer:
 
     def pop_rollout(self):
         """The next Rollout (T = steps_per_env per env), gathered from the ring; None when not ready."""
-        from rm_discriminator.core.learner import Rollout
 
         if not self.ready:
             return None

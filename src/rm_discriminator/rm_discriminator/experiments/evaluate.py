@@ -36,7 +36,6 @@ from rm_msgs_py import run_folder
 from rm_msgs_py.config import check_range, parse_args
 from rm_msgs_py.errors import ConfigError
 from rm_msgs_py.run_folder import load_checkpoint
-from rm_policy.trained import PolicyLoadError, load_policy, resolve_checkpoint
 
 ActorFn = Callable[[np.ndarray], np.ndarray]
 """``stacks (B, C*k, H, W) uint8 -> actions (B, action_dim)``."""
@@ -293,6 +292,17 @@ def attention_video(
 
 
 # ------------------------------------------------------------------------------------------------ checkpoints
+def load_policy(path: str | Path, device: str = "cpu", env_id: str = ""):
+    """``rm_policy.trained.load_policy``, its errors as :class:`EvaluationError` (imported when used: torch)."""
+    from rm_policy.trained import PolicyLoadError
+    from rm_policy.trained import load_policy as load_trained
+
+    try:
+        return load_trained(path, device=device, env_id=env_id)
+    except PolicyLoadError as exc:
+        raise EvaluationError(str(exc)) from None
+
+
 def load_network(path: str | Path, net: str, device: str = "cpu"):
     """The ``value`` (critic) or ``reward`` (discriminator) network of a learner checkpoint, eval mode; None when
     the checkpoint has none (no reward network for plain RL or reward_mode constant)."""
@@ -301,10 +311,14 @@ def load_network(path: str | Path, net: str, device: str = "cpu"):
     from rm_discriminator.core.config import LearnerConfig
     from rm_discriminator.core.reward_net import build_discriminator
     from rm_msgs_py.config import check_choice, from_dict
+    from rm_policy.trained import PolicyLoadError, resolve_checkpoint
     from rm_policy.variants import build_critic
 
     check_choice("net", net, ("value", "reward"))
-    ckpt, _run = resolve_checkpoint(path)
+    try:
+        ckpt, _run = resolve_checkpoint(path)
+    except PolicyLoadError as exc:
+        raise EvaluationError(str(exc)) from None
     tensors, meta = load_checkpoint(ckpt, device="cpu")
     cfg = from_dict(LearnerConfig, {**meta["learner_config"], "device": "cpu"}, source=str(ckpt))
     prefix = "critic." if net == "value" else "disc."
@@ -443,7 +457,7 @@ def run(cfg: EvaluateConfig) -> dict[str, Any]:
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
     device = resolve_device(cfg.device)
-    policy = load_policy(cfg.checkpoint, device=str(device), env_id=cfg.env)
+    policy = load_policy(cfg.checkpoint, device=str(device), env_id=cfg.env)  # EvaluationError if unusable
     from rm_sim.specs import get_spec
 
     spec = get_spec(policy.env_id)
@@ -527,7 +541,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     cfg = parse_args(EvaluateConfig, argv, prog="python -m rm_discriminator.experiments.evaluate")
     try:
         result = run(cfg)
-    except (EvaluationError, PolicyLoadError, ConfigError, FileNotFoundError) as exc:
+    except (EvaluationError, ConfigError, FileNotFoundError) as exc:
         print(f"evaluate: error: {exc}", file=sys.stderr)
         return 2
     except ValueError as exc:  # CheckpointError and friends

@@ -20,10 +20,15 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from rm_discriminator.core.config import PPOConfig
+from rm_discriminator.core.checkpoint import restore_learner, save_learner
+from rm_discriminator.core.config import LearnerConfig, PPOConfig
+from rm_discriminator.core.learner import Collector, Learner, collect_rollout
 from rm_msgs_py import run_folder
 from rm_msgs_py.config import check_choice, parse_args, to_dict
 from rm_msgs_py.errors import ConfigError
+from rm_msgs_py.runtime import set_random_seed
+from rm_sim.pixel_env import PixelEnv
+from rm_sim.specs import ENV_IDS
 
 ARCH_CHOICES = ("nature", "impala", "local", "nonlocal")
 
@@ -68,7 +73,6 @@ class RLConfig:
     """Show a progress bar."""
 
     def __post_init__(self) -> None:
-        from rm_sim.specs import ENV_IDS
 
         check_choice("env", self.env, ENV_IDS)
         check_choice("arch", self.arch, ARCH_CHOICES)
@@ -91,7 +95,6 @@ class RLConfig:
 
     def learner_config(self):
         """The :class:`~rm_discriminator.core.learner.LearnerConfig` of the run: plain RL on the environment's reward."""
-        from rm_discriminator.core.config import LearnerConfig
 
         return LearnerConfig(
             variant="baseline",
@@ -116,10 +119,6 @@ def train(cfg: RLConfig) -> Path:
     """Train; returns the output folder."""
     import torch
 
-    from rm_discriminator.core.checkpoint import restore_learner, save_learner
-    from rm_discriminator.core.learner import Collector, Learner, collect_rollout
-    from rm_msgs_py.runtime import set_random_seed
-    from rm_sim.pixel_env import PixelEnv
 
     set_random_seed(cfg.seed)
     if cfg.threads:

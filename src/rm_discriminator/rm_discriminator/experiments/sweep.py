@@ -39,9 +39,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from rm_discriminator.experiments.sweep_ray import RayPool
+from rm_discriminator.system.orchestrator import build_parser
 from rm_msgs_py import run_folder
 from rm_msgs_py.config import check_choice, check_range, parse_args
 from rm_msgs_py.errors import ConfigError
+from rm_policy.config import VARIANTS
 
 REPO = Path(__file__).resolve().parents[4]
 """The checkout (run_system.py lives there)."""
@@ -125,7 +128,6 @@ class SweepConfig:
     """CPU cores a run asks the scheduler for per learner (its simulator, policy and learner processes)."""
 
     def __post_init__(self) -> None:
-        from rm_policy.config import VARIANTS
 
         for v in self.variants:
             check_choice("variants", v, VARIANTS)
@@ -413,7 +415,6 @@ class Pool:
 def run_resources(cfg: SweepConfig, extra: Sequence[str] = ()) -> dict[str, float]:
     """What one run asks the scheduler for: ``{"num_cpus": cores_per_learner * learners, "num_gpus": 1 or 0}``
     (a GPU when the run's device is cuda), read from the run flags after ``--`` and the --run-config file."""
-    from rm_discriminator.system.orchestrator import build_parser
 
     ns, _ = build_parser().parse_known_args(list(extra))
     keys: dict[str, Any] = {}
@@ -442,7 +443,6 @@ def execute(cfg: SweepConfig, extra: Sequence[str] = ()) -> int:
             print(f"  [{r.state:8s}] {r.folder} (step {r.step}): {cmd}")
         return 0
     if cfg.launcher == "ray":
-        from rm_discriminator.experiments.sweep_ray import RayPool
 
         pool = RayPool(cfg.ray_address, run_resources(cfg, extra), size=len(plan))
     else:

@@ -38,6 +38,8 @@ from rm_discriminator.core.config import PPOConfig
 from rm_discriminator.experts import trainer as expert_mod
 from rm_msgs_py.config import add_arguments, check_choice, check_range, namespace_to_config, to_dict
 from rm_msgs_py.errors import ConfigError
+from rm_sim.demos.defaults import DEFAULT_EPISODES, DEFAULT_SEED, cache_root, cached_demos, render_fingerprint
+from rm_sim.demos.record import RecordConfig, record
 from rm_sim.pixel_env import PixelEnv
 
 BASE_ENV = "InvertedPendulum-v5"
@@ -213,7 +215,6 @@ def demos_name(target_x: float, colors: int, episodes: int, seed: int) -> str:
 def record_offset(cfg: OffsetRecordConfig, policy=None):
     """Record the offset expert's demonstrations for ``cfg.target_x`` into ``cfg.out`` (``rm_sim.demos.record``
     with the conditioned policy passed in); returns the demo's ``DemoInfo``."""
-    from rm_sim.demos.record import RecordConfig, record
 
     expert = policy if policy is not None else load_offset_expert(cfg.expert_dir or None)
     rec = RecordConfig(
@@ -233,7 +234,6 @@ def record_offset(cfg: OffsetRecordConfig, policy=None):
 
 def offset_demos_path(target_x: float = DEFAULT_TARGET_X, colors: int = 1) -> Path:
     """Where the cached offset demos of ``target_x`` live (8 episodes, seed 0), whether or not they exist yet."""
-    from rm_sim.demos.defaults import DEFAULT_EPISODES, DEFAULT_SEED, cache_root, render_fingerprint
 
     name = demos_name(check_target_x(target_x), colors, DEFAULT_EPISODES, DEFAULT_SEED)
     return cache_root() / "demos" / f"{name}-r{render_fingerprint(BASE_ENV)}"
@@ -242,7 +242,6 @@ def offset_demos_path(target_x: float = DEFAULT_TARGET_X, colors: int = 1) -> Pa
 def offset_demos(target_x: float = DEFAULT_TARGET_X, colors: int = 1, *, progress: bool = False) -> Path:
     """The offset demos of ``target_x`` (8 episodes, seed 0), recorded from the shipped offset expert on first
     use and cached like the default demos (``rm_sim.demos.defaults``); returns the folder."""
-    from rm_sim.demos.defaults import DEFAULT_EPISODES, DEFAULT_SEED, cached_demos
 
     path = offset_demos_path(target_x, colors)
     cfg = OffsetRecordConfig(

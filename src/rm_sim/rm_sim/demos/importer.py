@@ -40,6 +40,7 @@ from rm_msgs_py.errors import ConfigError, MessageValidationError
 from rm_sim.demos import bag_layout
 from rm_sim.demos.errors import DemoError
 from rm_sim.demos.storage import DemoInfo, DemoWriter, open_mcap, resolve_mcap
+from rm_sim.specs import check_env_id, get_spec
 
 to_agent_frame = convert.to_agent_frame
 """The pixel conversion (crop, INTER_AREA to 84x84, BT.601 luma / RGB): one function, shared with the policy's
@@ -78,7 +79,6 @@ class ImportConfig:
     """Show a progress bar on stderr."""
 
     def __post_init__(self) -> None:
-        from rm_sim.specs import check_env_id
 
         if not self.sources:
             raise ConfigError(
@@ -390,7 +390,6 @@ def read_source(path: Path, cfg: ImportConfig) -> SourceEpisodes:
 
 def import_demos(cfg: ImportConfig) -> DemoInfo:
     """Read and convert every source, match the frame rate, then write the demo folder ``cfg.out``."""
-    from rm_sim.specs import get_spec
 
     spec = get_spec(cfg.env)
     control_hz = 1.0 / spec.dt

@@ -27,6 +27,8 @@ from rm_msgs_py.errors import ConfigError
 from rm_msgs_py.runtime import set_random_seed
 from rm_sim.demos.errors import DemoError
 from rm_sim.demos.storage import DemoInfo, DemoWriter
+from rm_sim.pixel_env import PixelEnv
+from rm_sim.specs import check_env_id
 
 EXPERT_CHOICES = ("shipped", "random")
 BACKEND_CHOICES = ("auto", "egl", "osmesa")
@@ -57,7 +59,6 @@ class RecordConfig:
     """Show a progress bar on stderr."""
 
     def __post_init__(self) -> None:
-        from rm_sim.specs import check_env_id
 
         check_env_id(self.env)
         if not self.out:
@@ -119,7 +120,6 @@ def record(
     metadata. Without ``policy`` only ``cfg.expert == 'random'`` is recorded here."""
     from tqdm import tqdm
 
-    from rm_sim.pixel_env import PixelEnv
 
     rng = set_random_seed(cfg.seed)
     with PixelEnv(cfg.env, seed=cfg.seed, colors=cfg.colors, backend=cfg.render_backend) as env:
