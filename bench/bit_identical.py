@@ -34,6 +34,15 @@ from safetensors.numpy import load_file
 REPO = Path(__file__).resolve().parents[1]
 PACKAGES = ("rm_msgs_py", "rm_sim", "rm_policy", "rm_discriminator")
 
+PROTOCOL_COUNTERS = (
+    "charts/duplicate_actions",
+    "charts/stale_transitions",
+    "charts/quota_grants",
+    "charts/unsynced_frames",
+)
+"""Counters of the lockstep protocol's repairs (printed when the runs differ: a repaired run may learn from other
+transitions)."""
+
 NON_DETERMINISTIC = (
     "time/*",  # wall-clock durations of the iteration's phases (time/ppo_s, ...)
     "*_per_s",  # throughputs (charts/steps_per_s, charts/learner_steps_per_s)
@@ -48,10 +57,7 @@ NON_DETERMINISTIC = (
     # counters of the lockstep protocol's repairs, which depend on timing: a frame the simulator republishes after
     # action_timeout_s gets a second, identical action (duplicate_actions); stalls, grants and unsynced frames
     # likewise. When one changes what is learned, the losses and the checkpoint's tensors show it.
-    "charts/duplicate_actions",
-    "charts/stale_transitions",
-    "charts/quota_grants",
-    "charts/unsynced_frames",
+    *PROTOCOL_COUNTERS,
 )
 """Metric (and checkpoint metadata) keys that do not follow from the seed: not compared. Everything else is: the
 losses, statistics, rewards, counters and every tensor of the learned state."""
@@ -211,6 +217,10 @@ def main(argv: list[str] | None = None) -> int:
         diffs = compare_metrics(rows(tmp / "run_baseline"), got)
         n_rows, n_fields = len(got), sum(1 for r in got for k in r if not skipped(k))
         n_tensors = len(load_file(str(final_checkpoint(tmp / "run_now"))))
+        repairs = {
+            name: [{k: r.get(k) for k in PROTOCOL_COUNTERS} for r in rows(tmp / f"run_{name}")]
+            for name in ("baseline", "now")
+        }
         diffs += compare_checkpoints(final_checkpoint(tmp / "run_baseline"), final_checkpoint(tmp / "run_now"))
     finally:
         subprocess.run(["git", "worktree", "remove", "--force", str(base)], cwd=REPO, capture_output=True)
@@ -222,6 +232,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"DIFFERENT ({len(diffs)} differences; the first ones):")
         for line in diffs[:20]:
             print(f"  {line}")
+        # a run whose start or steps the lockstep protocol had to repair (timing) differs from one that did not
+        print(f"the protocol's repairs per row (timing-dependent, not compared): {repairs}")
         return 1
     print(f"IDENTICAL ({n_fields} metric values in {n_rows} rows, {n_tensors} checkpoint tensors)")
     return 0
