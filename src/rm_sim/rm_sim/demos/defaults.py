@@ -21,8 +21,6 @@ from pathlib import Path
 
 from rm_sim.demos.errors import DemoError
 from rm_sim.demos.storage import read_info
-from rm_sim.render import RenderSettings
-from rm_sim.specs import get_spec
 
 DEFAULT_EPISODES = 8
 DEFAULT_SEED = 0
@@ -37,6 +35,8 @@ def cache_root() -> Path:
 
 def render_fingerprint(env_id: str) -> str:
     """8 hex digits naming how ``env_id``'s frames are rendered by default (camera, markers, render settings)."""
+    from rm_sim.render import RenderSettings
+    from rm_sim.specs import get_spec
 
     spec = get_spec(env_id)
     what = {
