@@ -38,11 +38,12 @@ def main() -> None:
     import rclpy
     from sensor_msgs.msg import Image
 
+    from rm_discriminator.core.reward_net import build_discriminator
     from rm_msgs_py import qos
     from rm_policy.agent import Agent
     from rm_policy.attention import AttentionPublisher
     from rm_policy.overlay import Query
-    from rm_policy.variants import build_critic, build_discriminator
+    from rm_policy.variants import build_critic
 
     rclpy.init()
     node = rclpy.create_node("attention_bench")

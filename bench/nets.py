@@ -18,8 +18,9 @@ import time
 import torch
 from torch import nn
 
+from rm_discriminator.core.reward_net import build_discriminator
 from rm_policy.nets import autocast_context, configure_speed
-from rm_policy.variants import build_actor, build_discriminator
+from rm_policy.variants import build_actor
 
 MODES = {
     "fp32": (False, False),
