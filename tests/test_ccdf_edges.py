@@ -1,4 +1,4 @@
-"""CCDF edge cases: input kinds, grid bounds, error texts, the reference of the stats (rm_discriminator.ccdf)."""
+"""CCDF edge cases: input kinds, grid bounds, error texts, the reference of the stats (rm_discriminator.experiments.ccdf)."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 """Every statistic of the discriminator loss against closed forms, the D = 0.5 boundary, the error texts
-(rm_discriminator.gail)."""
+(rm_discriminator.core.gail)."""
 
 from __future__ import annotations
 

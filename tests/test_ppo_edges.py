@@ -1,5 +1,5 @@
 """PPO edge cases on closed forms: config bounds and texts, GAE input kinds, loss boundaries, and the update
-loop's minibatches, averaging, optimisers and loss signs on a tiny actor and critic (rm_discriminator.ppo)."""
+loop's minibatches, averaging, optimisers and loss signs on a tiny actor and critic (rm_discriminator.core.ppo)."""
 
 from __future__ import annotations
 
