@@ -225,3 +225,19 @@ def test_frame_stacks_across_resets(system):
             after_reset += last.ep > 0
     assert compared >= 6 and after_reset >= 1, (compared, after_reset)
     assert policy.counters["bad"] == 0
+
+
+@pytest.mark.parametrize(
+    ("module", "option"),
+    [("rm_sim", "--num-envs"), ("rm_policy", "steps_per_version"), ("rm_discriminator", "ppo.learning_rate")],
+)
+def test_help_of_each_node_prints_its_options_and_starts_no_node(module, option, ros_env):
+    import subprocess
+    import sys
+
+    proc = subprocess.run(
+        [sys.executable, "-m", module, "--help"], env=ros_env, capture_output=True, text=True, timeout=120
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.startswith(f"usage: {module} ") and option in proc.stdout
+    assert "[INFO]" not in proc.stdout + proc.stderr  # the node never started

@@ -112,6 +112,46 @@ def request_stop() -> None:
     _STOP.set()
 
 
+def split_ros_args(argv: Sequence[str]) -> tuple[list[str], list[str]]:
+    """(our ``--flags``, everything from ``--ros-args`` on) of a command line (without the program name)."""
+    argv = list(argv)
+    if "--ros-args" in argv:
+        i = argv.index("--ros-args")
+        return argv[:i], argv[i:]
+    return argv, []
+
+
+def ros_parameters_help(cls: type, prog: str) -> str:
+    """The ``--help`` text of a node configured by ROS parameters only: usage, ``cls``'s docstring, and each option
+    of ``cls`` as ``name (default): help``."""
+    import textwrap
+
+    from rm_msgs_py.config import _default, options
+
+    lines = [
+        f"usage: {prog} [-h] [--ros-args [-p NAME:=VALUE ...] [--params-file FILE.yaml]]",
+        "",
+        (cls.__doc__ or "").strip(),
+        "",
+        "ROS parameters (a nested option by its dotted name):",
+    ]
+    for opt in options(cls):
+        lines.append(f"  {opt.name} (default {_default(opt.field)!r})")
+        lines += textwrap.wrap(opt.help, width=100, initial_indent=" " * 8, subsequent_indent=" " * 8)
+    return "\n".join(lines)
+
+
+def exit_on_help(cls: type, argv: Sequence[str] | None, prog: str) -> None:
+    """Print :func:`ros_parameters_help` and exit 0 when ``-h``/``--help`` comes before ``--ros-args`` in ``argv``
+    (``None``: ``sys.argv``), so that ``--help`` never starts the node."""
+    import sys
+
+    flags, _ = split_ros_args(sys.argv[1:] if argv is None else argv)
+    if "-h" in flags or "--help" in flags:
+        print(ros_parameters_help(cls, prog))
+        raise SystemExit(0)
+
+
 def run_node(
     node_factory: Callable[[], Any],
     args: Sequence[str] | None = None,

@@ -53,7 +53,7 @@ from rm_msgs_py.convert import (
     time_to_ns,
 )
 from rm_msgs_py.errors import MessageValidationError
-from rm_msgs_py.runtime import resolve_device, run_node, set_random_seed
+from rm_msgs_py.runtime import exit_on_help, resolve_device, run_node, set_random_seed
 from rm_msgs_py.topics import Topics
 from rm_policy.agent import Agent
 from rm_policy.attention import AttentionPublisher
@@ -310,8 +310,9 @@ class PolicyNode(Node):
 
 
 def main(args=None) -> int:
-    """Console script ``rm_policy`` / ``python -m rm_policy``: run the node until SIGINT/SIGTERM."""
-
+    """Console script ``rm_policy`` / ``python -m rm_policy``: run the node until SIGINT/SIGTERM (``--help``: its
+    ROS parameters)."""
+    exit_on_help(PolicyNodeConfig, args, "rm_policy")
     return run_node(PolicyNode, args, on_shutdown=lambda node: node.stop())
 
 

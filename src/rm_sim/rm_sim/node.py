@@ -67,7 +67,7 @@ from rm_msgs_py.convert import (
     stats_to_diagnostic,
 )
 from rm_msgs_py.errors import MessageValidationError
-from rm_msgs_py.runtime import run_node
+from rm_msgs_py.runtime import run_node, split_ros_args
 from rm_msgs_py.topics import Topics
 from rm_sim.config import SimConfig
 from rm_sim.lockstep import DUPLICATE, OLDER, TAKE, match_action
@@ -464,15 +464,6 @@ class SimNode(Node):
         finally:
             self._stepper.stop()
         super().destroy_node()
-
-
-def split_ros_args(argv: Sequence[str]) -> tuple[list[str], list[str]]:
-    """(our ``--flags``, everything from ``--ros-args`` on) of a command line (without the program name)."""
-    argv = list(argv)
-    if "--ros-args" in argv:
-        i = argv.index("--ros-args")
-        return argv[:i], argv[i:]
-    return argv, []
 
 
 def main(argv: Sequence[str] | None = None) -> int:

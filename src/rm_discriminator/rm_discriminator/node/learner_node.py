@@ -63,7 +63,7 @@ from rm_msgs_py.convert import (
     weights_to_msg,
 )
 from rm_msgs_py.errors import ConfigError, MessageValidationError
-from rm_msgs_py.runtime import request_stop, resolve_device, run_node, set_random_seed
+from rm_msgs_py.runtime import exit_on_help, request_stop, resolve_device, run_node, set_random_seed
 from rm_msgs_py.topics import Topics
 from rm_policy.attention import AttentionPublisher
 from rm_policy.framestack import FrameStack
@@ -547,8 +547,9 @@ class LearnerNode(Node):
 
 
 def main(args=None) -> int:
-    """Console script ``rm_discriminator`` / ``python -m rm_discriminator``: run the learner node."""
-
+    """Console script ``rm_discriminator`` / ``python -m rm_discriminator``: run the learner node (``--help``: its
+    ROS parameters)."""
+    exit_on_help(LearnerNodeConfig, args, "rm_discriminator")
     # an unusable demo or checkpoint fails every start the same way: exit as for a configuration error
     return run_node(
         LearnerNode,
