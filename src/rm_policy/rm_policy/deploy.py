@@ -37,7 +37,7 @@ from rm_msgs_py import qos
 from rm_msgs_py.config import from_ros_parameters
 from rm_msgs_py.convert import ActionTag, action_to_msg, camera_pixels, time_to_ns, to_agent_frame
 from rm_msgs_py.errors import ConfigError, MessageValidationError
-from rm_msgs_py.runtime import resolve_device, run_node, set_random_seed
+from rm_msgs_py.runtime import exit_on_help, resolve_device, run_node, set_random_seed
 from rm_policy.agent import Agent
 from rm_policy.config import DeployConfig
 from rm_policy.framestack import FrameStack
@@ -187,8 +187,9 @@ def wants_deploy(argv: list[str]) -> bool:
 
 
 def main(args=None) -> int:
-    """Console script ``rm_deploy`` / ``python -m rm_policy.deploy``: run the deployed policy until SIGINT/SIGTERM."""
-
+    """Console script ``rm_deploy`` / ``python -m rm_policy.deploy``: run the deployed policy until SIGINT/SIGTERM
+    (``--help``: its ROS parameters)."""
+    exit_on_help(DeployConfig, args, "rm_deploy")
     return run_node(DeployNode, args, on_shutdown=lambda node: node.stop())
 
 
