@@ -16,7 +16,7 @@ demonstrations themselves (e.g. their target positions on Reacher).
 
     python bench/reward_probe.py --env Reacher-v5 --demos runs/lc_s4/demos/Reacher-v5-e640 --updates 150
 
-Measured with that command (README.md (Learning check); 111 s on 2 cores): after 150 updates the mean rewards of
+Measured with that command (docs/learning-check.md, Notes on the runs; 111 s on 2 cores): after 150 updates the mean rewards of
 alpha 0, 0.25, 0.5, 0.75, 1 were 0.527, 0.642, 0.683, 0.722, 0.751 (true returns -12.5 ... -3.9), the demos'
 0.954, and the correlation with the true reward 0.40.
 """

@@ -8,7 +8,7 @@
 Each of (a), (b), (c) is run ``--repeats`` times, interleaved, and the best is reported (the load of a shared
 machine changes during a run; all trials are in the JSON). ``--breakdown`` also times the renderer alone under each setting of ``rm_sim.render`` (one child process per
 setting, since LP_NUM_THREADS and the GL backend are fixed per process), from gymnasium's ``env.render()`` to
-the settings in use, so README.md (The simulator) can say what each choice costs or saves per frame.
+the settings in use, so docs/simulator.md (Rendering, Throughput) can say what each choice costs or saves per frame.
 
     python bench/sim_throughput.py [--env Hopper-v5] [--frames 3000] [--breakdown] [--json]
 
@@ -304,7 +304,7 @@ def bench_breakdown(env_id: str, frames: int) -> list[dict]:
 
 
 def save_frames(folder: Path, steps: int = 20, scale: int = 4) -> list[Path]:
-    """One grayscale frame per environment (after ``steps`` zero-action steps), upscaled, for the README."""
+    """One grayscale frame per environment (after ``steps`` zero-action steps), upscaled, for docs/simulator.md (Rendering; docs/img/frame_*.png)."""
     import cv2
 
     from rm_sim.pixel_env import PixelEnv
@@ -328,7 +328,7 @@ def save_frames(folder: Path, steps: int = 20, scale: int = 4) -> list[Path]:
 
 
 def markdown(result: dict) -> str:
-    """The measured tables as Markdown (for README.md (The simulator))."""
+    """The measured tables as Markdown (for docs/simulator.md (Throughput))."""
     env = result["env_fps"]
     lines = [
         f"{result['env']}, {result['colors']}x84x84, best of {result['repeats']} interleaved trials of {result['frames']} "
@@ -401,7 +401,7 @@ def main(argv=None) -> int:
         help="also measure (c) N=1 and N=4 with the node's stepping thread (--step-thread)",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
-    p.add_argument("--markdown", action="store_true", help="print the tables as Markdown (README.md (The simulator))")
+    p.add_argument("--markdown", action="store_true", help="print the tables as Markdown (docs/simulator.md, Throughput)")
     p.add_argument("--save-frames", type=Path, help="write one upscaled frame per environment here and exit")
     p.add_argument("--probe", help=argparse.SUPPRESS)
     p.add_argument("--null-sim", type=int, default=0, help=argparse.SUPPRESS)  # child: N environments

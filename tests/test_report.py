@@ -74,6 +74,7 @@ def test_report_cli_writes_plots_and_paper_table(sweep: Path, tmp_path: Path):
         data = (out / name).read_bytes()
         assert data[:8] == PNG_MAGIC and len(data) > 5000, name
     md = (out / "summary.md").read_text()
+    assert "docs/evaluation.md" in md and "README" not in md  # the definitions' page, not a README section
     lines = md.split("## Area under CCDF, k=4")[1].split("##")[0].strip().splitlines()
     assert lines[0] == "| Method | area under CCDF, Hopper-v5 | area under CCDF, Walker2d-v5 |"
     # Hopper k=4 budget = 2000 (rm-nl-nl seed 1 stopped there):

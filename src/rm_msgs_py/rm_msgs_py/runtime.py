@@ -97,7 +97,7 @@ def free_domain_id():
 EXECUTORS = ("single", "multi", "events")
 """Executors of :func:`run_node`: rclpy's SingleThreadedExecutor, MultiThreadedExecutor, and the C++
 EventsExecutor (``rclpy.experimental``), whose per-message cost is a fraction of the Python executors' (the
-simulator's lockstep loop uses it: README.md (The simulator))."""
+simulator's lockstep loop uses it: docs/simulator.md (The node))."""
 
 SPIN_SLICE_S = 0.1
 """The node's spin loop returns to Python at least this often to see a stop request (SIGINT, SIGTERM,

@@ -1,6 +1,6 @@
 """The networks of the agent and their building blocks (the reward network is built from them elsewhere).
 
-Pieces (see ``README.md (Networks)`` for the architecture table and the choices made where the paper is silent):
+Pieces (see ``docs/networks.md`` for the architecture table and the choices made where the paper is silent):
 
 * ``MLPEncoder``: the dense torso of the proprioceptive experts.
 * ``Actor`` / ``Critic``: the Gaussian policy head and the value head, shared by every encoder.
@@ -423,7 +423,7 @@ class AgentStack(PixelEncoder):
     x/255 -> Conv 7x7 s2 p3 (``conv_channels``) + ReLU -> MaxPool3D 3x3x3 s2 p1 (channels halve, 42 -> 21) ->
     Residual(inner ``inner1``) -> [Relational] -> Residual + ReLU -> MaxPool3D (3,1,1) s(2,1,1) p(1,0,0)
     (channels halve) [each ReLU is computed after its pool: the same function, cheaper] -> Residual(inner ``inner2``) -> Residual + ReLU -> FC ``features`` + LayerNorm + ReLU.
-    The default widths (16 / 4 / 8) reproduce the paper's parameter and FLOP figures (README.md (Networks)).
+    The default widths (16 / 4 / 8) reproduce the paper's parameter and FLOP figures (docs/networks.md, Architecture table).
     """
 
     def __init__(
@@ -506,7 +506,7 @@ class LargeImpala(PixelEncoder):
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# CPU speed helpers (measured in bench/nets.py; README.md (Networks) says what is default and why)
+# CPU speed helpers (measured in bench/nets.py; docs/networks.md (CPU speed) says what is default and why)
 # ---------------------------------------------------------------------------------------------------------------
 
 

@@ -25,7 +25,7 @@ release the GIL, so receiving the next environment's action overlaps the current
 in the executor thread: an action is taken only when its tag is the current frame's and that frame still
 waits for its action (``accepting``); the stepping thread checks the tag again before it steps, so an action
 overtaken by a reset request is dropped (counted out of date). With ``step_thread: false`` (the default: on 2
-cores the thread measured slower, README.md (The simulator)) the same code runs inline in the callback.
+cores the thread measured slower, docs/simulator.md (The node, Throughput)) the same code runs inline in the callback.
 
 The state (``/rm/w{w}/state``) and ``/clock`` are published only while they have a subscriber (``ros2 topic
 echo`` is one): nobody pays for a message nobody reads.

@@ -1,6 +1,6 @@
 """The fast headless renderer: one MuJoCo scene -> one small uint8 frame, EGL (default) or OSMesa.
 
-Speed settings (measured per frame on Hopper 84x84, one CPU core, Mesa llvmpipe; see README.md (The simulator) for the table):
+Speed settings (measured per frame on Hopper 84x84, one CPU core, Mesa llvmpipe; see docs/simulator.md (Rendering) for the table):
 
 - shadows, reflections and the skybox off (``mjvScene.flags``): the big one, most of gymnasium's 42 ms;
 - the offscreen buffer exactly ``size`` x ``size`` (``vis.global_.offwidth/offheight``) and no multisampling

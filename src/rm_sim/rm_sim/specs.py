@@ -57,7 +57,7 @@ class CameraSpec:
     trackbodyid: int = -1
     """Body followed by a 'tracking' camera (gymnasium's 2 for Hopper/Walker2d); -1 for 'free'."""
     note: str = ""
-    """Why this camera (shown in the README and in ``PixelEnv.spec.camera.description``)."""
+    """Why this camera (shown in docs/simulator.md (Environments) and in ``PixelEnv.spec.camera.description``)."""
 
     def __post_init__(self) -> None:
         if self.mode not in CAMERA_MODES:
@@ -345,7 +345,7 @@ def check_env_id(env_id: str) -> None:
     if env_id not in TASKS:
         raise ConfigError(
             f"unknown environment {env_id!r}: expected one of {', '.join(ENV_IDS)} "
-            "(gymnasium ids; the -v5 versions, see README.md (The simulator) for the paper's -v3)"
+            "(gymnasium ids; the -v5 versions, see docs/simulator.md (Environments) for the paper's -v3)"
         )
 
 

@@ -34,7 +34,7 @@ class Discriminator(nn.Module):
     (no affine: every parameterised layer is spectrally normalised) + leaky ReLU -> Linear -> 1 logit.
     Spectral normalisation on every conv, every relational-block conv and both dense layers. ``forward``
     returns ``logits_expert_is_high`` ``(B,)``: D = sigmoid(logit) is the probability the input is expert.
-    The paper gives no widths; ``channels`` defaults to (16, 32, 64, 128, 128) (README.md (Networks)).
+    The paper gives no widths; ``channels`` defaults to (16, 32, 64, 128, 128) (docs/networks.md: the reward network).
     """
 
     def __init__(

@@ -1,6 +1,6 @@
 """The empirical CCDF (survival function) of returns and the area under it, as in the paper's tables.
 
-Definitions (also in README.md (Evaluation)):
+Definitions (also in docs/evaluation.md, The CCDF and the area under it: definitions):
 
 **Pooled returns.** For one method (variant) on one environment and one k, every seed contributes the
 return it logged at each *evaluation point* (the mean true return of the evaluation episodes run at that

@@ -15,7 +15,7 @@ writes to ``--out``:
 
 The returns are the run's evaluation returns (``--metric``, default: the first of :data:`RETURN_KEYS` the run
 logged), at the environment step of the same metrics row (the first of :data:`STEP_KEYS`). The pooled returns
-and the step budget of a table are defined in ``rm_discriminator.experiments.ccdf`` and README.md (Evaluation).
+and the step budget of a table are defined in ``rm_discriminator.experiments.ccdf`` and docs/evaluation.md (The CCDF and the area under it: definitions).
 """
 
 from __future__ import annotations
@@ -553,7 +553,8 @@ def write_summary(
         f"{len(runs)} runs. Returns: the true return at each evaluation point of each run (metrics key "
         f"{', '.join(sorted({r.metric for r in runs}))}). Area under the CCDF: the sum of the pooled returns of all "
         "seeds and evaluation points up to the table's step budget (the area under the unnormalised survival "
-        "function from 0; see README.md (Evaluation)). Best per environment in bold.",
+        "function from 0; see the repository's docs/evaluation.md, section 'The CCDF and the area under it: "
+        "definitions'). Best per environment in bold.",
         "",
     ]
     for k in sorted({r["k"] for r in rows}):

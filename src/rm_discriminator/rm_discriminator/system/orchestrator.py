@@ -94,7 +94,7 @@ attention maps are only drawn for a viewer; a multi-host run may get new address
 ``--resume`` must equal the run's value, until the run's first checkpoint."""
 
 EXIT_OK, EXIT_CRASH_LOOP, EXIT_INTERRUPTED = 0, 3, 130
-"""Exit statuses of run_system.py besides EXIT_CONFIG (2: failed at start; README.md, Exit status)."""
+"""Exit statuses of run_system.py besides EXIT_CONFIG (2: failed at start; docs/system.md, Exit status)."""
 EXIT_HOST_LOST = 4
 """A multi-host run stopped because a host did not join, stopped answering or stopped (the line names it)."""
 
@@ -765,7 +765,7 @@ class Ending:
     """'finished' (the budget is spent), 'interrupted' (Ctrl-C / SIGTERM), 'crash_loop', 'failed_at_start'
     (a node stopped with a configuration error) or 'host_lost' (another host of a multi-host run is missing)."""
     code: int
-    """Exit status: 0, 130, 3, 2, 4 (README.md, Exit status)."""
+    """Exit status: 0, 130, 3, 2, 4 (docs/system.md, Exit status)."""
     node: str = ""
     """The node that failed ('failed_at_start')."""
     last_line: str = ""
