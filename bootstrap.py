@@ -34,7 +34,12 @@ vendor library and its software rasteriser (a DRI driver, found in the DRI drive
 EGL_PACKAGES = ("libegl1", "libgl1", "libegl-mesa0", "libgl1-mesa-dri")
 OSMESA_LIBRARIES = ("libOSMesa.so.8|libOSMesa.so.6",)
 OSMESA_PACKAGES = ("libosmesa6",)
-DRI_FOLDERS = ("/usr/lib/x86_64-linux-gnu/dri", "/usr/lib/aarch64-linux-gnu/dri", "/usr/lib64/dri", "/usr/lib/dri")
+DRI_FOLDERS = (
+    "/usr/lib/x86_64-linux-gnu/dri",
+    "/usr/lib/aarch64-linux-gnu/dri",
+    "/usr/lib64/dri",
+    "/usr/lib/dri",
+)
 IMPORT_CHECK = (
     "import rclpy, torch, mujoco, gymnasium, cv2, mcap; "
     "print('set-up ok: torch', torch.__version__, 'mujoco', mujoco.__version__)"
@@ -62,7 +67,10 @@ def python_version(exe: str) -> tuple[int, int] | None:
     """(major, minor) of the interpreter ``exe``, or None if it does not run."""
     try:
         out = subprocess.run(
-            [exe, "-c", "import sys; print(*sys.version_info[:2])"], capture_output=True, text=True, timeout=60
+            [exe, "-c", "import sys; print(*sys.version_info[:2])"],
+            capture_output=True,
+            text=True,
+            timeout=60,
         )
     except OSError:
         return None
@@ -131,7 +139,9 @@ def library_fix(backend: str, missing: list[str], is_root: bool, has_apt: bool) 
     else ('stop', the message with the exact command)."""
     packages = " ".join(EGL_PACKAGES if backend == "egl" else OSMESA_PACKAGES)
     what = "EGL + Mesa" if backend == "egl" else "OSMesa"
-    lacking = f"headless rendering (MUJOCO_GL={backend}) needs {what}, and {', '.join(missing)} cannot be loaded"
+    lacking = (
+        f"headless rendering (MUJOCO_GL={backend}) needs {what}, and {', '.join(missing)} cannot be loaded"
+    )
     if has_apt and is_root:
         return "install", f"apt-get install -y {packages}"
     if has_apt:
@@ -147,7 +157,9 @@ def check_libraries(step: int, *, install: bool) -> None:
     """Load the rendering libraries; install them with apt-get when root (``install``), else SetupError."""
     backend = os.environ.get("MUJOCO_GL", "egl").lower()
     if backend not in ("egl", "osmesa"):
-        raise SetupError(f"MUJOCO_GL={backend!r} is not a headless backend; expected egl or osmesa (or unset it)")
+        raise SetupError(
+            f"MUJOCO_GL={backend!r} is not a headless backend; expected egl or osmesa (or unset it)"
+        )
     missing = missing_libraries(backend)
     names = ", ".join(EGL_LIBRARIES if backend == "egl" else ("libOSMesa",))
     if not missing:
@@ -166,7 +178,9 @@ def check_libraries(step: int, *, install: bool) -> None:
             raise SetupError(f"`{' '.join(cmd)}` failed (see above); run it yourself, then run this again")
     still = missing_libraries(backend)
     if still:
-        raise SetupError(f"{', '.join(still)} still cannot be loaded after `{text}`; see the apt-get output above")
+        raise SetupError(
+            f"{', '.join(still)} still cannot be loaded after `{text}`; see the apt-get output above"
+        )
 
 
 # ------------------------------------------------------------------------------------------------ the venv
@@ -202,7 +216,9 @@ def setup(repo: Path = REPO, *, quiet_if_current: bool = False) -> None:
             print(f"set-up: .venv is {what}; nothing to do", flush=True)
         return
     reason = "missing" if state == "missing" else "out of date (requirements.txt changed since it was made)"
-    print(f"set-up: .venv is {reason}: setting it up ({STEPS} steps; a few minutes the first time)", flush=True)
+    print(
+        f"set-up: .venv is {reason}: setting it up ({STEPS} steps; a few minutes the first time)", flush=True
+    )
     python = find_python()
     version = python_version(python)
     say(1, f"Python {version[0]}.{version[1]}: {python}")
@@ -237,7 +253,9 @@ def _run(cmd: list[str], cwd: Path | None = None) -> None:
     res = subprocess.run(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     if res.returncode != 0:
         print("\n".join(res.stdout.splitlines()[-40:]), file=sys.stderr)
-        raise SetupError(f"`{' '.join(cmd)}` failed (its output is above); fix the cause and run ./setup.sh again")
+        raise SetupError(
+            f"`{' '.join(cmd)}` failed (its output is above); fix the cause and run ./setup.sh again"
+        )
 
 
 def check() -> None:

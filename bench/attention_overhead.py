@@ -89,7 +89,9 @@ def main() -> None:
     best = {name: 0.0 for name in modes}
     order = list(pubs)
     for r in range(args.rounds):
-        for name in order[r % len(order) :] + order[: r % len(order)]:  # rotate the order: no mode always runs first
+        for name in (
+            order[r % len(order) :] + order[: r % len(order)]
+        ):  # rotate the order: no mode always runs first
             pub = pubs[name]
             steps, t_end = 0, time.perf_counter() + args.block_s
             start = time.thread_time()

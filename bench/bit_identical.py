@@ -171,7 +171,9 @@ def compare_checkpoints(base: Path, new: Path) -> list[str]:
     for name in sorted(set(tb) & set(tn)):
         a, b = tb[name], tn[name]
         if a.dtype != b.dtype or a.shape != b.shape:
-            diffs.append(f"checkpoint tensor {name}: baseline {a.dtype}{list(a.shape)}, now {b.dtype}{list(b.shape)}")
+            diffs.append(
+                f"checkpoint tensor {name}: baseline {a.dtype}{list(a.shape)}, now {b.dtype}{list(b.shape)}"
+            )
         elif a.tobytes() != b.tobytes():
             diffs.append(f"checkpoint tensor {name}: {int((a != b).sum())} of {a.size} values differ")
     mb = dict(_meta_leaves(_metadata(base)))
@@ -187,7 +189,9 @@ def compare_checkpoints(base: Path, new: Path) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--baseline-rev", default="HEAD", help="git revision to compare with (default: HEAD)")
-    parser.add_argument("--keep", action="store_true", help="keep the temporary folder (runs, logs) and print it")
+    parser.add_argument(
+        "--keep", action="store_true", help="keep the temporary folder (runs, logs) and print it"
+    )
     args = parser.parse_args(argv)
 
     if not (REPO / ".venv").exists():
@@ -221,7 +225,9 @@ def main(argv: list[str] | None = None) -> int:
             name: [{k: r.get(k) for k in PROTOCOL_COUNTERS} for r in rows(tmp / f"run_{name}")]
             for name in ("baseline", "now")
         }
-        diffs += compare_checkpoints(final_checkpoint(tmp / "run_baseline"), final_checkpoint(tmp / "run_now"))
+        diffs += compare_checkpoints(
+            final_checkpoint(tmp / "run_baseline"), final_checkpoint(tmp / "run_now")
+        )
     finally:
         subprocess.run(["git", "worktree", "remove", "--force", str(base)], cwd=REPO, capture_output=True)
         if args.keep:

@@ -69,8 +69,12 @@ def main() -> None:
     for case, argv in CASES.items():
         _, hand = timed(HAND_PLAN.format(args=[*argv, "--out", "/nonexistent/bench"]))
         _, tyr = timed(TYRO.format(args=argv))
-        hand_line = (hand.stderr.strip().splitlines() or [""])[-1].removeprefix("rm_msgs_py.errors.ConfigError: ")
-        tyro_lines = [ln.strip("│ ").strip() for ln in tyr.stderr.splitlines() if "─" not in ln and ln.strip("│ ")]
+        hand_line = (hand.stderr.strip().splitlines() or [""])[-1].removeprefix(
+            "rm_msgs_py.errors.ConfigError: "
+        )
+        tyro_lines = [
+            ln.strip("│ ").strip() for ln in tyr.stderr.splitlines() if "─" not in ln and ln.strip("│ ")
+        ]
         print(f"{case}: {' '.join(argv)}")
         print(f"  hand-written: {hand_line}")
         print(f"  tyro        : {' '.join(tyro_lines[:2]) or '(accepted: exit ' + str(tyr.returncode) + ')'}")

@@ -30,7 +30,9 @@ def make_checkpoint(folder: Path, variant: str, k: int) -> Path:
     from rm_discriminator.core.learner import Learner
 
     learner = Learner(LearnerConfig(variant=variant, k=k, device="cpu", c_max=64, total_steps=64), 3)
-    return save_learner(folder / "checkpoints" / "iter_0000001.safetensors", learner, extra={"env_id": "Hopper-v5"})
+    return save_learner(
+        folder / "checkpoints" / "iter_0000001.safetensors", learner, extra={"env_id": "Hopper-v5"}
+    )
 
 
 def main() -> None:
@@ -61,7 +63,9 @@ def main() -> None:
         )  # fmt: skip
         rclpy.init()
         node = rclpy.create_node("camera_bench")
-        pub = node.create_publisher(Image, "/camera/image_raw", QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+        pub = node.create_publisher(
+            Image, "/camera/image_raw", QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        )
         latencies: list[float] = []
         lock = threading.Lock()
 
@@ -78,7 +82,9 @@ def main() -> None:
             time.sleep(0.1)
         frame = np.random.default_rng(0).integers(0, 256, (480, 640, 3), dtype=np.uint8)
         msg = Image(height=480, width=640, encoding="bgr8", step=640 * 3, data=frame.tobytes())
-        print(f"deploy latency, {args.variant} k={args.k}, 640x480 bgr8, {args.seconds:g} s per rate (machine shared)")
+        print(
+            f"deploy latency, {args.variant} k={args.k}, 640x480 bgr8, {args.seconds:g} s per rate (machine shared)"
+        )
         for rate in (float(r) for r in args.rates.split(",")):
             with lock:
                 latencies.clear()

@@ -162,7 +162,15 @@ def ensure_demos(out: Path, env_id: str, episodes: int) -> Path:
     """``OUT/demos/<env>-e<episodes>``: the shipped expert's demonstrations (seed 0), recorded if missing."""
     path = (out / "demos" / f"{env_id}-e{episodes}").resolve()
     if not (path / "metadata.yaml").is_file():
-        cmd = [sys.executable, "-m", "rm_discriminator.experts.record", "--env", env_id, "--episodes", str(episodes)]
+        cmd = [
+            sys.executable,
+            "-m",
+            "rm_discriminator.experts.record",
+            "--env",
+            env_id,
+            "--episodes",
+            str(episodes),
+        ]
         cmd += ["--seed", "0", "--expert", "shipped", "--no-progress", "--out", str(path)]
         print(f"$ {' '.join(cmd)}", flush=True)
         subprocess.run(cmd, cwd=REPO, check=True)
@@ -467,7 +475,14 @@ def main() -> int:
             f"{offset_refs['zero_action']:.1f}, |x - x*| {offset_refs['zero_action_abs_offset']:.3f} m"
         )
     subprocess.run(
-        [sys.executable, "-m", "rm_discriminator.experiments.report", str(args.out), "--out", str(args.out / "report")],
+        [
+            sys.executable,
+            "-m",
+            "rm_discriminator.experiments.report",
+            str(args.out),
+            "--out",
+            str(args.out / "report"),
+        ],
         cwd=REPO,
         check=False,
     )

@@ -36,7 +36,9 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument(
         "--env", default="Reacher-v5", help="environment with a shipped expert (rm_sim.specs.ENV_IDS)"
     )
-    p.add_argument("--demos", type=Path, required=True, help="demo folder (python -m rm_discriminator.experts.record)")
+    p.add_argument(
+        "--demos", type=Path, required=True, help="demo folder (python -m rm_discriminator.experts.record)"
+    )
     p.add_argument(
         "--variant", default="rm-nl-nl", help="whose reward network: baseline, rm-l-l, rm-l-nl, rm-nl-nl"
     )

@@ -70,8 +70,16 @@ def train_project(arch: str, env_id: str, steps: int, k: int, c_max: int, seed: 
     from rm_discriminator.experiments.rl import RLConfig, train
 
     cfg = RLConfig(
-        env=env_id, arch=arch, steps=steps, k=k, c_max=c_max, seed=seed, device="cpu", threads=threads,
-        out=str(out), progress=False,
+        env=env_id,
+        arch=arch,
+        steps=steps,
+        k=k,
+        c_max=c_max,
+        seed=seed,
+        device="cpu",
+        threads=threads,
+        out=str(out),
+        progress=False,
     )
     t0 = time.perf_counter()
     train(cfg)
@@ -81,9 +89,13 @@ def train_project(arch: str, env_id: str, steps: int, k: int, c_max: int, seed: 
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter
+    )
     p.add_argument("--env", default="InvertedPendulum-v5", help="task (rm_sim.specs.ENV_IDS)")
-    p.add_argument("--agents", default=",".join(AGENTS), help=f"comma-separated subset of {', '.join(AGENTS)}")
+    p.add_argument(
+        "--agents", default=",".join(AGENTS), help=f"comma-separated subset of {', '.join(AGENTS)}"
+    )
     p.add_argument("--steps", type=int, default=20_000, help="training env-steps of each agent")
     p.add_argument("--c-max", type=int, default=1024, help="transitions per rollout (SB3's n_steps)")
     p.add_argument("--k", type=int, default=4, help="frames per stacked observation")
@@ -115,7 +127,14 @@ def main(argv=None) -> int:
                 name = 'SB3 PPO("CnnPolicy")'
             else:
                 act, seconds = train_project(
-                    agent, args.env, args.steps, args.k, args.c_max, args.seed, args.threads, Path(tmp) / agent
+                    agent,
+                    args.env,
+                    args.steps,
+                    args.k,
+                    args.c_max,
+                    args.seed,
+                    args.threads,
+                    Path(tmp) / agent,
                 )
                 name = f"rm_discriminator.experiments.rl --arch {agent}"
             # the step budget rounds up to whole rollouts: both count every transition they collected
@@ -136,7 +155,9 @@ def main(argv=None) -> int:
             if args.json:
                 print(json.dumps(row), flush=True)
     if not args.json:
-        print(f"{args.env}, {rows[0]['train_steps'] if rows else 0} training steps each, {args.threads} threads")
+        print(
+            f"{args.env}, {rows[0]['train_steps'] if rows else 0} training steps each, {args.threads} threads"
+        )
         print("| agent | env-steps/s | train s | eval return (mean +/- std) |\n| --- | --- | --- | --- |")
         for r in rows:
             print(

@@ -401,7 +401,9 @@ def main(argv=None) -> int:
         help="also measure (c) N=1 and N=4 with the node's stepping thread (--step-thread)",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
-    p.add_argument("--markdown", action="store_true", help="print the tables as Markdown (docs/simulator.md, Throughput)")
+    p.add_argument(
+        "--markdown", action="store_true", help="print the tables as Markdown (docs/simulator.md, Throughput)"
+    )
     p.add_argument("--save-frames", type=Path, help="write one upscaled frame per environment here and exit")
     p.add_argument("--probe", help=argparse.SUPPRESS)
     p.add_argument("--null-sim", type=int, default=0, help=argparse.SUPPRESS)  # child: N environments
@@ -441,7 +443,9 @@ def main(argv=None) -> int:
         if args.transport:
             for n, into in ((1, tr1s), (4, tr4s)):
                 with free_domain_id() as dom:
-                    into.append(bench_node(args.env, args.frames, args.colors, n, dom, args.executor, null_sim=True))
+                    into.append(
+                        bench_node(args.env, args.frames, args.colors, n, dom, args.executor, null_sim=True)
+                    )
         if args.compare_thread:
             for n, into in ((1, th1s), (4, th4s)):
                 with free_domain_id() as dom:

@@ -72,7 +72,6 @@ BAD_FRAMES = [  # (kind, factory(ep) -> Image, text the log line must contain)
 ]  # fmt: skip
 
 
-
 def _joint_state(frame_id: str, effort, names=("hinge",)):
     from sensor_msgs.msg import JointState
 
@@ -116,4 +115,6 @@ def assert_one_rejection(count, before: int, capfd, fragment: str, kind: str, ma
     assert count() == before + 1, kind
     err = capfd.readouterr().err
     lines = [line for line in err.splitlines() if any(m in line for m in markers)]
-    assert len(lines) == 1 and fragment in lines[0], f"{kind}: expected one log line naming {fragment!r}:\n{err}"
+    assert len(lines) == 1 and fragment in lines[0], (
+        f"{kind}: expected one log line naming {fragment!r}:\n{err}"
+    )

@@ -41,15 +41,21 @@ def test_a_two_point_grid_is_the_smallest_valid_one():
 def test_error_texts_name_the_fault_and_the_fix():
     with pytest.raises(CCDFError, match=r"^no returns to summarise: .* before the step budget$"):
         ccdf_stats([])
-    with pytest.raises(CCDFError, match=r"^returns contain NaN/inf values \[nan, inf, -inf\]: expected finite"):
+    with pytest.raises(
+        CCDFError, match=r"^returns contain NaN/inf values \[nan, inf, -inf\]: expected finite"
+    ):
         ccdf_stats([1.0, np.nan, np.inf, -np.inf, np.nan])  # the first three bad values only
     with pytest.raises(CCDFError, match=r"^invalid reference nan: expected a finite threshold"):
         area_under_ccdf([1.0], reference=float("nan"))
     with pytest.raises(CCDFError, match=r"^no runs to take a common step budget over: expected at least one"):
         common_step_budget([])
-    with pytest.raises(CCDFError, match=r"^run 1 has no evaluation point: .*train past their first evaluation$"):
+    with pytest.raises(
+        CCDFError, match=r"^run 1 has no evaluation point: .*train past their first evaluation$"
+    ):
         common_step_budget([[1.0], []])
-    with pytest.raises(CCDFError, match=r"^no runs to pool: expected at least one \(steps, returns\) series$"):
+    with pytest.raises(
+        CCDFError, match=r"^no runs to pool: expected at least one \(steps, returns\) series$"
+    ):
         pool_returns([])
 
 

@@ -213,9 +213,13 @@ def relational_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from rm_discriminator.core.config import LearnerConfig
     from rm_discriminator.core.learner import Learner
 
-    learner = Learner(LearnerConfig(variant="rm-nl-nl", k=2, device="cpu", c_max=64, total_steps=64), action_dim=1)
+    learner = Learner(
+        LearnerConfig(variant="rm-nl-nl", k=2, device="cpu", c_max=64, total_steps=64), action_dim=1
+    )
     run = tmp_path_factory.mktemp("runs") / "InvertedPendulum-v5-rm-nl-nl-k2-s0-test"
-    save_learner(run / "checkpoints" / "iter_0000002.safetensors", learner, extra={"env_id": ENV, "global_step": 128})
+    save_learner(
+        run / "checkpoints" / "iter_0000002.safetensors", learner, extra={"env_id": ENV, "global_step": 128}
+    )
     return run
 
 
@@ -233,7 +237,9 @@ def test_attention_video_is_frame_policy_and_reward_side_by_side(relational_run:
     frames = evaluate_policy(
         lambda s: np.zeros((len(s), 1)), ENV, episodes=1, seed=3, k=2, max_steps=6, record_episodes=1
     )["frames"]
-    (video,) = attention_video(frames, 2, 1, {"policy": policy.actor, "reward": disc}, "max", scale=2, batch=4)
+    (video,) = attention_video(
+        frames, 2, 1, {"policy": policy.actor, "reward": disc}, "max", scale=2, batch=4
+    )
     assert video.shape == (7, 168, 168 * 5, 3)  # T+1 steps; frame | policy [query | received] | reward [...]
     t = 5
     state = np.concatenate([frames[0][t - 1], frames[0][t]])  # the stacked state the agent saw at step t

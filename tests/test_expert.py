@@ -101,7 +101,9 @@ def test_shipped_expert_return(env_id):
     ev = evaluate_policy(expert, env_id, episodes=TEST_EPISODES, seed=meta["independent_evaluation"]["seed"])
     assert ev["mean_return"] >= shipped_min_return(meta), ev
     # the recorded evaluation (the JSON the docs quote) is what the shipped weights do on the same seeds
-    np.testing.assert_allclose(ev["returns"], meta["independent_evaluation"]["returns"][:TEST_EPISODES], rtol=1e-3)
+    np.testing.assert_allclose(
+        ev["returns"], meta["independent_evaluation"]["returns"][:TEST_EPISODES], rtol=1e-3
+    )
 
 
 def test_expert_policy_single_and_batch_observations_and_bounds():

@@ -118,7 +118,16 @@ def test_the_fixed_camera_sees_cart_and_pole_anywhere_in_the_target_range():
 def test_record_cli_makes_an_ordinary_demo_folder_for_any_x_star(tmp_path):
     out = tmp_path / "offset-m04"
     proc = subprocess.run(
-        [sys.executable, "-m", "rm_discriminator.experts.offset", "record", "--target-x", "-0.4", "--episodes", "1"]
+        [
+            sys.executable,
+            "-m",
+            "rm_discriminator.experts.offset",
+            "record",
+            "--target-x",
+            "-0.4",
+            "--episodes",
+            "1",
+        ]
         + ["--out", str(out), "--no-progress"],
         capture_output=True,
         text=True,
@@ -132,7 +141,16 @@ def test_record_cli_makes_an_ordinary_demo_folder_for_any_x_star(tmp_path):
     stacks = DemoDataset(out, k=4).sample(8, np.random.default_rng(0))
     assert stacks.shape == (8, 4, 84, 84) and stacks.dtype == np.uint8
     bad = subprocess.run(
-        [sys.executable, "-m", "rm_discriminator.experts.offset", "record", "--target-x", "0.8", "--out", str(out)],
+        [
+            sys.executable,
+            "-m",
+            "rm_discriminator.experts.offset",
+            "record",
+            "--target-x",
+            "0.8",
+            "--out",
+            str(out),
+        ],
         capture_output=True,
         text=True,
         timeout=600,
@@ -153,7 +171,16 @@ def test_offset_demos_are_recorded_on_first_use_then_cached(tmp_path, monkeypatc
 
 def test_evaluate_cli_prints_expert_and_zero_numbers():
     proc = subprocess.run(
-        [sys.executable, "-m", "rm_discriminator.experts.offset", "evaluate", "--target-x", "0.5", "--episodes", "2"]
+        [
+            sys.executable,
+            "-m",
+            "rm_discriminator.experts.offset",
+            "evaluate",
+            "--target-x",
+            "0.5",
+            "--episodes",
+            "2",
+        ]
         + ["--json"],
         capture_output=True,
         text=True,

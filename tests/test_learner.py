@@ -213,7 +213,9 @@ def test_standardize_rewards_makes_the_update_invariant_to_the_reward_level_and_
     shifted = Rollout(**{**rollout.__dict__, "env_rewards": 3.0 * rollout.env_rewards + 5.0})
 
     def params_after(r: Rollout, standardize: bool) -> torch.Tensor:
-        learner = Learner(tiny_config(reward_mode="env", standardize_rewards=standardize), ACTION_DIM, tiny_ppo())
+        learner = Learner(
+            tiny_config(reward_mode="env", standardize_rewards=standardize), ACTION_DIM, tiny_ppo()
+        )
         learner.update(r)
         return flat_params(learner)
 

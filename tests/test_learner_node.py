@@ -225,7 +225,10 @@ def test_algo_section_takes_the_node_values():
     with pytest.raises(ConfigError, match=r"invalid algo.augment 'reward' with reward_mode 'constant'"):
         LearnerNodeConfig(reward_mode="constant", algo=LearnerConfig(augment="reward"))
     cfg = from_dict(LearnerNodeConfig, {"reward_mode": "constant", "algo": {"arch": "nature"}})
-    assert (cfg.algo.arch, cfg.algo.reward_mode) == ("nature", "constant")  # checked with the node's reward_mode
+    assert (cfg.algo.arch, cfg.algo.reward_mode) == (
+        "nature",
+        "constant",
+    )  # checked with the node's reward_mode
 
 
 def test_metrics_rows_past_the_checkpoint_are_dropped_on_resume(tmp_path):

@@ -86,7 +86,10 @@ def rig(ros_env, demos):
     executor.add_node(learner)
     spinner = threading.Thread(target=executor.spin, daemon=True)
     spinner.start()
-    wait_for(lambda: all(p.get_subscription_count() >= 1 for p in peer.pubs.values()), "the learner's subscriptions")
+    wait_for(
+        lambda: all(p.get_subscription_count() >= 1 for p in peer.pubs.values()),
+        "the learner's subscriptions",
+    )
     yield peer, learner
     learner.shutdown()
     executor.shutdown(timeout_sec=2)

@@ -109,7 +109,9 @@ def test_ros_parameters_declared_with_descriptions_and_overrides(ros_env):
     from rm_msgs_py.config import from_ros_parameters
 
     context = rclpy.Context()
-    rclpy.init(args=["--ros-args", "-p", "k:=8", "-p", "out:=runs/a", "-p", "hidden:=[3, 4]"], context=context)
+    rclpy.init(
+        args=["--ros-args", "-p", "k:=8", "-p", "out:=runs/a", "-p", "hidden:=[3, 4]"], context=context
+    )
     try:
         node = Node("config_test", context=context)
         cfg = from_ros_parameters(node, DemoConfig)
@@ -176,7 +178,9 @@ def test_options_are_the_dotted_fields_without_the_linked_ones():
 def test_nested_flags_yaml_and_precedence(tmp_path):
     path = tmp_path / "c.yaml"
     path.write_text("optim: {lr: 0.5, schedule: constant}\ndemo: {k: 2}\n")
-    cfg = parse_args(TreeConfig, ["--config", str(path), "--optim.lr", "0.25", "--k", "8", "--demo.eval-mode"])
+    cfg = parse_args(
+        TreeConfig, ["--config", str(path), "--optim.lr", "0.25", "--k", "8", "--demo.eval-mode"]
+    )
     assert (cfg.k, cfg.optim.lr, cfg.optim.schedule, cfg.optim.k) == (8, 0.25, "constant", 8)
     assert (cfg.demo.k, cfg.demo.eval_mode) == (2, True)
 
@@ -192,9 +196,14 @@ def test_nested_errors_name_the_path_the_value_and_the_choices(capsys):
             parse_args(TreeConfig, argv)
         assert exc.value.code == 2
         assert message in capsys.readouterr().err, argv
-    with pytest.raises(ConfigError, match=r"unknown key\(s\) optim.lrr in configuration: expected keys of OptimConfig"):
+    with pytest.raises(
+        ConfigError, match=r"unknown key\(s\) optim.lrr in configuration: expected keys of OptimConfig"
+    ):
         from_dict(TreeConfig, {"optim": {"lrr": 1}})
-    with pytest.raises(ConfigError, match=r"optim.k in configuration: no option of section optim: it is set from the option k;"):
+    with pytest.raises(
+        ConfigError,
+        match=r"optim.k in configuration: no option of section optim: it is set from the option k;",
+    ):
         from_dict(TreeConfig, {"optim": {"k": 1}})
     with pytest.raises(ConfigError, match=r"invalid optim 3 in configuration: expected a section"):
         from_dict(TreeConfig, {"optim": 3})
@@ -205,7 +214,10 @@ def test_show_config_is_what_config_reads_back(tmp_path, capsys):
         parse_args(TreeConfig, ["--show-config", "--optim.lr", "0.125", "--demo.hidden", "3", "4"])
     assert exc.value.code == 0
     shown = capsys.readouterr().out
-    assert "optim:\n  lr: 0.125\n  schedule: linear\n" in shown and "  k:" not in shown.split("optim:")[1].split("demo:")[0]
+    assert (
+        "optim:\n  lr: 0.125\n  schedule: linear\n" in shown
+        and "  k:" not in shown.split("optim:")[1].split("demo:")[0]
+    )
     path = tmp_path / "shown.yaml"
     path.write_text(shown)
     assert parse_args(TreeConfig, ["--config", str(path)]) == parse_args(
@@ -222,7 +234,9 @@ def test_nested_ros_parameters_are_dotted(ros_env, tmp_path):
     from rm_msgs_py.config import from_ros_parameters, to_ros_parameters
 
     params = tmp_path / "p.yaml"
-    params.write_text(yaml.safe_dump({"/**": {"ros__parameters": to_ros_parameters(TreeConfig(k=3), linked=False)}}))
+    params.write_text(
+        yaml.safe_dump({"/**": {"ros__parameters": to_ros_parameters(TreeConfig(k=3), linked=False)}})
+    )
     context = rclpy.Context()
     rclpy.init(args=["--ros-args", "--params-file", str(params), "-p", "optim.lr:=0.5", "-p", "demo.out:=runs/b"],
                context=context)  # fmt: skip
@@ -237,7 +251,9 @@ def test_nested_ros_parameters_are_dotted(ros_env, tmp_path):
         context = rclpy.Context()
         rclpy.init(args=["--ros-args", "-p", "optim.schedule:=cosine"], context=context)
         node = Node("tree_test_bad", context=context)
-        with pytest.raises(ConfigError, match="invalid optim.schedule 'cosine': expected one of linear, constant"):
+        with pytest.raises(
+            ConfigError, match="invalid optim.schedule 'cosine': expected one of linear, constant"
+        ):
             from_ros_parameters(node, TreeConfig)
         node.destroy_node()
     finally:

@@ -66,7 +66,9 @@ def test_action_round_trip(action, version, logp):
 
 def test_state_round_trip():
     tag = convert.FrameTag(0, 4, 9, "terminated", reward=0.125)
-    msg = convert.state_to_msg(np.arange(6.0), -np.arange(6.0), np.ones(3), tag, 72_000_000, [f"j{i}" for i in range(6)])
+    msg = convert.state_to_msg(
+        np.arange(6.0), -np.arange(6.0), np.ones(3), tag, 72_000_000, [f"j{i}" for i in range(6)]
+    )
     back_tag, qpos, qvel, applied = convert.msg_to_state(msg)
     assert back_tag == tag
     np.testing.assert_array_equal(qpos, np.arange(6.0))
@@ -92,8 +94,14 @@ def test_stats_round_trip():
 
 @pytest.mark.parametrize(
     "encoding,channels,dtype",
-    [("mono8", 1, np.uint8), ("rgb8", 3, np.uint8), ("bgr8", 3, np.uint8), ("rgba8", 4, np.uint8),
-     ("bgra8", 4, np.uint8), ("mono16", 1, np.uint16)],
+    [
+        ("mono8", 1, np.uint8),
+        ("rgb8", 3, np.uint8),
+        ("bgr8", 3, np.uint8),
+        ("rgba8", 4, np.uint8),
+        ("bgra8", 4, np.uint8),
+        ("mono16", 1, np.uint16),
+    ],
 )
 def test_image_to_array_all_encodings_with_row_padding(encoding, channels, dtype):
     rng = np.random.default_rng(0)
@@ -137,7 +145,9 @@ def _image(**kw):
     ],
 )
 def test_bad_frames_raise_one_clear_error(msg, kwargs, text):
-    with pytest.raises(MessageValidationError, match=text.replace("(", r"\(").replace(")", r"\)").replace("*", r"\*")):
+    with pytest.raises(
+        MessageValidationError, match=text.replace("(", r"\(").replace(")", r"\)").replace("*", r"\*")
+    ):
         convert.image_to_frame(msg, **kwargs)
 
 
@@ -201,7 +211,9 @@ def test_bad_weights():
             convert.msg_to_weights(good)
     empty = convert.weights_to_msg({"w": torch.ones(2)}, 4)
     empty.data = b""
-    with pytest.raises(MessageValidationError, match=r"weights message v=4 is empty: expected safetensors bytes"):
+    with pytest.raises(
+        MessageValidationError, match=r"weights message v=4 is empty: expected safetensors bytes"
+    ):
         convert.msg_to_weights(empty)
 
 
@@ -218,9 +230,14 @@ def test_grant_round_trip_and_malformed_grants_name_the_fix():
     msg = grant_to_msg(7, [0, 3])
     assert msg.layout.dim[0].label == "grant v=7"
     assert msg_to_grant(msg, num_envs=2) == (7, [0, 3])
-    with pytest.raises(MessageValidationError, match=r"grant v=7 has 2 counts: expected one per environment \(3\)"):
+    with pytest.raises(
+        MessageValidationError, match=r"grant v=7 has 2 counts: expected one per environment \(3\)"
+    ):
         msg_to_grant(msg, num_envs=3)
-    with pytest.raises(MessageValidationError, match=r"no 'grant v=<version>' label in layout.dim.*rm_msgs_py.convert.grant_to_msg"):
+    with pytest.raises(
+        MessageValidationError,
+        match=r"no 'grant v=<version>' label in layout.dim.*rm_msgs_py.convert.grant_to_msg",
+    ):
         msg_to_grant(UInt32MultiArray(data=[1]), num_envs=1)
     bad = grant_to_msg(1, [1])
     bad.layout.dim[0].label = "grant v=x"

@@ -40,7 +40,10 @@ def test_compressed_png_in_every_channel_layout():
 
 
 def test_bad_compressed_images_name_the_format_and_the_fix():
-    with pytest.raises(MessageValidationError, match=r"^compressed image \(format 'jpeg'\) is empty: expected JPEG or PNG bytes$"):
+    with pytest.raises(
+        MessageValidationError,
+        match=r"^compressed image \(format 'jpeg'\) is empty: expected JPEG or PNG bytes$",
+    ):
         convert.compressed_image_to_array(CompressedImage(format="jpeg", data=b""))
     with pytest.raises(
         MessageValidationError,
@@ -101,33 +104,54 @@ def test_image_to_array_error_texts():
         r"a depth or generic matrix image is not a camera frame; use the camera's colour or mono topic$",
     ):
         convert.image_to_array(depth)
-    with pytest.raises(MessageValidationError, match=r"^image encoding 'yuv422' is not supported: expected one of mono8, .*, mono16$"):
+    with pytest.raises(
+        MessageValidationError,
+        match=r"^image encoding 'yuv422' is not supported: expected one of mono8, .*, mono16$",
+    ):
         convert.image_to_array(Image(height=1, width=1, encoding="yuv422", step=2, data=bytes(2)))
-    with pytest.raises(MessageValidationError, match=r"^image is empty \(2x0\): expected a positive height and width$"):
+    with pytest.raises(
+        MessageValidationError, match=r"^image is empty \(2x0\): expected a positive height and width$"
+    ):
         convert.image_to_array(Image(height=2, width=0, encoding="mono8", step=0, data=b""))
-    with pytest.raises(MessageValidationError, match=r"^image step 3 < width\*channels\*bytes = 4 \(mono16, width 2\)$"):
+    with pytest.raises(
+        MessageValidationError, match=r"^image step 3 < width\*channels\*bytes = 4 \(mono16, width 2\)$"
+    ):
         convert.image_to_array(Image(height=1, width=2, encoding="mono16", step=3, data=bytes(3)))
     with pytest.raises(
-        MessageValidationError, match=r"^image data has 5 bytes: expected step\*height = 2\*2 = 4 \(mono8, 2x2\)$"
+        MessageValidationError,
+        match=r"^image data has 5 bytes: expected step\*height = 2\*2 = 4 \(mono8, 2x2\)$",
     ):
         convert.image_to_array(Image(height=2, width=2, encoding="mono8", step=2, data=bytes(5)))
 
 
 def test_image_to_array_mono16_in_both_byte_orders_with_padding():
     data = bytes([0x12, 0x34, 0xAB, 0xCD, 0xEE])  # one row: two pixels and a pad byte (step 5 > 4)
-    little = convert.image_to_array(Image(height=1, width=2, encoding="mono16", step=5, is_bigendian=0, data=data))
-    big = convert.image_to_array(Image(height=1, width=2, encoding="mono16", step=5, is_bigendian=1, data=data))
+    little = convert.image_to_array(
+        Image(height=1, width=2, encoding="mono16", step=5, is_bigendian=0, data=data)
+    )
+    big = convert.image_to_array(
+        Image(height=1, width=2, encoding="mono16", step=5, is_bigendian=1, data=data)
+    )
     assert little.dtype == np.uint16 and little.shape == (1, 2, 1)
     assert little[0, :, 0].tolist() == [0x3412, 0xCDAB] and big[0, :, 0].tolist() == [0x1234, 0xABCD]
 
 
 def test_image_to_frame_error_texts_name_the_colours():
-    with pytest.raises(MessageValidationError, match=r"^frame encoding 'bgr8': expected 'mono8' \(grayscale\) or 'rgb8' \(RGB\) for colors=3$"):
+    with pytest.raises(
+        MessageValidationError,
+        match=r"^frame encoding 'bgr8': expected 'mono8' \(grayscale\) or 'rgb8' \(RGB\) for colors=3$",
+    ):
         convert.image_to_frame(Image(encoding="bgr8"), colors=3)
-    with pytest.raises(MessageValidationError, match=r"^frame encoding 'bgr8': expected 'mono8' \(grayscale\) or 'rgb8' \(RGB\)$"):
+    with pytest.raises(
+        MessageValidationError,
+        match=r"^frame encoding 'bgr8': expected 'mono8' \(grayscale\) or 'rgb8' \(RGB\)$",
+    ):
         convert.image_to_frame(Image(encoding="bgr8"))
     mono = convert.frame_to_image(np.zeros((1, 2, 2), np.uint8), 0, "")
-    with pytest.raises(MessageValidationError, match=r"^frame encoding 'mono8' has 1 channel\(s\): expected rgb8 \(colors=3\)$"):
+    with pytest.raises(
+        MessageValidationError,
+        match=r"^frame encoding 'mono8' has 1 channel\(s\): expected rgb8 \(colors=3\)$",
+    ):
         convert.image_to_frame(mono, colors=3)
     with pytest.raises(MessageValidationError, match=r"^frame is 2x2: expected 3x3$"):
         convert.image_to_frame(mono, size=3)
@@ -147,7 +171,9 @@ def test_frame_to_image_fields_and_error_texts():
         convert.frame_to_image(np.zeros((2, 2), np.float32), 0, "")
     with pytest.raises(MessageValidationError, match=r"^frame of type list  : expected a uint8 array"):
         convert.frame_to_image([1, 2], 0, "")
-    with pytest.raises(MessageValidationError, match=r"^frame with 2 channels: expected 1 \(mono8\) or 3 \(rgb8\)$"):
+    with pytest.raises(
+        MessageValidationError, match=r"^frame with 2 channels: expected 1 \(mono8\) or 3 \(rgb8\)$"
+    ):
         convert.frame_to_image(np.zeros((2, 2, 2), np.uint8), 0, "")
 
 
@@ -162,8 +188,14 @@ def test_clock_message_carries_the_time():
 @pytest.mark.parametrize(
     "text, error",
     [
-        ("env=0 ep=1 t=2 status=running junk", r"^frame tag 'env=0 ep=1 t=2 status=running junk': token 'junk' is not key=value"),
-        ("env=0 ep=1 t=2 status=running reward=x", r"^frame tag '[^']*reward=x': reward='x' is not a number$"),
+        (
+            "env=0 ep=1 t=2 status=running junk",
+            r"^frame tag 'env=0 ep=1 t=2 status=running junk': token 'junk' is not key=value",
+        ),
+        (
+            "env=0 ep=1 t=2 status=running reward=x",
+            r"^frame tag '[^']*reward=x': reward='x' is not a number$",
+        ),
         ("env=a ep=1 t=2 status=running", r"^frame tag 'env=a [^']*': env='a' is not an integer$"),
         ("env=0 ep=-1 t=2 status=running", r"^frame tag '[^']*': ep=-1 is negative; expected >= 0$"),
         ("env=0 ep=1 t=2.5 status=running", r"^frame tag '[^']*': t='2.5' is not an integer$"),
@@ -178,7 +210,9 @@ def test_frame_tag_errors_name_the_stream_the_tag_and_the_field(text, error):
 def test_action_tag_errors_name_the_action_stream():
     with pytest.raises(MessageValidationError, match=r"^action tag '[^']*': logp='x' is not a number$"):
         convert.parse_action_tag("env=0 ep=0 t=0 v=0 logp=x")
-    with pytest.raises(MessageValidationError, match=r"^action tag '[^']*': v=-2 is negative; expected >= 0$"):
+    with pytest.raises(
+        MessageValidationError, match=r"^action tag '[^']*': v=-2 is negative; expected >= 0$"
+    ):
         convert.parse_action_tag("env=0 ep=0 t=0 v=-2 logp=0")
 
 
@@ -187,7 +221,9 @@ def test_a_label_with_two_versions_is_rejected():
 
     msg = convert.grant_to_msg(1, [0])
     msg.layout.dim[0].label = "grant v=1 v=2"
-    with pytest.raises(MessageValidationError, match=r"^grant label 'grant v=1 v=2': version is not an integer"):
+    with pytest.raises(
+        MessageValidationError, match=r"^grant label 'grant v=1 v=2': version is not an integer"
+    ):
         convert.msg_to_grant(msg, num_envs=1)
     with pytest.raises(
         MessageValidationError,
@@ -247,18 +283,34 @@ def test_grant_message_layout_and_errors():
 def test_statistics_message_fields_and_booleans():
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 
-    msg = convert.stats_to_diagnostic("episode", {"ok": True, "bad": False, "n": 3, "x": 0.5, "s": "TRUE"}, 3_000_000_001)
+    msg = convert.stats_to_diagnostic(
+        "episode", {"ok": True, "bad": False, "n": 3, "x": 0.5, "s": "TRUE"}, 3_000_000_001
+    )
     (status,) = msg.status
-    assert (status.level, status.name, status.message, status.hardware_id) == (DiagnosticStatus.OK, "episode", "", "")
+    assert (status.level, status.name, status.message, status.hardware_id) == (
+        DiagnosticStatus.OK,
+        "episode",
+        "",
+        "",
+    )
     assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (3, 1)
     assert [(kv.key, kv.value) for kv in status.values] == [
-        ("ok", "true"), ("bad", "false"), ("n", "3"), ("x", "0.5"), ("s", "TRUE")
+        ("ok", "true"),
+        ("bad", "false"),
+        ("n", "3"),
+        ("x", "0.5"),
+        ("s", "TRUE"),
     ]
-    assert convert.diagnostic_to_stats(msg) == ("episode", {"ok": True, "bad": False, "n": 3, "x": 0.5, "s": "TRUE"})
+    assert convert.diagnostic_to_stats(msg) == (
+        "episode",
+        {"ok": True, "bad": False, "n": 3, "x": 0.5, "s": "TRUE"},
+    )
     tagged = convert.stats_to_diagnostic("learner", {}, 0, hardware_id="host-1")
     assert tagged.status[0].hardware_id == "host-1"
     two = DiagnosticArray(status=[DiagnosticStatus(), DiagnosticStatus()])
-    with pytest.raises(MessageValidationError, match=r"^statistics message has 2 statuses: expected exactly 1$"):
+    with pytest.raises(
+        MessageValidationError, match=r"^statistics message has 2 statuses: expected exactly 1$"
+    ):
         convert.diagnostic_to_stats(two)
 
 
@@ -273,7 +325,10 @@ def test_statistics_message_fields_and_booleans():
         ("env=0 ep=0 t=y v=0 logp=0", "t='y' is not an integer"),
         ("env=0 ep=0 t=0 v=z logp=0", "v='z' is not an integer"),
         ("env=0 ep=0 t=0 v=0", "missing logp; expected keys ('env', 'ep', 't', 'v', 'logp')"),
-        ("env=0 ep=0 t=0 v=0 logp=0 =5", "token '=5' is not key=value; expected e.g. 'env=0 ep=3 t=17 status=running'"),
+        (
+            "env=0 ep=0 t=0 v=0 logp=0 =5",
+            "token '=5' is not key=value; expected e.g. 'env=0 ep=3 t=17 status=running'",
+        ),
     ],
 )
 def test_action_tag_errors_quote_the_whole_tag(text, error):
@@ -314,7 +369,9 @@ def test_colour_frames_are_resized_by_area_in_colour():
 
 
 def test_frame_to_image_rejects_a_float_frame_of_the_right_shape():
-    with pytest.raises(MessageValidationError, match=r"^frame of type ndarray float32 \(1, 2, 2\): expected a uint8"):
+    with pytest.raises(
+        MessageValidationError, match=r"^frame of type ndarray float32 \(1, 2, 2\): expected a uint8"
+    ):
         convert.frame_to_image(np.zeros((1, 2, 2), np.float32), 0, "")
 
 
@@ -329,7 +386,10 @@ def test_action_message_fields_and_errors():
     assert msg.header.frame_id == "env=1 ep=2 t=3 v=4 logp=-0.5"
     with pytest.raises(MessageValidationError, match=r"^action has 2 values: expected 3$"):
         convert.action_to_msg(np.array([1.0, 2.0]), tag, 0, ["a", "b", "c"])
-    with pytest.raises(MessageValidationError, match=r"^action contains NaN or inf \(\[1\.0, nan\]\): expected finite values$"):
+    with pytest.raises(
+        MessageValidationError,
+        match=r"^action contains NaN or inf \(\[1\.0, nan\]\): expected finite values$",
+    ):
         convert.action_to_msg(np.array([1.0, math.nan]), tag, 0, ["a", "b"])
 
 
@@ -341,4 +401,6 @@ def test_state_message_fields():
     applied = convert.state_to_msg(np.zeros(1), np.zeros(1), np.array([2]), tag, 0, ["j0"])
     assert list(applied.effort) == [2.0]
     parsed_tag, qpos, qvel, effort = convert.msg_to_state(msg)
-    assert parsed_tag == tag and qpos.tolist() == [1.0, 2.0] and qvel.tolist() == [3.0] and effort.tolist() == []
+    assert (
+        parsed_tag == tag and qpos.tolist() == [1.0, 2.0] and qvel.tolist() == [3.0] and effort.tolist() == []
+    )

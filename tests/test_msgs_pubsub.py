@@ -81,8 +81,10 @@ def test_a_process_on_another_domain_sees_nothing(ros_env, spawn):
     from rm_msgs_py.topics import Topics
 
     with free_domain_id() as other:
-        proc = spawn(["-c", PUBLISHER.replace("deadline = time.monotonic() + 30", "deadline = time.monotonic() + 3")],
-                     env=ros_environment(other))
+        proc = spawn(
+            ["-c", PUBLISHER.replace("deadline = time.monotonic() + 30", "deadline = time.monotonic() + 3")],
+            env=ros_environment(other),
+        )
         context = rclpy.Context()
         rclpy.init(context=context)
         received = []

@@ -273,7 +273,12 @@ def test_torchrun_environment_stands_in_for_the_flags():
 
     env = {"TORCHELASTIC_RUN_ID": "x", "GROUP_RANK": "1", "WORLD_SIZE": "3", "LOCAL_WORLD_SIZE": "1",
            "MASTER_ADDR": "10.0.0.1", "MASTER_PORT": "29400"}  # fmt: skip
-    assert torchrun_values(env) == {"nnodes": 3, "node_rank": 1, "master_addr": "10.0.0.1", "master_port": 29400}
+    assert torchrun_values(env) == {
+        "nnodes": 3,
+        "node_rank": 1,
+        "master_addr": "10.0.0.1",
+        "master_port": 29400,
+    }
     assert torchrun_values({"MASTER_ADDR": "10.0.0.1"}) == {}
     with pytest.raises(ConfigError, match="expected 1"):
         torchrun_values({**env, "LOCAL_WORLD_SIZE": "2"})

@@ -28,7 +28,9 @@ JET_HIGH = np.array([128, 0, 0])  # ... at level 255
 
 
 def pixels(b: int = 2, c: int = 4) -> torch.Tensor:
-    return torch.randint(0, 256, (b, c, 84, 84), generator=torch.Generator().manual_seed(0), dtype=torch.uint8)
+    return torch.randint(
+        0, 256, (b, c, 84, 84), generator=torch.Generator().manual_seed(0), dtype=torch.uint8
+    )
 
 
 def test_maps_of_every_network_have_the_block_grid_shapes_and_sum_to_one() -> None:

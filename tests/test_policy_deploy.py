@@ -238,12 +238,16 @@ def test_malformed_frames_are_logged_and_skipped(deploy, capfd):
     cam.pub.publish(depth)
     cam.wait(lambda: node.counters["bad"] == 2, 30, "the depth image")
     time.sleep(2.1)  # past the warning's throttle
-    cam.pub.publish(image_msg(good[:, :, 0].copy(), T0 + 2 * PERIOD_NS, encoding="rgba8"))  # step of 1 channel
+    cam.pub.publish(
+        image_msg(good[:, :, 0].copy(), T0 + 2 * PERIOD_NS, encoding="rgba8")
+    )  # step of 1 channel
     cam.wait(lambda: node.counters["bad"] == 3, 30, "the frame whose step does not fit its encoding")
     cam.pub.publish(image_msg(good, T0 + 3 * PERIOD_NS))
     cam.wait(lambda: node.counters["actions"] == 1, 30, "the action for the good frame")
     err = capfd.readouterr().err
-    assert "rejected camera frame on /camera/image_raw: image data has" in err and "expected step*height" in err
+    assert (
+        "rejected camera frame on /camera/image_raw: image data has" in err and "expected step*height" in err
+    )
     assert "rgba8" in err and "skipped" in err
     assert node.counters["frames"] == 1
 
@@ -254,7 +258,9 @@ def test_limit_action_rate_then_clip():
     low, high = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
     np.testing.assert_allclose(limit_action([5.0, -0.2], None, low, high, 0.1), [1.0, -0.2])
     np.testing.assert_allclose(limit_action([5.0, -0.9], np.array([0.5, 0.0]), low, high, 0.1), [0.6, -0.1])
-    np.testing.assert_allclose(limit_action([5.0, -0.9], np.array([0.95, 0.0]), None, None, 0.1), [1.05, -0.1])
+    np.testing.assert_allclose(
+        limit_action([5.0, -0.9], np.array([0.95, 0.0]), None, None, 0.1), [1.05, -0.1]
+    )
     np.testing.assert_allclose(limit_action([5.0, -0.9], np.array([0.95, 0.0]), low, high, 0.0), [1.0, -0.9])
 
 

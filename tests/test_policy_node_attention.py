@@ -39,8 +39,26 @@ def test_every_relational_network_publishes_its_attention_images(ros_env, spawn,
 
     common = ["-p", f"env_id:={ENV}", "-p", "variant:=rm-nl-nl", "-p", "k:=2", "-p", "device:=cpu"]
     spawn(["-m", "rm_sim", "--ros-args", "-p", f"env:={ENV}", "-p", "publish_state:=false"])
-    spawn(["-m", "rm_discriminator", "--ros-args", *common, "-p", f"demos:={demos}", "-p", "num_demos:=2",
-           "-p", "c_max:=4096", "-p", "attention_hz:=4.0", "-p", "attention_query:=max", "-p", "torch_threads:=1"])
+    spawn(
+        [
+            "-m",
+            "rm_discriminator",
+            "--ros-args",
+            *common,
+            "-p",
+            f"demos:={demos}",
+            "-p",
+            "num_demos:=2",
+            "-p",
+            "c_max:=4096",
+            "-p",
+            "attention_hz:=4.0",
+            "-p",
+            "attention_query:=max",
+            "-p",
+            "torch_threads:=1",
+        ]
+    )
     spawn(["-m", "rm_policy", "--ros-args", *common, "-p", "attention_hz:=4.0", "-p", "attention_scale:=2"])  # fmt: skip
 
     topics = Topics(0)
@@ -56,13 +74,17 @@ def test_every_relational_network_publishes_its_attention_images(ros_env, spawn,
     node = rclpy.create_node("attention_viewer")
     try:
         for name in wanted:
-            node.create_subscription(Image, name, lambda msg, name=name: _keep(got, lock, name, msg), qos.VIEW)
+            node.create_subscription(
+                Image, name, lambda msg, name=name: _keep(got, lock, name, msg), qos.VIEW
+            )
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         deadline = time.monotonic() + 180
         while time.monotonic() < deadline and set(got) != set(wanted):
             executor.spin_once(timeout_sec=0.2)
-        assert set(got) == set(wanted), f"attention images seen on {sorted(got)} only; expected {sorted(wanted)}"
+        assert set(got) == set(wanted), (
+            f"attention images seen on {sorted(got)} only; expected {sorted(wanted)}"
+        )
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
@@ -72,8 +94,12 @@ def test_every_relational_network_publishes_its_attention_images(ros_env, spawn,
         pixels = image_to_array(msg)
         assert pixels.shape == (h, w, 3) and pixels.std() > 0, name
         assert msg.header.frame_id.startswith("env=0 ep="), msg.header.frame_id
-    parse_action_tag(got[topics.attention("policy", "block0")].header.frame_id)  # the action's tag: v and logp
-    assert np.any(image_to_array(got[topics.attention("policy", "block0")]) == 255)  # the query's white outline
+    parse_action_tag(
+        got[topics.attention("policy", "block0")].header.frame_id
+    )  # the action's tag: v and logp
+    assert np.any(
+        image_to_array(got[topics.attention("policy", "block0")]) == 255
+    )  # the query's white outline
 
 
 def _keep(got: dict, lock: threading.Lock, name: str, msg) -> None:

@@ -172,7 +172,9 @@ def act(tester: Peer, ep: int) -> tuple:
 
 def same_network(policy, reference: dict[str, torch.Tensor]) -> bool:
     current = policy.agent.actor.state_dict()
-    return current.keys() == reference.keys() and all(torch.equal(current[n], reference[n]) for n in reference)
+    return current.keys() == reference.keys() and all(
+        torch.equal(current[n], reference[n]) for n in reference
+    )
 
 
 def test_malformed_weights_leave_the_network_and_its_version_untouched(rig, capfd):

@@ -145,7 +145,9 @@ def test_config_errors_name_field_value_and_expectation():
         PPOConfig(clip_coef=-0.1)
     with pytest.raises(ConfigError, match=r"invalid gamma 1.5: expected a value in \[0.0, 1.0\]"):
         PPOConfig(gamma=1.5)
-    with pytest.raises(ConfigError, match=r"invalid target_kl 0.0: expected None \(no early stop\) or a value > 0"):
+    with pytest.raises(
+        ConfigError, match=r"invalid target_kl 0.0: expected None \(no early stop\) or a value > 0"
+    ):
         PPOConfig(target_kl=0.0)
 
 
@@ -261,7 +263,9 @@ def test_autocast_bf16_update_is_close_to_the_fp32_one():
         runs[bf16] = (m, _params(ppo) - before)
     (m32, step32), (m16, step16) = runs[False], runs[True]
     assert all(math.isfinite(v) for k, v in m16.items() if k != "ppo/explained_variance")
-    assert not torch.equal(step16, step32), "autocast_bf16 changed nothing: the forward passes did not run in bf16"
+    assert not torch.equal(step16, step32), (
+        "autocast_bf16 changed nothing: the forward passes did not run in bf16"
+    )
     for key in ("ppo/value_loss", "ppo/grad_norm_actor", "ppo/grad_norm_critic", "ppo/ratio_mean"):
         assert m16[key] == pytest.approx(m32[key], rel=2e-2), key  # bf16 keeps ~3 significant digits
     assert m16["ppo/approx_kl"] == pytest.approx(m32["ppo/approx_kl"], rel=0.1)

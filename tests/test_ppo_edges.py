@@ -70,7 +70,9 @@ def test_gae_error_texts_name_the_input_and_the_shapes():
     ):
         compute_gae(torch.zeros(3), torch.zeros(3), torch.zeros(3), torch.zeros(3), torch.zeros(2), 0.9, 0.9)
     z = torch.zeros(2, 2, 2)
-    with pytest.raises(ValueError, match=r"^compute_gae: rewards has shape \(2, 2, 2\); expected \(T,\) or \(T, N\)$"):
+    with pytest.raises(
+        ValueError, match=r"^compute_gae: rewards has shape \(2, 2, 2\); expected \(T,\) or \(T, N\)$"
+    ):
         compute_gae(z, z, z, z, z, 0.9, 0.9)
 
 
@@ -104,7 +106,9 @@ def test_normalize_is_zero_mean_unit_population_std():
     torch.testing.assert_close(normalize(torch.tensor([1.0, 2.0, 3.0])), torch.tensor([-1 / s, 0.0, 1 / s]))
     assert normalize(torch.tensor([5.0])).tolist() == [0.0]  # a minibatch of one gives zeros
     # a spread close to eps: mean 1e-8, std 1e-8 -> (x - mean) / (std + 1e-8) = -/+ 0.5
-    torch.testing.assert_close(normalize(torch.tensor([0.0, 2e-8])), torch.tensor([-0.5, 0.5]), rtol=1e-3, atol=0.0)
+    torch.testing.assert_close(
+        normalize(torch.tensor([0.0, 2e-8])), torch.tensor([-0.5, 0.5]), rtol=1e-3, atol=0.0
+    )
 
 
 # -------------------------------------------------------------------------------------------- update
@@ -280,10 +284,18 @@ def test_early_stop_is_strictly_above_target_kl():
     lp = -A * 0.5 * math.log(2 * math.pi)
     old = torch.full((4,), lp + 0.2)
     _, first = policy_loss(torch.full((2,), lp), old[:2], torch.zeros(2), 0.2)
-    cfg = PPOConfig(minibatch_size=2, update_epochs=1, anneal_lr=False, learning_rate=1e-12, target_kl=first["approx_kl"])
+    cfg = PPOConfig(
+        minibatch_size=2, update_epochs=1, anneal_lr=False, learning_rate=1e-12, target_kl=first["approx_kl"]
+    )
     m = _ppo(cfg).update(_batch(4, old_log_prob=old), _gen())
     assert m["ppo/early_stopped"] == 0.0 and m["ppo/num_updates"] == 2.0
-    cfg = PPOConfig(minibatch_size=2, update_epochs=1, anneal_lr=False, learning_rate=1e-12, target_kl=first["approx_kl"] * 0.99)
+    cfg = PPOConfig(
+        minibatch_size=2,
+        update_epochs=1,
+        anneal_lr=False,
+        learning_rate=1e-12,
+        target_kl=first["approx_kl"] * 0.99,
+    )
     m = _ppo(cfg).update(_batch(4, old_log_prob=old), _gen())
     assert m["ppo/early_stopped"] == 1.0 and m["ppo/num_updates"] == 0.0
 

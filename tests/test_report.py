@@ -197,7 +197,9 @@ def test_report_draws_attention_maps_at_the_runs_checkpoints(tmp_path: Path):
     for it in (1, 2):
         extra = {"env_id": "InvertedPendulum-v5", "global_step": 64 * it}
         save_learner(run / "checkpoints" / f"iter_{it:07d}.safetensors", learner, extra=extra)
-    baseline = write_run(tmp_path / "runs" / "InvertedPendulum-v5-baseline-k2-s0-x", [64], [1.0])  # no checkpoint
+    baseline = write_run(
+        tmp_path / "runs" / "InvertedPendulum-v5-baseline-k2-s0-x", [64], [1.0]
+    )  # no checkpoint
     assert baseline.is_dir()
     out = tmp_path / "report"
     proc = subprocess.run(

@@ -18,7 +18,9 @@ def stack_values(stack: np.ndarray) -> list[int]:
     return [int(v) for v in stack[:, 0, 0]]
 
 
-def step(buf: RolloutBuffer, env: int, ep: int, t: int, value: int, version: int = 0, status: str = "running"):
+def step(
+    buf: RolloutBuffer, env: int, ep: int, t: int, value: int, version: int = 0, status: str = "running"
+):
     """Frame (env, ep, t) then its action."""
     buf.add_frame(env, ep, t, status, frame(value))
     buf.add_action(env, ep, t, version, -0.5, np.array([float(value)]))
@@ -28,7 +30,9 @@ def test_default_windows_follow_the_rollout_length():
     # T = 4, k = 3, N = 2: late window T + k + 4 = 11 steps; ring (2 * 11 + 11) * 2 + 64 = 130 frames
     buf = RolloutBuffer(num_envs=2, k=3, frame_shape=SHAPE, action_dim=1, steps_per_env=4)
     assert buf.late_window == 11 and buf.capacity == 130
-    given = RolloutBuffer(num_envs=2, k=3, frame_shape=SHAPE, action_dim=1, steps_per_env=4, capacity=50, late_window=6)
+    given = RolloutBuffer(
+        num_envs=2, k=3, frame_shape=SHAPE, action_dim=1, steps_per_env=4, capacity=50, late_window=6
+    )
     assert given.late_window == 6 and given.capacity == 50
 
 
@@ -38,7 +42,9 @@ def test_frames_received_counts_stored_repeated_and_unsynced_frames():
     buf.add_frame(0, 0, 0, "running", frame(1))  # repeated
     buf.add_frame(0, 0, 2, "running", frame(3))  # t=1 lost: unsynced
     buf.add_frame(0, 0, 3, "running", frame(4))  # still unsynced
-    assert buf.counters["frames"] == 1 and buf.counters["repeated_frames"] == 1 and buf.counters["unsynced"] == 2
+    assert (
+        buf.counters["frames"] == 1 and buf.counters["repeated_frames"] == 1 and buf.counters["unsynced"] == 2
+    )
     assert buf.frames_received == 4
 
 
@@ -126,7 +132,9 @@ def test_rollout_arrays_per_step_and_env():
 
 
 def test_an_overwritten_ring_is_an_error_that_names_the_fix():
-    buf = RolloutBuffer(num_envs=1, k=1, frame_shape=SHAPE, action_dim=1, steps_per_env=2, capacity=3, late_window=8)
+    buf = RolloutBuffer(
+        num_envs=1, k=1, frame_shape=SHAPE, action_dim=1, steps_per_env=2, capacity=3, late_window=8
+    )
     for t in range(3):
         step(buf, 0, 0, t, t)
     assert buf.ready
@@ -184,7 +192,11 @@ def test_rollout_dtypes():
     buf.set_values(refs, np.array([[0.25]]))  # any shape with one value per transition
     r = buf.pop_rollout()
     assert r.obs.dtype == np.uint8 and r.next_obs.dtype == np.uint8
-    assert r.actions.dtype == np.float32 and r.log_probs.dtype == np.float32 and r.env_rewards.dtype == np.float32
+    assert (
+        r.actions.dtype == np.float32
+        and r.log_probs.dtype == np.float32
+        and r.env_rewards.dtype == np.float32
+    )
     assert r.terminated.dtype == np.bool_ and r.truncated.dtype == np.bool_ and r.values.dtype == np.float32
     assert r.values.tolist() == [[0.25]]
 
@@ -201,7 +213,9 @@ def test_set_values_takes_a_row_of_values():
 
 def test_a_ring_filled_exactly_still_gives_its_rollout():
     # ring of 3 frames, frames 0, 1, 2: the oldest stack (frame 0) is still in the ring
-    buf = RolloutBuffer(num_envs=1, k=1, frame_shape=SHAPE, action_dim=1, steps_per_env=2, capacity=3, late_window=8)
+    buf = RolloutBuffer(
+        num_envs=1, k=1, frame_shape=SHAPE, action_dim=1, steps_per_env=2, capacity=3, late_window=8
+    )
     step(buf, 0, 0, 0, 0)
     step(buf, 0, 0, 1, 1)
     buf.add_frame(0, 0, 2, "running", frame(2))

@@ -72,7 +72,9 @@ def test_missing_egl_library_as_root_names_the_apt_get_command():
 
 
 def test_missing_egl_library_as_a_user_stops_with_the_sudo_command(shared_dir):
-    shutil.copy(BOOTSTRAP, shared_dir / "bootstrap.py")  # the full set-up, not --check: it stops at the libraries
+    shutil.copy(
+        BOOTSTRAP, shared_dir / "bootstrap.py"
+    )  # the full set-up, not --check: it stops at the libraries
     (shared_dir / "requirements.txt").write_text("pyyaml\n")
     cmd = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", SYSTEM_PYTHON, "bootstrap.py"]
     res = subprocess.run(without_libegl(*cmd), cwd=shared_dir, capture_output=True, text=True, timeout=120)
@@ -84,7 +86,9 @@ def test_missing_egl_library_as_a_user_stops_with_the_sudo_command(shared_dir):
     )
     assert not (shared_dir / ".venv").exists()
     # and with the library there, the same check passes
-    res = subprocess.run([SYSTEM_PYTHON, str(BOOTSTRAP), "--check"], capture_output=True, text=True, timeout=120)
+    res = subprocess.run(
+        [SYSTEM_PYTHON, str(BOOTSTRAP), "--check"], capture_output=True, text=True, timeout=120
+    )
     assert res.returncode == 0, res.stderr
     assert "libEGL.so.1, libGL.so.1, libEGL_mesa.so.0, swrast_dri.so load" in res.stdout
 
@@ -100,14 +104,20 @@ def test_library_fix_installs_only_as_root_with_apt_get():
 def test_python_311_missing_gives_the_install_command(tmp_path):
     other = other_python()
     env = {"PATH": str(Path(other).parent)}  # no python3.11 anywhere on PATH
-    res = subprocess.run([other, str(BOOTSTRAP), "--check"], env=env, capture_output=True, text=True, timeout=120)
+    res = subprocess.run(
+        [other, str(BOOTSTRAP), "--check"], env=env, capture_output=True, text=True, timeout=120
+    )
     assert res.returncode == 2, res.stdout + res.stderr
     msg = res.stderr.strip()
     assert msg.startswith("set-up: error: Python 3.11 is required") and f"{other} is 3." in msg
     assert "apt-get install -y python3.11 python3.11-venv" in msg and "PYTHON=/path/to/python3.11" in msg
     # PYTHON pointing at another version is refused by name
     res = subprocess.run(
-        [other, str(BOOTSTRAP), "--check"], env={**env, "PYTHON": other}, capture_output=True, text=True, timeout=120
+        [other, str(BOOTSTRAP), "--check"],
+        env={**env, "PYTHON": other},
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert res.returncode == 2 and f"PYTHON={other} is Python 3." in res.stderr, res.stderr
 

@@ -175,7 +175,9 @@ def test_reacher_marker_size_changes_no_physics():
 
 def test_marker_that_collides_is_refused():
     model = load_model("Reacher-v5")
-    with pytest.raises(ConfigError, match=r"invalid marker geom 'link0': expected the name of a geom with contype"):
+    with pytest.raises(
+        ConfigError, match=r"invalid marker geom 'link0': expected the name of a geom with contype"
+    ):
         prepare_model(model, 84, RenderSettings(), None, (("link0", 0.05),))
 
 

@@ -20,7 +20,9 @@ from rm_sim.pixel_env import EpisodeOverError, Occlusion, PixelEnv
 from rm_sim.specs import ENV_IDS
 
 SAFETY_S = 60.0  # only a guard against a hung simulator on a loaded CI machine; nothing here measures time
-NORMALIZE_HINT = "we recommend using a symmetric and normalized space"  # InvertedPendulum's [-3, 3], gymnasium's own
+NORMALIZE_HINT = (
+    "we recommend using a symmetric and normalized space"  # InvertedPendulum's [-3, 3], gymnasium's own
+)
 
 
 def checked(env: gymnasium.Env) -> None:
@@ -83,7 +85,9 @@ def run_faces(faces, steps: int, seed: int, action_seed: int = 0, reset_at: int 
         assert obs.shape == space.shape[:0] + faces[0].observation_space.shape and obs.dtype == np.uint8
         for other in outs[1:]:
             assert np.array_equal(obs, other[0]), f"step {step}: observations differ"
-            assert (reward, terminated, truncated) == other[1:4], f"step {step}: {outs[0][1:4]} vs {other[1:4]}"
+            assert (reward, terminated, truncated) == other[1:4], (
+                f"step {step}: {outs[0][1:4]} vs {other[1:4]}"
+            )
         if terminated or truncated or step == reset_at:
             ended += terminated or truncated
             firsts = [f.reset()[0] for f in faces]
@@ -99,7 +103,9 @@ class StackedPixelEnv:
         self.env = PixelEnv(env_id, colors=colors, occlusion=occlusion)
         self.stack = FrameStack(1, k, self.env.frame_shape)
         spec = self.env.spec
-        self.action_space = gymnasium.spaces.Box(spec.action_low.astype(np.float32), spec.action_high.astype(np.float32))
+        self.action_space = gymnasium.spaces.Box(
+            spec.action_low.astype(np.float32), spec.action_high.astype(np.float32)
+        )
         self.observation_space = gymnasium.spaces.Box(0, 255, self.stack.stack_shape, np.uint8)
 
     def reset(self, seed=None):
@@ -142,9 +148,13 @@ def test_bad_options_fail_with_the_valid_choices():
         gymnasium.make(pixels, frames=4)
     with pytest.raises(ConfigError, match=r"invalid occlusion period 0: expected an integer >= 1"):
         gymnasium.make(pixels, occlusion={"period": 0, "duration": 1, "size": 8})
-    with pytest.raises(ConfigError, match=r"invalid occlusion keys \['width'\]: expected some of period, duration"):
+    with pytest.raises(
+        ConfigError, match=r"invalid occlusion keys \['width'\]: expected some of period, duration"
+    ):
         gymnasium.make(pixels, occlusion={"period": 2, "duration": 1, "width": 8})
-    with pytest.raises(ConfigError, match=r"unknown environment 'Ant-v5': expected one of Hopper-v5, Walker2d-v5"):
+    with pytest.raises(
+        ConfigError, match=r"unknown environment 'Ant-v5': expected one of Hopper-v5, Walker2d-v5"
+    ):
         gymnasium.make(ROS_ID, env="Ant-v5")
     with pytest.raises(ConfigError, match=r"invalid env_index -1: expected a value in \[0, inf\]"):
         RosPixelEnv(env_index=-1)
@@ -154,7 +164,9 @@ def test_ros_pixel_env_without_a_simulator_times_out_with_the_fix(ros_env):
     env = RosPixelEnv(env="Reacher-v5", timeout_s=1.0)
     with pytest.raises(EpisodeOverError, match="call reset"):
         env.step(np.zeros(2))
-    with pytest.raises(SimulatorTimeoutError, match=r"no simulator publishes /rm/w0/frame.*python -m rm_sim --env Reacher-v5"):
+    with pytest.raises(
+        SimulatorTimeoutError, match=r"no simulator publishes /rm/w0/frame.*python -m rm_sim --env Reacher-v5"
+    ):
         env.reset()
     env.close()
     env.close()  # idempotent
@@ -166,7 +178,9 @@ def test_ros_face_equals_the_gym_face_and_pixelenv_and_fails_clearly_once_the_si
     ends as the registered env reset with seed 11 and as PixelEnv + FrameStack, over several episodes (the
     simulator's own resets after terminal frames) and a reset request in mid-episode."""
     env_id = "InvertedPendulum-v5"
-    sim = spawn(["-m", "rm_sim", "--env", env_id, "--num-envs", "2", "--seed", "10", "--action-timeout-s", "1"])
+    sim = spawn(
+        ["-m", "rm_sim", "--env", env_id, "--num-envs", "2", "--seed", "10", "--action-timeout-s", "1"]
+    )
     ros = RosPixelEnv(env_index=1, env=env_id, k=4, timeout_s=SAFETY_S)
     try:
         face = gymnasium.make(gym_id(env_id), k=4)
@@ -185,7 +199,9 @@ def test_ros_face_equals_the_gym_face_and_pixelenv_and_fails_clearly_once_the_si
     with pytest.raises(SimulatorTimeoutError) as err:
         ros.step(np.zeros(1))
     text = str(err.value)
-    assert "no frame and reward env=1" in text and "within 3.0 s: no simulator publishes /rm/w0/frame" in text, text
+    assert (
+        "no frame and reward env=1" in text and "within 3.0 s: no simulator publishes /rm/w0/frame" in text
+    ), text
     assert "python -m rm_sim --env InvertedPendulum-v5 --worker 0 --num-envs 2" in text, text
     ros.close()
 

@@ -16,7 +16,13 @@ CASES = [
     ((3, 4), (3, 5), True, (3, 4), DUPLICATE),  # the action just applied, sent again
     ((3, 9), (4, 0), True, (3, 9), DUPLICATE),  # the last action of an episode, sent again after the reset
     ((3, 3), (3, 5), True, (3, 4), OLDER),  # an earlier step of this episode
-    ((0, 0), (1, 0), True, (0, 7), OLDER),  # ep=0 t=0 after a reset to ep=1: matching on t alone would take it
+    (
+        (0, 0),
+        (1, 0),
+        True,
+        (0, 7),
+        OLDER,
+    ),  # ep=0 t=0 after a reset to ep=1: matching on t alone would take it
     ((0, 9), (1, 2), True, (1, 1), OLDER),  # a later t of an earlier episode is still older
     ((3, 6), (3, 5), True, (3, 4), FUTURE),  # a step that does not exist yet
     ((4, 0), (3, 5), True, (3, 4), FUTURE),  # the next episode's first frame before this one ended
@@ -31,4 +37,3 @@ def test_match_action_verdicts(key, current, accepting, last_applied, verdict):
         return None if k is None else (k[0] + 0, k[1] + 0)
 
     assert match_action(fresh(key), fresh(current), accepting, fresh(last_applied)) == verdict
-

@@ -348,7 +348,9 @@ def test_bad_configuration_exits_with_the_valid_choices(ros_env):
 def test_node_stops_cleanly_on_sigint_and_sigterm(spawn, executor, sig):
     """Ctrl-C / SIGTERM end the node through its clean shutdown path with either executor, also while its
     watchdog timer fires every 50 ms (the EventsExecutor swallows exceptions raised inside callbacks)."""
-    proc = start_sim(spawn, "--env", "InvertedPendulum-v5", "--executor", executor, "--action-timeout-s", "0.05")
+    proc = start_sim(
+        spawn, "--env", "InvertedPendulum-v5", "--executor", executor, "--action-timeout-s", "0.05"
+    )
     deadline = time.monotonic() + SAFETY_S
     lines = []
     while time.monotonic() < deadline:  # wait for the start-up line: the node is spinning

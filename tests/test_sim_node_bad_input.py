@@ -31,7 +31,9 @@ class Peer:
         t = Topics(0)
         self.node = rclpy.create_node("sim_bad_input_peer")
         self.frames: list[str] = []
-        self.node.create_subscription(Image, t.frame, lambda m: self.frames.append(m.header.frame_id), qos.LOCKSTEP)
+        self.node.create_subscription(
+            Image, t.frame, lambda m: self.frames.append(m.header.frame_id), qos.LOCKSTEP
+        )
         self.action_pub = self.node.create_publisher(JointState, t.action, qos.LOCKSTEP)
         self.reset_pub = self.node.create_publisher(Int32, t.reset, qos.MONITOR)
 
@@ -124,7 +126,9 @@ def test_lockstep_ignores_older_duplicate_future_and_other_episode_actions(rig, 
     def check(kind, key, counter, text):
         before, state = sim.counters[counter], run_state(sim, but=counter)
         peer.act(*key)
-        assert_one_rejection(lambda: sim.counters[counter], before, capfd, text, kind, markers=("ignored action",))
+        assert_one_rejection(
+            lambda: sim.counters[counter], before, capfd, text, kind, markers=("ignored action",)
+        )
         assert run_state(sim, but=counter) == state, f"{kind}: the run state changed"
 
     for i, row in enumerate(rows):

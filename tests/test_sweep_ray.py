@@ -36,7 +36,9 @@ def _ray():
 @pytest.fixture
 def ray_head():
     ray = _ray()
-    ray.init(num_cpus=2, num_gpus=0, include_dashboard=False, log_to_driver=False, object_store_memory=80 * 2**20)
+    ray.init(
+        num_cpus=2, num_gpus=0, include_dashboard=False, log_to_driver=False, object_store_memory=80 * 2**20
+    )
     try:
         yield ray.get_runtime_context().gcs_address
     finally:
@@ -97,7 +99,9 @@ def test_ray_sweep_resubmits_the_unfinished_run_after_an_interruption(tmp_path, 
     assert "--resume" in log and "Ray task on" in log
     assert (first / "sweep.log").read_text().count("$ ") == 1  # the complete run was not submitted again
     assert _done(second)
-    iterations = [json.loads(line)["charts/iteration"] for line in (second / "metrics.jsonl").read_text().splitlines()]
+    iterations = [
+        json.loads(line)["charts/iteration"] for line in (second / "metrics.jsonl").read_text().splitlines()
+    ]
     assert iterations == list(range(1, len(iterations) + 1))  # continued where it stopped, not started over
 
 

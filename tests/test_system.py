@@ -133,8 +133,10 @@ def test_invalid_configuration_fails_before_any_process(tmp_path, ros_env):
             ["--env", "Pong-v5"],
             "invalid env 'Pong-v5': expected one of Hopper-v5, Walker2d-v5, InvertedPendulum-v5, Reacher-v5",
         ),
-        (["--config", str(bad_yaml)], f"unknown key(s) policy.no_such_key in {bad_yaml}: expected keys of "
-         "PolicyNodeConfig"),
+        (
+            ["--config", str(bad_yaml)],
+            f"unknown key(s) policy.no_such_key in {bad_yaml}: expected keys of PolicyNodeConfig",
+        ),
         (["--resume", str(tmp_path / "nothing")], "run_config.yaml does not exist"),
     ]
     for args, message in cases:
@@ -270,7 +272,9 @@ def test_run_recovers_from_kill9_then_resumes_at_the_same_step(tmp_path, ros_env
     assert res.returncode == 0, res.stdout + res.stderr
     assert "resuming with steps 256 -> 320, device 'cuda' -> 'cpu'" in res.stdout
     assert "run_system: done: the budget of 320 steps is spent." in res.stdout
-    assert yaml.safe_load((run_dir / "run_config.yaml").read_text())["device"] == "cpu"  # kept for the next resume
+    assert (
+        yaml.safe_load((run_dir / "run_config.yaml").read_text())["device"] == "cpu"
+    )  # kept for the next resume
     got = rows(run_dir)
     assert [r["charts/iteration"] for r in got] == list(range(1, 11))
     assert got[8]["charts/global_step"] == 288 and got[-1]["charts/global_step"] == 320
@@ -287,7 +291,9 @@ def test_run_recovers_from_kill9_then_resumes_at_the_same_step(tmp_path, ros_env
     assert "restarting" not in res.stdout + res.stderr and "run_system: done" not in res.stdout
     assert "run_system: failed at start: learner[w0] refused its configuration" in res.stdout
     last = res.stderr.strip().splitlines()[-1]
-    assert last.startswith("run_system: learner[w0]: error: checkpoint ") and "iter_9999999.safetensors" in last
+    assert (
+        last.startswith("run_system: learner[w0]: error: checkpoint ") and "iter_9999999.safetensors" in last
+    )
     assert "is corrupt or truncated" in last
     learner_log = (run_dir / "logs" / "learner_w0.log").read_text()
     assert learner_log.count("===== run_system: start #") == starts + 1
@@ -323,7 +329,9 @@ def test_endings_config_error_then_restart_in_place_crash_loop_and_ctrl_c(tmp_pa
     assert "run_system: failed at start: learner[w0] refused its configuration" in res.stdout
     assert f"start again: python run_system.py --resume {run_dir} --FLAG VALUE" in res.stdout
     last = res.stderr.strip().splitlines()[-1]
-    assert last.startswith("run_system: learner[w0]: error: ") and "none left after frame_offset=1000" in last, out
+    assert (
+        last.startswith("run_system: learner[w0]: error: ") and "none left after frame_offset=1000" in last
+    ), out
     assert (run_dir / "logs" / "learner_w0.log").read_text().count("===== run_system: start #") == 1
     assert not children_alive(json.loads((run_dir / "pids.json").read_text()))
 

@@ -66,7 +66,9 @@ def other_value(opt, tmp_path: Path):
     elif tp is int:
         candidates = [default + 1, 2 * default, default - 1, 2, 3]
     elif tp is float:
-        candidates = [0.02, 0.25] if default is None else [0.5 * default if default else 0.5, default + 0.5, 0.25]
+        candidates = (
+            [0.02, 0.25] if default is None else [0.5 * default if default else 0.5, default + 0.5, 0.25]
+        )
     elif tp is str:
         candidates = [*_choices(opt, context), "max", str(tmp_path), "10.0.0.2"]
     else:
@@ -181,11 +183,20 @@ def test_compose_fills_in_every_linked_field(tmp_path):
         (["--ppo.update-epochs", "two"], "invalid ppo.update_epochs 'two': expected a value of type int"),
         (["--ppo.learning-rate", "-1"], "invalid ppo.learning_rate -1.0: expected a value > 0"),
         (["--sim.executor", "fast"], "invalid sim.executor 'fast': expected one of single, multi, events"),
-        (["--variant", "rm-xx"], "invalid variant 'rm-xx': expected one of baseline, rm-l-l, rm-l-nl, rm-nl-nl"),
+        (
+            ["--variant", "rm-xx"],
+            "invalid variant 'rm-xx': expected one of baseline, rm-l-l, rm-l-nl, rm-nl-nl",
+        ),
         (["--k", "0"], "invalid k 0: expected a value in [1, 64]"),
-        (["--sim.num-envs", "4"], "--sim.num-envs is no option: sim.num_envs is set from the run's own options"),
+        (
+            ["--sim.num-envs", "4"],
+            "--sim.num-envs is no option: sim.num_envs is set from the run's own options",
+        ),
         (["--algo.k", "8"], "--algo.k is no option: algo.k is set from the option k (--k)"),
-        (["--policy.device", "cpu"], "--policy.device is no option: policy.device is set from the option device"),
+        (
+            ["--policy.device", "cpu"],
+            "--policy.device is no option: policy.device is set from the option device",
+        ),
     ],
 )
 def test_errors_name_the_option_the_value_and_the_choices(tmp_path, args, message):
@@ -198,10 +209,19 @@ def test_errors_name_the_option_the_value_and_the_choices(tmp_path, args, messag
 def test_config_file_errors_name_the_key(tmp_path):
     path = tmp_path / "c.yaml"
     for data, message in (
-        ({"ppo": {"learning_rat": 1e-3}}, f"unknown key(s) ppo.learning_rat in {path}: expected keys of PPOConfig"),
-        ({"learner": {"k": 8}}, f"learner.k in {path}: no option of section learner: it is set from the option k;"),
+        (
+            {"ppo": {"learning_rat": 1e-3}},
+            f"unknown key(s) ppo.learning_rat in {path}: expected keys of PPOConfig",
+        ),
+        (
+            {"learner": {"k": 8}},
+            f"learner.k in {path}: no option of section learner: it is set from the option k;",
+        ),
         ({"learner": {"reward_mode": "constant"}}, "reward_mode is algo.reward_mode"),
-        ({"algo": 5}, f"invalid algo 5 in {path}: expected a section (a mapping of key: value pairs of LearnerConfig)"),
+        (
+            {"algo": 5},
+            f"invalid algo 5 in {path}: expected a section (a mapping of key: value pairs of LearnerConfig)",
+        ),
         ({"algo": {"nu": -1}}, "invalid algo.nu -1.0: expected a value >= 0"),
     ):
         path.write_text(yaml.safe_dump(data))
@@ -212,7 +232,11 @@ def test_config_file_errors_name_the_key(tmp_path):
 
 def _run_system(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, str(REPO / "run_system.py"), *args], cwd=REPO, capture_output=True, text=True, timeout=300
+        [sys.executable, str(REPO / "run_system.py"), *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
 
 
@@ -239,7 +263,12 @@ def test_old_run_config_files_still_load(tmp_path):
     )
     plan, _ = make_plan(["--config", str(old), "--out", str(tmp_path / "run")])
     learner = plan.workers[0]["learner"]
-    assert (learner.c_max, learner.algo.c_max, learner.algo.d_max, learner.ppo.minibatch_size) == (32, 32, 1, 16)
+    assert (learner.c_max, learner.algo.c_max, learner.algo.d_max, learner.ppo.minibatch_size) == (
+        32,
+        32,
+        1,
+        16,
+    )
     assert plan.workers[0]["policy"].steps_per_version == 32 and plan.workers[0]["sim"].num_envs == 2
 
 
@@ -255,5 +284,9 @@ def test_help_imports_neither_torch_nor_rclpy():
     )
     res = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
-    assert "--ppo.learning-rate" in res.stdout and "--algo.nu" in res.stdout and "--sim.action-timeout-s" in res.stdout
+    assert (
+        "--ppo.learning-rate" in res.stdout
+        and "--algo.nu" in res.stdout
+        and "--sim.action-timeout-s" in res.stdout
+    )
     assert res.stdout.strip().splitlines()[-1] == "heavy: []"

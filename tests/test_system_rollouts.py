@@ -51,7 +51,9 @@ class Relay:
         topics = Topics(0)
         self.hold, self.drop = hold, drop
         self.lock = threading.Lock()
-        self.actions: dict[int, set[tuple[int, int, int]]] = {}  # version -> distinct (env, ep, t) from the policy
+        self.actions: dict[
+            int, set[tuple[int, int, int]]
+        ] = {}  # version -> distinct (env, ep, t) from the policy
         self.held_key: tuple[int, int, int] | None = None
         self.held: list = []
         self.frames_since_hold = 0
@@ -110,7 +112,9 @@ def rows(run_dir: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-def test_late_and_lost_actions_cost_no_stale_transition_and_no_second_rollout(tmp_path, ros_env, spawn, demos):
+def test_late_and_lost_actions_cost_no_stale_transition_and_no_second_rollout(
+    tmp_path, ros_env, spawn, demos
+):
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
 
@@ -171,5 +175,7 @@ def test_late_and_lost_actions_cost_no_stale_transition_and_no_second_rollout(tm
     # what is missing, which the exact count checks.)
     assert relay.count(0) == C_MAX, out
     # the dropped one was granted again, alone: c_max + 1 actions of version 1
-    assert second["charts/quota_grants"] - first["charts/quota_grants"] == 1 and relay.count(1) == C_MAX + 1, out
+    assert (
+        second["charts/quota_grants"] - first["charts/quota_grants"] == 1 and relay.count(1) == C_MAX + 1
+    ), out
     assert "granting the policy the 1 missing step(s) of v=1 (per env [0, 1])" in out

@@ -1,4 +1,5 @@
 """ament_python / pip package rm_discriminator."""
+
 from setuptools import find_packages, setup
 
 package_name = "rm_discriminator"
@@ -20,8 +21,6 @@ setup(
     description="Discriminator/learner node: builds rollouts, computes surrogate rewards -log(1-D) and trains with PPO (Relational Mimic, Algorithm 1).",
     license="MIT",
     entry_points={
-        "console_scripts": [
-            "rm_discriminator = rm_discriminator.node.learner_node:main"
-        ],
+        "console_scripts": ["rm_discriminator = rm_discriminator.node.learner_node:main"],
     },
 )

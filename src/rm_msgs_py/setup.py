@@ -1,4 +1,5 @@
 """ament_python / pip package rm_msgs_py."""
+
 from setuptools import find_packages, setup
 
 package_name = "rm_msgs_py"
@@ -20,8 +21,6 @@ setup(
     description="The wire contract of Relational Mimic: topic names, QoS profiles and numpy<->ROS message conversions over standard ROS 2 types.",
     license="MIT",
     entry_points={
-        "console_scripts": [
-
-        ],
+        "console_scripts": [],
     },
 )

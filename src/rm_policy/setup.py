@@ -1,4 +1,5 @@
 """ament_python / pip package rm_policy."""
+
 from setuptools import find_packages, setup
 
 package_name = "rm_policy"

@@ -1,4 +1,5 @@
 """ament_python / pip package rm_sim."""
+
 from setuptools import find_packages, setup
 
 package_name = "rm_sim"
@@ -20,8 +21,6 @@ setup(
     description="MuJoCo simulator node: steps Hopper/Walker2d/InvertedPendulum/Reacher on action topics and publishes rendered 84x84 frames.",
     license="MIT",
     entry_points={
-        "console_scripts": [
-            "rm_sim = rm_sim.node:main"
-        ],
+        "console_scripts": ["rm_sim = rm_sim.node:main"],
     },
 )

@@ -91,9 +91,7 @@ def section(cls: type, *, linked: Iterable[str] = (), note: str = "") -> Any:
     missing = sorted(set(linked) - names)
     if missing:
         raise TypeError(f"section({cls.__name__}): linked field(s) {', '.join(missing)} do not exist")
-    return dataclasses.field(
-        default_factory=cls, metadata={"section": cls, "linked": linked, "note": note}
-    )
+    return dataclasses.field(default_factory=cls, metadata={"section": cls, "linked": linked, "note": note})
 
 
 def _section_cls(f: dataclasses.Field) -> type | None:
@@ -170,7 +168,9 @@ def _flag_of(name: str) -> str:
     return "--" + ".".join(p.replace("_", "-") for p in name.split("."))
 
 
-def _linked_note(parent: type, path: tuple[str, ...], f: dataclasses.Field, name: str, flag: bool = False) -> str:
+def _linked_note(
+    parent: type, path: tuple[str, ...], f: dataclasses.Field, name: str, flag: bool = False
+) -> str:
     """Where linked field ``name`` of section ``f`` comes from: the parent's field of that name if there is one
     (that option; ``flag``: with its flag), else the section's note."""
     own = {g.name for g in _fields(parent) if _section_cls(g) is None}
@@ -316,7 +316,9 @@ def to_dict(obj: Any, *, linked: bool = True) -> dict[str, Any]:
     return out
 
 
-def from_dict(cls: type[T], values: Mapping[str, Any], *, source: str = "configuration", _where: str = "") -> T:
+def from_dict(
+    cls: type[T], values: Mapping[str, Any], *, source: str = "configuration", _where: str = ""
+) -> T:
     """Build ``cls`` from a (nested) mapping; unknown keys fail with the list of valid keys."""
     fields = {f.name: f for f in _fields(cls)}
     unknown = sorted(set(values) - set(fields))
@@ -326,7 +328,9 @@ def from_dict(cls: type[T], values: Mapping[str, Any], *, source: str = "configu
             f"{cls.__name__}: {', '.join(fields)}"
         )
     kwargs = {
-        name: _coerce(cls, name, value, _where) for name, value in values.items() if _section_cls(fields[name]) is None
+        name: _coerce(cls, name, value, _where)
+        for name, value in values.items()
+        if _section_cls(fields[name]) is None
     }
     scalars = {f.name: kwargs.get(f.name, _default(f)) for f in fields.values() if _section_cls(f) is None}
     deferred: list[ConfigError] = []
@@ -350,7 +354,11 @@ def from_dict(cls: type[T], values: Mapping[str, Any], *, source: str = "configu
             )
         # a linked field takes the value of the enclosing config's field of the same name, if there is one, so
         # that the section is checked with it (the enclosing config composes the rest: see section())
-        seeded = {k: scalars[k] for k in f.metadata.get("linked", ()) if k in scalars and scalars[k] is not dataclasses.MISSING}
+        seeded = {
+            k: scalars[k]
+            for k in f.metadata.get("linked", ())
+            if k in scalars and scalars[k] is not dataclasses.MISSING
+        }
         try:
             kwargs[name] = from_dict(sub, {**seeded, **value}, source=source, _where=f"{_where}{name}.")
         except ConfigError as exc:
@@ -384,7 +392,9 @@ def read_yaml(path: str | Path, section: str | None = None) -> dict[str, Any]:
     except yaml.YAMLError as exc:
         raise ConfigError(f"config file {path} is not valid YAML: {exc}") from None
     if not isinstance(data, dict):
-        raise ConfigError(f"config file {path}: expected a mapping of key: value pairs, got {type(data).__name__}")
+        raise ConfigError(
+            f"config file {path}: expected a mapping of key: value pairs, got {type(data).__name__}"
+        )
     if section is not None:
         data = data.get(section, {}) or {}
         if not isinstance(data, dict):
@@ -428,7 +438,9 @@ def deep_update(base: Mapping[str, Any], top: Mapping[str, Any]) -> dict[str, An
 # ----------------------------------------------------------------------------------------------------------
 # argparse
 # ----------------------------------------------------------------------------------------------------------
-def add_arguments(parser: argparse.ArgumentParser, cls: type, *, prefix: str = "", defaults: Any = None) -> None:
+def add_arguments(
+    parser: argparse.ArgumentParser, cls: type, *, prefix: str = "", defaults: Any = None
+) -> None:
     """Add one flag per option of ``cls`` to ``parser`` (``--field-name``; ``--section.field-name`` for the
     fields of a section), help = the field's docstring; one argument group per section.
 
@@ -481,7 +493,9 @@ def given_values(cls: type, ns: argparse.Namespace, *, prefix: str = "") -> dict
     for name, note in linked_options(cls):
         if getattr(ns, _LINKED + prefix + name, None) is not None:
             flag = "--" + prefix.replace("_", "-") + _flag_of(name)[2:]
-            raise ConfigError(f"{flag} is no option: {name} is set from {note or 'the enclosing configuration'}")
+            raise ConfigError(
+                f"{flag} is no option: {name} is set from {note or 'the enclosing configuration'}"
+            )
     values: dict[str, Any] = {}
     for opt in options(cls):
         v = getattr(ns, prefix + opt.name, None)
@@ -514,7 +528,11 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def parse_args(
-    cls: type[T], argv: Sequence[str] | None = None, *, description: str | None = None, prog: str | None = None
+    cls: type[T],
+    argv: Sequence[str] | None = None,
+    *,
+    description: str | None = None,
+    prog: str | None = None,
 ) -> T:
     """Parse a command line into ``cls``. ``--config FILE.yaml`` supplies values; flags override the file;
     ``--show-config`` prints the result as YAML and exits."""
@@ -556,12 +574,18 @@ def from_ros_parameters(
     for opt in options(cls):
         default = (overrides or {}).get(opt.name, _default(opt.field))
         if default is dataclasses.MISSING:
-            raise ConfigError(f"{cls.__name__}.{opt.name} has no default; pass it as the ROS parameter {prefix}{opt.name}")
+            raise ConfigError(
+                f"{cls.__name__}.{opt.name} has no default; pass it as the ROS parameter {prefix}{opt.name}"
+            )
         ros_default = _to_ros_value(default)
         descriptor = ParameterDescriptor(description=opt.help, dynamic_typing=True)
         param = node.declare_parameter(prefix + opt.name, ros_default, descriptor)
         _merge(values, opt.path, _from_ros_value(param.value))
-    where = f"ROS parameters {prefix}* of node {node.get_name()}" if prefix else f"ROS parameters of node {node.get_name()}"
+    where = (
+        f"ROS parameters {prefix}* of node {node.get_name()}"
+        if prefix
+        else f"ROS parameters of node {node.get_name()}"
+    )
     try:
         return from_dict(cls, values, source=where)
     except ConfigError as exc:

@@ -84,7 +84,17 @@ class Topics:
 
     def all(self) -> dict[str, str]:
         """Stream name -> topic name, for printing and for the README table test."""
-        names = ("frame", "action", "state", "episode", "reset", "policy_weights", "grant", "metrics", "clock")
+        names = (
+            "frame",
+            "action",
+            "state",
+            "episode",
+            "reset",
+            "policy_weights",
+            "grant",
+            "metrics",
+            "clock",
+        )
         return {**{n: getattr(self, n) for n in names}, "attention": self.attention("<net>", "<block>")}
 
 

@@ -78,7 +78,9 @@ def maps_from_inputs(
 
 
 @torch.no_grad()
-def attention_maps(module: nn.Module, x: torch.Tensor, index: int = 0) -> dict[str, tuple[np.ndarray, tuple[int, int]]]:
+def attention_maps(
+    module: nn.Module, x: torch.Tensor, index: int = 0
+) -> dict[str, tuple[np.ndarray, tuple[int, int]]]:
     """One forward of ``module`` on ``x (B, C*k, 84, 84)`` with the blocks' inputs captured; the maps of sample
     ``index`` (an extra pass: for a network whose forward is not otherwise running)."""
     blocks = relational_blocks(module)
@@ -102,7 +104,9 @@ def overlays(
     scale: int,
 ) -> dict[str, np.ndarray]:
     """``{block: (84*scale, 2*84*scale, 3) uint8}``: :func:`rm_policy.overlay.attention_panels` of every map."""
-    return {name: attention_panels(stack, colors, attn, grid, query, scale) for name, (attn, grid) in maps.items()}
+    return {
+        name: attention_panels(stack, colors, attn, grid, query, scale) for name, (attn, grid) in maps.items()
+    }
 
 
 class AttentionPublisher:
@@ -122,7 +126,6 @@ class AttentionPublisher:
     def __init__(self, node, worker: int, net: str, module: nn.Module, hz: float, query: Query, colors: int,
                  scale: int) -> None:  # fmt: skip
         from sensor_msgs.msg import Image
-
 
         self.net, self.query, self.colors, self.scale = net, query, colors, scale
         self.period_s = 1.0 / float(hz)

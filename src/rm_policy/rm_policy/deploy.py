@@ -65,7 +65,6 @@ class DeployNode(Node):
     def __init__(self, config: DeployConfig | None = None, **node_kwargs) -> None:
         super().__init__("rm_deploy", **node_kwargs)
 
-
         self.config = cfg = config if config is not None else from_ros_parameters(self, DeployConfig)
         set_random_seed(cfg.seed)
         if cfg.torch_threads:
@@ -156,7 +155,9 @@ class DeployNode(Node):
         actions, logps = self.agent.act(self.stacks.stacks([0]), deterministic=cfg.deterministic)
         action = limit_action(actions[0], self._previous, self.low, self.high, cfg.max_delta)
         self._previous = action
-        tag = ActionTag(env=0, ep=self._episode, t=self._t, version=self.agent.version, log_prob=float(logps[0]))
+        tag = ActionTag(
+            env=0, ep=self._episode, t=self._t, version=self.agent.version, log_prob=float(logps[0])
+        )
         self._action_pub.publish(action_to_msg(action, tag, stamp, self.action_names))
         self.counters["actions"] += 1
 

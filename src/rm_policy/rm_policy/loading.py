@@ -25,7 +25,9 @@ def _listed(items: list[str]) -> str:
     return head + (f" and {len(items) - MAX_LISTED} more" if len(items) > MAX_LISTED else "")
 
 
-def check_state_dict(module: torch.nn.Module, state_dict: Mapping[str, object], *, finite: bool = True) -> None:
+def check_state_dict(
+    module: torch.nn.Module, state_dict: Mapping[str, object], *, finite: bool = True
+) -> None:
     """Raise :class:`StateDictMismatch` unless ``state_dict`` has exactly ``module``'s keys, each a tensor of
     the same shape and dtype (and, with ``finite``, no NaN or inf in a floating-point tensor)."""
     expected = module.state_dict()
@@ -61,7 +63,9 @@ def check_state_dict(module: torch.nn.Module, state_dict: Mapping[str, object], 
         raise StateDictMismatch("; ".join(problems))
 
 
-def load_state_dict_checked(module: torch.nn.Module, state_dict: Mapping[str, object], *, finite: bool = True) -> None:
+def load_state_dict_checked(
+    module: torch.nn.Module, state_dict: Mapping[str, object], *, finite: bool = True
+) -> None:
     """Check ``state_dict`` against ``module`` (:func:`check_state_dict`), then copy it in; on a mismatch
     :class:`StateDictMismatch` is raised and ``module`` is unchanged."""
     check_state_dict(module, state_dict, finite=finite)

@@ -283,7 +283,9 @@ class ChannelSpacePool(nn.Module):
             # (B, H', W', C) in memory: pool each pixel's channel vector, no layout copy
             y = F.max_pool1d(x.permute(0, 2, 3, 1).reshape(b * h * w, 1, c), kc, sc, pc)  # (B H' W', 1, C')
             return y.view(b, h, w, -1).permute(0, 3, 1, 2)  # (B, C', H', W') channels_last
-        y = F.max_pool2d(x.reshape(b, 1, c, h * w), (kc, 1), (sc, 1), (pc, 0))  # (B, 1, C', H'W') channel pool
+        y = F.max_pool2d(
+            x.reshape(b, 1, c, h * w), (kc, 1), (sc, 1), (pc, 0)
+        )  # (B, 1, C', H'W') channel pool
         return y.view(b, -1, h, w)  # (B, C', H', W')
 
 
@@ -351,7 +353,9 @@ class RelationalBlock(nn.Module):
         else:
             chunk = b if u.device.type != "cpu" else max(1, ATTENTION_CHUNK_BYTES // (4 * n * n))
             parts = [
-                torch.bmm(_attention_map(q[i : i + chunk], k[i : i + chunk]), v[i : i + chunk])  # (b', N, C/2)
+                torch.bmm(
+                    _attention_map(q[i : i + chunk], k[i : i + chunk]), v[i : i + chunk]
+                )  # (b', N, C/2)
                 for i in range(0, b, chunk)
             ]
             # mixed[:, i] = sum_j attn[i, j] v_j; attn @ v keeps every (b', N, N) map in its own layout forward

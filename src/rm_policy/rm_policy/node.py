@@ -69,7 +69,6 @@ class PolicyNode(Node):
     def __init__(self, config: PolicyNodeConfig | None = None, **node_kwargs) -> None:
         super().__init__("rm_policy", **node_kwargs)
 
-
         self.config = cfg = config if config is not None else from_ros_parameters(self, PolicyNodeConfig)
         set_random_seed(cfg.seed)
         if cfg.torch_threads:
@@ -114,7 +113,6 @@ class PolicyNode(Node):
         self.create_subscription(UInt32MultiArray, self.topics.grant, self._on_grant, qos.BY_STREAM["grant"])
         self._attention = None
         if cfg.attention_hz > 0:
-
             self._attention = AttentionPublisher(
                 self, cfg.worker, "policy", self.agent.actor, cfg.attention_hz,
                 parse_query(cfg.attention_query, cfg.size), cfg.colors, cfg.attention_scale,
@@ -172,7 +170,12 @@ class PolicyNode(Node):
         wait_s = self.config.batch_wait_ms / 1000.0
         while True:
             with self._lock:
-                while not self._stop and not self._queue and self._new_weights is None and self._new_grant is None:
+                while (
+                    not self._stop
+                    and not self._queue
+                    and self._new_weights is None
+                    and self._new_grant is None
+                ):
                     self._lock.wait(0.5)
                 if self._stop:
                     return
@@ -285,7 +288,7 @@ class PolicyNode(Node):
             return
         stacks = self.stacks.stacks(envs)  # (B, C*k, H, W)
         tap = self._attention if self._attention is not None and self._attention.due() else None
-        with (tap.capture() if tap is not None else contextlib.nullcontext()) as block_inputs:
+        with tap.capture() if tap is not None else contextlib.nullcontext() as block_inputs:
             actions, logps = self.agent.act(stacks, deterministic=cfg.deterministic)
         version = self.agent.version
         for i, e in enumerate(envs):

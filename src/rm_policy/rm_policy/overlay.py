@@ -26,7 +26,9 @@ ALPHA = 0.5
 """Weight of the heatmap in the blend ``(1 - ALPHA) * frame + ALPHA * heat``."""
 MARKER_RGB = (255, 255, 255)
 """Colour of the outline drawn around the query's cell."""
-QUERY_HELP = "centre, max (the position that receives the most attention) or x,y (frame pixels, 0 <= x, y < 84)"
+QUERY_HELP = (
+    "centre, max (the position that receives the most attention) or x,y (frame pixels, 0 <= x, y < 84)"
+)
 
 
 @dataclass(frozen=True)
@@ -131,7 +133,9 @@ def attention_panels(
     attn = np.asarray(attn, dtype=np.float64)
     n = grid[0] * grid[1]
     if attn.shape != (n, n):
-        raise ValueError(f"attention map of shape {attn.shape}: expected ({n}, {n}) for a {grid[0]}x{grid[1]} grid")
+        raise ValueError(
+            f"attention map of shape {attn.shape}: expected ({n}, {n}) for a {grid[0]}x{grid[1]} grid"
+        )
     q = query_index(query, grid, attn, size[0])
     left = blend(frame, heatmap_rgb(attn[q], grid, size))
     x0, y0, x1, y1 = cell_box(q, grid, size)
@@ -147,6 +151,7 @@ def side_by_side(images: Sequence[np.ndarray]) -> np.ndarray:
     """RGB images of one height next to each other (shorter ones padded with black at the bottom)."""
     height = max(im.shape[0] for im in images)
     padded = [
-        np.pad(im, ((0, height - im.shape[0]), (0, 0), (0, 0))) if im.shape[0] < height else im for im in images
+        np.pad(im, ((0, height - im.shape[0]), (0, 0), (0, 0))) if im.shape[0] < height else im
+        for im in images
     ]
     return np.ascontiguousarray(np.concatenate(padded, axis=1))

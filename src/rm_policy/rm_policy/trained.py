@@ -117,7 +117,6 @@ def load_policy(path: str | Path, device: str = "cpu", env_id: str = "") -> Load
     return LoadedPolicy(actor, str(env), cfg.k, cfg.colors, cfg.policy_arch, ckpt, int(steps), run_dir)
 
 
-
 def _run_env(run_dir: Path | None) -> str:
     if run_dir is None or not (run_dir / RUN_CONFIG).is_file():
         return ""

@@ -169,7 +169,9 @@ class SimNode(Node):
         self.config = cfg = from_ros_parameters(self, SimConfig, overrides=overrides)
         self.topics = Topics(cfg.worker)
         self.counters: dict[str, int] = dict.fromkeys(COUNTERS, 0)
-        self._lock = threading.Lock()  # slot bookkeeping and counters, shared by the executor and stepping threads
+        self._lock = (
+            threading.Lock()
+        )  # slot bookkeeping and counters, shared by the executor and stepping threads
         self._stepper = _Stepper(cfg.step_thread, lambda text: self.get_logger().error(text))
         envs = self._stepper.call(self._make_envs)
         first = envs[0]

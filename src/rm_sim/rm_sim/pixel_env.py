@@ -36,7 +36,9 @@ class EpisodeOverError(RuntimeError):
     """``step`` after the episode ended (terminated or truncated) or before the first ``reset``."""
 
 
-def check_action(spec: EnvSpec, action, low: np.ndarray | None = None, high: np.ndarray | None = None) -> np.ndarray:
+def check_action(
+    spec: EnvSpec, action, low: np.ndarray | None = None, high: np.ndarray | None = None
+) -> np.ndarray:
     """``action`` for ``spec``'s task as a float64 array of the right size, clipped to the action space (``low``,
     ``high``: the bounds as arrays, default ``spec``'s); ActionError if it is not numeric, has the wrong size or
     holds NaN/inf. No step is taken here: the simulator node and the gymnasium face check before they act."""

@@ -285,7 +285,9 @@ if __name__ == "__main__":
     import sys
 
     try:
-        print(f"rendering works here with backend {check_backend(sys.argv[1] if len(sys.argv) > 1 else None)!r}")
+        print(
+            f"rendering works here with backend {check_backend(sys.argv[1] if len(sys.argv) > 1 else None)!r}"
+        )
     except ConfigError as exc:
         print(f"configuration error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None

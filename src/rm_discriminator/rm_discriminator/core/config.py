@@ -175,4 +175,6 @@ class PPOConfig:
         for name in ("ent_coef", "vf_coef", "num_minibatch_updates"):
             check_range(name, getattr(self, name), 0)
         if self.target_kl is not None and not self.target_kl > 0:
-            raise ConfigError(f"invalid target_kl {self.target_kl!r}: expected None (no early stop) or a value > 0")
+            raise ConfigError(
+                f"invalid target_kl {self.target_kl!r}: expected None (no early stop) or a value > 0"
+            )

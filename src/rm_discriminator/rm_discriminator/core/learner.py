@@ -58,6 +58,7 @@ __all__ = [
     "collect_rollout",
 ]
 
+
 class ExpertSampler(Protocol):
     """Anything that samples expert stacked states (``rm_sim.demos.DemoDataset``, :class:`StackSampler`)."""
 
@@ -196,7 +197,9 @@ class Learner:
         cin = config.in_channels
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(config.seed)
-            self.actor = build_actor(config.policy_arch, cin, self.action_dim, log_std_init=config.log_std_init)
+            self.actor = build_actor(
+                config.policy_arch, cin, self.action_dim, log_std_init=config.log_std_init
+            )
             self.critic = build_critic(config.policy_arch, cin)
             self.disc = (
                 build_discriminator(config.variant, cin, spectral_norm=config.disc_spectral_norm)

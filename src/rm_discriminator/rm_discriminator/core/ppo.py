@@ -198,7 +198,6 @@ class PPO:
             torch.optim.Adam(critic.parameters(), lr=config.learning_rate, eps=eps, foreach=True),
         )
 
-
     def update(
         self,
         batch: dict[str, torch.Tensor],

@@ -69,7 +69,9 @@ class _EnvState:
         self.last_t = -1
         self.ids = np.zeros(k, dtype=np.int64)  # frame ids of the current stack, oldest first
         self.stacks: OrderedDict[tuple[int, int], _Stack] = OrderedDict()  # (ep, t), in arrival order
-        self.actions: OrderedDict[tuple[int, int], tuple[np.ndarray, float, int]] = OrderedDict()  # (a, logp, v)
+        self.actions: OrderedDict[tuple[int, int], tuple[np.ndarray, float, int]] = (
+            OrderedDict()
+        )  # (a, logp, v)
         self.done: deque[_Transition] = deque()
 
 

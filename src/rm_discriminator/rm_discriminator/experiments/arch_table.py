@@ -132,7 +132,13 @@ class _CountMode(TorchFunctionMode):
             bias = args[2] if len(args) > 2 else kwargs.get("bias")
             m.macs += outs[0].numel() * w.shape[1]
             m.bias += outs[0].numel() if bias is not None else 0
-        elif name in ("max_pool1d", "max_pool2d", "max_pool3d", "max_pool2d_with_indices", "max_pool3d_with_indices"):
+        elif name in (
+            "max_pool1d",
+            "max_pool2d",
+            "max_pool3d",
+            "max_pool2d_with_indices",
+            "max_pool3d_with_indices",
+        ):
             if not self.in_pool:
                 m.pool_in += args[0].numel()
         elif name in ("bmm", "matmul", "__matmul__"):

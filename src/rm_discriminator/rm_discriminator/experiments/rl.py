@@ -119,7 +119,6 @@ def train(cfg: RLConfig) -> Path:
     """Train; returns the output folder."""
     import torch
 
-
     set_random_seed(cfg.seed)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)

@@ -443,7 +443,6 @@ def execute(cfg: SweepConfig, extra: Sequence[str] = ()) -> int:
             print(f"  [{r.state:8s}] {r.folder} (step {r.step}): {cmd}")
         return 0
     if cfg.launcher == "ray":
-
         pool = RayPool(cfg.ray_address, run_resources(cfg, extra), size=len(plan))
     else:
         pool = Pool(cfg.parallel)

@@ -106,7 +106,9 @@ class RayPool:
         self.resources = resources
         self.size = max(1, size)
         self.running: list[tuple[Any, Any, Path]] = []
-        self.env = {k: os.environ[k] for k in ("PYTHONPATH", "MUJOCO_GL", "OMP_NUM_THREADS") if k in os.environ}
+        self.env = {
+            k: os.environ[k] for k in ("PYTHONPATH", "MUJOCO_GL", "OMP_NUM_THREADS") if k in os.environ
+        }
         print(f"sweep: each run asks Ray for {resources}", flush=True)
 
     def start(self, cmd: list[str], log: Path, tag: Any) -> None:

@@ -330,7 +330,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         prog="python -m rm_discriminator.experts.offset", description=__doc__.split("\n")[0]
     )
     sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("train", help="train the x*-conditioned expert (rm_discriminator.experts.trainer's trainer)")
+    p = sub.add_parser(
+        "train", help="train the x*-conditioned expert (rm_discriminator.experts.trainer's trainer)"
+    )
     add_arguments(p, expert_mod.TrainConfig)
     add_arguments(p, PPOConfig, prefix="ppo_")
     add_arguments(sub.add_parser("evaluate", help=OffsetEvaluateConfig.__doc__), OffsetEvaluateConfig)

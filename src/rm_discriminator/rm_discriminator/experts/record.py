@@ -61,7 +61,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted; nothing was written", file=sys.stderr)
         return 130
-    print(f"wrote {cfg.out}: {len(info.episodes)} episodes, {info.num_frames} frames, {info.frame_rate_hz:g} Hz")
+    print(
+        f"wrote {cfg.out}: {len(info.episodes)} episodes, {info.num_frames} frames, {info.frame_rate_hz:g} Hz"
+    )
     return 0
 
 

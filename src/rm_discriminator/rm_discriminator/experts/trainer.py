@@ -346,7 +346,9 @@ def load_expert(env_id: str, directory: str | Path | None = None) -> ExpertPolic
         meta["obs_dim"], meta["action_dim"], meta["hidden"], meta["activation"], meta["log_std_init"]
     )
     try:
-        load_state_dict_checked(actor, {k[len("actor.") :]: v for k, v in tensors.items() if k.startswith("actor.")})
+        load_state_dict_checked(
+            actor, {k[len("actor.") :]: v for k, v in tensors.items() if k.startswith("actor.")}
+        )
     except StateDictMismatch as exc:
         raise ValueError(
             f"expert {weights} does not fit the network its {info.name} describes ({exc}); expected the pair "

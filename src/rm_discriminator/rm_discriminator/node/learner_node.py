@@ -89,13 +89,17 @@ class MetricsLog:
         self.jsonl = folder / run_folder.METRICS_JSONL
         self.csv = folder / run_folder.METRICS_CSV
         self.rows = [
-            r for r in run_folder.read_jsonl(self.jsonl) if r.get("charts/iteration", 0) <= keep_until_iteration
+            r
+            for r in run_folder.read_jsonl(self.jsonl)
+            if r.get("charts/iteration", 0) <= keep_until_iteration
         ]
         run_folder.atomic_write(self.jsonl, "".join(json.dumps(r) + "\n" for r in self.rows))
         self._write_csv()
 
         step = int(self.rows[-1]["charts/global_step"]) if self.rows else 0
-        self.tb = SummaryWriter(str(folder / run_folder.TENSORBOARD), purge_step=step + 1 if self.rows else None)
+        self.tb = SummaryWriter(
+            str(folder / run_folder.TENSORBOARD), purge_step=step + 1 if self.rows else None
+        )
 
     def append(self, row: dict[str, Any]) -> None:
         self.rows.append(row)
@@ -145,7 +149,6 @@ class LearnerNode(Node):
     def __init__(self, config: LearnerNodeConfig | None = None, **node_kwargs) -> None:
         super().__init__("rm_learner", **node_kwargs)
 
-
         self.config = cfg = config if config is not None else from_ros_parameters(self, LearnerNodeConfig)
         self.topics = t = Topics(cfg.worker)
         self._lock = threading.Lock()
@@ -182,7 +185,6 @@ class LearnerNode(Node):
 
     # ------------------------------------------------------------------ construction
     def _build(self) -> None:
-
 
         cfg = self.config
         set_random_seed(cfg.seed)
@@ -221,7 +223,6 @@ class LearnerNode(Node):
     def _build_attention(self) -> dict[str, Any]:
         """Copies of the value and reward networks (refreshed after each update, so that drawing a map never
         touches the networks being trained) with their attention publishers, and env 0's own frame stack."""
-
 
         cfg = self.config
         query = parse_query(cfg.attention_query, cfg.size)
@@ -274,7 +275,12 @@ class LearnerNode(Node):
         self.demo_path = path
         rate = cfg.demo_rate_mismatch if cfg.demo_rate_mismatch not in (0.0, 1.0) else None
         return DemoDataset(
-            path, cfg.k, cfg.num_demos, colors=cfg.colors, frame_offset=cfg.demo_frame_offset, rate_mismatch=rate
+            path,
+            cfg.k,
+            cfg.num_demos,
+            colors=cfg.colors,
+            frame_offset=cfg.demo_frame_offset,
+            rate_mismatch=rate,
         )
 
     # ------------------------------------------------------------------ checkpoints
@@ -363,7 +369,6 @@ class LearnerNode(Node):
             self.buffer.add_frame(tag.env, tag.ep, tag.t, tag.status, frame)
             self._after_input(before)
         if self._attention is not None and tag.env == 0:
-
             with self._attention["lock"]:
                 self._attention["stack"].observe(0, frame, tag.t)
                 self._attention["last"] = (time_to_ns(msg.header.stamp), msg.header.frame_id)

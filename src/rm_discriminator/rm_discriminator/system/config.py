@@ -35,7 +35,10 @@ from rm_sim.specs import ENV_IDS
 
 NODES = ("sim", "policy", "learner")
 """The node sections of the tree, one node process each per worker."""
-RUN_NOTE = "the run's own options (run_system.py --help: --env, --variant, --k, --colors, --envs, --seed, ...)"
+RUN_NOTE = (
+    "the run's own options (run_system.py --help: --env, --variant, --k, --colors, --envs, --seed, ...)"
+)
+
 
 @dataclass
 class RunConfig:
@@ -124,7 +127,9 @@ class RunConfig:
     )  # fmt: skip
     """The learner node (rm_discriminator.node.learner_node.LearnerNodeConfig)."""
     algo: LearnerConfig = section(
-        LearnerConfig, linked=tuple(n for n in ALGO_LINKED if n != "reward_mode"), note=RUN_NOTE + " and learner.c_max"
+        LearnerConfig,
+        linked=tuple(n for n in ALGO_LINKED if n != "reward_mode"),
+        note=RUN_NOTE + " and learner.c_max",
     )
     """Algorithm 1's hyperparameters (LearnerConfig); the learner node's ROS parameters algo.*."""
     ppo: PPOConfig = section(PPOConfig)
@@ -220,7 +225,11 @@ def compose(run: RunConfig, run_dir: Path) -> list[dict[str, Any]]:
     """One ``{"sim": cfg, "policy": cfg, "learner": cfg}`` per worker of this host, every config built (=
     validated) before any process starts."""
     return [
-        {"sim": sim_config(run, w), "policy": policy_config(run, w), "learner": learner_config(run, w, run_dir)}
+        {
+            "sim": sim_config(run, w),
+            "policy": policy_config(run, w),
+            "learner": learner_config(run, w, run_dir),
+        }
         for w in range(run.first_worker, run.first_worker + run.learners)
     ]
 
@@ -230,4 +239,6 @@ def ros_params_yaml(config: Any) -> str:
     ROS reads ``algo: {nu: 5}`` as the parameter ``algo.nu``)."""
     import yaml
 
-    return yaml.safe_dump({"/**": {"ros__parameters": to_ros_parameters(config, linked=False)}}, sort_keys=False)
+    return yaml.safe_dump(
+        {"/**": {"ros__parameters": to_ros_parameters(config, linked=False)}}, sort_keys=False
+    )

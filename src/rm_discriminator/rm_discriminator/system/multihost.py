@@ -125,7 +125,9 @@ def local_interface(master_addr: str, port: int) -> tuple[str | None, str]:
     for _index, name in socket.if_nameindex():
         try:
             with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-                packed = fcntl.ioctl(s.fileno(), 0x8915, struct.pack("256s", name.encode()[:15]))  # SIOCGIFADDR
+                packed = fcntl.ioctl(
+                    s.fileno(), 0x8915, struct.pack("256s", name.encode()[:15])
+                )  # SIOCGIFADDR
         except OSError:
             continue
         if socket.inet_ntoa(packed[20:24]) == addr:
@@ -143,7 +145,9 @@ def learner_env(run: Any, worker: int, local_port: int, ifname: str | None) -> d
     if run.nnodes == 1:
         env.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(local_port))
         return env
-    env.update(MASTER_ADDR=run.master_addr, MASTER_PORT=str(run.master_port), TORCHELASTIC_USE_AGENT_STORE="True")
+    env.update(
+        MASTER_ADDR=run.master_addr, MASTER_PORT=str(run.master_port), TORCHELASTIC_USE_AGENT_STORE="True"
+    )
     if ifname:
         env.setdefault("GLOO_SOCKET_IFNAME", os.environ.get("GLOO_SOCKET_IFNAME", ifname))
         env.setdefault("NCCL_SOCKET_IFNAME", os.environ.get("NCCL_SOCKET_IFNAME", ifname))
@@ -298,12 +302,16 @@ class HostGroup:
                 self.store.set(self._key("done", self.rank), "1")
             except Exception:  # noqa: BLE001
                 pass
-        if done and self.rank == 0 and self.store is not None:  # a host that stops early has nobody to wait for
+        if (
+            done and self.rank == 0 and self.store is not None
+        ):  # a host that stops early has nobody to wait for
             deadline = time.monotonic() + self.run.host_timeout_s
             others = [r for r in range(self.nnodes) if r != 0]
             while time.monotonic() < deadline:
                 try:
-                    if all(self._has(self._key("done", r)) or self._has(self._key("stop", r)) for r in others):
+                    if all(
+                        self._has(self._key("done", r)) or self._has(self._key("stop", r)) for r in others
+                    ):
                         break
                     if self._missing(3 * HEARTBEAT_S + 1.0) is not None:
                         break

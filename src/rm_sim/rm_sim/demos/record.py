@@ -120,7 +120,6 @@ def record(
     metadata. Without ``policy`` only ``cfg.expert == 'random'`` is recorded here."""
     from tqdm import tqdm
 
-
     rng = set_random_seed(cfg.seed)
     with PixelEnv(cfg.env, seed=cfg.seed, colors=cfg.colors, backend=cfg.render_backend) as env:
         if policy is None:
