@@ -313,7 +313,8 @@ def reference_returns(env_id: str, episodes: int) -> dict:
     """
     import numpy as np
 
-    from rm_discriminator.experiments.evaluate import DEFAULT_EVAL_SEED, evaluate_policy
+    from rm_discriminator.experiments.evaluate import DEFAULT_EVAL_SEED
+    from rm_discriminator.experiments.evaluation import evaluate_policy
     from rm_discriminator.experts.trainer import evaluate_policy as evaluate_expert
     from rm_discriminator.experts.trainer import load_expert
     from rm_sim.specs import get_spec

@@ -9,7 +9,7 @@ for SB3, ``rm_sim.pixel_env.PixelEnv`` + ``rm_sim.framestack.FrameStack`` in-pro
 frames and stacks, tests/test_sim_gym.py), with the same PPO budget: rollouts of ``--c-max`` transitions, 4
 epochs of minibatches of 128, gamma 0.99, GAE lambda 0.95, clip 0.2, learning rate 2.5e-4 annealed, gradient
 norm 0.5 (PPOConfig's defaults; SB3 keeps its own value-loss weight, initial log-std and network). Then each is
-evaluated by the same ``rm_discriminator.experiments.evaluate.evaluate_policy`` (mean action, ``--eval-episodes`` episodes
+evaluated by the same ``rm_discriminator.experiments.evaluation.evaluate_policy`` (mean action, ``--eval-episodes`` episodes
 from seeds 1000, 1001, ...). env-steps/s = training steps / training wall-clock seconds (collection and updates).
 The agents run one after the other in this process; on a shared machine compare the ratios, not the values.
 """
@@ -66,7 +66,7 @@ def train_sb3(env_id: str, steps: int, k: int, c_max: int, seed: int) -> tuple[o
 
 
 def train_project(arch: str, env_id: str, steps: int, k: int, c_max: int, seed: int, threads: int, out: Path):
-    from rm_discriminator.experiments.evaluate import actor_fn_of, load_policy
+    from rm_discriminator.experiments.evaluation import actor_fn_of, load_policy
     from rm_discriminator.experiments.rl import RLConfig, train
 
     cfg = RLConfig(
@@ -116,7 +116,7 @@ def main(argv=None) -> int:
                 "stable-baselines3 is not installed: pip install --no-deps --target .extra -r "
                 "requirements-bench.txt, then PYTHONPATH=$PYTHONPATH:.extra (or --agents nature,nonlocal)"
             )
-    from rm_discriminator.experiments.evaluate import evaluate_policy
+    from rm_discriminator.experiments.evaluation import evaluate_policy
 
     torch.set_num_threads(args.threads)
     rows = []

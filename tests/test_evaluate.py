@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rm_discriminator.experiments.evaluate import EvaluationError, evaluate_policy, make_occlusion
+from rm_discriminator.experiments.evaluate import EvaluationError
+from rm_discriminator.experiments.evaluation import evaluate_policy, make_occlusion
 
 ENV = "InvertedPendulum-v5"
 COLS = np.arange(84.0)
@@ -226,7 +227,7 @@ def relational_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_attention_video_is_frame_policy_and_reward_side_by_side(relational_run: Path, tmp_path: Path):
     import cv2
 
-    from rm_discriminator.experiments.evaluate import attention_video, load_network, load_policy
+    from rm_discriminator.experiments.evaluation import attention_video, load_network, load_policy
     from rm_policy.attention import attention_maps
     from rm_policy.overlay import attention_panels, parse_query
 

@@ -13,7 +13,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from rm_discriminator.experiments.evaluate import EvaluateConfig, EvaluationError, evaluate_policy
+from rm_discriminator.experiments.evaluate import EvaluateConfig, EvaluationError
+from rm_discriminator.experiments.evaluation import evaluate_policy
 from rm_discriminator.experts.offset import (
     BASE_ENV,
     DEFAULT_TARGET_X,

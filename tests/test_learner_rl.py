@@ -35,7 +35,7 @@ def test_tiny_rl_run_writes_metrics_and_checkpoint_and_resumes(tmp_path):
     assert meta["learner_config"]["log_std_init"] == -1.5 and meta["learner_config"]["standardize_rewards"]
     assert meta["ppo_config"]["gamma"] == 0.9 and meta["ppo_config"]["target_kl"] == 0.05
     # the evaluation command reads the step count of a plain-RL checkpoint from the learner's counter
-    from rm_discriminator.experiments.evaluate import load_policy
+    from rm_discriminator.experiments.evaluation import load_policy
 
     assert load_policy(out / "checkpoint.safetensors").global_step == 32
     proc = run_rl(*common, "--steps", "48", "--resume")
