@@ -52,6 +52,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from tqdm import tqdm
+
 from rm_discriminator.system.config import NODES, RunConfig, compose, ros_params_yaml
 from rm_discriminator.system.multihost import RESUME_OVERRIDES as MULTIHOST_OVERRIDES
 from rm_discriminator.system.multihost import (
@@ -77,6 +79,7 @@ from rm_msgs_py.config import (
 from rm_msgs_py.errors import ConfigError
 from rm_msgs_py.run_folder import CHECKPOINT_GLOB
 from rm_msgs_py.runtime import EXIT_CONFIG, free_domain_id, resolve_device, ros_environment
+from rm_msgs_py.topics import Topics
 
 NODE_MODULES = {"sim": "rm_sim.node", "policy": "rm_policy.node", "learner": "rm_discriminator.node.learner_node"}
 """Role -> module whose ``main()`` runs that node."""
@@ -636,13 +639,15 @@ class Monitor:
     progress bar)."""
 
     def __init__(self, worker: int = 0) -> None:
+        # ROS (rclpy, message packages): imported only when a run starts, never for --help
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.executors import SingleThreadedExecutor
 
-        from rm_msgs_py import qos  # rclpy: never for --help
-        from rm_msgs_py.topics import Topics
+        from rm_msgs_py import qos
+        from rm_msgs_py.convert import diagnostic_to_stats
 
+        self._to_stats = diagnostic_to_stats
         self.latest: dict[str, Any] = {}
         self._lock = threading.Lock()
         self._context = rclpy.Context()
@@ -661,10 +666,8 @@ class Monitor:
             pass
 
     def _on_metrics(self, msg) -> None:
-        from rm_msgs_py.convert import diagnostic_to_stats
-
         try:
-            _name, values = diagnostic_to_stats(msg)
+            _name, values = self._to_stats(msg)
         except ValueError:
             return
         with self._lock:
@@ -691,8 +694,6 @@ class Progress:
         self.bar = None
         self._last_refresh = 0.0
         if enabled:
-            from tqdm import tqdm
-
             self.bar = tqdm(
                 total=total, initial=initial, unit="step", dynamic_ncols=True, smoothing=0.1, mininterval=1.0
             )
@@ -848,8 +849,6 @@ def main(argv: list[str] | None = None) -> int:
 def supervise(plan: Plan, params: dict[tuple[str, int], Path], domain_id: int, hosts=None) -> Ending:
     """Start the nodes on ``domain_id``, supervise them until the run ends, stop them; how it ended. ``hosts``: this
     host's multihost.HostGroup in a multi-host run (checked every pass; a missing host ends the run)."""
-    from rm_msgs_py.topics import Topics
-
     stop_requested = threading.Event()
     force_stop = threading.Event()
 
