@@ -20,6 +20,7 @@ ROS system (``ros2 topic echo /rm/w0/action`` shows its actions).
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -27,7 +28,13 @@ from typing import Any
 
 import gymnasium
 import numpy as np
+import rclpy
 from gymnasium import spaces
+from rcl_interfaces.srv import GetParameters
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import parameter_value_to_python
+from sensor_msgs.msg import Image, JointState
+from std_msgs.msg import Int32
 
 from rm_msgs_py import qos
 from rm_msgs_py.config import check_choice, check_range
@@ -234,11 +241,6 @@ class RosPixelEnv(_StackedPixels):
     """
 
     def __init__(self, **options: Any) -> None:
-        import rclpy
-        from rclpy.executors import SingleThreadedExecutor
-        from sensor_msgs.msg import Image, JointState
-        from std_msgs.msg import Int32
-
 
         cfg = self.config = _config(RosPixelConfig, "RosPixelEnv", options)
         self.spec = dataclasses.replace(gymnasium.spec(ROS_ID), kwargs=dataclasses.asdict(cfg))
@@ -286,8 +288,6 @@ class RosPixelEnv(_StackedPixels):
 
     # ------------------------------------------------------------------------------------------------------
     def _where(self) -> str:
-        import os
-
         return (
             f"the simulator on {self.topics.ns} (ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID', '0')}; start it "
             f"with: python -m rm_sim --env {self.config.env} --worker {self.config.worker} "
@@ -324,9 +324,6 @@ class RosPixelEnv(_StackedPixels):
 
     def _simulator_parameters(self) -> dict[str, Any]:
         """env, num_envs, colors, size and publish_state of the node that publishes the frames."""
-        from rcl_interfaces.srv import GetParameters
-        from rclpy.parameter import parameter_value_to_python
-
         def publisher():  # the graph names a new endpoint's node a moment after the endpoint itself
             infos = self._node.get_publishers_info_by_topic(self.topics.frame)
             return next((i for i in infos if not i.node_name.startswith("_NODE_NAME_UNKNOWN")), None)
@@ -448,8 +445,6 @@ class RosPixelEnv(_StackedPixels):
         """Leave the ROS graph (the simulator keeps running). Idempotent."""
         if self._closed:
             return
-        import rclpy
-
         self._closed = True
         self._executor.shutdown()
         self._node.destroy_node()
