@@ -26,6 +26,23 @@ from std_msgs.msg import MultiArrayDimension, UInt8MultiArray, UInt32MultiArray
 
 from rm_msgs_py.errors import MessageValidationError
 
+
+def _cv2() -> Any:
+    """OpenCV, imported on first use (most users of this module convert no camera image)."""
+    import cv2
+
+    return cv2
+
+
+def _torch_weights() -> tuple[Any, Any, type[Exception]]:
+    """``(torch, safetensors.torch, SafetensorError)``, imported on first use: the simulator has no torch."""
+    import torch
+    from safetensors import SafetensorError
+    from safetensors import torch as st
+
+    return torch, st, SafetensorError
+
+
 # ----------------------------------------------------------------------------------------------------------
 # time
 # ----------------------------------------------------------------------------------------------------------
@@ -240,8 +257,7 @@ def to_agent_pixels(pixels: np.ndarray, encoding: str, colors: int) -> np.ndarra
     mono16 is scaled to 8 bits by its maximum value range (>> 8). Grayscale uses OpenCV's ITU-R BT.601 luma
     (the same formula as the simulator's renderer). RGB is kept in RGB channel order.
     """
-    import cv2
-
+    cv2 = _cv2()
     if colors not in ENCODING_BY_COLORS:
         raise MessageValidationError(f"colors={colors}: expected 1 (grayscale) or 3 (RGB)")
     if encoding == "mono16":
@@ -296,8 +312,7 @@ def to_agent_frame(
     (rm_sim.demos.importer) and the frames a deployed policy acts on (rm_policy.deploy). Raises ValueError when
     the crop does not fit in the frame.
     """
-    import cv2
-
+    cv2 = _cv2()
     h, w = pixels.shape[:2]
     if crop:
         x, y, cw, ch = crop
@@ -393,12 +408,10 @@ WEIGHTS_LABEL_PREFIX = "safetensors"
 def weights_to_msg(state_dict: Mapping[str, Any], version: int, metadata: Mapping[str, str] | None = None) -> UInt8MultiArray:
     """A torch state dict -> std_msgs/UInt8MultiArray of safetensors bytes; ``layout.dim[0].label`` holds
     ``safetensors v=<version>`` so ``ros2 topic echo --no-arr`` shows the version without the bytes."""
-    import torch
-    from safetensors.torch import save
-
+    torch, st, _ = _torch_weights()
     tensors = {k: v.detach().to("cpu").contiguous() for k, v in state_dict.items() if isinstance(v, torch.Tensor)}
     meta = {"version": str(int(version)), **(metadata or {})}
-    blob = save(tensors, metadata=meta)
+    blob = st.save(tensors, metadata=meta)
     msg = UInt8MultiArray()
     msg.layout.dim = [MultiArrayDimension(label=f"{WEIGHTS_LABEL_PREFIX} v={int(version)}", size=len(blob), stride=1)]
     msg.data = blob
@@ -423,9 +436,7 @@ def _versioned_label(msg: Any, what: str, prefix: str, maker: str) -> tuple[str,
 
 def msg_to_weights(msg: UInt8MultiArray) -> tuple[int, dict[str, Any], dict[str, str]]:
     """std_msgs/UInt8MultiArray -> (version, state dict of CPU tensors, metadata). Safe: safetensors only."""
-    from safetensors import SafetensorError
-    from safetensors.torch import load
-
+    _, st, SafetensorError = _torch_weights()  # noqa: N806 - an exception class
     label, version = _versioned_label(msg, "weights", WEIGHTS_LABEL_PREFIX, "weights_to_msg")
     if version < 0:
         raise MessageValidationError(f"weights label {label!r}: version {version} is negative; expected >= 0")
@@ -433,7 +444,7 @@ def msg_to_weights(msg: UInt8MultiArray) -> tuple[int, dict[str, Any], dict[str,
     if len(data) == 0:
         raise MessageValidationError(f"weights message v={version} is empty: expected safetensors bytes")
     try:
-        tensors = load(data)
+        tensors = st.load(data)
     except (SafetensorError, ValueError, RuntimeError) as exc:
         raise MessageValidationError(f"weights message v={version} is not valid safetensors data: {exc}") from None
     header_len = int.from_bytes(data[:8], "little")  # safetensors: u64 header length, then a JSON header
@@ -533,8 +544,7 @@ def compressed_image_to_array(msg: Any) -> tuple[np.ndarray, str]:
     or ``mono16`` for a 16-bit grayscale PNG, so :func:`to_agent_pixels` converts the result like any Image.
     Raises MessageValidationError for empty or undecodable data.
     """
-    import cv2
-
+    cv2 = _cv2()
     data = np.frombuffer(msg.data, dtype=np.uint8)
     if data.size == 0:
         raise MessageValidationError(

@@ -5,6 +5,8 @@ from __future__ import annotations
 import os
 import random
 import signal
+import sys
+import textwrap
 import threading
 from collections.abc import Callable, Sequence
 from contextlib import contextmanager
@@ -12,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from rm_msgs_py.config import _default, options
 from rm_msgs_py.errors import ConfigError
 
 DEVICES = ("auto", "cpu", "cuda")
@@ -20,6 +23,18 @@ EXIT_CONFIG = 2
 """Exit status of a process that stopped because of its configuration (or of data it was pointed at): restarting it
 cannot help, so the supervisor of run_system.py stops the run instead of restarting the process. A crash (an
 unexpected exception: status 1; a signal: negative) is restarted."""
+
+
+def _torch(required: bool = True) -> Any:
+    """torch, imported on first use (the simulator and the orchestrator run without it); None when it is not
+    installed and not ``required``."""
+    try:
+        import torch
+    except ImportError:  # torch is optional for rm_msgs_py users
+        if required:
+            raise
+        return None
+    return torch
 
 
 def set_random_seed(seed: int) -> np.random.Generator:
@@ -32,19 +47,15 @@ def set_random_seed(seed: int) -> np.random.Generator:
         raise ConfigError(f"invalid seed {seed!r}: expected a non-negative integer")
     random.seed(seed)
     np.random.seed(seed % 2**32)  # noqa: NPY002  (legacy global state, for third-party code that uses it)
-    try:
-        import torch
-    except ImportError:  # torch is optional for rm_msgs_py users
-        pass
-    else:
+    torch = _torch(required=False)
+    if torch is not None:
         torch.manual_seed(seed)
     return np.random.default_rng(seed)
 
 
 def resolve_device(name: str) -> Any:
     """``auto`` -> CUDA when present, else CPU; ``cuda`` without a GPU fails with the fix."""
-    import torch
-
+    torch = _torch()
     if name not in DEVICES:
         raise ConfigError(f"invalid device {name!r}: expected one of {', '.join(DEVICES)}")
     if name == "auto":
@@ -124,10 +135,6 @@ def split_ros_args(argv: Sequence[str]) -> tuple[list[str], list[str]]:
 def ros_parameters_help(cls: type, prog: str) -> str:
     """The ``--help`` text of a node configured by ROS parameters only: usage, ``cls``'s docstring, and each option
     of ``cls`` as ``name (default): help``."""
-    import textwrap
-
-    from rm_msgs_py.config import _default, options
-
     lines = [
         f"usage: {prog} [-h] [--ros-args [-p NAME:=VALUE ...] [--params-file FILE.yaml]]",
         "",
@@ -144,8 +151,6 @@ def ros_parameters_help(cls: type, prog: str) -> str:
 def exit_on_help(cls: type, argv: Sequence[str] | None, prog: str) -> None:
     """Print :func:`ros_parameters_help` and exit 0 when ``-h``/``--help`` comes before ``--ros-args`` in ``argv``
     (``None``: ``sys.argv``), so that ``--help`` never starts the node."""
-    import sys
-
     flags, _ = split_ros_args(sys.argv[1:] if argv is None else argv)
     if "-h" in flags or "--help" in flags:
         print(ros_parameters_help(cls, prog))
@@ -174,6 +179,7 @@ def run_node(
     """
     import rclpy
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
+    from rclpy.experimental import EventsExecutor
 
     _STOP.clear()
     spinning = False
@@ -197,8 +203,6 @@ def run_node(
         if kind not in EXECUTORS:
             raise ConfigError(f"invalid executor {kind!r}: expected one of {', '.join(EXECUTORS)}")
         if kind == "events":
-            from rclpy.experimental import EventsExecutor
-
             spinner = EventsExecutor()
         elif kind == "multi":
             spinner = MultiThreadedExecutor(num_threads)
