@@ -20,6 +20,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import torch
+from tqdm import tqdm
+
 from rm_discriminator.core.checkpoint import restore_learner, save_learner
 from rm_discriminator.core.config import LearnerConfig, PPOConfig
 from rm_discriminator.core.learner import Collector, Learner, collect_rollout
@@ -117,8 +120,6 @@ class RLConfig:
 
 def train(cfg: RLConfig) -> Path:
     """Train; returns the output folder."""
-    import torch
-
     set_random_seed(cfg.seed)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -137,8 +138,6 @@ def train(cfg: RLConfig) -> Path:
     collector = Collector(envs, k=cfg.k, seed=cfg.seed + 1000 * learner.iteration)
     bar = None
     if cfg.progress:
-        from tqdm import tqdm
-
         bar = tqdm(total=cfg.steps, initial=learner.env_steps, unit="step", dynamic_ncols=True)
     try:
         with open(out / run_folder.METRICS_JSONL, "a") as log:

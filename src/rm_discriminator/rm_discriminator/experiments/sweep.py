@@ -39,6 +39,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import yaml
+
 from rm_discriminator.experiments.sweep_ray import RayPool
 from rm_discriminator.system.orchestrator import build_parser
 from rm_msgs_py import run_folder
@@ -310,8 +312,6 @@ def run_config_file(cfg: SweepConfig, run: PlannedRun) -> Path | None:
         return None
     if not cfg.learner_section:
         return Path(cfg.run_config).resolve()
-    import yaml
-
     data = yaml.safe_load(Path(cfg.run_config).read_text()) if cfg.run_config else {}
     data = dict(data or {})
     data["learner"] = {**(data.get("learner") or {}), **cfg.learner_section}
@@ -419,8 +419,6 @@ def run_resources(cfg: SweepConfig, extra: Sequence[str] = ()) -> dict[str, floa
     ns, _ = build_parser().parse_known_args(list(extra))
     keys: dict[str, Any] = {}
     if cfg.run_config:
-        import yaml
-
         keys = dict(yaml.safe_load(Path(cfg.run_config).read_text()) or {})
     learners = int(ns.learners if ns.learners is not None else keys.get("learners", 1))
     device = str(ns.device if ns.device is not None else keys.get("device", "auto"))

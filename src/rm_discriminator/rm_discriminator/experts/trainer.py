@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
+from tqdm import tqdm
 
 from rm_discriminator.core.config import PPOConfig
 from rm_discriminator.core.ppo import PPO, compute_gae
@@ -465,8 +466,6 @@ def train(
     recent: list[float] = []
     bar = None
     if cfg.progress:
-        from tqdm import tqdm
-
         bar = tqdm(
             total=cfg.num_iterations * cfg.batch_size, unit="step", dynamic_ncols=True, file=sys.stderr
         )

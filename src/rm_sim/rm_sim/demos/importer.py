@@ -33,6 +33,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from rclpy.serialization import deserialize_message
+from sensor_msgs.msg import CompressedImage, Image
+from tqdm import tqdm
 
 from rm_msgs_py import convert
 from rm_msgs_py.config import check_choice, check_range
@@ -179,10 +182,6 @@ def split_by_tags(path: Path, tags: list[str]) -> list[tuple[np.ndarray, str]] |
 
 def read_bag(path: Path, cfg: ImportConfig) -> SourceEpisodes:
     """Read, check and convert the image topic of a bag (see the module docstring)."""
-    from rclpy.serialization import deserialize_message
-    from sensor_msgs.msg import CompressedImage, Image
-    from tqdm import tqdm
-
     mcap_path = resolve_mcap(path)
     with open_mcap(mcap_path) as reader:
         summary = reader.get_summary()
@@ -278,7 +277,6 @@ def _measured_fps(path: Path, times: np.ndarray, split: list[tuple[np.ndarray, s
 def read_video(path: Path, cfg: ImportConfig) -> SourceEpisodes:
     """Decode, check and convert every frame of a video file (OpenCV)."""
     import cv2
-    from tqdm import tqdm
 
     if not path.exists():
         raise DemoError(f"{path} does not exist: expected a bag folder, an .mcap file or a video file")

@@ -20,7 +20,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import mujoco
 import numpy as np
+from tqdm import tqdm
 
 from rm_msgs_py.config import check_choice, check_range
 from rm_msgs_py.errors import ConfigError
@@ -91,8 +93,6 @@ def random_policy(env: Any, rng: np.random.Generator) -> Callable[[np.ndarray], 
 
 def render_description(env: Any) -> dict[str, Any]:
     """How the frames are made: the renderer's settings and backend, the camera, the frame format, MuJoCo."""
-    import mujoco
-
     renderer = env._renderer  # noqa: SLF001  (PixelEnv exposes no public accessor for its renderer)
     return {
         "renderer": "rm_sim.render.FrameRenderer",
@@ -118,8 +118,6 @@ def record(
     ``policy(proprio_obs) -> action`` records that policy (the caller that owns it, ``rm_discriminator.experts``,
     passes the shipped, a trained or the offset probe's expert in); ``who`` then describes it in the demo's source
     metadata. Without ``policy`` only ``cfg.expert == 'random'`` is recorded here."""
-    from tqdm import tqdm
-
     rng = set_random_seed(cfg.seed)
     with PixelEnv(cfg.env, seed=cfg.seed, colors=cfg.colors, backend=cfg.render_backend) as env:
         if policy is None:
