@@ -30,6 +30,8 @@ from functools import cache
 from pathlib import Path
 from typing import Any, TypeVar
 
+import yaml
+
 from rm_msgs_py.errors import ConfigError
 
 T = TypeVar("T")
@@ -382,8 +384,6 @@ def from_dict(
 
 def read_yaml(path: str | Path, section: str | None = None) -> dict[str, Any]:
     """The mapping in YAML file ``path`` (or in its ``section:``); ConfigError naming the file otherwise."""
-    import yaml
-
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"config file {path} does not exist: expected a YAML file of key: value pairs")
@@ -410,8 +410,6 @@ def load_yaml(cls: type[T], path: str | Path, *, section: str | None = None) -> 
 def dump_yaml(obj: Any) -> str:
     """The config as YAML, one key per option (sections nested, linked fields left out): what ``--show-config``
     prints, and what ``--config`` reads back into the same config."""
-    import yaml
-
     return yaml.safe_dump(to_dict(obj, linked=False), sort_keys=False)
 
 

@@ -151,10 +151,18 @@ def prune_checkpoints(folder: str | Path, keep: int = KEEP_CHECKPOINTS) -> None:
         old.unlink(missing_ok=True)
 
 
+def _safetensors_torch() -> tuple[Any, type[Exception]]:
+    """``(safetensors.torch, SafetensorError)``, imported on first use: torch only for the one who reads or
+    writes tensors."""
+    from safetensors import SafetensorError
+    from safetensors import torch as st
+
+    return st, SafetensorError
+
+
 def save_checkpoint(path: str | Path, tensors: dict[str, Any], meta: dict[str, Any]) -> Path:
     """Write torch ``tensors`` + JSON-serialisable ``meta`` to ``path`` atomically; returns the path."""
-    from safetensors.torch import save_file  # torch only for the one who writes tensors
-
+    save_file = _safetensors_torch()[0].save_file
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     flat = {k: v.detach().to("cpu").contiguous() for k, v in tensors.items()}
@@ -205,13 +213,11 @@ def read_meta(path: str | Path) -> dict[str, Any]:
 
 def load_checkpoint(path: str | Path, device: Any = "cpu") -> tuple[dict[str, Any], dict]:
     """``(torch tensors, meta)`` of the checkpoint at ``path``; :class:`CheckpointError` if it is unreadable."""
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
-
+    st, SafetensorError = _safetensors_torch()  # noqa: N806 - an exception class
     path = Path(path)
     meta = read_meta(path)
     try:
-        tensors = load_file(str(path), device=str(device))
+        tensors = st.load_file(str(path), device=str(device))
     except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
         raise CheckpointError(
             f"checkpoint {path} is corrupt or truncated ({exc}); expected a safetensors file written by "

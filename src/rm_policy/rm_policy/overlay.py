@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -85,10 +86,16 @@ def latest_frame_rgb(stack: np.ndarray, colors: int) -> np.ndarray:
     return np.ascontiguousarray(np.transpose(frame, (1, 2, 0)))  # (H, W, 3)
 
 
-def heatmap_rgb(values: np.ndarray, grid: tuple[int, int], size: tuple[int, int]) -> np.ndarray:
-    """``values (h*w,)`` -> ``(H, W, 3)`` uint8 RGB heatmap: normalised by its maximum, nearest-neighbour upsampled."""
+def _cv2() -> Any:
+    """OpenCV, imported on first use: parsing a query (``--help`` of the evaluation) needs none."""
     import cv2
 
+    return cv2
+
+
+def heatmap_rgb(values: np.ndarray, grid: tuple[int, int], size: tuple[int, int]) -> np.ndarray:
+    """``values (h*w,)`` -> ``(H, W, 3)`` uint8 RGB heatmap: normalised by its maximum, nearest-neighbour upsampled."""
+    cv2 = _cv2()
     grid_map = np.asarray(values, dtype=np.float64).reshape(grid)  # (h, w)
     top = grid_map.max()
     levels = np.rint(255.0 * grid_map / top) if top > 0 else np.zeros_like(grid_map)
@@ -126,8 +133,7 @@ def attention_panels(
     ``stack (C*k, H, W)`` uint8 is the stacked state the block saw (its latest frame is drawn), ``attn (N, N)``
     the block's attention on its ``grid = (h, w)`` (N = h*w).
     """
-    import cv2
-
+    cv2 = _cv2()
     frame = latest_frame_rgb(stack, colors)  # (H, W, 3)
     size = frame.shape[:2]
     attn = np.asarray(attn, dtype=np.float64)

@@ -22,6 +22,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import yaml
+
 from rm_discriminator.core.config import LearnerConfig, PPOConfig
 from rm_discriminator.node.config import ALGO_LINKED, LearnerNodeConfig
 from rm_discriminator.system.multihost import is_loopback
@@ -237,8 +239,6 @@ def compose(run: RunConfig, run_dir: Path) -> list[dict[str, Any]]:
 def ros_params_yaml(config: Any) -> str:
     """A ROS 2 parameter file (``/**: ros__parameters: ...``) holding every option of ``config`` (sections nested:
     ROS reads ``algo: {nu: 5}`` as the parameter ``algo.nu``)."""
-    import yaml
-
     return yaml.safe_dump(
         {"/**": {"ros__parameters": to_ros_parameters(config, linked=False)}}, sort_keys=False
     )
