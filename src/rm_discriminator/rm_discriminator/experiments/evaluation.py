@@ -254,7 +254,9 @@ def attention_video(
                 captured[name] = (blocks, inputs)
             for j, state in enumerate(chunk):
                 frame = latest_frame_rgb(state, colors)
-                big = cv2.resize(frame, (frame.shape[1] * scale, frame.shape[0] * scale), interpolation=cv2.INTER_NEAREST)
+                big = cv2.resize(
+                    frame, (frame.shape[1] * scale, frame.shape[0] * scale), interpolation=cv2.INTER_NEAREST
+                )
                 panels = [big]
                 for blocks, inputs in captured.values():
                     attn, grid = maps_from_inputs(blocks, inputs, j)["block0"]
@@ -316,8 +318,6 @@ def actor_fn_of(actor, device, sample: bool, seed: int) -> ActorFn:
     return act
 
 
-
-
 def run(cfg: EvaluateConfig) -> dict[str, Any]:
     """Evaluate as configured; returns the result (without frames)."""
     set_random_seed(cfg.seed)
@@ -345,7 +345,9 @@ def run(cfg: EvaluateConfig) -> dict[str, Any]:
     if cfg.video:
         if cfg.attention:
             nets = {"policy": policy.actor, "reward": load_network(policy.checkpoint, "reward", str(device))}
-            frames = attention_video(frames, policy.k, policy.colors, nets, cfg.attention_query, cfg.video_scale)
+            frames = attention_video(
+                frames, policy.k, policy.colors, nets, cfg.attention_query, cfg.video_scale
+            )
         write_video(cfg.video, frames, fps=1.0 / spec.dt, scale=cfg.video_scale)
         result["video"] = cfg.video
     result.update(

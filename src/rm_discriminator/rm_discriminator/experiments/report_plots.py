@@ -31,6 +31,7 @@ def use_file_backend() -> None:
     """Draw into files only (Agg): no display needed."""
     matplotlib.use("Agg")
 
+
 def _colors(methods: Sequence[str]) -> dict[str, Any]:
     cmap = matplotlib.colormaps["tab10"]
     return {m: cmap(i % 10) for i, m in enumerate(methods)}
@@ -106,7 +107,9 @@ def plot_attention(run: RunRecord, path: Path, points: int = ATTENTION_POINTS) -
     iterations = run_folder.checkpoint_iterations(folder)
     if not iterations:
         return False
-    picks = sorted({iterations[round(i)] for i in np.linspace(0, len(iterations) - 1, min(points, len(iterations)))})
+    picks = sorted(
+        {iterations[round(i)] for i in np.linspace(0, len(iterations) - 1, min(points, len(iterations)))}
+    )
     rows, state = [], None
     for it in picks:
         ckpt = run_folder.checkpoint_path(folder, it)
@@ -114,7 +117,11 @@ def plot_attention(run: RunRecord, path: Path, points: int = ATTENTION_POINTS) -
         if state is None:
             state = attention_state(policy.env_id, policy.k, policy.colors, DEFAULT_EVAL_SEED)
         x = torch.from_numpy(state[None])  # (1, C*k, 84, 84)
-        nets = {"policy": policy.actor, "value": load_network(ckpt, "value"), "reward": load_network(ckpt, "reward")}
+        nets = {
+            "policy": policy.actor,
+            "value": load_network(ckpt, "value"),
+            "reward": load_network(ckpt, "reward"),
+        }
         panels = []
         for net, module in nets.items():
             if module is None:
