@@ -76,6 +76,7 @@ def function_local_imports(path: Path, module: str) -> list[tuple[int, str]]:
     visit(tree, False)
     return found
 
+
 def violations() -> list[str]:
     bad = []
     for module, path in modules():
@@ -100,7 +101,11 @@ def test_no_import_goes_up() -> None:
 @pytest.mark.parametrize(
     ("source", "module", "message"),
     [
-        ("def f():\n    from rm_discriminator.core.learner import Learner\n", "rm_policy.x", "higher package"),
+        (
+            "def f():\n    from rm_discriminator.core.learner import Learner\n",
+            "rm_policy.x",
+            "higher package",
+        ),
         ("import rm_policy.nets\n", "rm_sim.x", "higher package"),
         ("from rm_discriminator.system import orchestrator\n", "rm_discriminator.core.y", "must not import"),
         ("from ..experiments import report\n", "rm_discriminator.core.y", "must not import"),
@@ -165,7 +170,9 @@ optional dependency (torch, rclpy, OpenCV, MuJoCo, matplotlib, ray, ...) out of 
 function-local; anything else goes to the top of the module."""
 
 
-def lazy_import_differences(found: dict[str, list[tuple[int, str]]], allowed: dict[str, tuple[str, ...]]) -> list[str]:
+def lazy_import_differences(
+    found: dict[str, list[tuple[int, str]]], allowed: dict[str, tuple[str, ...]]
+) -> list[str]:
     """Where the function-local imports ``found`` (module -> (line, name)) differ from ``allowed``."""
     out = []
     for module in sorted(set(found) | set(allowed)):
@@ -185,8 +192,11 @@ def lazy_import_differences(found: dict[str, list[tuple[int, str]]], allowed: di
                 out.append(f"{module}: LAZY_IMPORTS allows {m} of {name}, the module has {n}: drop the entry")
     return out
 
+
 def test_function_local_imports_are_the_allowed_ones() -> None:
-    found = {module: imports for module, path in modules() if (imports := function_local_imports(path, module))}
+    found = {
+        module: imports for module, path in modules() if (imports := function_local_imports(path, module))
+    }
     bad = lazy_import_differences(found, LAZY_IMPORTS)
     assert not bad, "function-local imports:\n" + "\n".join(bad)
 
@@ -201,7 +211,9 @@ def test_the_lazy_import_check_sees_a_new_one(tmp_path) -> None:
     assert found == [(6, "pkg.sub"), (7, "cv2"), (8, "cv2")]
     assert lazy_import_differences({"pkg.m": found}, {"pkg.m": ("pkg.sub", "cv2", "cv2")}) == []
     bad = lazy_import_differences({"pkg.m": found}, {"pkg.m": ("pkg.sub", "cv2")})
-    assert len(bad) == 1 and bad[0].startswith("pkg.m: 2 function-local import(s) of cv2 (line 7, 8), 1 allowed: move")
+    assert len(bad) == 1 and bad[0].startswith(
+        "pkg.m: 2 function-local import(s) of cv2 (line 7, 8), 1 allowed: move"
+    )
     assert lazy_import_differences({}, {"pkg.m": ("cv2",)}) == [
         "pkg.m: LAZY_IMPORTS allows 1 of cv2, the module has 0: drop the entry"
     ]

@@ -136,7 +136,9 @@ def _parse_pairs(text: str, what: str, required: Sequence[str]) -> dict[str, str
         pairs[key] = value
     missing = [k for k in required if k not in pairs]
     if missing:
-        raise MessageValidationError(f"{what} tag {text!r}: missing {', '.join(missing)}; expected keys {required}")
+        raise MessageValidationError(
+            f"{what} tag {text!r}: missing {', '.join(missing)}; expected keys {required}"
+        )
     return pairs
 
 
@@ -165,7 +167,9 @@ def parse_frame_tag(text: str) -> FrameTag:
     pairs = _parse_pairs(text, "frame", ("env", "ep", "t", "status"))
     status = pairs["status"]
     if status not in FRAME_STATUSES:
-        raise MessageValidationError(f"frame tag {text!r}: status {status!r}; expected one of {FRAME_STATUSES}")
+        raise MessageValidationError(
+            f"frame tag {text!r}: status {status!r}; expected one of {FRAME_STATUSES}"
+        )
     reward = _float_field(pairs, "reward", text, "frame") if "reward" in pairs else None
     return FrameTag(
         env=_int_field(pairs, "env", text, "frame"),
@@ -229,8 +233,11 @@ def image_to_array(msg: Image) -> np.ndarray:
         generic = re.fullmatch(r"\d+[USF]C\d", enc) is not None  # 16UC1 (depth), 32FC1, ...
         raise MessageValidationError(
             f"image encoding {enc!r} is not supported: expected one of {', '.join(CHANNELS_BY_ENCODING)}"
-            + (": a depth or generic matrix image is not a camera frame; use the camera's colour or mono topic"
-               if generic else "")
+            + (
+                ": a depth or generic matrix image is not a camera frame; use the camera's colour or mono topic"
+                if generic
+                else ""
+            )
         )
     h, w, step = int(msg.height), int(msg.width), int(msg.step)
     ch, bpc = CHANNELS_BY_ENCODING[enc], BYTES_PER_CHANNEL[enc]
@@ -266,10 +273,21 @@ def to_agent_pixels(pixels: np.ndarray, encoding: str, colors: int) -> np.ndarra
     if encoding == "mono8":
         gray = pixels.reshape(pixels.shape[0], pixels.shape[1])
         return gray[:, :, None] if colors == 1 else np.repeat(gray[:, :, None], 3, axis=2)
-    code_rgb = {"rgb8": None, "bgr8": cv2.COLOR_BGR2RGB, "rgba8": cv2.COLOR_RGBA2RGB, "bgra8": cv2.COLOR_BGRA2RGB}
+    code_rgb = {
+        "rgb8": None,
+        "bgr8": cv2.COLOR_BGR2RGB,
+        "rgba8": cv2.COLOR_RGBA2RGB,
+        "bgra8": cv2.COLOR_BGRA2RGB,
+    }
     if encoding not in code_rgb:
-        raise MessageValidationError(f"encoding {encoding!r}: expected one of {', '.join(CHANNELS_BY_ENCODING)}")
-    rgb = pixels if code_rgb[encoding] is None else cv2.cvtColor(np.ascontiguousarray(pixels), code_rgb[encoding])
+        raise MessageValidationError(
+            f"encoding {encoding!r}: expected one of {', '.join(CHANNELS_BY_ENCODING)}"
+        )
+    rgb = (
+        pixels
+        if code_rgb[encoding] is None
+        else cv2.cvtColor(np.ascontiguousarray(pixels), code_rgb[encoding])
+    )
     if colors == 3:
         return np.ascontiguousarray(rgb)
     return cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY)[:, :, None]
@@ -362,7 +380,9 @@ def action_to_msg(action: np.ndarray, tag: ActionTag, stamp_ns: int, names: Sequ
 def msg_to_action(msg: JointState, action_dim: int) -> tuple[ActionTag, np.ndarray]:
     """sensor_msgs/JointState from the policy -> (tag, action float64 (A,)); validates size and finiteness."""
     if len(msg.effort) == 0:
-        raise MessageValidationError(f"action message has an empty effort array: expected {action_dim} values")
+        raise MessageValidationError(
+            f"action message has an empty effort array: expected {action_dim} values"
+        )
     tag = parse_action_tag(msg.header.frame_id)
     action = _finite_vector(msg.effort, "action effort", action_dim)
     if msg.name and len(msg.name) != action_dim:
@@ -371,7 +391,12 @@ def msg_to_action(msg: JointState, action_dim: int) -> tuple[ActionTag, np.ndarr
 
 
 def state_to_msg(
-    qpos: np.ndarray, qvel: np.ndarray, applied: np.ndarray | None, tag: FrameTag, stamp_ns: int, names: Sequence[str]
+    qpos: np.ndarray,
+    qvel: np.ndarray,
+    applied: np.ndarray | None,
+    tag: FrameTag,
+    stamp_ns: int,
+    names: Sequence[str],
 ) -> JointState:
     """Proprioceptive state -> sensor_msgs/JointState (position = qpos, velocity = qvel, effort = applied action).
 
@@ -405,15 +430,21 @@ def msg_to_state(msg: JointState) -> tuple[FrameTag, np.ndarray, np.ndarray, np.
 WEIGHTS_LABEL_PREFIX = "safetensors"
 
 
-def weights_to_msg(state_dict: Mapping[str, Any], version: int, metadata: Mapping[str, str] | None = None) -> UInt8MultiArray:
+def weights_to_msg(
+    state_dict: Mapping[str, Any], version: int, metadata: Mapping[str, str] | None = None
+) -> UInt8MultiArray:
     """A torch state dict -> std_msgs/UInt8MultiArray of safetensors bytes; ``layout.dim[0].label`` holds
     ``safetensors v=<version>`` so ``ros2 topic echo --no-arr`` shows the version without the bytes."""
     torch, st, _ = _torch_weights()
-    tensors = {k: v.detach().to("cpu").contiguous() for k, v in state_dict.items() if isinstance(v, torch.Tensor)}
+    tensors = {
+        k: v.detach().to("cpu").contiguous() for k, v in state_dict.items() if isinstance(v, torch.Tensor)
+    }
     meta = {"version": str(int(version)), **(metadata or {})}
     blob = st.save(tensors, metadata=meta)
     msg = UInt8MultiArray()
-    msg.layout.dim = [MultiArrayDimension(label=f"{WEIGHTS_LABEL_PREFIX} v={int(version)}", size=len(blob), stride=1)]
+    msg.layout.dim = [
+        MultiArrayDimension(label=f"{WEIGHTS_LABEL_PREFIX} v={int(version)}", size=len(blob), stride=1)
+    ]
     msg.data = blob
     return msg
 
@@ -446,7 +477,9 @@ def msg_to_weights(msg: UInt8MultiArray) -> tuple[int, dict[str, Any], dict[str,
     try:
         tensors = st.load(data)
     except (SafetensorError, ValueError, RuntimeError) as exc:
-        raise MessageValidationError(f"weights message v={version} is not valid safetensors data: {exc}") from None
+        raise MessageValidationError(
+            f"weights message v={version} is not valid safetensors data: {exc}"
+        ) from None
     header_len = int.from_bytes(data[:8], "little")  # safetensors: u64 header length, then a JSON header
     metadata = dict(json.loads(data[8 : 8 + header_len]).get("__metadata__") or {})
     if metadata.get("version", str(version)) != str(version):
@@ -467,7 +500,9 @@ def grant_to_msg(version: int, missing: Sequence[int]) -> UInt32MultiArray:
     if any(m < 0 for m in values):
         raise ValueError(f"grant v={version}: missing counts must be >= 0, got {values}")
     msg = UInt32MultiArray()
-    msg.layout.dim = [MultiArrayDimension(label=f"{GRANT_LABEL_PREFIX} v={int(version)}", size=len(values), stride=1)]
+    msg.layout.dim = [
+        MultiArrayDimension(label=f"{GRANT_LABEL_PREFIX} v={int(version)}", size=len(values), stride=1)
+    ]
     msg.data = values
     return msg
 
@@ -487,7 +522,9 @@ def msg_to_grant(msg: UInt32MultiArray, num_envs: int) -> tuple[int, list[int]]:
 # ----------------------------------------------------------------------------------------------------------
 # key/value statistics <-> diagnostic_msgs/DiagnosticArray (episode statistics, learner metrics)
 # ----------------------------------------------------------------------------------------------------------
-def stats_to_diagnostic(name: str, values: Mapping[str, Any], stamp_ns: int, hardware_id: str = "") -> DiagnosticArray:
+def stats_to_diagnostic(
+    name: str, values: Mapping[str, Any], stamp_ns: int, hardware_id: str = ""
+) -> DiagnosticArray:
     """A dict of numbers/strings -> DiagnosticArray with one DiagnosticStatus ``name`` holding them as KeyValues.
 
     Floats are written with ``repr`` (round-trip exact).

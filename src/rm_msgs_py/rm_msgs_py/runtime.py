@@ -224,5 +224,7 @@ def run_node(
             node.destroy_node()
         rclpy.try_shutdown()
     if code == EXIT_CONFIG:
-        print(failure, flush=True)  # after the shutdown's own output: the last line, which run_system.py shows
+        print(
+            failure, flush=True
+        )  # after the shutdown's own output: the last line, which run_system.py shows
     return code

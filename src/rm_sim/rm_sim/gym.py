@@ -154,14 +154,19 @@ def _config(cls: type, what: str, options: dict[str, Any]) -> Any:
     names = [f.name for f in dataclasses.fields(cls)]
     unknown = sorted(set(options) - set(names))
     if unknown:
-        raise ConfigError(f"unknown option(s) {', '.join(unknown)} for {what}: expected some of {', '.join(names)}")
+        raise ConfigError(
+            f"unknown option(s) {', '.join(unknown)} for {what}: expected some of {', '.join(names)}"
+        )
     return cls(**options)
 
 
 class _StackedPixels(gymnasium.Env):
     """What both faces share: the spaces, the frame stack of one environment, ``render``."""
 
-    metadata = {"render_modes": list(RENDER_MODES), "render_fps": 50}  # render_fps: 1/dt of the task, per instance
+    metadata = {
+        "render_modes": list(RENDER_MODES),
+        "render_fps": 50,
+    }  # render_fps: 1/dt of the task, per instance
 
     def _setup(self, spec: EnvSpec, k: int, colors: int, size: int, render_mode: str | None) -> None:
         self.task_spec = spec
@@ -171,7 +176,9 @@ class _StackedPixels(gymnasium.Env):
         self._stack = FrameStack(1, k, (colors, size, size))
         self.observation_space = spaces.Box(0, 255, self._stack.stack_shape, np.uint8)  # (C*k, H, W)
         self.action_space = spaces.Box(
-            np.asarray(spec.action_low, np.float32), np.asarray(spec.action_high, np.float32), dtype=np.float32
+            np.asarray(spec.action_low, np.float32),
+            np.asarray(spec.action_high, np.float32),
+            dtype=np.float32,
         )  # (A,), gymnasium's MuJoCo action space
         self._frame: np.ndarray | None = None  # (C, H, W) uint8, the newest frame
 
@@ -302,7 +309,11 @@ class RosPixelEnv(_StackedPixels):
                 alive = self._frame_sub.get_publisher_count() > 0
                 raise SimulatorTimeoutError(
                     f"no {what} within {self.config.timeout_s} s: "
-                    + ("the simulator is there but silent" if alive else f"no simulator publishes {self.topics.frame}")
+                    + (
+                        "the simulator is there but silent"
+                        if alive
+                        else f"no simulator publishes {self.topics.frame}"
+                    )
                     + f". Expected {self._where()}"
                 )
             self._executor.spin_once(timeout_sec=0.02)
@@ -313,9 +324,11 @@ class RosPixelEnv(_StackedPixels):
             return
         t = self.topics
         self._wait(
-            lambda: self._frame_sub.get_publisher_count() > 0
-            and self._action_pub.get_subscription_count() > 0
-            and self._reset_pub.get_subscription_count() > 0,
+            lambda: (
+                self._frame_sub.get_publisher_count() > 0
+                and self._action_pub.get_subscription_count() > 0
+                and self._reset_pub.get_subscription_count() > 0
+            ),
             f"simulator on {t.frame}, {t.action} and {t.reset}",
         )
         self._check_settings(self._simulator_parameters())
@@ -324,6 +337,7 @@ class RosPixelEnv(_StackedPixels):
 
     def _simulator_parameters(self) -> dict[str, Any]:
         """env, num_envs, colors, size and publish_state of the node that publishes the frames."""
+
         def publisher():  # the graph names a new endpoint's node a moment after the endpoint itself
             infos = self._node.get_publishers_info_by_topic(self.topics.frame)
             return next((i for i in infos if not i.node_name.startswith("_NODE_NAME_UNKNOWN")), None)
@@ -350,7 +364,9 @@ class RosPixelEnv(_StackedPixels):
             if sim.get(name) != ours
         ]
         if sim.get("num_envs") is not None and cfg.env_index >= sim["num_envs"]:
-            wrong.append(f"num_envs={sim['num_envs']} (ours: env_index={cfg.env_index}, expected below num_envs)")
+            wrong.append(
+                f"num_envs={sim['num_envs']} (ours: env_index={cfg.env_index}, expected below num_envs)"
+            )
         if sim.get("publish_state") is False:
             wrong.append("publish_state=False (RosPixelEnv reads the true reward from the state stream)")
         if wrong:
@@ -411,7 +427,9 @@ class RosPixelEnv(_StackedPixels):
             )
         a = check_action(self.task_spec, action)  # (A,) float64, clipped as the simulator clips
         atag = ActionTag(env=tag.env, ep=tag.ep, t=tag.t, version=0, log_prob=0.0)
-        self._answer = action_to_msg(a, atag, self._stamp_ns, self.task_spec.actuator_names)  # echoes the stamp
+        self._answer = action_to_msg(
+            a, atag, self._stamp_ns, self.task_spec.actuator_names
+        )  # echoes the stamp
         self._action_pub.publish(self._answer)
         self._acted = (tag.ep, tag.t)
         nxt = (tag.ep, tag.t + 1)
@@ -422,7 +440,10 @@ class RosPixelEnv(_StackedPixels):
                 self._action_pub.publish(self._answer)
             return nxt in self._frames and nxt in self._rewards
 
-        self._wait(arrived, f"frame and reward env={tag.env} ep={tag.ep} t={tag.t + 1} after the action for t={tag.t}")
+        self._wait(
+            arrived,
+            f"frame and reward env={tag.env} ep={tag.ep} t={tag.t + 1} after the action for t={tag.t}",
+        )
         new, frame = self._take(*nxt)
         reward = self._rewards.pop(nxt)
         for key in [k for k in self._rewards if k < nxt]:

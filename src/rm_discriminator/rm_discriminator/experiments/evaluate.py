@@ -112,7 +112,9 @@ class EvaluateConfig:
                 "python -m rm_discriminator.experiments.evaluate runs/<name>"
             )
         if self.target_x is not None:
-            _implementation().check_target_x(self.target_x)  # the offset probe's range (its home imports torch)
+            _implementation().check_target_x(
+                self.target_x
+            )  # the offset probe's range (its home imports torch)
         if self.video and not self.video.endswith(".mp4"):
             raise ConfigError(f"invalid video {self.video!r}: expected a file name ending in .mp4")
         if self.attention and not self.video:

@@ -81,7 +81,11 @@ from rm_msgs_py.run_folder import CHECKPOINT_GLOB
 from rm_msgs_py.runtime import EXIT_CONFIG, free_domain_id, resolve_device, ros_environment
 from rm_msgs_py.topics import Topics
 
-NODE_MODULES = {"sim": "rm_sim.node", "policy": "rm_policy.node", "learner": "rm_discriminator.node.learner_node"}
+NODE_MODULES = {
+    "sim": "rm_sim.node",
+    "policy": "rm_policy.node",
+    "learner": "rm_discriminator.node.learner_node",
+}
 """Role -> module whose ``main()`` runs that node."""
 START_ORDER = ("learner", "sim", "policy")
 """The learner first (it publishes the latched initial weights), then the simulator, then the policy."""
@@ -89,8 +93,16 @@ STOP_ORDER = ("learner", "policy", "sim")
 """The learner first (final checkpoint while the others still run), then the policy, then the simulator."""
 
 RESUME_OVERRIDES = (
-    "steps", "device", "max_restarts", "restart_window_s", "stop_timeout_s", "progress", "attention_hz",
-    *MULTIHOST_OVERRIDES, "policy.torch_threads", "learner.torch_threads",
+    "steps",
+    "device",
+    "max_restarts",
+    "restart_window_s",
+    "stop_timeout_s",
+    "progress",
+    "attention_hz",
+    *MULTIHOST_OVERRIDES,
+    "policy.torch_threads",
+    "learner.torch_threads",
 )
 """Options a resumed run may change: none of them changes the learned state (a checkpoint loads on any device;
 attention maps are only drawn for a viewer; a multi-host run may get new addresses). Any other option given with
@@ -151,7 +163,9 @@ def make_plan(argv: list[str] | None = None) -> tuple[Plan, argparse.Namespace]:
     else:
         file_values = read_yaml(ns.config) if ns.config is not None else {}
         run = from_dict(
-            RunConfig, deep_update(file_values, given_values(RunConfig, ns)), source=str(ns.config or "the flags")
+            RunConfig,
+            deep_update(file_values, given_values(RunConfig, ns)),
+            source=str(ns.config or "the flags"),
         )
         run_dir = host_run_dir(
             Path(run.out).expanduser() if run.out else Path("runs") / run.default_name, run.node_rank
@@ -175,7 +189,10 @@ def make_plan(argv: list[str] | None = None) -> tuple[Plan, argparse.Namespace]:
 def has_learned_state(run_dir: Path) -> bool:
     """True when the run folder holds a learner checkpoint (of any worker)."""
 
-    folders = [run_dir / run_folder.CHECKPOINTS, *sorted(run_dir.glob(f"workers/w*/{run_folder.CHECKPOINTS}"))]
+    folders = [
+        run_dir / run_folder.CHECKPOINTS,
+        *sorted(run_dir.glob(f"workers/w*/{run_folder.CHECKPOINTS}")),
+    ]
     return any(any(f.glob(CHECKPOINT_GLOB)) for f in folders if f.is_dir())
 
 
@@ -194,7 +211,9 @@ def _flat(tree: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def resume_values(run_dir: Path, ns: argparse.Namespace) -> tuple[dict[str, Any], list[tuple[str, Any, Any]], bool]:
+def resume_values(
+    run_dir: Path, ns: argparse.Namespace
+) -> tuple[dict[str, Any], list[tuple[str, Any, Any]], bool]:
     """The configuration of ``--resume run_dir``: the run's run_config.yaml, with what the command line (flags
     and ``--config``) may change. Returns (the tree as a nested mapping, changes, restart).
 
@@ -906,7 +925,9 @@ def supervise(plan: Plan, params: dict[tuple[str, int], Path], domain_id: int, h
             print(f"\nrun_system: {exc}", file=sys.stderr, flush=True)
             ending = Ending("crash_loop", EXIT_CRASH_LOOP)
         except NodeConfigFailure as exc:
-            print(f"\nrun_system: {exc.label} exited with a configuration error; stopping the run", flush=True)
+            print(
+                f"\nrun_system: {exc.label} exited with a configuration error; stopping the run", flush=True
+            )
             ending = Ending("failed_at_start", EXIT_CONFIG, node=exc.label, last_line=f"run_system: {exc}")
         except HostLost as exc:
             print(f"\nrun_system: {exc}", file=sys.stderr, flush=True)
@@ -970,5 +991,3 @@ def first_status_path(plan: Plan) -> Path:
     """status.json of this host's first worker (the run's own one on host 0)."""
     out = plan.workers[0]["learner"].out_dir
     return (Path(out) if out else plan.run_dir) / run_folder.STATUS
-
-
