@@ -14,7 +14,7 @@ from pathlib import Path
 
 from rm_discriminator.experts.trainer import load_expert
 from rm_msgs_py.config import parse_args
-from rm_msgs_py.errors import ConfigError
+from rm_sim.demos.cli import run_command, wrote
 from rm_sim.demos.defaults import DEFAULT_EPISODES, DEFAULT_SEED, cached_demos, default_demos_path
 from rm_sim.demos.errors import DemoError
 from rm_sim.demos.record import RecordConfig, record
@@ -52,19 +52,11 @@ def default_demos(env_id: str, colors: int = 1, *, progress: bool = False) -> Pa
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    try:
+    def body() -> None:
         cfg = parse_args(RecordConfig, argv, prog=PROG)
-        info = record_demos(cfg)
-    except (DemoError, ConfigError) as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted; nothing was written", file=sys.stderr)
-        return 130
-    print(
-        f"wrote {cfg.out}: {len(info.episodes)} episodes, {info.num_frames} frames, {info.frame_rate_hz:g} Hz"
-    )
-    return 0
+        print(wrote(cfg.out, record_demos(cfg)))
+
+    return run_command(PROG, body)
 
 
 if __name__ == "__main__":

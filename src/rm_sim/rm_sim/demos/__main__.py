@@ -18,8 +18,7 @@ import typing
 from collections.abc import Sequence
 
 from rm_msgs_py.config import parse_args
-from rm_msgs_py.errors import ConfigError
-from rm_sim.demos.errors import DemoError
+from rm_sim.demos.cli import run_command, wrote
 
 COMMANDS = ("record", "import", "info")
 USAGE = "usage: python -m rm_sim.demos {record,import,info} [--help] ..."
@@ -72,15 +71,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0 if argv else 2
     command, rest = argv[0], argv[1:]
     prog = f"python -m rm_sim.demos {command}"
-    try:
+    if command not in COMMANDS:
+        print(
+            f"{USAGE}\nerror: unknown command {command!r}: expected one of {', '.join(COMMANDS)}",
+            file=sys.stderr,
+        )
+        return 2
+
+    def body() -> None:
         if command == "record":
             from rm_sim.demos.record import RecordConfig, record
 
             cfg = parse_args(RecordConfig, rest, prog=prog)
             info = record(cfg)
-            print(
-                f"wrote {cfg.out}: {len(info.episodes)} episodes, {info.num_frames} frames, {info.frame_rate_hz:g} Hz"
-            )
+            print(wrote(cfg.out, info))
         elif command == "import":
             from rm_sim.demos.importer import ImportConfig, import_demos
 
@@ -91,9 +95,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 flags = ["--sources", *pos, *flags]
             cfg = parse_args(ImportConfig, flags, prog=prog)
             info = import_demos(cfg)
-            print(
-                f"wrote {cfg.out}: {len(info.episodes)} episodes, {info.num_frames} frames, {info.frame_rate_hz:g} Hz"
-            )
+            print(wrote(cfg.out, info))
         elif command == "info":
             from rm_sim.demos.info import InfoConfig, run_info
 
@@ -101,22 +103,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             if pos:
                 flags = ["--path", *pos, *flags]
             print(run_info(parse_args(InfoConfig, flags, prog=prog)))
-        else:
-            print(
-                f"{USAGE}\nerror: unknown command {command!r}: expected one of {', '.join(COMMANDS)}",
-                file=sys.stderr,
-            )
-            return 2
-    except (DemoError, ConfigError) as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"{prog}: interrupted; nothing was written", file=sys.stderr)
-        return 130
-    except BrokenPipeError:  # `... info DIR | head`: the reader left; not an error
-        sys.stdout = None
-        return 0
-    return 0
+
+    return run_command(prog, body)
 
 
 if __name__ == "__main__":
