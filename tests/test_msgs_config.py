@@ -12,9 +12,9 @@ from rm_msgs_py.config import (
     dump_yaml,
     field_docs,
     from_dict,
-    load_yaml,
     options,
     parse_args,
+    read_yaml,
     section,
     to_dict,
 )
@@ -80,7 +80,9 @@ def test_bad_type_fails_clearly():
 def test_yaml_then_flags_override(tmp_path):
     path = tmp_path / "c.yaml"
     path.write_text("k: 8\nenv: Walker2d-v5\nhidden: [8]\n")
-    assert load_yaml(DemoConfig, path) == DemoConfig(k=8, env="Walker2d-v5", hidden=(8,))
+    assert from_dict(DemoConfig, read_yaml(path), source=str(path)) == DemoConfig(
+        k=8, env="Walker2d-v5", hidden=(8,)
+    )
     cfg = parse_args(DemoConfig, ["--config", str(path), "--k", "2"])
     assert cfg.k == 2 and cfg.env == "Walker2d-v5"
 
@@ -89,12 +91,12 @@ def test_yaml_unknown_key_and_missing_file(tmp_path):
     path = tmp_path / "c.yaml"
     path.write_text("kk: 8\n")
     with pytest.raises(ConfigError, match="unknown key\\(s\\) kk .* expected keys of DemoConfig: env, k"):
-        load_yaml(DemoConfig, path)
+        from_dict(DemoConfig, read_yaml(path), source=str(path))
     with pytest.raises(ConfigError, match="does not exist"):
-        load_yaml(DemoConfig, tmp_path / "missing.yaml")
+        read_yaml(tmp_path / "missing.yaml")
     path.write_text("k: [unclosed\n")
     with pytest.raises(ConfigError, match="is not valid YAML"):
-        load_yaml(DemoConfig, path)
+        from_dict(DemoConfig, read_yaml(path), source=str(path))
 
 
 def test_to_dict_round_trip():

@@ -46,7 +46,6 @@ __all__ = [
     "field_docs",
     "from_dict",
     "from_ros_parameters",
-    "load_yaml",
     "linked_options",
     "namespace_to_config",
     "options",
@@ -400,11 +399,6 @@ def read_yaml(path: str | Path, section: str | None = None) -> dict[str, Any]:
         if not isinstance(data, dict):
             raise ConfigError(f"config file {path}: section {section!r} must be a mapping")
     return data
-
-
-def load_yaml(cls: type[T], path: str | Path, *, section: str | None = None) -> T:
-    """Read a YAML file of ``key: value`` pairs (optionally under ``section:``) into ``cls``."""
-    return from_dict(cls, read_yaml(path, section), source=str(path))
 
 
 def dump_yaml(obj: Any) -> str:

@@ -34,6 +34,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from rm_msgs_py import run_folder
 from rm_msgs_py.errors import ConfigError
 
 __all__ = [
@@ -65,9 +66,10 @@ class HostLost(RuntimeError):
 def host_run_dir(out: Path, node_rank: int) -> Path:
     """This host's run folder: ``out`` on host 0, ``out/node<r>`` on host ``r`` (also accepted given directly)."""
     node_rank = int(node_rank)
-    if node_rank == 0 or (out.name == f"node{node_rank}" and (out / "run_config.yaml").is_file()):
+    mine = run_folder.host_dir(out, node_rank)
+    if node_rank == 0 or (out.name == mine.name and (out / run_folder.RUN_CONFIG).is_file()):
         return out
-    return out / f"node{node_rank}"
+    return mine
 
 
 def torchrun_values(environ: Mapping[str, str]) -> dict[str, Any]:
