@@ -228,6 +228,10 @@ def test_an_error_while_writing_leaves_nothing(tmp_path):
     assert no_leftovers(out)
 
 
+def _ignore_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL], ids=["sigint", "sigkill"])
 def test_an_interrupted_recording_leaves_no_folder_that_looks_complete(tmp_path, ros_env, sig):
     out = tmp_path / "killed"
@@ -235,6 +239,7 @@ def test_an_interrupted_recording_leaves_no_folder_that_looks_complete(tmp_path,
         [sys.executable, "-m", "rm_discriminator.experts.record", "--env", ENV, "--episodes", "8", "--out", str(out),
          "--no-progress"],
         env=ros_env, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+        preexec_fn=_ignore_sigint,  # as a background job of a script (`cmd &`) starts: Ctrl-C must still work
     )  # fmt: skip
     try:
         deadline = time.monotonic() + 240

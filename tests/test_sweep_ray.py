@@ -73,7 +73,10 @@ def test_ray_sweep_resubmits_the_unfinished_run_after_an_interruption(tmp_path, 
     ]  # fmt: skip
     first, second = (out / "InvertedPendulum-v5" / "baseline" / "k4" / f"seed{s}" for s in (0, 1))
     log1 = tmp_path / "sweep1.log"
-    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=log1.open("w"), stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(  # started with SIGINT ignored, as a background job of a script: Ctrl-C must still work
+        cmd, cwd=tmp_path, stdout=log1.open("w"), stderr=subprocess.STDOUT,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
+    )  # fmt: skip
     deadline = time.monotonic() + 400
     try:
         while not (_done(first) and list((second / "checkpoints").glob("*.safetensors"))):

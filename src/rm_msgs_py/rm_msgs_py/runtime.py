@@ -117,6 +117,13 @@ SPIN_SLICE_S = 0.1
 _STOP = threading.Event()
 
 
+def take_back_ctrl_c() -> None:
+    """Let Ctrl-C and ``kill -INT`` raise KeyboardInterrupt even in a process that started with SIGINT ignored,
+    as every background job of a non-interactive shell does (``cmd &`` in a script or CI)."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def request_stop() -> None:
     """Ask :func:`run_node`'s spin loop to stop after the current callback (then the clean shutdown path runs).
     For a node that decides to end itself, e.g. after a fixed number of messages."""

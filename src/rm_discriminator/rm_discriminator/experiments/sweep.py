@@ -46,6 +46,7 @@ from rm_discriminator.system.orchestrator import build_parser
 from rm_msgs_py import run_folder
 from rm_msgs_py.config import check_choice, check_range, parse_args
 from rm_msgs_py.errors import ConfigError
+from rm_msgs_py.runtime import take_back_ctrl_c
 from rm_policy.config import VARIANTS
 
 REPO = Path(__file__).resolve().parents[4]
@@ -510,6 +511,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         i = argv.index("--")
         argv, extra = argv[:i], argv[i + 1 :]
     cfg = parse_args(SweepConfig, argv, prog="python -m rm_discriminator.experiments.sweep")
+    take_back_ctrl_c()
     return execute(cfg, extra)
 
 

@@ -7,6 +7,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 from rm_msgs_py.errors import ConfigError
+from rm_msgs_py.runtime import take_back_ctrl_c
 from rm_sim.demos.errors import DemoError
 
 if TYPE_CHECKING:
@@ -16,6 +17,7 @@ if TYPE_CHECKING:
 def run_command(prog: str, body: Callable[[], None]) -> int:
     """Run a command's ``body``: 0 when it returns; a bad file or option is one line and status 2; Ctrl-C is 130
     (the writers leave nothing partial behind); a reader that left the pipe (``... info DIR | head``) is 0."""
+    take_back_ctrl_c()
     try:
         body()
     except (DemoError, ConfigError) as exc:
