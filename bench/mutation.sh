@@ -16,23 +16,14 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 ROOT=$PWD
 EXTRA="${EXTRA:-$ROOT/.extra}"
-# module -> "package-dir file-inside-package"
-declare -A SRC=(
-  [ccdf]="src/rm_discriminator/rm_discriminator experiments/ccdf.py"
-  [gail]="src/rm_discriminator/rm_discriminator core/gail.py"
-  [ppo]="src/rm_discriminator/rm_discriminator core/ppo.py"
-  [rollout_buffer]="src/rm_discriminator/rm_discriminator core/rollout_buffer.py"
-  [convert]="src/rm_msgs_py/rm_msgs_py convert.py"
-  [lockstep]="src/rm_sim/rm_sim lockstep.py"
-)
-# module -> its focused tests (ROS-free; files under tests/)
-declare -A TESTS=(
-  [ccdf]="tests/test_ccdf.py tests/test_ccdf_edges.py"
-  [gail]="tests/test_gail.py tests/test_gail_edges.py"
-  [ppo]="tests/test_ppo.py tests/test_ppo_edges.py"
-  [rollout_buffer]="tests/test_learner_node.py tests/test_rollout_buffer_edges.py"
-  [convert]="tests/test_msgs_convert.py tests/test_msgs_convert_edges.py"
-  [lockstep]="tests/test_sim_lockstep.py"
+# module -> "package-dir file-inside-package test-file ..." (its focused, ROS-free tests under tests/)
+declare -A MODULES=(
+  [ccdf]="src/rm_discriminator/rm_discriminator experiments/ccdf.py tests/test_ccdf.py tests/test_ccdf_edges.py"
+  [gail]="src/rm_discriminator/rm_discriminator core/gail.py tests/test_gail.py tests/test_gail_edges.py"
+  [ppo]="src/rm_discriminator/rm_discriminator core/ppo.py tests/test_ppo.py tests/test_ppo_edges.py"
+  [rollout_buffer]="src/rm_discriminator/rm_discriminator core/rollout_buffer.py tests/test_learner_node.py tests/test_rollout_buffer_edges.py"
+  [convert]="src/rm_msgs_py/rm_msgs_py convert.py tests/test_msgs_convert.py tests/test_msgs_convert_edges.py"
+  [lockstep]="src/rm_sim/rm_sim lockstep.py tests/test_sim_lockstep.py"
 )
 ORDER=(ccdf gail ppo rollout_buffer convert lockstep)
 modules=("$@")
@@ -41,15 +32,15 @@ export PYTHONPATH="$EXTRA:${PYTHONPATH:-}"
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1   # one thread: forking a process with an idle OpenMP pool is safe
 summary=()
 for m in "${modules[@]}"; do
-  [ -n "${SRC[$m]:-}" ] || { echo "unknown module '$m': expected one of ${ORDER[*]}" >&2; exit 2; }
-  read -r pkgdir file <<<"${SRC[$m]}"
+  [ -n "${MODULES[$m]:-}" ] || { echo "unknown module '$m': expected one of ${ORDER[*]}" >&2; exit 2; }
+  read -r pkgdir file test_files <<<"${MODULES[$m]}"
   pkg=$(basename "$pkgdir")
   work=runs/mutation/$m
   rm -rf "$work" && mkdir -p "$work/src" "$work/tests"
   cp -r "$pkgdir" "$work/src/$pkg"
   find "$work/src" -name __pycache__ -prune -exec rm -rf {} +
   cp tests/conftest.py "$work/tests/"
-  tests=(); for t in ${TESTS[$m]}; do [ -f "$t" ] && tests+=("$t"); done
+  tests=(); for t in $test_files; do [ -f "$t" ] && tests+=("$t"); done
   cp "${tests[@]}" "$work/tests/"
   {
     echo "[mutmut]"
