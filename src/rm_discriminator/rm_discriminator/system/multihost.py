@@ -320,7 +320,16 @@ class HostGroup:
                 except Exception:  # noqa: BLE001
                     break
                 time.sleep(0.5)
+        self.close()
+
+    def close(self) -> None:
+        """Stop the heartbeat and close the store now: a store call still running in a thread when the
+        interpreter exits aborts the process ("terminate called without an active exception")."""
         self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=HEARTBEAT_S + self.run.host_timeout_s)
+            self._thread = None
+        self.store = None
 
 
 def _short(exc: BaseException) -> str:
