@@ -99,11 +99,6 @@ def _section_cls(f: dataclasses.Field) -> type | None:
     return f.metadata.get("section")
 
 
-def linked_fields(cls: type, name: str) -> tuple[str, ...]:
-    """The linked fields of section ``name`` of ``cls`` (see :func:`section`)."""
-    return tuple(cls.__dataclass_fields__[name].metadata.get("linked", ()))
-
-
 @dataclasses.dataclass(frozen=True)
 class Option:
     """One leaf option of a (nested) config: a field of ``owner`` at the dotted ``path``."""
