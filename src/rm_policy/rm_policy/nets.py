@@ -29,6 +29,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from rm_msgs_py.errors import ConfigError
+from rm_policy.attention_kernel import small_head_attention
 from rm_policy.config import PRECISIONS
 
 HIDDEN_GAIN = math.sqrt(2.0)
@@ -380,16 +381,19 @@ chunk."""
 
 
 def _fused_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """``softmax_j(q_i . k_j) v_j`` for ``q, k, v (B, N, d)`` by the fused kernel, in float32: ``(B, N, d)``.
+    """``softmax_j(q_i . k_j) v_j`` for ``q, k, v (B, N, d)`` by a fused kernel, in float32: ``(B, N, d)``.
 
-    One head (``unsqueeze(1)``: the 4-D form selects the flash kernel on CPU; the 3-D form falls back to the
-    explicit map) and ``scale=1.0`` (the paper's block has no 1/sqrt(d)). Autocast is suspended inside: with
-    d = C/2 = 4 the bf16 kernel was 2x slower than the float32 one here (bench/nets.py).
+    On CPU the small-head C kernel of rm_policy.attention_kernel, where it could be built; otherwise
+    ``scaled_dot_product_attention`` with one head (``unsqueeze(1)``: the 4-D form selects the flash kernel on
+    CPU; the 3-D form falls back to the explicit map) and ``scale=1.0`` (the paper's block has no 1/sqrt(d)).
+    Autocast is suspended inside: with d = C/2 = 4 the bf16 flash kernel was 2x slower than the float32 one.
     """
     with torch.autocast(q.device.type, enabled=False):
-        out = F.scaled_dot_product_attention(
-            q.float().unsqueeze(1), k.float().unsqueeze(1), v.float().unsqueeze(1), scale=1.0
-        )  # (B, 1, N, d)
+        q, k, v = q.float(), k.float(), v.float()
+        out = small_head_attention(q, k, v)  # the C kernel on CPU (rm_policy.attention_kernel)
+        if out is not None:
+            return out  # (B, N, d)
+        out = F.scaled_dot_product_attention(q.unsqueeze(1), k.unsqueeze(1), v.unsqueeze(1), scale=1.0)
     return out.squeeze(1)  # (B, N, d)
 
 

@@ -1,0 +1,149 @@
+/* Single-head softmax attention for small head dimensions on CPU: out_i = sum_j softmax_j(q_i . k_j) v_j.
+ *
+ * The relational blocks attend over N = H*W positions with d = C/2 channels (N = 441, d = 4 in the agent stacks).
+ * A general flash kernel tiles over d, which at d = 4 leaves its matrix units idle; here every inner loop runs
+ * over the N positions instead, with k and v stored transposed (d, N), so the loops are contiguous and vectorise.
+ * The (N, N) map is never stored: the forward keeps each row's log-sum-exp and the backward recomputes the
+ * probabilities from it (as flash attention does). The samples are split over `threads` OpenMP threads: the
+ * kernel is linked against the OpenMP runtime PyTorch has loaded (libgomp.so.1), so both share one thread pool;
+ * one sample's gradient sums into dk and dv stay on one thread (no atomics).
+ * float32 throughout; the logits are not scaled (the paper's block has no 1/sqrt(d)).
+ *
+ * Built by rm_policy.attention_kernel (cc -O3 -march=native -fopenmp -shared -fPIC) and called through ctypes.
+ */
+
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+/* exp(x) for x <= 0 (every logit here has its row maximum or log-sum-exp subtracted), vectorisable:
+ * x = n ln2 + r, |r| <= ln2 / 2, exp(r) by a degree-6 Taylor polynomial (relative error < 2e-7), 2^n from the
+ * exponent bits. Below -87 it returns exp(-87) (1.6e-38), which is 0 beside the row's largest term (1). */
+static inline float exp_nonpositive(float x) {
+  x = x < -87.0f ? -87.0f : x;
+  const float n = floorf(x * 1.44269504088896341f + 0.5f);
+  const float r = (x - n * 0.693359375f) - n * -2.12194440e-4f;
+  float p = 1.0f / 720.0f;
+  p = p * r + 1.0f / 120.0f;
+  p = p * r + 1.0f / 24.0f;
+  p = p * r + 1.0f / 6.0f;
+  p = p * r + 0.5f;
+  p = p * r + 1.0f;
+  p = p * r + 1.0f;
+  const int32_t bits = ((int32_t)n + 127) << 23;
+  float scale;
+  memcpy(&scale, &bits, sizeof(scale));
+  return p * scale;
+}
+
+/* q (B, N, D), kt = k^T (B, D, N), vt = v^T (B, D, N) -> out (B, N, D), lse (B, N) for sample b; s: N floats. */
+static void forward_sample(const float *q, const float *kt, const float *vt, float *out, float *lse, float *s,
+                           int64_t b, int64_t N, int64_t D) {
+  {
+    const float *kb = kt + b * D * N, *vb = vt + b * D * N;
+    for (int64_t i = 0; i < N; ++i) {
+      const float *qi = q + (b * N + i) * D;
+      for (int64_t j = 0; j < N; ++j) s[j] = 0.0f;
+      for (int64_t c = 0; c < D; ++c) {
+        const float qc = qi[c], *kc = kb + c * N;
+        for (int64_t j = 0; j < N; ++j) s[j] += qc * kc[j];
+      }
+      float m = s[0];
+#pragma omp simd reduction(max : m)
+      for (int64_t j = 1; j < N; ++j) m = s[j] > m ? s[j] : m;
+      for (int64_t j = 0; j < N; ++j) s[j] = exp_nonpositive(s[j] - m);
+      float l = 0.0f;
+#pragma omp simd reduction(+ : l)
+      for (int64_t j = 0; j < N; ++j) l += s[j];
+      const float inv = 1.0f / l;
+      float *oi = out + (b * N + i) * D;
+      for (int64_t c = 0; c < D; ++c) {
+        const float *vc = vb + c * N;
+        float acc = 0.0f;
+        for (int64_t j = 0; j < N; ++j) acc += s[j] * vc[j];
+        oi[c] = acc * inv;
+      }
+      lse[b * N + i] = m + logf(l);
+    }
+  }
+}
+
+/* forward_sample for every sample of the batch on `threads` threads. Returns 0, or 1 when scratch memory could
+ * not be allocated. */
+int rm_attention_forward(const float *q, const float *kt, const float *vt, float *out, float *lse, int64_t B,
+                         int64_t N, int64_t D, int threads) {
+  int failed = 0;
+#pragma omp parallel num_threads(threads) reduction(| : failed)
+  {
+    float *s = malloc(sizeof(float) * N);
+    failed = s == NULL;
+#pragma omp for schedule(static)
+    for (int64_t b = 0; b < B; ++b)
+      if (s) forward_sample(q, kt, vt, out, lse, s, b, N, D);
+    free(s);
+  }
+  return failed;
+}
+
+/* The gradients of the forward for sample b: dq (B, N, D), dkt = dk^T (B, D, N) and dvt = dv^T (B, D, N), which
+ * it overwrites, from dout (B, N, D) and the forward's out and lse; p and ds: N floats each. */
+static void backward_sample(const float *dout, const float *q, const float *kt, const float *vt, const float *out,
+                            const float *lse, float *dq, float *dkt, float *dvt, float *p, float *ds, int64_t b,
+                            int64_t N, int64_t D) {
+  {
+    const float *kb = kt + b * D * N, *vb = vt + b * D * N;
+    float *dkb = dkt + b * D * N, *dvb = dvt + b * D * N;
+    memset(dkb, 0, sizeof(float) * D * N);
+    memset(dvb, 0, sizeof(float) * D * N);
+    for (int64_t i = 0; i < N; ++i) {
+      const float *qi = q + (b * N + i) * D, *doi = dout + (b * N + i) * D, *oi = out + (b * N + i) * D;
+      float delta = 0.0f; /* sum_c dout_ic out_ic = sum_j p_ij dP_ij */
+      for (int64_t c = 0; c < D; ++c) delta += doi[c] * oi[c];
+      const float li = lse[b * N + i];
+      for (int64_t j = 0; j < N; ++j) p[j] = 0.0f, ds[j] = 0.0f;
+      for (int64_t c = 0; c < D; ++c) {
+        const float qc = qi[c], dc = doi[c], *kc = kb + c * N, *vc = vb + c * N;
+        for (int64_t j = 0; j < N; ++j) {
+          p[j] += qc * kc[j];  /* logits q_i . k_j */
+          ds[j] += dc * vc[j]; /* dP_ij = dout_i . v_j */
+        }
+      }
+      for (int64_t j = 0; j < N; ++j) {
+        const float pj = exp_nonpositive(p[j] - li);
+        p[j] = pj;
+        ds[j] = pj * (ds[j] - delta); /* d logits_ij */
+      }
+      float *dqi = dq + (b * N + i) * D;
+      for (int64_t c = 0; c < D; ++c) {
+        const float qc = qi[c], dc = doi[c], *kc = kb + c * N;
+        float *dkc = dkb + c * N, *dvc = dvb + c * N;
+        float acc = 0.0f;
+        for (int64_t j = 0; j < N; ++j) {
+          acc += ds[j] * kc[j];
+          dkc[j] += ds[j] * qc;
+          dvc[j] += p[j] * dc;
+        }
+        dqi[c] = acc;
+      }
+    }
+  }
+}
+
+/* backward_sample for every sample of the batch on `threads` threads. Returns 0, or 1 when scratch memory could
+ * not be allocated. */
+int rm_attention_backward(const float *dout, const float *q, const float *kt, const float *vt, const float *out,
+                          const float *lse, float *dq, float *dkt, float *dvt, int64_t B, int64_t N, int64_t D,
+                          int threads) {
+  int failed = 0;
+#pragma omp parallel num_threads(threads) reduction(| : failed)
+  {
+    float *p = malloc(sizeof(float) * 2 * N);
+    failed = p == NULL;
+#pragma omp for schedule(static)
+    for (int64_t b = 0; b < B; ++b)
+      if (p) backward_sample(dout, q, kt, vt, out, lse, dq, dkt, dvt, p, p + N, b, N, D);
+    free(p);
+  }
+  return failed;
+}

@@ -1,0 +1,171 @@
+"""Softmax attention for small head dimensions on CPU: the C kernel of ``attention_kernel.c``, built on first use.
+
+The agents' relational blocks attend over N = 441 positions with 4-channel queries. PyTorch's flash kernel tiles
+over the head dimension and spends most of its time around its tiny matrix products there; the C kernel loops
+over the positions instead (vectorised by the compiler) and is about 3x faster forward + backward
+(``bench/nets.py --attention``). It is float32, single-head, unscaled (the paper's block has no 1/sqrt(d)),
+and, like the flash kernel, differentiable once: a network whose gradient is differentiated again (the reward
+network's gradient penalty) uses the explicit softmax.
+
+The kernel is compiled with the system C compiler (``$CC`` or ``cc``, ``-O3 -march=native``) into
+``$RM_CACHE_DIR/kernels/`` the first time a process needs it (under a second), keyed by the source, the flags,
+the compiler and the CPU, and loaded with ctypes. Without a compiler, or with ``RM_ATTENTION_KERNEL=off``,
+:func:`small_head_attention` returns None and the caller uses ``scaled_dot_product_attention`` (a warning says
+why, once per process). The batch is split over ``torch.get_num_threads()`` OpenMP threads of PyTorch's own
+runtime, so the kernel and PyTorch's operators share one thread pool.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
+import warnings
+from pathlib import Path
+
+import torch
+from torch.utils._python_dispatch import _get_current_dispatch_mode
+
+from rm_sim.demos.defaults import cache_root
+
+SOURCE = Path(__file__).with_name("attention_kernel.c")
+CFLAGS = (
+    "-O3",
+    "-march=native",
+    "-fopenmp",
+    "-fno-math-errno",
+    "-fno-trapping-math",
+    "-fassociative-math",
+    "-fno-signed-zeros",
+    "-shared",
+    "-fPIC",
+)
+"""Compiler flags: vectorised for this CPU, OpenMP (the process's runtime: PyTorch's libgomp.so.1, loaded before);
+float sums may be reordered (as any BLAS does); no fast-math mode."""
+ENV = "RM_ATTENTION_KERNEL"
+"""``auto`` (default): build and use the kernel on CPU; ``off``: always use PyTorch's attention."""
+
+_lock = threading.Lock()
+_state: dict[str, object] = {}
+
+
+def _cpu_fingerprint() -> str:
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            flags = next((line for line in f if line.startswith(("flags", "Features"))), "")
+    except OSError:
+        flags = ""
+    return platform.machine() + " " + flags
+
+
+def _build(cc: str) -> Path:
+    """Compile the kernel into the cache (atomically: another process may build the same file) and return it."""
+    version = subprocess.run([cc, "--version"], capture_output=True, text=True, check=False).stdout
+    key = hashlib.sha256(
+        "\0".join([SOURCE.read_text(), " ".join(CFLAGS), version, _cpu_fingerprint()]).encode()
+    ).hexdigest()[:16]
+    out = cache_root() / "kernels" / f"attention-{key}.so"
+    if out.exists():
+        return out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
+    os.close(fd)
+    try:
+        done = subprocess.run(
+            [cc, *CFLAGS, "-o", tmp, str(SOURCE), "-lm"], capture_output=True, text=True, check=False
+        )
+        if done.returncode != 0:
+            raise RuntimeError(f"{cc} failed: {done.stderr.strip()[-400:]}")
+        os.replace(tmp, out)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return out
+
+
+def _load() -> ctypes.CDLL | None:
+    if os.environ.get(ENV, "auto") == "off":
+        return None
+    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    try:
+        if cc is None:
+            raise RuntimeError("no C compiler found (cc, gcc, or $CC)")
+        lib = ctypes.CDLL(str(_build(cc)))
+    except (OSError, RuntimeError) as exc:
+        warnings.warn(
+            f"the C attention kernel could not be built ({exc}); the relational blocks use PyTorch's "
+            "scaled_dot_product_attention instead, about 3x slower on CPU. Install a C compiler (e.g. "
+            f"`apt-get install gcc`) to build it, or set {ENV}=off to silence this",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        return None
+    f, i64 = ctypes.c_void_p, ctypes.c_int64
+    lib.rm_attention_forward.argtypes = [f] * 5 + [i64] * 3 + [ctypes.c_int]
+    lib.rm_attention_backward.argtypes = [f] * 9 + [i64] * 3 + [ctypes.c_int]
+    lib.rm_attention_forward.restype = lib.rm_attention_backward.restype = ctypes.c_int
+    return lib
+
+
+def library() -> ctypes.CDLL | None:
+    """The loaded kernel, or None where it cannot be built or is switched off (decided once per process)."""
+    with _lock:
+        if "lib" not in _state:
+            _state["lib"] = _load()
+        return _state["lib"]  # type: ignore[return-value]
+
+
+def _run(fn, pointers: tuple[int, ...], batch: int, n: int, d: int) -> None:
+    """``fn(*pointers, batch, n, d, threads)``: one kernel call over the batch on the intra-op threads."""
+    threads = max(1, min(torch.get_num_threads(), batch))
+    if fn(*pointers, batch, n, d, threads):
+        raise MemoryError("small_head_attention: the C kernel could not allocate its scratch rows")
+
+
+def _tracing() -> bool:
+    return torch._C._is_torch_function_mode_enabled() or _get_current_dispatch_mode() is not None
+
+
+class _SmallHeadAttention(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        lib = library()
+        b, n, d = q.shape
+        q = q.contiguous()  # (B, N, d)
+        kt = k.transpose(1, 2).contiguous()  # (B, d, N)
+        vt = v.transpose(1, 2).contiguous()  # (B, d, N)
+        out = torch.empty_like(q)  # (B, N, d)
+        lse = q.new_empty(b, n)  # (B, N) log-sum-exp of each row's logits
+        _run(lib.rm_attention_forward, tuple(t.data_ptr() for t in (q, kt, vt, out, lse)), b, n, d)
+        ctx.save_for_backward(q, kt, vt, out, lse)
+        return out
+
+    @staticmethod
+    def backward(ctx, dout: torch.Tensor):
+        if torch.is_grad_enabled():  # create_graph=True: a second derivative would silently miss this block
+            raise RuntimeError(
+                "small_head_attention is differentiable once, and this backward was asked to build a graph "
+                "(create_graph=True); build the network with RelationalBlock(fused=False) where its gradient is "
+                "differentiated again, as for a gradient penalty"
+            )
+        q, kt, vt, out, lse = ctx.saved_tensors
+        b, n, d = q.shape
+        dout = dout.contiguous().float()  # (B, N, d)
+        dq, dkt, dvt = torch.empty_like(q), torch.empty_like(kt), torch.empty_like(vt)
+        ptrs = tuple(t.data_ptr() for t in (dout, q, kt, vt, out, lse, dq, dkt, dvt))
+        _run(library().rm_attention_backward, ptrs, b, n, d)
+        return dq, dkt.transpose(1, 2), dvt.transpose(1, 2)  # (B, N, d) each
+
+
+def small_head_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor | None:
+    """``softmax_j(q_i . k_j) v_j`` for float32 CPU ``q, k, v (B, N, d)`` by the C kernel: ``(B, N, d)``; None
+    where the kernel does not apply (another device or dtype), is not available, or while a torch function or
+    dispatch mode traces the operators (FLOP counters see the standard attention operator instead)."""
+    if q.device.type != "cpu" or q.dtype != torch.float32 or _tracing() or library() is None:
+        return None
+    return _SmallHeadAttention.apply(q, k, v)

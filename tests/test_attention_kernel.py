@@ -1,0 +1,144 @@
+"""rm_policy.attention_kernel: the small-head C attention against a float64 reference, its gradients, stability,
+threads, the once-differentiable guard and the fallback to PyTorch's attention when it cannot be built."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from rm_policy import attention_kernel
+from rm_policy.attention_kernel import small_head_attention
+from rm_policy.nets import RelationalBlock
+
+
+def reference(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """softmax_j(q_i . k_j) v_j in float64, the (N, N) map explicit."""
+    return torch.softmax(q.double() @ k.double().transpose(1, 2), dim=-1) @ v.double()  # (B, N, d)
+
+
+def inputs(b: int, n: int, d: int, seed: int, scale: float = 1.0) -> list[torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return [(scale * torch.randn(b, n, d, generator=g)).requires_grad_() for _ in range(3)]
+
+
+def test_the_kernel_builds_here() -> None:
+    assert attention_kernel.library() is not None, "the C kernel did not build on this machine (see the warning)"
+
+
+@pytest.mark.parametrize(("b", "n", "d"), [(3, 441, 4), (2, 100, 4), (5, 25, 1), (1, 37, 3), (2, 64, 9)])
+def test_values_and_gradients_match_the_explicit_softmax(b: int, n: int, d: int) -> None:
+    q, k, v = inputs(b, n, d, seed=n + d)
+    out = small_head_attention(q, k, v)
+    assert out is not None and out.shape == (b, n, d) and out.dtype == torch.float32
+    ref = reference(q, k, v)
+    torch.testing.assert_close(out.double(), ref, rtol=1e-5, atol=1e-6)
+    g = torch.randn(b, n, d, generator=torch.Generator().manual_seed(1))
+    grads = torch.autograd.grad(out, (q, k, v), g)
+    ref_grads = torch.autograd.grad(ref, (q, k, v), g.double())
+    for name, got, want in zip("qkv", grads, ref_grads, strict=True):
+        assert got.shape == want.shape, name
+        torch.testing.assert_close(got.double(), want.double(), rtol=1e-4, atol=1e-5, msg=lambda m, name=name: f"d{name}: {m}")
+
+
+def test_large_logits_stay_finite_and_exact() -> None:
+    """Rows whose logits reach +-1000 (a one-hot softmax) and whose exponentials would overflow float32."""
+    q, k, v = inputs(2, 81, 4, seed=3, scale=16.0)
+    out = small_head_attention(q, k, v)
+    assert torch.isfinite(out).all()
+    torch.testing.assert_close(out.double(), reference(q, k, v), rtol=1e-4, atol=1e-4)
+    grads = torch.autograd.grad(out.sum(), (q, k, v))
+    assert all(torch.isfinite(g).all() for g in grads)
+
+
+def test_one_or_two_threads_give_the_same_bits() -> None:
+    q, k, v = inputs(6, 49, 4, seed=4)
+    threads = torch.get_num_threads()
+    results = []
+    try:
+        for t in (1, 2):
+            torch.set_num_threads(t)
+            out = small_head_attention(q, k, v)
+            results.append((out, *torch.autograd.grad(out.sum(), (q, k, v))))
+    finally:
+        torch.set_num_threads(threads)
+    for a, b in zip(*results, strict=True):
+        assert torch.equal(a, b)
+
+
+def test_the_relational_block_uses_it_and_agrees_with_the_explicit_block() -> None:
+    torch.manual_seed(5)
+    fused, explicit = RelationalBlock(8, fused=True), RelationalBlock(8, fused=False)
+    explicit.load_state_dict(fused.state_dict())
+    u = torch.randn(2, 8, 21, 21).contiguous(memory_format=torch.channels_last).requires_grad_()
+    calls = []
+    real = attention_kernel._SmallHeadAttention.apply
+    attention_kernel._SmallHeadAttention.apply = lambda *a: calls.append(1) or real(*a)
+    try:
+        out = fused(u)
+    finally:
+        attention_kernel._SmallHeadAttention.apply = real
+    assert calls == [1]
+    torch.testing.assert_close(out, explicit(u), rtol=1e-5, atol=1e-5)
+    (g_fused,) = torch.autograd.grad(out.sum(), u)
+    (g_explicit,) = torch.autograd.grad(explicit(u).sum(), u)
+    torch.testing.assert_close(g_fused, g_explicit, rtol=1e-4, atol=1e-5)
+
+
+def test_a_second_derivative_is_refused_with_the_fix() -> None:
+    q, k, v = inputs(1, 16, 4, seed=6)
+    with pytest.raises(RuntimeError, match=r"differentiable once.*RelationalBlock\(fused=False\)"):
+        torch.autograd.grad(small_head_attention(q, k, v).pow(2).sum(), q, create_graph=True)
+
+
+def test_other_devices_and_dtypes_are_left_to_the_caller() -> None:
+    q, k, v = (x.detach().double() for x in inputs(1, 9, 4, seed=7))
+    assert small_head_attention(q, k, v) is None
+
+
+PROBE = (
+    "import warnings, torch; warnings.simplefilter('always')\n"
+    "from rm_policy import attention_kernel\n"
+    "from rm_policy.nets import RelationalBlock\n"
+    "print('kernel', attention_kernel.library() is not None)\n"
+    "u = torch.randn(2, 8, 5, 5)\n"
+    "print('finite', bool(torch.isfinite(RelationalBlock(8)(u)).all()))\n"
+)
+
+
+def run_probe(tmp_path, **env: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-c", PROBE],
+        env={**os.environ, "RM_CACHE_DIR": str(tmp_path), "OMP_NUM_THREADS": "1", **env},
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    )
+
+
+def test_without_a_compiler_one_warning_names_the_fix_and_the_block_still_works(tmp_path) -> None:
+    done = run_probe(tmp_path, CC=str(tmp_path / "no-such-cc"))
+    assert "kernel False" in done.stdout and "finite True" in done.stdout
+    assert done.stderr.count("the C attention kernel could not be built") == 1, done.stderr
+    assert "Install a C compiler" in done.stderr and "RM_ATTENTION_KERNEL=off" in done.stderr
+    assert not list(tmp_path.glob("kernels/*.so"))
+
+
+def test_switched_off_it_is_neither_built_nor_warned_about(tmp_path) -> None:
+    done = run_probe(tmp_path, RM_ATTENTION_KERNEL="off")
+    assert "kernel False" in done.stdout and "finite True" in done.stdout
+    assert "attention kernel" not in done.stderr
+    assert not (tmp_path / "kernels").exists()
+
+
+def test_it_is_built_once_into_the_cache(tmp_path) -> None:
+    first = run_probe(tmp_path)
+    assert "kernel True" in first.stdout, first.stderr
+    (built,) = tmp_path.glob("kernels/attention-*.so")
+    stamp = built.stat().st_mtime_ns
+    assert "kernel True" in run_probe(tmp_path).stdout
+    assert built.stat().st_mtime_ns == stamp and len(list(tmp_path.glob("kernels/*"))) == 1
