@@ -40,8 +40,8 @@ static inline float exp_nonpositive(float x) {
 /* q (B, N, D), kt = k^T (B, D, N), vt = v^T (B, D, N) -> out (B, N, D), lse (B, N) for sample b; s: N floats. */
 static void forward_sample(const float *q, const float *kt, const float *vt, float *out, float *lse, float *s,
                            int64_t b, int64_t N, int64_t D) {
+  const float *kb = kt + b * D * N, *vb = vt + b * D * N;
   {
-    const float *kb = kt + b * D * N, *vb = vt + b * D * N;
     for (int64_t i = 0; i < N; ++i) {
       const float *qi = q + (b * N + i) * D;
       for (int64_t j = 0; j < N; ++j) s[j] = 0.0f;
@@ -69,6 +69,39 @@ static void forward_sample(const float *q, const float *kt, const float *vt, flo
   }
 }
 
+/* forward_sample for D = 4 (the agents' blocks), each pass over the positions fused across the 4 channels: the
+ * logits in one pass, the exponentials, their sum and the 4 output sums in a second one. */
+static void forward4_sample(const float *q, const float *kt, const float *vt, float *out, float *lse, float *s,
+                            int64_t b, int64_t N) {
+  const float *k0 = kt + b * 4 * N, *k1 = k0 + N, *k2 = k1 + N, *k3 = k2 + N;
+  const float *v0 = vt + b * 4 * N, *v1 = v0 + N, *v2 = v1 + N, *v3 = v2 + N;
+  for (int64_t i = 0; i < N; ++i) {
+    const float *qi = q + (b * N + i) * 4;
+    const float q0 = qi[0], q1 = qi[1], q2 = qi[2], q3 = qi[3];
+    float m = -INFINITY;
+#pragma omp simd reduction(max : m)
+    for (int64_t j = 0; j < N; ++j) {
+      const float x = q0 * k0[j] + q1 * k1[j] + q2 * k2[j] + q3 * k3[j];
+      s[j] = x;
+      m = x > m ? x : m;
+    }
+    float l = 0.0f, o0 = 0.0f, o1 = 0.0f, o2 = 0.0f, o3 = 0.0f;
+#pragma omp simd reduction(+ : l, o0, o1, o2, o3)
+    for (int64_t j = 0; j < N; ++j) {
+      const float e = exp_nonpositive(s[j] - m);
+      l += e;
+      o0 += e * v0[j];
+      o1 += e * v1[j];
+      o2 += e * v2[j];
+      o3 += e * v3[j];
+    }
+    const float inv = 1.0f / l;
+    float *oi = out + (b * N + i) * 4;
+    oi[0] = o0 * inv, oi[1] = o1 * inv, oi[2] = o2 * inv, oi[3] = o3 * inv;
+    lse[b * N + i] = m + logf(l);
+  }
+}
+
 /* forward_sample for every sample of the batch on `threads` threads. Returns 0, or 1 when scratch memory could
  * not be allocated. */
 int rm_attention_forward(const float *q, const float *kt, const float *vt, float *out, float *lse, int64_t B,
@@ -80,7 +113,10 @@ int rm_attention_forward(const float *q, const float *kt, const float *vt, float
     failed = s == NULL;
 #pragma omp for schedule(static)
     for (int64_t b = 0; b < B; ++b)
-      if (s) forward_sample(q, kt, vt, out, lse, s, b, N, D);
+      if (s && D == 4)
+        forward4_sample(q, kt, vt, out, lse, s, b, N);
+      else if (s)
+        forward_sample(q, kt, vt, out, lse, s, b, N, D);
     free(s);
   }
   return failed;
@@ -91,9 +127,9 @@ int rm_attention_forward(const float *q, const float *kt, const float *vt, float
 static void backward_sample(const float *dout, const float *q, const float *kt, const float *vt, const float *out,
                             const float *lse, float *dq, float *dkt, float *dvt, float *p, float *ds, int64_t b,
                             int64_t N, int64_t D) {
+  const float *kb = kt + b * D * N, *vb = vt + b * D * N;
+  float *dkb = dkt + b * D * N, *dvb = dvt + b * D * N;
   {
-    const float *kb = kt + b * D * N, *vb = vt + b * D * N;
-    float *dkb = dkt + b * D * N, *dvb = dvt + b * D * N;
     memset(dkb, 0, sizeof(float) * D * N);
     memset(dvb, 0, sizeof(float) * D * N);
     for (int64_t i = 0; i < N; ++i) {
@@ -130,6 +166,44 @@ static void backward_sample(const float *dout, const float *q, const float *kt, 
   }
 }
 
+/* backward_sample for D = 4: one pass over the positions per row, fused across the 4 channels. */
+static void backward4_sample(const float *dout, const float *q, const float *kt, const float *vt, const float *out,
+                             const float *lse, float *dq, float *dkt, float *dvt, int64_t b, int64_t N) {
+  const float *k0 = kt + b * 4 * N, *k1 = k0 + N, *k2 = k1 + N, *k3 = k2 + N;
+  const float *v0 = vt + b * 4 * N, *v1 = v0 + N, *v2 = v1 + N, *v3 = v2 + N;
+  float *dk0 = dkt + b * 4 * N, *dk1 = dk0 + N, *dk2 = dk1 + N, *dk3 = dk2 + N;
+  float *dv0 = dvt + b * 4 * N, *dv1 = dv0 + N, *dv2 = dv1 + N, *dv3 = dv2 + N;
+  memset(dk0, 0, sizeof(float) * 4 * N);
+  memset(dv0, 0, sizeof(float) * 4 * N);
+  for (int64_t i = 0; i < N; ++i) {
+    const float *qi = q + (b * N + i) * 4, *doi = dout + (b * N + i) * 4, *oi = out + (b * N + i) * 4;
+    const float q0 = qi[0], q1 = qi[1], q2 = qi[2], q3 = qi[3];
+    const float d0 = doi[0], d1 = doi[1], d2 = doi[2], d3 = doi[3];
+    const float delta = d0 * oi[0] + d1 * oi[1] + d2 * oi[2] + d3 * oi[3];
+    const float li = lse[b * N + i];
+    float a0 = 0.0f, a1 = 0.0f, a2 = 0.0f, a3 = 0.0f;
+#pragma omp simd reduction(+ : a0, a1, a2, a3)
+    for (int64_t j = 0; j < N; ++j) {
+      const float p = exp_nonpositive(q0 * k0[j] + q1 * k1[j] + q2 * k2[j] + q3 * k3[j] - li);
+      const float ds = p * (d0 * v0[j] + d1 * v1[j] + d2 * v2[j] + d3 * v3[j] - delta); /* d logits_ij */
+      a0 += ds * k0[j];
+      a1 += ds * k1[j];
+      a2 += ds * k2[j];
+      a3 += ds * k3[j];
+      dk0[j] += ds * q0;
+      dk1[j] += ds * q1;
+      dk2[j] += ds * q2;
+      dk3[j] += ds * q3;
+      dv0[j] += p * d0;
+      dv1[j] += p * d1;
+      dv2[j] += p * d2;
+      dv3[j] += p * d3;
+    }
+    float *dqi = dq + (b * N + i) * 4;
+    dqi[0] = a0, dqi[1] = a1, dqi[2] = a2, dqi[3] = a3;
+  }
+}
+
 /* backward_sample for every sample of the batch on `threads` threads. Returns 0, or 1 when scratch memory could
  * not be allocated. */
 int rm_attention_backward(const float *dout, const float *q, const float *kt, const float *vt, const float *out,
@@ -142,7 +216,10 @@ int rm_attention_backward(const float *dout, const float *q, const float *kt, co
     failed = p == NULL;
 #pragma omp for schedule(static)
     for (int64_t b = 0; b < B; ++b)
-      if (p) backward_sample(dout, q, kt, vt, out, lse, dq, dkt, dvt, p, p + N, b, N, D);
+      if (p && D == 4)
+        backward4_sample(dout, q, kt, vt, out, lse, dq, dkt, dvt, b, N);
+      else if (p)
+        backward_sample(dout, q, kt, vt, out, lse, dq, dkt, dvt, p, p + N, b, N, D);
     free(p);
   }
   return failed;
