@@ -26,7 +26,9 @@ def inputs(b: int, n: int, d: int, seed: int, scale: float = 1.0) -> list[torch.
 
 
 def test_the_kernel_builds_here() -> None:
-    assert attention_kernel.library() is not None, "the C kernel did not build on this machine (see the warning)"
+    assert attention_kernel.library() is not None, (
+        "the C kernel did not build on this machine (see the warning)"
+    )
 
 
 @pytest.mark.parametrize(("b", "n", "d"), [(3, 441, 4), (2, 100, 4), (5, 25, 1), (1, 37, 3), (2, 64, 9)])
@@ -41,7 +43,9 @@ def test_values_and_gradients_match_the_explicit_softmax(b: int, n: int, d: int)
     ref_grads = torch.autograd.grad(ref, (q, k, v), g.double())
     for name, got, want in zip("qkv", grads, ref_grads, strict=True):
         assert got.shape == want.shape, name
-        torch.testing.assert_close(got.double(), want.double(), rtol=1e-4, atol=1e-5, msg=lambda m, name=name: f"d{name}: {m}")
+        torch.testing.assert_close(
+            got.double(), want.double(), rtol=1e-4, atol=1e-5, msg=lambda m, name=name: f"d{name}: {m}"
+        )
 
 
 def test_large_logits_stay_finite_and_exact() -> None:

@@ -3,7 +3,7 @@
 The agents' relational blocks attend over N = 441 positions with 4-channel queries. PyTorch's flash kernel tiles
 over the head dimension and spends most of its time around its tiny matrix products there; the C kernel loops
 over the positions instead (vectorised by the compiler) and is about 3x faster forward + backward
-(``bench/nets.py --attention``). It is float32, single-head, unscaled (the paper's block has no 1/sqrt(d)),
+(``python bench/attention_kernels.py``). It is float32, single-head, unscaled (the paper's block has no 1/sqrt(d)),
 and, like the flash kernel, differentiable once: a network whose gradient is differentiated again (the reward
 network's gradient penalty) uses the explicit softmax.
 

@@ -1,0 +1,91 @@
+"""The relational block's attention, form against form: the C kernel, PyTorch's flash kernel, the explicit map.
+
+    python bench/attention_kernels.py [--batch 128] [--positions 441] [--dim 4] [--threads 2] [--repeats 10]
+
+``softmax_j(q_i . k_j) v_j`` on ``(B, N, d)`` float32 tensors at the agents' size (B = 128 PPO minibatch, N = 21 x
+21 positions, d = 4 channels), forward alone and forward + backward, best of ``--repeats`` with the forms
+alternating, so the printed ratios hold on a loaded machine. Each form's largest error against a float64
+explicit softmax (values and the three input gradients, relative to the largest reference entry) is printed
+beside it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+import torch.nn.functional as F
+
+from rm_policy import attention_kernel
+from rm_policy.nets import ATTENTION_CHUNK_BYTES, _attention_map
+
+
+def flash(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    return F.scaled_dot_product_attention(q.unsqueeze(1), k.unsqueeze(1), v.unsqueeze(1), scale=1.0).squeeze(
+        1
+    )
+
+
+def explicit(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    chunk = max(1, ATTENTION_CHUNK_BYTES // (4 * q.shape[1] ** 2))
+    parts = [
+        torch.bmm(_attention_map(q[i : i + chunk], k[i : i + chunk]), v[i : i + chunk])
+        for i in range(0, len(q), chunk)
+    ]
+    return torch.cat(parts)
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--batch", type=int, default=128)
+    p.add_argument("--positions", type=int, default=441)
+    p.add_argument("--dim", type=int, default=4)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--repeats", type=int, default=10)
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    if attention_kernel.library() is None:
+        raise SystemExit("attention_kernels: the C kernel could not be built here (see the warning above)")
+    forms = {"c-kernel": attention_kernel.small_head_attention, "sdpa-flash": flash, "explicit": explicit}
+    g = torch.Generator().manual_seed(0)
+    q, k, v = (
+        torch.randn(args.batch, args.positions, args.dim, generator=g).requires_grad_() for _ in range(3)
+    )
+    dout = torch.randn(args.batch, args.positions, args.dim, generator=g)
+    ref = torch.softmax(q.double() @ k.double().transpose(1, 2), -1) @ v.double()
+    ref_grads = torch.autograd.grad(ref, (q, k, v), dout.double())
+    errors = {}
+    for name, f in forms.items():
+        out = f(q, k, v)
+        grads = torch.autograd.grad(out, (q, k, v), dout)
+        errors[name] = max(
+            float((a.detach().double() - b.detach().double()).abs().max() / b.detach().double().abs().max())
+            for a, b in zip((out, *grads), (ref, *ref_grads), strict=True)
+        )
+    best = {name: [float("inf"), float("inf")] for name in forms}
+    for _ in range(args.repeats):
+        for name, f in forms.items():
+            t0 = time.perf_counter()
+            out = f(q, k, v)
+            t1 = time.perf_counter()
+            torch.autograd.grad(out, (q, k, v), dout)
+            t2 = time.perf_counter()
+            best[name][0] = min(best[name][0], t1 - t0)
+            best[name][1] = min(best[name][1], t2 - t0)
+    base = best["sdpa-flash"]
+    print(
+        f"B={args.batch} N={args.positions} d={args.dim} threads={args.threads} (best of {args.repeats}, ms)"
+    )
+    print(
+        f"{'form':12s} {'forward':>8s} {'fwd+bwd':>8s} {'x flash fwd':>11s} {'x flash f+b':>11s} {'max rel err':>11s}"
+    )
+    for name, (fwd, both) in best.items():
+        print(
+            f"{name:12s} {1e3 * fwd:8.2f} {1e3 * both:8.2f} {base[0] / fwd:11.2f} {base[1] / both:11.2f} "
+            f"{errors[name]:11.1e}"
+        )
+
+
+if __name__ == "__main__":
+    main()
