@@ -9,7 +9,7 @@ setup(
     version="0.1.0",
     packages=find_packages(exclude=["test", "tests"]),
     include_package_data=True,
-    package_data={package_name: ["**/*.json", "**/*.safetensors", "**/*.yaml", "**/*.xml"]},
+    package_data={package_name: ["**/*.json", "**/*.safetensors", "**/*.yaml", "**/*.xml", "**/*.c"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
