@@ -17,7 +17,7 @@ import time
 import torch
 import torch.nn.functional as F
 
-from rm_policy import attention_kernel
+from rm_policy import cpu_kernels
 from rm_policy.nets import ATTENTION_CHUNK_BYTES, _attention_map
 
 
@@ -45,9 +45,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--repeats", type=int, default=10)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    if attention_kernel.library() is None:
+    if cpu_kernels.library() is None:
         raise SystemExit("attention_kernels: the C kernel could not be built here (see the warning above)")
-    forms = {"c-kernel": attention_kernel.small_head_attention, "sdpa-flash": flash, "explicit": explicit}
+    forms = {"c-kernel": cpu_kernels.small_head_attention, "sdpa-flash": flash, "explicit": explicit}
     g = torch.Generator().manual_seed(0)
     q, k, v = (
         torch.randn(args.batch, args.positions, args.dim, generator=g).requires_grad_() for _ in range(3)

@@ -29,7 +29,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from rm_msgs_py.errors import ConfigError
-from rm_policy.attention_kernel import small_head_attention
+from rm_policy.cpu_kernels import channel_max_pool, small_head_attention
 from rm_policy.config import PRECISIONS
 
 HIDDEN_GAIN = math.sqrt(2.0)
@@ -280,6 +280,8 @@ class ChannelSpacePool(nn.Module):
         if (kh, kw, sh, sw, ph, pw) != (1, 1, 1, 1, 0, 0):
             x = F.max_pool2d(x, (kh, kw), (sh, sw), (ph, pw))  # (B, C, H', W') spatial pool per channel
         b, c, h, w = x.shape
+        if (y := channel_max_pool(x, kc, sc, pc)) is not None:  # the C kernel (rm_policy.cpu_kernels)
+            return y  # (B, C', H', W') channels_last
         if x.is_contiguous(memory_format=torch.channels_last) and c > 1:
             # (B, H', W', C) in memory: pool each pixel's channel vector, no layout copy
             y = F.max_pool1d(x.permute(0, 2, 3, 1).reshape(b * h * w, 1, c), kc, sc, pc)  # (B H' W', 1, C')
@@ -383,14 +385,14 @@ chunk."""
 def _fused_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """``softmax_j(q_i . k_j) v_j`` for ``q, k, v (B, N, d)`` by a fused kernel, in float32: ``(B, N, d)``.
 
-    On CPU the small-head C kernel of rm_policy.attention_kernel, where it could be built; otherwise
+    On CPU the small-head C kernel of rm_policy.cpu_kernels, where it could be built; otherwise
     ``scaled_dot_product_attention`` with one head (``unsqueeze(1)``: the 4-D form selects the flash kernel on
     CPU; the 3-D form falls back to the explicit map) and ``scale=1.0`` (the paper's block has no 1/sqrt(d)).
     Autocast is suspended inside: with d = C/2 = 4 the bf16 flash kernel was 2x slower than the float32 one.
     """
     with torch.autocast(q.device.type, enabled=False):
         q, k, v = q.float(), k.float(), v.float()
-        out = small_head_attention(q, k, v)  # the C kernel on CPU (rm_policy.attention_kernel)
+        out = small_head_attention(q, k, v)  # the C kernel on CPU (rm_policy.cpu_kernels)
         if out is not None:
             return out  # (B, N, d)
         out = F.scaled_dot_product_attention(q.unsqueeze(1), k.unsqueeze(1), v.unsqueeze(1), scale=1.0)

@@ -1,15 +1,20 @@
-/* Single-head softmax attention for small head dimensions on CPU: out_i = sum_j softmax_j(q_i . k_j) v_j.
+/* CPU kernels of the agents' perception stack where PyTorch's general ones are slow at its small sizes:
  *
- * The relational blocks attend over N = H*W positions with d = C/2 channels (N = 441, d = 4 in the agent stacks).
- * A general flash kernel tiles over d, which at d = 4 leaves its matrix units idle; here every inner loop runs
- * over the N positions instead, with k and v stored transposed (d, N), so the loops are contiguous and vectorise.
- * The (N, N) map is never stored: the forward keeps each row's log-sum-exp and the backward recomputes the
- * probabilities from it (as flash attention does). The samples are split over `threads` OpenMP threads: the
- * kernel is linked against the OpenMP runtime PyTorch has loaded (libgomp.so.1), so both share one thread pool;
- * one sample's gradient sums into dk and dv stay on one thread (no atomics).
- * float32 throughout; the logits are not scaled (the paper's block has no 1/sqrt(d)).
+ * 1. Single-head softmax attention for small head dimensions: out_i = sum_j softmax_j(q_i . k_j) v_j.
+ *    The relational blocks attend over N = H*W positions with d = C/2 channels (N = 441, d = 4 in the agent
+ *    stacks). A general flash kernel tiles over d, which at d = 4 leaves its matrix units idle; here every inner
+ *    loop runs over the N positions instead, with k and v stored transposed (d, N), so the loops are contiguous
+ *    and vectorise. The (N, N) map is never stored: the forward keeps each row's log-sum-exp and the backward
+ *    recomputes the probabilities from it (as flash attention does). float32; the logits are not scaled (the
+ *    paper's block has no 1/sqrt(d)).
+ * 2. Max-pooling over the channels of a channels_last tensor (the channel half of the paper's MaxPool3D): every
+ *    pixel's C channels are contiguous, and PyTorch's pooling spends its time on the many 16-wide rows. float32
+ *    or bfloat16, the first maximum of a window wins (as in PyTorch's max-pooling), NaN propagates.
  *
- * Built by rm_policy.attention_kernel (cc -O3 -march=native -fopenmp -shared -fPIC) and called through ctypes.
+ * The samples (rows) are split over `threads` OpenMP threads: the library is linked against the OpenMP runtime
+ * PyTorch has loaded (libgomp.so.1), so both share one thread pool; one sample's gradient sums stay on one thread
+ * (no atomics). Built by rm_policy.cpu_kernels (cc -O3 -march=native -fopenmp -shared -fPIC), called through
+ * ctypes.
  */
 
 #include <math.h>
@@ -223,4 +228,79 @@ int rm_attention_backward(const float *dout, const float *q, const float *kt, co
     free(p);
   }
   return failed;
+}
+
+/* ------------------------------------------------------------------------------------------ channel max-pool */
+
+static inline float bf16_to_float(uint16_t h) {
+  const uint32_t bits = (uint32_t)h << 16;
+  float f;
+  memcpy(&f, &bits, sizeof(f));
+  return f;
+}
+
+static inline uint16_t float_to_bf16(float f) { /* round to nearest even (finite values) */
+  uint32_t bits;
+  memcpy(&bits, &f, sizeof(bits));
+  if (f != f) return (uint16_t)((bits >> 16) | 0x40);
+  return (uint16_t)((bits + 0x7FFF + ((bits >> 16) & 1)) >> 16);
+}
+
+/* y[r, o] = max over c in [o*stride - pad, o*stride - pad + kernel) of x[r, c], for rows r of C (input) and
+ * Cout (output) channels; arg[r, o] = the winning c. bf16: x and y hold bfloat16 bits, else float32. */
+void rm_channel_pool_forward(const void *x, void *y, uint8_t *arg, int64_t rows, int64_t C, int64_t Cout,
+                             int64_t kernel, int64_t stride, int64_t pad, int bf16, int threads) {
+#pragma omp parallel for num_threads(threads) schedule(static)
+  for (int64_t r = 0; r < rows; ++r) {
+    for (int64_t o = 0; o < Cout; ++o) {
+      int64_t c0 = o * stride - pad, c1 = c0 + kernel;
+      c0 = c0 < 0 ? 0 : c0;
+      c1 = c1 > C ? C : c1;
+      int64_t best = c0;
+      float m;
+      if (bf16) {
+        const uint16_t *xr = (const uint16_t *)x + r * C;
+        m = bf16_to_float(xr[c0]);
+        for (int64_t c = c0 + 1; c < c1 && m == m; ++c) {
+          const float v = bf16_to_float(xr[c]);
+          if (v > m || v != v) m = v, best = c;
+        }
+        ((uint16_t *)y)[r * Cout + o] = xr[best];
+      } else {
+        const float *xr = (const float *)x + r * C;
+        m = xr[c0];
+        for (int64_t c = c0 + 1; c < c1 && m == m; ++c) {
+          const float v = xr[c];
+          if (v > m || v != v) m = v, best = c;
+        }
+        ((float *)y)[r * Cout + o] = m;
+      }
+      arg[r * Cout + o] = (uint8_t)best;
+    }
+  }
+}
+
+/* dx[r, arg[r, o]] += dy[r, o] for every output channel o (dx is written whole, zeros elsewhere); a bf16 dx is
+ * summed in float32 and rounded once. Returns 0, or 1 when C is larger than the kernel's row buffer (256). */
+int rm_channel_pool_backward(const void *dy, void *dx, const uint8_t *arg, int64_t rows, int64_t C, int64_t Cout,
+                             int bf16, int threads) {
+  if (C > 256) return 1;
+#pragma omp parallel for num_threads(threads) schedule(static)
+  for (int64_t r = 0; r < rows; ++r) {
+    float acc[256];
+    for (int64_t c = 0; c < C; ++c) acc[c] = 0.0f;
+    const uint8_t *ar = arg + r * Cout;
+    if (bf16) {
+      const uint16_t *dyr = (const uint16_t *)dy + r * Cout;
+      for (int64_t o = 0; o < Cout; ++o) acc[ar[o]] += bf16_to_float(dyr[o]);
+      uint16_t *dxr = (uint16_t *)dx + r * C;
+      for (int64_t c = 0; c < C; ++c) dxr[c] = float_to_bf16(acc[c]);
+    } else {
+      const float *dyr = (const float *)dy + r * Cout;
+      for (int64_t o = 0; o < Cout; ++o) acc[ar[o]] += dyr[o];
+      float *dxr = (float *)dx + r * C;
+      for (int64_t c = 0; c < C; ++c) dxr[c] = acc[c];
+    }
+  }
+  return 0;
 }

@@ -1,5 +1,6 @@
-"""rm_policy.attention_kernel: the small-head C attention against a float64 reference, its gradients, stability,
-threads, the once-differentiable guard and the fallback to PyTorch's attention when it cannot be built."""
+"""rm_policy.cpu_kernels: the small-head C attention against a float64 reference, its gradients, stability and
+threads; the channel max-pool against PyTorch's pooling (values, winners, gradients, ties, NaN, bf16); the
+once-differentiable guard; the fallback to PyTorch's operators when the kernels cannot be built."""
 
 from __future__ import annotations
 
@@ -10,9 +11,11 @@ import sys
 import pytest
 import torch
 
-from rm_policy import attention_kernel
-from rm_policy.attention_kernel import small_head_attention
-from rm_policy.nets import RelationalBlock
+from rm_policy import cpu_kernels
+import torch.nn.functional as F
+
+from rm_policy.cpu_kernels import channel_max_pool, small_head_attention
+from rm_policy.nets import ChannelSpacePool, RelationalBlock
 
 
 def reference(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
@@ -26,9 +29,7 @@ def inputs(b: int, n: int, d: int, seed: int, scale: float = 1.0) -> list[torch.
 
 
 def test_the_kernel_builds_here() -> None:
-    assert attention_kernel.library() is not None, (
-        "the C kernel did not build on this machine (see the warning)"
-    )
+    assert cpu_kernels.library() is not None, "the C kernel did not build on this machine (see the warning)"
 
 
 @pytest.mark.parametrize(("b", "n", "d"), [(3, 441, 4), (2, 100, 4), (5, 25, 1), (1, 37, 3), (2, 64, 9)])
@@ -79,12 +80,12 @@ def test_the_relational_block_uses_it_and_agrees_with_the_explicit_block() -> No
     explicit.load_state_dict(fused.state_dict())
     u = torch.randn(2, 8, 21, 21).contiguous(memory_format=torch.channels_last).requires_grad_()
     calls = []
-    real = attention_kernel._SmallHeadAttention.apply
-    attention_kernel._SmallHeadAttention.apply = lambda *a: calls.append(1) or real(*a)
+    real = cpu_kernels._SmallHeadAttention.apply
+    cpu_kernels._SmallHeadAttention.apply = lambda *a: calls.append(1) or real(*a)
     try:
         out = fused(u)
     finally:
-        attention_kernel._SmallHeadAttention.apply = real
+        cpu_kernels._SmallHeadAttention.apply = real
     assert calls == [1]
     torch.testing.assert_close(out, explicit(u), rtol=1e-5, atol=1e-5)
     (g_fused,) = torch.autograd.grad(out.sum(), u)
@@ -103,11 +104,85 @@ def test_other_devices_and_dtypes_are_left_to_the_caller() -> None:
     assert small_head_attention(q, k, v) is None
 
 
+def torch_channel_pool(x: torch.Tensor, kernel: int, stride: int, pad: int) -> torch.Tensor:
+    """PyTorch's max-pooling over the channel axis: the reference."""
+    b, c, h, w = x.shape
+    y = F.max_pool1d(x.permute(0, 2, 3, 1).reshape(b * h * w, 1, c), kernel, stride, pad)  # (B H W, 1, C')
+    return y.view(b, h, w, -1).permute(0, 3, 1, 2)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize(
+    ("c", "kernel", "stride", "pad"), [(16, 3, 2, 1), (8, 3, 2, 1), (7, 2, 1, 0), (5, 3, 3, 1)]
+)
+def test_channel_pool_equals_pytorch_values_and_gradients(
+    dtype, c: int, kernel: int, stride: int, pad: int
+) -> None:
+    g = torch.Generator().manual_seed(c * 10 + kernel)
+    # integer values make ties common: the first maximum of a window must win, as in PyTorch
+    base = (
+        torch.randint(-3, 4, (3, c, 5, 6), generator=g)
+        .to(dtype)
+        .contiguous(memory_format=torch.channels_last)
+    )
+    x1, x2 = base.clone().requires_grad_(), base.clone().requires_grad_()
+    y = channel_max_pool(x1, kernel, stride, pad)
+    ref = torch_channel_pool(x2, kernel, stride, pad)
+    assert y is not None and y.dtype == dtype and y.is_contiguous(memory_format=torch.channels_last)
+    assert torch.equal(y, ref)
+    dy = torch.randn(ref.shape, generator=g).to(dtype)
+    (dx,) = torch.autograd.grad(y, x1, dy)
+    (dx_ref,) = torch.autograd.grad(ref, x2, dy)
+    assert dx.dtype == dtype
+    if dtype == torch.float32:
+        assert torch.equal(dx, dx_ref)
+    else:  # an input in two windows sums two bf16 gradients: rounded once here, per addition in PyTorch
+        torch.testing.assert_close(dx.float(), dx_ref.float(), rtol=1e-2, atol=1e-2)
+
+
+def test_channel_pool_propagates_nan_and_inf() -> None:
+    x = torch.zeros(1, 6, 1, 2).contiguous(memory_format=torch.channels_last)
+    x[0, 2, 0, 0] = float("nan")
+    x[0, 4, 0, 1] = float("inf")
+    y = channel_max_pool(x, 3, 2, 1)
+    torch.testing.assert_close(y, torch_channel_pool(x, 3, 2, 1), equal_nan=True)
+    assert y[0, 1, 0, 0].isnan() and y[0, 2, 0, 1] == float("inf")
+
+
+def test_channel_pool_leaves_other_layouts_and_devices_to_the_caller() -> None:
+    assert channel_max_pool(torch.randn(1, 8, 3, 3), 3, 2, 1) is None  # NCHW
+    assert (
+        channel_max_pool(
+            torch.randn(1, 8, 3, 3).double().contiguous(memory_format=torch.channels_last), 3, 2, 1
+        )
+        is None
+    )
+
+
+def test_the_agents_pool_uses_it_and_still_equals_max_pool3d() -> None:
+    pool = ChannelSpacePool((3, 3, 3), (2, 2, 2), (1, 1, 1))
+    x = torch.randn(2, 16, 42, 42).contiguous(memory_format=torch.channels_last).requires_grad_()
+    calls = []
+    real = cpu_kernels._ChannelMaxPool.apply
+    cpu_kernels._ChannelMaxPool.apply = lambda *a: calls.append(1) or real(*a)
+    try:
+        y = pool(x)
+    finally:
+        cpu_kernels._ChannelMaxPool.apply = real
+    assert calls == [1]
+    x3 = x.detach().clone().requires_grad_()
+    ref = F.max_pool3d(x3.unsqueeze(1), (3, 3, 3), (2, 2, 2), (1, 1, 1)).squeeze(1)
+    assert torch.equal(y, ref)
+    g = torch.randn(ref.shape)
+    # the same winners; an input in several windows sums its gradients in another order
+    torch.testing.assert_close(torch.autograd.grad(y, x, g)[0], torch.autograd.grad(ref, x3, g)[0])
+
+
 PROBE = (
     "import warnings, torch; warnings.simplefilter('always')\n"
-    "from rm_policy import attention_kernel\n"
+    "from rm_policy import cpu_kernels\n"
     "from rm_policy.nets import RelationalBlock\n"
-    "print('kernel', attention_kernel.library() is not None)\n"
+    "print('kernel', cpu_kernels.library() is not None)\n"
     "u = torch.randn(2, 8, 5, 5)\n"
     "print('finite', bool(torch.isfinite(RelationalBlock(8)(u)).all()))\n"
 )
@@ -127,22 +202,22 @@ def run_probe(tmp_path, **env: str) -> subprocess.CompletedProcess:
 def test_without_a_compiler_one_warning_names_the_fix_and_the_block_still_works(tmp_path) -> None:
     done = run_probe(tmp_path, CC=str(tmp_path / "no-such-cc"))
     assert "kernel False" in done.stdout and "finite True" in done.stdout
-    assert done.stderr.count("the C attention kernel could not be built") == 1, done.stderr
-    assert "Install a C compiler" in done.stderr and "RM_ATTENTION_KERNEL=off" in done.stderr
+    assert done.stderr.count("the C kernels could not be built") == 1, done.stderr
+    assert "Install a C compiler" in done.stderr and "RM_CPU_KERNELS=off" in done.stderr
     assert not list(tmp_path.glob("kernels/*.so"))
 
 
 def test_switched_off_it_is_neither_built_nor_warned_about(tmp_path) -> None:
-    done = run_probe(tmp_path, RM_ATTENTION_KERNEL="off")
+    done = run_probe(tmp_path, RM_CPU_KERNELS="off")
     assert "kernel False" in done.stdout and "finite True" in done.stdout
-    assert "attention kernel" not in done.stderr
+    assert "C kernels" not in done.stderr
     assert not (tmp_path / "kernels").exists()
 
 
 def test_it_is_built_once_into_the_cache(tmp_path) -> None:
     first = run_probe(tmp_path)
     assert "kernel True" in first.stdout, first.stderr
-    (built,) = tmp_path.glob("kernels/attention-*.so")
+    (built,) = tmp_path.glob("kernels/cpu_kernels-*.so")
     stamp = built.stat().st_mtime_ns
     assert "kernel True" in run_probe(tmp_path).stdout
     assert built.stat().st_mtime_ns == stamp and len(list(tmp_path.glob("kernels/*"))) == 1

@@ -1,18 +1,19 @@
-"""Softmax attention for small head dimensions on CPU: the C kernel of ``attention_kernel.c``, built on first use.
+"""CPU kernels for the agents' perception stack, in C (``cpu_kernels.c``), built on first use.
 
-The agents' relational blocks attend over N = 441 positions with 4-channel queries. PyTorch's flash kernel tiles
-over the head dimension and spends most of its time around its tiny matrix products there; the C kernel loops
-over the positions instead (vectorised by the compiler) and is about 3x faster forward + backward
-(``python bench/attention_kernels.py``). It is float32, single-head, unscaled (the paper's block has no 1/sqrt(d)),
-and, like the flash kernel, differentiable once: a network whose gradient is differentiated again (the reward
-network's gradient penalty) uses the explicit softmax.
+- :func:`small_head_attention`: the relational blocks attend over N = 441 positions with 4-channel queries.
+  PyTorch's flash kernel tiles over the head dimension and spends most of its time around its tiny matrix products
+  there; the C kernel loops over the positions instead (vectorised by the compiler) and is about 3.7x faster
+  forward + backward (``python bench/attention_kernels.py``). float32, single-head, unscaled (the paper's block has
+  no 1/sqrt(d)), and, like the flash kernel, differentiable once: a network whose gradient is differentiated again
+  (the reward network's gradient penalty) uses the explicit softmax.
+- :func:`channel_max_pool`: the channel half of the paper's MaxPool3D on a channels_last tensor, float32 or
+  bfloat16, with max-pooling's gradient (to the first maximum of each window).
 
 The kernel is compiled with the system C compiler (``$CC`` or ``cc``, ``-O3 -march=native``) into
 ``$RM_CACHE_DIR/kernels/`` the first time a process needs it (under a second), keyed by the source, the flags,
 the compiler and the CPU, and loaded with ctypes. Without a compiler, or with ``RM_ATTENTION_KERNEL=off``,
-:func:`small_head_attention` returns None and the caller uses ``scaled_dot_product_attention`` (a warning says
-why, once per process). The batch is split over ``torch.get_num_threads()`` OpenMP threads of PyTorch's own
-runtime, so the kernel and PyTorch's operators share one thread pool.
+the functions return None and the callers use PyTorch's operators (a warning says why, once per process). The batch is split over ``torch.get_num_threads()`` OpenMP threads of PyTorch's own
+runtime, so the kernels and PyTorch's operators share one thread pool.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from torch.utils._python_dispatch import _get_current_dispatch_mode
 
 from rm_sim.demos.defaults import cache_root
 
-SOURCE = Path(__file__).with_name("attention_kernel.c")
+SOURCE = Path(__file__).with_name("cpu_kernels.c")
 CFLAGS = (
     "-O3",
     "-march=native",
@@ -47,8 +48,8 @@ CFLAGS = (
 )
 """Compiler flags: vectorised for this CPU, OpenMP (the process's runtime: PyTorch's libgomp.so.1, loaded before);
 float sums may be reordered (as any BLAS does); no fast-math mode."""
-ENV = "RM_ATTENTION_KERNEL"
-"""``auto`` (default): build and use the kernel on CPU; ``off``: always use PyTorch's attention."""
+ENV = "RM_CPU_KERNELS"
+"""``auto`` (default): build and use the kernels on CPU; ``off``: always use PyTorch's operators."""
 
 _lock = threading.Lock()
 _state: dict[str, object] = {}
@@ -69,7 +70,7 @@ def _build(cc: str) -> Path:
     key = hashlib.sha256(
         "\0".join([SOURCE.read_text(), " ".join(CFLAGS), version, _cpu_fingerprint()]).encode()
     ).hexdigest()[:16]
-    out = cache_root() / "kernels" / f"attention-{key}.so"
+    out = cache_root() / "kernels" / f"cpu_kernels-{key}.so"
     if out.exists():
         return out
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -98,9 +99,9 @@ def _load() -> ctypes.CDLL | None:
         lib = ctypes.CDLL(str(_build(cc)))
     except (OSError, RuntimeError) as exc:
         warnings.warn(
-            f"the C attention kernel could not be built ({exc}); the relational blocks use PyTorch's "
-            "scaled_dot_product_attention instead, about 3x slower on CPU. Install a C compiler (e.g. "
-            f"`apt-get install gcc`) to build it, or set {ENV}=off to silence this",
+            f"the C kernels could not be built ({exc}); the relational blocks and channel pools use PyTorch's "
+            "operators instead, about 1.5x slower per PPO update on CPU. Install a C compiler (e.g. "
+            f"`apt-get install gcc`) to build them, or set {ENV}=off to silence this",
             RuntimeWarning,
             stacklevel=3,
         )
@@ -109,21 +110,28 @@ def _load() -> ctypes.CDLL | None:
     lib.rm_attention_forward.argtypes = [f] * 5 + [i64] * 3 + [ctypes.c_int]
     lib.rm_attention_backward.argtypes = [f] * 9 + [i64] * 3 + [ctypes.c_int]
     lib.rm_attention_forward.restype = lib.rm_attention_backward.restype = ctypes.c_int
+    lib.rm_channel_pool_forward.argtypes = [f] * 3 + [i64] * 6 + [ctypes.c_int] * 2
+    lib.rm_channel_pool_forward.restype = None
+    lib.rm_channel_pool_backward.argtypes = [f] * 3 + [i64] * 3 + [ctypes.c_int] * 2
+    lib.rm_channel_pool_backward.restype = ctypes.c_int
     return lib
 
 
 def library() -> ctypes.CDLL | None:
-    """The loaded kernel, or None where it cannot be built or is switched off (decided once per process)."""
+    """The loaded kernels, or None where they cannot be built or are switched off (decided once per process)."""
     with _lock:
         if "lib" not in _state:
             _state["lib"] = _load()
         return _state["lib"]  # type: ignore[return-value]
 
 
+def _threads(rows: int) -> int:
+    return max(1, min(torch.get_num_threads(), rows))
+
+
 def _run(fn, pointers: tuple[int, ...], batch: int, n: int, d: int) -> None:
     """``fn(*pointers, batch, n, d, threads)``: one kernel call over the batch on the intra-op threads."""
-    threads = max(1, min(torch.get_num_threads(), batch))
-    if fn(*pointers, batch, n, d, threads):
+    if fn(*pointers, batch, n, d, _threads(batch)):
         raise MemoryError("small_head_attention: the C kernel could not allocate its scratch rows")
 
 
@@ -169,3 +177,67 @@ def small_head_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> t
     if q.device.type != "cpu" or q.dtype != torch.float32 or _tracing() or library() is None:
         return None
     return _SmallHeadAttention.apply(q, k, v)
+
+
+class _ChannelMaxPool(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, kernel: int, stride: int, pad: int) -> torch.Tensor:
+        b, c, h, w = x.shape
+        c_out = (c + 2 * pad - kernel) // stride + 1
+        rows = b * h * w
+        y = torch.empty((b, c_out, h, w), dtype=x.dtype, memory_format=torch.channels_last)  # (B, C', H, W)
+        arg = torch.empty((b, h, w, c_out), dtype=torch.uint8)  # (B, H, W, C') the winning input channel
+        bf16 = int(x.dtype == torch.bfloat16)
+        library().rm_channel_pool_forward(
+            x.data_ptr(),
+            y.data_ptr(),
+            arg.data_ptr(),
+            rows,
+            c,
+            c_out,
+            kernel,
+            stride,
+            pad,
+            bf16,
+            _threads(rows),
+        )
+        ctx.save_for_backward(arg)
+        ctx.in_shape = (b, c, h, w)
+        return y
+
+    @staticmethod
+    def backward(ctx, dy: torch.Tensor):
+        if torch.is_grad_enabled():
+            raise RuntimeError(
+                "channel_max_pool is differentiable once, and this backward was asked to build a graph "
+                "(create_graph=True)"
+            )
+        (arg,) = ctx.saved_tensors
+        b, c, h, w = ctx.in_shape
+        dy = dy.contiguous(memory_format=torch.channels_last)  # (B, C', H, W)
+        dx = torch.empty((b, c, h, w), dtype=dy.dtype, memory_format=torch.channels_last)  # (B, C, H, W)
+        rows = b * h * w
+        bf16 = int(dy.dtype == torch.bfloat16)
+        lib = library()
+        if lib.rm_channel_pool_backward(
+            dy.data_ptr(), dx.data_ptr(), arg.data_ptr(), rows, c, arg.shape[-1], bf16, _threads(rows)
+        ):
+            raise ValueError(f"channel_max_pool: {c} channels; the kernel handles at most 256")
+        return dx, None, None, None
+
+
+def channel_max_pool(x: torch.Tensor, kernel: int, stride: int, pad: int) -> torch.Tensor | None:
+    """Max-pooling over the channels of a channels_last ``x (B, C, H, W)`` (windows of ``kernel`` channels,
+    ``stride``, ``pad`` on both sides): ``(B, C', H, W)`` channels_last, by the C kernel; None where it does not
+    apply (another device, dtype or layout, more than 255 channels, tracing) or is not available."""
+    if (
+        x.device.type != "cpu"
+        or x.dtype not in (torch.float32, torch.bfloat16)
+        or x.dim() != 4
+        or not x.is_contiguous(memory_format=torch.channels_last)
+        or x.shape[1] > 255
+        or _tracing()
+        or library() is None
+    ):
+        return None
+    return _ChannelMaxPool.apply(x, int(kernel), int(stride), int(pad))
