@@ -10,10 +10,9 @@ import sys
 
 import pytest
 import torch
-
-from rm_policy import cpu_kernels
 import torch.nn.functional as F
 
+from rm_policy import cpu_kernels
 from rm_policy.cpu_kernels import channel_max_pool, small_head_attention
 from rm_policy.nets import ChannelSpacePool, RelationalBlock
 

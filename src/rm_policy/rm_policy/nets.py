@@ -29,8 +29,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from rm_msgs_py.errors import ConfigError
-from rm_policy.cpu_kernels import channel_max_pool, small_head_attention
 from rm_policy.config import PRECISIONS
+from rm_policy.cpu_kernels import channel_max_pool, small_head_attention
 
 HIDDEN_GAIN = math.sqrt(2.0)
 """Orthogonal-init gain of hidden layers."""
