@@ -41,9 +41,13 @@ DRI_FOLDERS = (
     "/usr/lib/dri",
 )
 IMPORT_CHECK = (
-    "import rclpy, torch, mujoco, gymnasium, cv2, mcap; "
-    "print('set-up ok: torch', torch.__version__, 'mujoco', mujoco.__version__)"
+    "import warnings; warnings.simplefilter('ignore'); "
+    "import rclpy, torch, mujoco, gymnasium, cv2, mcap; from rm_policy import cpu_kernels; "
+    "print('set-up ok: torch', torch.__version__, 'mujoco', mujoco.__version__, "
+    "'(rclpy, gymnasium, cv2, mcap import); CPU kernels', 'built' if cpu_kernels.library() else "
+    "'NOT built: no working C compiler, so the relational blocks run about 1.5x slower (apt-get install gcc)')"
 )
+"""Imports every dependency and builds the C kernels of rm_policy.cpu_kernels into the cache (under a second)."""
 
 
 class SetupError(Exception):
@@ -245,7 +249,7 @@ def setup(repo: Path = REPO, *, quiet_if_current: bool = False) -> None:
     if check.returncode != 0:
         raise SetupError(f"the installed packages do not import: {check.stderr.strip()[-800:]}")
     (venv / STAMP).write_text(requirements_hash(repo) + "\n")
-    say(5, f"{check.stdout.strip()} (rclpy, gymnasium, cv2, mcap import); .venv stamped")
+    say(5, f"{check.stdout.strip()}; .venv stamped")
 
 
 def _run(cmd: list[str], cwd: Path | None = None) -> None:

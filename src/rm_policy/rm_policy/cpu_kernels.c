@@ -294,7 +294,7 @@ void rm_channel_pool_forward(const void *x, void *y, uint8_t *arg, int64_t rows,
       if (bf16) {
         const uint16_t *xr = (const uint16_t *)x + r * C;
         m = bf16_to_float(xr[c0]);
-        for (int64_t c = c0 + 1; c < c1 && m == m; ++c) {
+        for (int64_t c = c0 + 1; c < c1; ++c) {
           const float v = bf16_to_float(xr[c]);
           if (v > m || v != v) m = v, best = c;
         }
@@ -302,7 +302,7 @@ void rm_channel_pool_forward(const void *x, void *y, uint8_t *arg, int64_t rows,
       } else {
         const float *xr = (const float *)x + r * C;
         m = xr[c0];
-        for (int64_t c = c0 + 1; c < c1 && m == m; ++c) {
+        for (int64_t c = c0 + 1; c < c1; ++c) {
           const float v = xr[c];
           if (v > m || v != v) m = v, best = c;
         }

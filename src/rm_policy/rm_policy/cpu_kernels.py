@@ -3,7 +3,7 @@
 - :func:`small_head_attention`: the relational blocks attend over N = 441 positions with 4-channel queries.
   PyTorch's flash kernel tiles over the head dimension and spends most of its time around its tiny matrix products
   there; the C kernel loops over the positions instead (vectorised by the compiler) and is about 3.7x faster
-  forward + backward (``python bench/attention_kernels.py``). float32, single-head, unscaled (the paper's block has
+  forward + backward (``python bench/cpu_kernels.py``). float32, single-head, unscaled (the paper's block has
   no 1/sqrt(d)), and, like the flash kernel, differentiable once: a network whose gradient is differentiated again
   (the reward network's gradient penalty) uses the explicit softmax.
 - :func:`channel_max_pool`: the channel half of the paper's MaxPool3D on a channels_last tensor, float32 or

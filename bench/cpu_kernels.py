@@ -1,12 +1,14 @@
-"""The relational block's attention, form against form: the C kernel, PyTorch's flash kernel, the explicit map.
+"""The C kernels of rm_policy.cpu_kernels against PyTorch's operators, at the agents' sizes.
 
-    python bench/attention_kernels.py [--batch 128] [--positions 441] [--dim 4] [--threads 2] [--repeats 10]
+    python bench/cpu_kernels.py [--batch 128] [--positions 441] [--dim 4] [--threads 2] [--repeats 10]
 
+Attention: the C kernel, PyTorch's flash kernel and the explicit map;
 ``softmax_j(q_i . k_j) v_j`` on ``(B, N, d)`` float32 tensors at the agents' size (B = 128 PPO minibatch, N = 21 x
-21 positions, d = 4 channels), forward alone and forward + backward, best of ``--repeats`` with the forms
-alternating, so the printed ratios hold on a loaded machine. Each form's largest error against a float64
-explicit softmax (values and the three input gradients, relative to the largest reference entry) is printed
-beside it.
+21 positions, d = 4 channels). Each form's largest error against a float64 explicit softmax (values and the
+three input gradients, relative to the largest reference entry) is printed beside it. Channel max-pool: the C
+kernel and PyTorch's ``max_pool1d`` over the channels of the agents' two pools (16 -> 8 and 8 -> 4 channels at
+21 x 21, channels_last), float32 and bfloat16. Forward alone and forward + backward, best of ``--repeats`` with
+the forms alternating, so the printed ratios hold on a loaded machine.
 """
 
 from __future__ import annotations
@@ -85,6 +87,45 @@ def main(argv: list[str] | None = None) -> None:
             f"{name:12s} {1e3 * fwd:8.2f} {1e3 * both:8.2f} {base[0] / fwd:11.2f} {base[1] / both:11.2f} "
             f"{errors[name]:11.1e}"
         )
+    pools(args)
+
+
+def torch_channel_pool(x: torch.Tensor) -> torch.Tensor:
+    b, c, h, w = x.shape
+    y = F.max_pool1d(x.permute(0, 2, 3, 1).reshape(b * h * w, 1, c), 3, 2, 1)  # (B H W, 1, C')
+    return y.view(b, h, w, -1).permute(0, 3, 1, 2)
+
+
+def pools(args: argparse.Namespace) -> None:
+    print(
+        f"\nchannel max-pool, kernel 3 stride 2 pad 1, B={args.batch} at 21x21, channels_last (best of {args.repeats}, ms)"
+    )
+    print(
+        f"{'channels':10s} {'dtype':9s} {'form':12s} {'forward':>8s} {'fwd+bwd':>8s} {'x torch f+b':>11s} {'equal':>6s}"
+    )
+    forms = {"c-kernel": lambda x: cpu_kernels.channel_max_pool(x, 3, 2, 1), "max_pool1d": torch_channel_pool}
+    for c in (16, 8):
+        for dtype in (torch.float32, torch.bfloat16):
+            g = torch.Generator().manual_seed(c)
+            x = torch.randn(args.batch, c, 21, 21, generator=g).to(dtype)
+            x = x.contiguous(memory_format=torch.channels_last).requires_grad_()
+            equal = torch.equal(forms["c-kernel"](x), torch_channel_pool(x))
+            best = {name: [float("inf"), float("inf")] for name in forms}
+            for _ in range(args.repeats):
+                for name, f in forms.items():
+                    t0 = time.perf_counter()
+                    y = f(x)
+                    t1 = time.perf_counter()
+                    torch.autograd.grad(y, x, torch.ones_like(y))
+                    t2 = time.perf_counter()
+                    best[name][0] = min(best[name][0], t1 - t0)
+                    best[name][1] = min(best[name][1], t2 - t0)
+            for name, (fwd, both) in best.items():
+                ratio = best["max_pool1d"][1] / both
+                print(
+                    f"{c:>2d} -> {c // 2:<4d} {str(dtype)[6:]:9s} {name:12s} {1e3 * fwd:8.2f} {1e3 * both:8.2f} "
+                    f"{ratio:11.2f} {str(equal):>6s}"
+                )
 
 
 if __name__ == "__main__":
