@@ -88,6 +88,24 @@ def test_augment_is_off_by_default_and_validated():
         ConfigError, match=r"invalid augment 'reward' with reward_mode 'env'.*use augment all"
     ):
         LearnerConfig(augment="reward", reward_mode="env")
+    assert LearnerConfig().augment_pad == 4
+    for bad in (-1, 43, 2.5):
+        with pytest.raises(
+            ConfigError, match=r"invalid augment_pad .*expected an integer number of pixels in \[0, 42\]"
+        ):
+            LearnerConfig(augment_pad=bad)
+
+
+def test_the_learner_shifts_by_up_to_its_augment_pad():
+    """A stack with one bright pixel at the centre: the learner's shifts move it by at most augment_pad, and a
+    pad of 12 moves it further than 4 ever can."""
+    stacks = torch.zeros(256, 4, 84, 84, dtype=torch.uint8)
+    stacks[:, :, 42, 42] = 255
+    for pad in (4, 12):
+        learner = Learner(tiny_config(augment="reward", augment_pad=pad), ACTION_DIM, tiny_ppo())
+        shifted = learner.augment(stacks)
+        rows, cols = (shifted[:, 0] == 255).nonzero()[:, 1:].T
+        assert (rows - 42).abs().max() == pad and (cols - 42).abs().max() == pad
 
 
 def rng_streams(learner: Learner) -> tuple:

@@ -76,6 +76,8 @@ class LearnerConfig:
     """Seed of the networks' initialisation and of the learner's random draws."""
     augment: str = "none"
     """Random-shift augmentation: none, reward (the reward network's inputs) or all (also PPO's minibatches)."""
+    augment_pad: int = 4
+    """Largest shift of the augmentation in pixels, each direction (DrQ / RAD: 4)."""
 
     def __post_init__(self) -> None:
         check_choice("variant", self.variant, VARIANTS)
@@ -84,6 +86,11 @@ class LearnerConfig:
             raise ConfigError(
                 f"invalid augment 'reward' with reward_mode {self.reward_mode!r}: there is no reward network to "
                 "augment; use augment all (the policy/value minibatches) or none"
+            )
+        if not (isinstance(self.augment_pad, int) and 0 <= self.augment_pad <= 42):
+            raise ConfigError(
+                f"invalid augment_pad {self.augment_pad!r}: expected an integer number of pixels in [0, 42] "
+                "(half the 84-pixel frame)"
             )
         check_choice("reward_mode", self.reward_mode, REWARD_MODES)
         if self.arch:

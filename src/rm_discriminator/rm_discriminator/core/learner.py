@@ -284,7 +284,7 @@ class Learner:
 
     def augment(self, stacks: torch.Tensor) -> torch.Tensor:
         """``rm_discriminator.core.augment.random_shift`` of ``(B, C*k, 84, 84)`` stacks, from the augment stream."""
-        return random_shift(stacks, self.augment_generator)
+        return random_shift(stacks, self.augment_generator, pad=self.config.augment_pad)
 
     # ---------------------------------------------------------------------------------------- no-grad passes
     @torch.no_grad()
