@@ -29,6 +29,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from rm_msgs_py.errors import ConfigError
+from rm_policy import cpu_kernels
 from rm_policy.config import PRECISIONS
 from rm_policy.cpu_kernels import channel_max_pool, small_head_attention
 
@@ -268,6 +269,7 @@ class ChannelSpacePool(nn.Module):
     ):
         super().__init__()
         self.kernel, self.stride, self.padding = kernel, stride, padding
+        cpu_kernels.library()  # built (or loaded) now rather than in the first forward pass
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         # A max over a (channel, height, width) box is a max over the channel window of the spatial maxima, so
@@ -340,6 +342,8 @@ class RelationalBlock(nn.Module):
         self.v = maybe_sn(ortho_init(nn.Conv2d(channels, half, 1), 1.0), spectral_norm)
         self.e = maybe_sn(ortho_init(nn.Conv2d(half, channels, 1), 1.0), spectral_norm)
         self.fused = fused
+        if fused:
+            cpu_kernels.library()  # built (or loaded) now rather than in the first forward pass
 
     def attention(self, u: torch.Tensor) -> torch.Tensor:
         """Attention map ``(B, N, N)``, row i = softmax over positions j of ``q(u_i)^T k(u_j)``."""
