@@ -42,7 +42,8 @@ static inline float exp_nonpositive(float x) {
   return p * scale;
 }
 
-/* q (B, N, D), kt = k^T (B, D, N), vt = v^T (B, D, N) -> out (B, N, D), lse (B, N) for sample b; s: N floats. */
+/* q (B, N, D), kt = k^T (B, D, N), vt = v^T (B, D, N) -> out (B, N, D), lse (B, N) for sample b; s: N floats
+ * (of the 2N the caller gives). */
 static void forward_sample(const float *q, const float *kt, const float *vt, float *out, float *lse, float *s,
                            int64_t b, int64_t N, int64_t D) {
   const float *kb = kt + b * D * N, *vb = vt + b * D * N;
@@ -74,36 +75,54 @@ static void forward_sample(const float *q, const float *kt, const float *vt, flo
   }
 }
 
-/* forward_sample for D = 4 (the agents' blocks), each pass over the positions fused across the 4 channels: the
- * logits in one pass, the exponentials, their sum and the 4 output sums in a second one. */
+/* forward_sample for D = 4, each pass over the positions fused across the 4 channels and shared by two query
+ * rows: the logits and their maxima in one pass, the exponentials, their sums and the output sums in a second;
+ * s: 2N floats. */
 static void forward4_sample(const float *q, const float *kt, const float *vt, float *out, float *lse, float *s,
                             int64_t b, int64_t N) {
   const float *k0 = kt + b * 4 * N, *k1 = k0 + N, *k2 = k1 + N, *k3 = k2 + N;
   const float *v0 = vt + b * 4 * N, *v1 = v0 + N, *v2 = v1 + N, *v3 = v2 + N;
-  for (int64_t i = 0; i < N; ++i) {
-    const float *qi = q + (b * N + i) * 4;
-    const float q0 = qi[0], q1 = qi[1], q2 = qi[2], q3 = qi[3];
-    float m = -INFINITY;
-#pragma omp simd reduction(max : m)
+  float *sA = s, *sB = s + N;
+  for (int64_t i = 0; i < N; i += 2) {
+    const int pair = i + 1 < N; /* the last row of an odd N goes alone (row B repeats it, unused) */
+    const float *qA = q + (b * N + i) * 4, *qB = pair ? qA + 4 : qA;
+    const float a0 = qA[0], a1 = qA[1], a2 = qA[2], a3 = qA[3];
+    const float b0 = qB[0], b1 = qB[1], b2 = qB[2], b3 = qB[3];
+    float mA = -INFINITY, mB = -INFINITY;
+#pragma omp simd reduction(max : mA, mB)
     for (int64_t j = 0; j < N; ++j) {
-      const float x = q0 * k0[j] + q1 * k1[j] + q2 * k2[j] + q3 * k3[j];
-      s[j] = x;
-      m = x > m ? x : m;
+      const float xA = a0 * k0[j] + a1 * k1[j] + a2 * k2[j] + a3 * k3[j];
+      const float xB = b0 * k0[j] + b1 * k1[j] + b2 * k2[j] + b3 * k3[j];
+      sA[j] = xA;
+      sB[j] = xB;
+      mA = xA > mA ? xA : mA;
+      mB = xB > mB ? xB : mB;
     }
-    float l = 0.0f, o0 = 0.0f, o1 = 0.0f, o2 = 0.0f, o3 = 0.0f;
-#pragma omp simd reduction(+ : l, o0, o1, o2, o3)
+    float lA = 0.0f, oA0 = 0.0f, oA1 = 0.0f, oA2 = 0.0f, oA3 = 0.0f;
+    float lB = 0.0f, oB0 = 0.0f, oB1 = 0.0f, oB2 = 0.0f, oB3 = 0.0f;
+#pragma omp simd reduction(+ : lA, oA0, oA1, oA2, oA3, lB, oB0, oB1, oB2, oB3)
     for (int64_t j = 0; j < N; ++j) {
-      const float e = exp_nonpositive(s[j] - m);
-      l += e;
-      o0 += e * v0[j];
-      o1 += e * v1[j];
-      o2 += e * v2[j];
-      o3 += e * v3[j];
+      const float eA = exp_nonpositive(sA[j] - mA), eB = exp_nonpositive(sB[j] - mB);
+      lA += eA;
+      lB += eB;
+      oA0 += eA * v0[j];
+      oA1 += eA * v1[j];
+      oA2 += eA * v2[j];
+      oA3 += eA * v3[j];
+      oB0 += eB * v0[j];
+      oB1 += eB * v1[j];
+      oB2 += eB * v2[j];
+      oB3 += eB * v3[j];
     }
-    const float inv = 1.0f / l;
     float *oi = out + (b * N + i) * 4;
-    oi[0] = o0 * inv, oi[1] = o1 * inv, oi[2] = o2 * inv, oi[3] = o3 * inv;
-    lse[b * N + i] = m + logf(l);
+    const float invA = 1.0f / lA;
+    oi[0] = oA0 * invA, oi[1] = oA1 * invA, oi[2] = oA2 * invA, oi[3] = oA3 * invA;
+    lse[b * N + i] = mA + logf(lA);
+    if (pair) {
+      const float invB = 1.0f / lB;
+      oi[4] = oB0 * invB, oi[5] = oB1 * invB, oi[6] = oB2 * invB, oi[7] = oB3 * invB;
+      lse[b * N + i + 1] = mB + logf(lB);
+    }
   }
 }
 
@@ -114,7 +133,7 @@ int rm_attention_forward(const float *q, const float *kt, const float *vt, float
   int failed = 0;
 #pragma omp parallel num_threads(threads) reduction(| : failed)
   {
-    float *s = malloc(sizeof(float) * N);
+    float *s = malloc(sizeof(float) * 2 * N);
     failed = s == NULL;
 #pragma omp for schedule(static)
     for (int64_t b = 0; b < B; ++b)
