@@ -113,8 +113,10 @@ def default_run(tree: Path, steps: int, out: Path) -> dict:
 
 def learner_alone(tree: Path) -> float:
     """env-steps/s of bench/learner.py of checkout ``tree`` on the default configuration and its default mode."""
-    probe = (
-        "from rm_discriminator.core.config import LearnerConfig as C; print(getattr(C, 'precision', 'fp32'))"
+    probe = (  # LearnerConfig moved into rm_discriminator.core with the package layout
+        "try:\n    from rm_discriminator.core.config import LearnerConfig as C\n"
+        "except ImportError:\n    from rm_discriminator.learner import LearnerConfig as C\n"
+        "print(getattr(C, 'precision', 'fp32'))"
     )
     precision = subprocess.run(
         [sys.executable, "-c", probe], env=tree_env(tree), capture_output=True, text=True, check=True
