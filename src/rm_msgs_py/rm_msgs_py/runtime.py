@@ -130,6 +130,12 @@ def request_stop() -> None:
     _STOP.set()
 
 
+def stop_requested() -> bool:
+    """Whether SIGINT, SIGTERM or :func:`request_stop` asked the node to stop (what a ``main_loop`` of
+    :func:`run_node` polls)."""
+    return _STOP.is_set()
+
+
 def split_ros_args(argv: Sequence[str]) -> tuple[list[str], list[str]]:
     """(our ``--flags``, everything from ``--ros-args`` on) of a command line (without the program name)."""
     argv = list(argv)
@@ -172,6 +178,7 @@ def run_node(
     num_threads: int | None = None,
     on_shutdown: Callable[[Any], None] | None = None,
     config_errors: tuple[type[BaseException], ...] = (ConfigError,),
+    main_loop: Callable[[Any], None] | None = None,
 ) -> int:
     """The ``main()`` of every node: init, spin, and a clean exit on SIGINT/SIGTERM.
 
@@ -183,6 +190,11 @@ def run_node(
     An unexpected exception propagates (status 1: a crash, which the supervisor restarts). ``executor``: one of
     :data:`EXECUTORS` (``num_threads`` for ``multi``), or a function of the node that returns one (a node whose
     configuration, ROS parameters included, names its executor).
+
+    ``main_loop(node)``: work that must run on the main thread (the learner's updates: PyTorch's OpenMP threads
+    belong to the thread that first computed, and a second computing thread makes every parallel region slower).
+    The executor then spins on a thread of its own; ``main_loop`` returns when its work is done or when
+    :func:`stop_requested` says so, and the shutdown path runs as above.
     """
     import rclpy
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
@@ -217,8 +229,32 @@ def run_node(
             spinner = SingleThreadedExecutor()
         spinner.add_node(node)
         spinning = True
-        while rclpy.ok() and not _STOP.is_set():
-            spinner.spin_once(timeout_sec=SPIN_SLICE_S)
+        if main_loop is None:
+            while rclpy.ok() and not _STOP.is_set():
+                spinner.spin_once(timeout_sec=SPIN_SLICE_S)
+        else:
+            failed: list[BaseException] = []
+
+            def spin() -> None:
+                try:
+                    while rclpy.ok() and not _STOP.is_set():
+                        spinner.spin_once(timeout_sec=SPIN_SLICE_S)
+                except ExternalShutdownException:
+                    pass
+                except BaseException as exc:  # a callback's exception ends the node, as on the main thread
+                    failed.append(exc)
+                finally:
+                    _STOP.set()
+
+            spin_thread = threading.Thread(target=spin, name="ros-executor", daemon=True)
+            spin_thread.start()
+            try:
+                main_loop(node)
+            finally:
+                _STOP.set()
+                spin_thread.join()
+            if failed:
+                raise failed[0]
     except config_errors as exc:
         code = EXIT_CONFIG
         failure = f"configuration error: {exc}" if isinstance(exc, ConfigError) else f"error: {exc}"

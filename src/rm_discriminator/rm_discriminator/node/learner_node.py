@@ -8,9 +8,11 @@ version, reliable + transient local depth 1: a policy that starts late gets the 
 requests on ``/rm/w{w}/reset`` for environments whose episode start it has not seen.
 
 Threads: the ROS callbacks only validate messages and hand them to the :class:`RolloutBuffer` (under a lock).
-The Algorithm-1 update runs in a training thread; the executor keeps draining the subscriptions meanwhile.
+The Algorithm-1 update runs in :meth:`LearnerNode.train`: on the main thread in the ``rm_discriminator``
+process (the executor spins on its own thread), on a thread of the node's own where the node is built as a
+library; the executor keeps draining the subscriptions meanwhile.
 Iteration ``i``: the buffer fills with ``c_max`` transitions made by policy version ``i`` (stale ones are
-discarded, see rm_discriminator.core.rollout_buffer), the training thread runs ``Learner.update``, then publishes
+discarded, see rm_discriminator.core.rollout_buffer), the training loop runs ``Learner.update``, then publishes
 version ``i + 1``. When the policy node's per-version quota is spent and a transition went missing for good (a lost
 message, a restarted simulator, a reset), the learner publishes a *grant* on ``/rm/w{w}/grant`` after
 ``regrant_s`` seconds without progress: the number of transitions of the current version each environment still
@@ -27,6 +29,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import functools
 import json
 import math
 import os
@@ -63,7 +66,14 @@ from rm_msgs_py.convert import (
     weights_to_msg,
 )
 from rm_msgs_py.errors import ConfigError, MessageValidationError
-from rm_msgs_py.runtime import exit_on_help, request_stop, resolve_device, run_node, set_random_seed
+from rm_msgs_py.runtime import (
+    exit_on_help,
+    request_stop,
+    resolve_device,
+    run_node,
+    set_random_seed,
+    stop_requested,
+)
 from rm_msgs_py.topics import Topics
 from rm_policy.attention import AttentionPublisher
 from rm_policy.framestack import FrameStack
@@ -146,7 +156,11 @@ def _check_episode_values(values: dict[str, Any]) -> None:
 class LearnerNode(Node):
     """ROS 2 node running Algorithm 1 on the transitions of one simulator/policy worker."""
 
-    def __init__(self, config: LearnerNodeConfig | None = None, **node_kwargs) -> None:
+    def __init__(
+        self, config: LearnerNodeConfig | None = None, train_in_thread: bool = True, **node_kwargs
+    ) -> None:
+        """``train_in_thread``: run :meth:`train` on a thread of the node's own (False: the caller runs it, as
+        :func:`main` does on the main thread)."""
         super().__init__("rm_learner", **node_kwargs)
 
         self.config = cfg = config if config is not None else from_ros_parameters(self, LearnerNodeConfig)
@@ -173,8 +187,10 @@ class LearnerNode(Node):
         self._build()
         self._attention = self._build_attention() if cfg.attention_hz > 0 else None
         self.publish_weights()
-        self._thread = threading.Thread(target=self._train_loop, name="learner-training", daemon=True)
-        self._thread.start()
+        self._thread: threading.Thread | None = None
+        if train_in_thread:
+            self._thread = threading.Thread(target=self.train, name="learner-training", daemon=True)
+            self._thread.start()
         self.create_timer(1.0, self._on_timer)
         if self._attention is not None:
             self.create_timer(1.0 / cfg.attention_hz, self._on_attention_timer)
@@ -478,13 +494,15 @@ class LearnerNode(Node):
     _last_metrics: dict[str, float] = {}
 
     # ------------------------------------------------------------------ training thread
-    def _train_loop(self) -> None:
+    def train(self) -> None:
+        """The training loop: V(s_t) chunks while a rollout is collected, then its update, until the budget is
+        spent or a stop is asked for (:meth:`shutdown`, or SIGINT / SIGTERM through run_node)."""
 
         cfg = self.config
         chunk = VALUE_CHUNK if cfg.values_during_collection else 0
         while True:
             with self._wake:
-                if self._stop:
+                if self._stop or stop_requested():
                     return
                 refs, stacks = self.buffer.unvalued(chunk) if chunk else ([], None)
                 # a chunk of V(s_t) is worth a critic pass once it is full, or when it completes the rollout
@@ -541,7 +559,7 @@ class LearnerNode(Node):
         with self._wake:
             self._stop = True
             self._wake.notify_all()
-        if threading.current_thread() is not self._thread:
+        if self._thread is not None and threading.current_thread() is not self._thread:
             self._thread.join(timeout=600)
         try:
             self.save_checkpoint()
@@ -556,11 +574,13 @@ def main(args=None) -> int:
     ROS parameters)."""
     exit_on_help(LearnerNodeConfig, args, "rm_discriminator")
     # an unusable demo or checkpoint fails every start the same way: exit as for a configuration error
+    # the updates run on the main thread, the thread whose OpenMP team PyTorch made while the node was built
     return run_node(
-        LearnerNode,
+        functools.partial(LearnerNode, train_in_thread=False),
         args,
         on_shutdown=lambda node: node.shutdown(),
         config_errors=(ConfigError, DemoError, CheckpointError),
+        main_loop=lambda node: node.train(),
     )
 
 
