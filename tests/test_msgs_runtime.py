@@ -1,0 +1,60 @@
+"""rm_msgs_py.runtime.run_node with a main loop: a real rclpy node in its own process."""
+
+from __future__ import annotations
+
+import signal
+import time
+
+import pytest
+
+MAIN_LOOP_NODE = """
+import sys, threading, time
+import rclpy.node
+from rm_msgs_py.runtime import request_stop, run_node, stop_requested
+
+mode = sys.argv[1]
+seen = {}
+
+class Ticker(rclpy.node.Node):
+    def __init__(self):
+        super().__init__("main_loop_probe")
+        self.ticks = 0
+        self.create_timer(0.05, self.tick)
+
+    def tick(self):
+        seen["callback_thread"] = threading.current_thread().name
+        self.ticks += 1
+        if mode == "callback-error" and self.ticks == 3:
+            raise ValueError("a callback failed")
+
+def main_loop(node):
+    seen["main_loop_on_main_thread"] = threading.current_thread() is threading.main_thread()
+    print("looping", flush=True)
+    while not stop_requested():
+        if mode == "done" and node.ticks >= 5:
+            request_stop()  # the work is done: the shutdown path runs
+        time.sleep(0.02)
+
+def on_shutdown(node):
+    print("shutdown", seen, node.ticks >= 1, flush=True)
+
+raise SystemExit(run_node(Ticker, [], on_shutdown=on_shutdown, main_loop=main_loop))
+"""
+
+
+@pytest.mark.parametrize("mode", ["done", "sigint", "callback-error"])
+def test_run_node_main_loop_runs_on_the_main_thread_and_stops_cleanly(spawn, mode: str) -> None:
+    """run_node(main_loop=...): the work on the main thread, the executor on a thread of its own; the loop ends
+    by itself, by SIGINT, or because a callback raised (which ends the process as a crash, status 1)."""
+    proc = spawn(["-c", MAIN_LOOP_NODE, mode])
+    assert proc.stdout.readline().strip() == "looping"
+    if mode == "sigint":
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=60)
+    expected = 1 if mode == "callback-error" else 0
+    assert proc.returncode == expected, out
+    assert "'main_loop_on_main_thread': True" in out and "'callback_thread': 'ros-executor'" in out, out
+    assert "shutdown" in out, out
+    if mode == "callback-error":
+        assert "ValueError: a callback failed" in out, out
