@@ -4,6 +4,7 @@ once-differentiable guard; the fallback to PyTorch's operators when the kernels 
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
@@ -73,18 +74,23 @@ def test_one_or_two_threads_give_the_same_bits() -> None:
         assert torch.equal(a, b)
 
 
-def test_the_relational_block_uses_it_and_agrees_with_the_explicit_block() -> None:
+@contextlib.contextmanager
+def counted(monkeypatch, function: type[torch.autograd.Function]):
+    """The calls of ``function.apply`` inside the block (each call appends 1), the real one still running."""
+    calls: list[int] = []
+    real = function.apply
+    with monkeypatch.context() as m:
+        m.setattr(function, "apply", lambda *a: calls.append(1) or real(*a))
+        yield calls
+
+
+def test_the_relational_block_uses_it_and_agrees_with_the_explicit_block(monkeypatch) -> None:
     torch.manual_seed(5)
     fused, explicit = RelationalBlock(8, fused=True), RelationalBlock(8, fused=False)
     explicit.load_state_dict(fused.state_dict())
     u = torch.randn(2, 8, 21, 21).contiguous(memory_format=torch.channels_last).requires_grad_()
-    calls = []
-    real = cpu_kernels._SmallHeadAttention.apply
-    cpu_kernels._SmallHeadAttention.apply = lambda *a: calls.append(1) or real(*a)
-    try:
+    with counted(monkeypatch, cpu_kernels._SmallHeadAttention) as calls:
         out = fused(u)
-    finally:
-        cpu_kernels._SmallHeadAttention.apply = real
     assert calls == [1]
     torch.testing.assert_close(out, explicit(u), rtol=1e-5, atol=1e-5)
     (g_fused,) = torch.autograd.grad(out.sum(), u)
@@ -158,16 +164,11 @@ def test_channel_pool_leaves_other_layouts_and_devices_to_the_caller() -> None:
     )
 
 
-def test_the_agents_pool_uses_it_and_still_equals_max_pool3d() -> None:
+def test_the_agents_pool_uses_it_and_still_equals_max_pool3d(monkeypatch) -> None:
     pool = ChannelSpacePool((3, 3, 3), (2, 2, 2), (1, 1, 1))
     x = torch.randn(2, 16, 42, 42).contiguous(memory_format=torch.channels_last).requires_grad_()
-    calls = []
-    real = cpu_kernels._ChannelMaxPool.apply
-    cpu_kernels._ChannelMaxPool.apply = lambda *a: calls.append(1) or real(*a)
-    try:
+    with counted(monkeypatch, cpu_kernels._ChannelMaxPool) as calls:
         y = pool(x)
-    finally:
-        cpu_kernels._ChannelMaxPool.apply = real
     assert calls == [1]
     x3 = x.detach().clone().requires_grad_()
     ref = F.max_pool3d(x3.unsqueeze(1), (3, 3, 3), (2, 2, 2), (1, 1, 1)).squeeze(1)
