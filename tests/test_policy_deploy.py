@@ -110,8 +110,16 @@ class Camera:
             time.sleep(0.01)
         pytest.fail(f"timed out after {timeout} s waiting for {what}")
 
-    def wait_for_subscriber(self) -> None:
-        self.wait(lambda: self.pub.get_subscription_count() > 0, 30, "the deploy node's camera subscription")
+    def wait_for_subscriber(self, node) -> None:
+        """Until the camera's publisher and the deploy node's subscription have matched each other: a reliable
+        sample sent when only the publisher's side has matched can be lost to the reader."""
+        subs = [s for s in node.subscriptions if s.topic_name == self.pub.topic_name]
+        assert subs, f"the deploy node does not subscribe to {self.pub.topic_name}"
+        self.wait(
+            lambda: self.pub.get_subscription_count() > 0 and all(s.get_publisher_count() > 0 for s in subs),
+            30,
+            "the deploy node's camera subscription",
+        )
 
 
 @pytest.fixture
@@ -137,7 +145,7 @@ def deploy(ros_env, checkpoint):
         executor.add_node(camera.node)
         if not spinner.is_alive():
             spinner.start()
-        camera.wait_for_subscriber()
+        camera.wait_for_subscriber(node)
         return node, camera
 
     yield make
@@ -152,8 +160,22 @@ def processed(node) -> int:
     return c["frames"] + c["bad"] + c["dropped"]
 
 
+def settle(node, cam, sent: int, what: str) -> None:
+    """Until every frame the node received is used or dropped, and no more arrive. The camera subscription keeps
+    the newest 5 frames: when the machine stalls the test process for longer than that (it did, on a 2-core AMD
+    EPYC, in about one run of three, before and after the C kernels), the oldest are lost before the node sees
+    them, which is the subscription's contract; at least half of what was sent must arrive."""
+    c = node.counters
+    cam.wait(lambda: c["received"] >= sent // 2 and processed(node) == c["received"], 30, what)
+    while True:
+        seen = c["received"]
+        time.sleep(0.3)
+        if c["received"] == seen and processed(node) == seen:
+            return
+
+
 def test_bgr8_stream_gets_an_action_per_frame_and_a_gap_resets_the_stack(deploy):
-    node, cam = deploy(reset_gap_s=0.3)
+    node, cam = deploy(reset_gap_s=1.0)  # longer than any stall of a loaded test machine (frames lost in it)
     frames = camera_frames(24)
     stamps = []
     start = time.monotonic()
@@ -161,16 +183,16 @@ def test_bgr8_stream_gets_an_action_per_frame_and_a_gap_resets_the_stack(deploy)
         stamps.append(T0 + i * PERIOD_NS)
         cam.pub.publish(image_msg(bgr, stamps[-1]))
         time.sleep(max(0.0, start + (i + 1) / 30 - time.monotonic()))
-    cam.wait(lambda: node.counters["received"] == 20 and processed(node) == 20, 30, "the first 20 frames")
-    gap_ns = stamps[-1] + round(0.6e9)  # a 0.6 s gap in the camera's stamps (> reset_gap_s)
+    settle(node, cam, 20, "the first 20 frames")
+    gap_ns = stamps[-1] + round(2.0e9)  # a 2 s gap in the camera's stamps (> reset_gap_s)
     for i, bgr in enumerate(frames[20:]):
         stamps.append(gap_ns + i * PERIOD_NS)
         cam.pub.publish(image_msg(bgr, stamps[-1]))
         time.sleep(1 / 30)
-    cam.wait(lambda: processed(node) == 24, 30, "all 24 frames")
+    settle(node, cam, 24, "all 24 frames")
     cam.wait(lambda: len(cam.actions) == node.counters["actions"], 10, "every action published")
     c = node.counters
-    assert c["bad"] == 0 and c["frames"] + c["dropped"] == 24 and c["actions"] == c["frames"]
+    assert c["bad"] == 0 and c["frames"] + c["dropped"] == c["received"] and c["actions"] == c["frames"]
     got = [s for s, _, _ in cam.actions]
     assert got == sorted(set(got)) and set(got) <= set(stamps), "one action per used frame, in order"
     for _, tag, action in cam.actions:

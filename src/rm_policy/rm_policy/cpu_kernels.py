@@ -125,13 +125,22 @@ def library() -> ctypes.CDLL | None:
         return _state["lib"]  # type: ignore[return-value]
 
 
-def _threads(rows: int) -> int:
+GRAIN = 32768
+"""Elements below which a kernel call runs on the calling thread alone (PyTorch's own grain size for its
+parallel loops): a parallel region for a batch-1 action costs more than the work, and each thread that starts
+one gets an OpenMP team of its own."""
+
+
+def _threads(rows: int, elements: int) -> int:
+    """Threads for a call over ``rows`` independent rows holding ``elements`` values in all."""
+    if elements < GRAIN:
+        return 1
     return max(1, min(torch.get_num_threads(), rows))
 
 
 def _run(fn, pointers: tuple[int, ...], batch: int, n: int, d: int) -> None:
     """``fn(*pointers, batch, n, d, threads)``: one kernel call over the batch on the intra-op threads."""
-    if fn(*pointers, batch, n, d, _threads(batch)):
+    if fn(*pointers, batch, n, d, _threads(batch, batch * n * n)):
         raise MemoryError("small_head_attention: the C kernel could not allocate its scratch rows")
 
 
@@ -199,7 +208,7 @@ class _ChannelMaxPool(torch.autograd.Function):
             stride,
             pad,
             bf16,
-            _threads(rows),
+            _threads(rows, rows * c),
         )
         ctx.save_for_backward(arg)
         ctx.in_shape = (b, c, h, w)
@@ -220,7 +229,14 @@ class _ChannelMaxPool(torch.autograd.Function):
         bf16 = int(dy.dtype == torch.bfloat16)
         lib = library()
         if lib.rm_channel_pool_backward(
-            dy.data_ptr(), dx.data_ptr(), arg.data_ptr(), rows, c, arg.shape[-1], bf16, _threads(rows)
+            dy.data_ptr(),
+            dx.data_ptr(),
+            arg.data_ptr(),
+            rows,
+            c,
+            arg.shape[-1],
+            bf16,
+            _threads(rows, rows * c),
         ):
             raise ValueError(f"channel_max_pool: {c} channels; the kernel handles at most 256")
         return dx, None, None, None
