@@ -229,16 +229,19 @@ def run_node(
             spinner = SingleThreadedExecutor()
         spinner.add_node(node)
         spinning = True
-        if main_loop is None:
+
+        def spin_until_stop() -> None:
             while rclpy.ok() and not _STOP.is_set():
                 spinner.spin_once(timeout_sec=SPIN_SLICE_S)
+
+        if main_loop is None:
+            spin_until_stop()
         else:
             failed: list[BaseException] = []
 
             def spin() -> None:
                 try:
-                    while rclpy.ok() and not _STOP.is_set():
-                        spinner.spin_once(timeout_sec=SPIN_SLICE_S)
+                    spin_until_stop()
                 except ExternalShutdownException:
                     pass
                 except BaseException as exc:  # a callback's exception ends the node, as on the main thread

@@ -31,7 +31,6 @@ from torch import nn
 from rm_msgs_py.errors import ConfigError
 from rm_policy import cpu_kernels
 from rm_policy.config import PRECISIONS
-from rm_policy.cpu_kernels import channel_max_pool, small_head_attention
 
 HIDDEN_GAIN = math.sqrt(2.0)
 """Orthogonal-init gain of hidden layers."""
@@ -282,7 +281,7 @@ class ChannelSpacePool(nn.Module):
         if (kh, kw, sh, sw, ph, pw) != (1, 1, 1, 1, 0, 0):
             x = F.max_pool2d(x, (kh, kw), (sh, sw), (ph, pw))  # (B, C, H', W') spatial pool per channel
         b, c, h, w = x.shape
-        if (y := channel_max_pool(x, kc, sc, pc)) is not None:  # the C kernel (rm_policy.cpu_kernels)
+        if (y := cpu_kernels.channel_max_pool(x, kc, sc, pc)) is not None:  # the C kernel
             return y  # (B, C', H', W') channels_last
         if x.is_contiguous(memory_format=torch.channels_last) and c > 1:
             # (B, H', W', C) in memory: pool each pixel's channel vector, no layout copy
@@ -396,7 +395,7 @@ def _fused_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch
     """
     with torch.autocast(q.device.type, enabled=False):
         q, k, v = q.float(), k.float(), v.float()
-        out = small_head_attention(q, k, v)  # the C kernel on CPU (rm_policy.cpu_kernels)
+        out = cpu_kernels.small_head_attention(q, k, v)  # the C kernel, on CPU
         if out is not None:
             return out  # (B, N, d)
         out = F.scaled_dot_product_attention(q.unsqueeze(1), k.unsqueeze(1), v.unsqueeze(1), scale=1.0)
