@@ -24,7 +24,8 @@ gradients (loss + gradient penalty) under bf16 autocast with fp32 ones on the sa
 
 ``--baseline-rev REV`` also times the code of git revision REV (a temporary git worktree) with ITS
 bench/learner.py, alternating old and current processes ``--repeats`` times, and prints old / current per
-variant and mode: the speed-up of the code since REV, measured side by side on this machine.
+variant and mode (with the phases of each best iteration, where REV's bench reports them): the speed-up of the code
+since REV, measured side by side on this machine.
 """
 
 from __future__ import annotations
@@ -280,12 +281,15 @@ def compare_with_rev(args: argparse.Namespace, modes: list[str]) -> None:
         )
         try:
             best: dict[tuple[str, str, str], float] = {}
+            phases: dict[tuple[str, str, str], dict[str, float]] = {}
             for r in range(args.repeats):
                 for label, src in (("old", tree), ("new", REPO)):
                     res = _run_json(src / "src", src / "bench" / "learner.py", common + ["--repeats", "1"])
                     for row in res["rows"]:
                         key = (label, row["variant"], row["mode"])
-                        best[key] = min(best.get(key, float("inf")), row["seconds_per_iteration"])
+                        if row["seconds_per_iteration"] < best.get(key, float("inf")):
+                            best[key] = row["seconds_per_iteration"]
+                            phases[key] = row.get("phases", {})  # older revisions print none
                     print(f"  round {r + 1}: {label} done", file=sys.stderr, flush=True)
         finally:
             subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(tree)], check=False)
@@ -299,6 +303,10 @@ def compare_with_rev(args: argparse.Namespace, modes: list[str]) -> None:
             if old is None or new is None:
                 continue
             print(f"{variant:10} {mode:8} {old:8.2f} {new:8.2f} {old / new:8.2f}x")
+            p_old, p_new = phases.get(("old", variant, mode), {}), phases.get(("new", variant, mode), {})
+            shared = [k for k in p_new if k in p_old]
+            if shared:  # the phases of each best iteration, old -> new seconds
+                print("    " + "  ".join(f"{k[5:-2]} {p_old[k]:.2f} -> {p_new[k]:.2f}" for k in shared))
 
 
 def main() -> None:

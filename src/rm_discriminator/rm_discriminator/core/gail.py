@@ -103,10 +103,11 @@ def gradient_penalty(
 
     ``x_hat = eps * x_expert + (1 - eps) * x_agent`` with ``eps ~ U[0, 1]`` per sample, and
     ``GP = mean((||grad_x D_logit(x_hat)||_2 - target_norm)^2)`` (``one_sided``: only norms above the
-    target are penalised). The interpolation and the gradient are taken in the domain the network computes in,
-    pixels scaled to ``[0, 1]``: the inputs (uint8 or float in ``[0, 255]``) are divided by 255, interpolated,
-    and fed back to ``disc`` multiplied by 255 (``disc`` divides by 255 inside ``forward``), so the norm is
-    ``||d logit / d (x / 255)||``, not 255 times smaller.
+    target are penalised). The gradient is taken in the domain the network computes in, pixels scaled to
+    ``[0, 1]``: the norm is ``||d logit / d (x / 255)||``, not 255 times smaller. ``disc`` divides by 255 inside
+    ``forward``, so the interpolates are fed to it in pixel units and the norm of ``d logit / d x`` is multiplied
+    by 255 (the same value as interpolating scaled pixels, without scaling 5 tensors of stacks and their
+    gradients back and forth).
 
     The result carries a graph (``create_graph=True``) so that ``nu * GP`` can be added to the loss and
     back-propagated to the discriminator's parameters.
@@ -129,13 +130,15 @@ def gradient_penalty(
             "shape; sample equal-sized minibatches of the same k and colours."
         )
     b = expert.shape[0]
-    x_expert = expert.float() / PIXEL_SCALE  # (B, C*k, H, W) in [0, 1]
-    x_agent = agent.float() / PIXEL_SCALE  # (B, C*k, H, W) in [0, 1]
     eps = torch.rand((b,) + (1,) * (expert.dim() - 1), generator=generator, device=expert.device)  # (B,1,1,1)
-    x_hat = (eps * x_expert + (1.0 - eps) * x_agent).requires_grad_(True)  # (B, C*k, H, W)
-    logits = disc(x_hat * PIXEL_SCALE)  # (B,)
-    (grad,) = torch.autograd.grad(logits.sum(), x_hat, create_graph=True)  # (B, C*k, H, W)
-    norm = grad.flatten(1).norm(2, dim=1)  # (B,)
+    x_hat = torch.lerp(agent.float(), expert.float(), eps).requires_grad_(True)  # (B, C*k, H, W) in [0, 255]
+    # fed as a view (no copy): module hooks that follow gradients (FlopCounterMode's) fail on a leaf input
+    # inside torch.autograd.grad
+    logits = disc(x_hat.view_as(x_hat))  # (B,)
+    (grad,) = torch.autograd.grad(logits.sum(), x_hat, create_graph=True)  # (B, C*k, H, W): d logit / d x
+    # the norm over every axis but the batch, in place: a flatten would copy a channels_last gradient into the
+    # standard layout, and the second backward would then run every kernel on mixed layouts (10x slower here)
+    norm = PIXEL_SCALE * torch.linalg.vector_norm(grad, dim=tuple(range(1, grad.dim())))  # (B,) per x / 255
     excess = norm - target_norm
     if one_sided:
         excess = excess.clamp(min=0.0)

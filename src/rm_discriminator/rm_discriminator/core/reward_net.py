@@ -12,6 +12,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from rm_discriminator.core.twice_differentiable import TwiceDifferentiableConv2d
 from rm_msgs_py.errors import ConfigError
 from rm_policy.nets import (
     LEAKY_SLOPE,
@@ -32,7 +33,9 @@ class Discriminator(nn.Module):
     x/255 -> 5 x [Conv 4x4 s2 p1 + leaky ReLU 0.1] (84 -> 42 -> 21 -> 10 -> 5 -> 2) with a RelationalBlock after
     the 3rd and after the 4th conv (``relational=True``; none for the Baseline) -> FC ``features`` + LayerNorm
     (no affine: every parameterised layer is spectrally normalised) + leaky ReLU -> Linear -> 1 logit.
-    Spectral normalisation on every conv, every relational-block conv and both dense layers. ``forward``
+    Spectral normalisation on every conv, every relational-block conv and both dense layers. The five convs are
+    ``TwiceDifferentiableConv2d``: the gradient penalty's gradient of their input gradient takes the ordinary
+    convolution kernels. ``forward``
     returns ``logits_expert_is_high`` ``(B,)``: D = sigmoid(logit) is the probability the input is expert.
     The paper gives no widths; ``channels`` defaults to (16, 32, 64, 128, 128) (docs/networks.md: the reward network).
     """
@@ -57,7 +60,7 @@ class Discriminator(nn.Module):
         width = in_channels
         for i, c in enumerate(channels):
             layers += [
-                maybe_sn(ortho_init(nn.Conv2d(width, c, 4, stride=2, padding=1), gain), spectral_norm),
+                maybe_sn(ortho_init(TwiceDifferentiableConv2d(width, c, 4, stride=2, padding=1), gain), spectral_norm),
                 nn.LeakyReLU(LEAKY_SLOPE),
             ]
             if relational and i in (2, 3):
