@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import copy
-import functools
-
 import pytest
 import torch
 from torch import nn
@@ -12,7 +9,7 @@ from torch.nn.utils import parametrize
 
 from rm_discriminator.core.gail import discriminator_loss, gradient_penalty
 from rm_discriminator.core.reward_net import Discriminator
-from rm_discriminator.core.twice_differentiable import TwiceDifferentiableConv2d
+from rm_discriminator.core.twice_differentiable import TwiceDifferentiableConv2d, with_builtin_double_backward
 
 SHAPES = [  # (in, out, kernel, stride, padding, input hw, bias)
     (3, 4, 4, 2, 1, 9, True),  # the reward network's convs, an odd size (output_padding)
@@ -84,22 +81,12 @@ def test_string_padding_is_refused_with_the_fix():
         TwiceDifferentiableConv2d(2, 2, 3, padding="same")
 
 
-def _with_plain_convs(disc: Discriminator) -> Discriminator:
-    """A copy of ``disc`` whose TwiceDifferentiableConv2d layers compute with nn.Conv2d's own method (their
-    parameters and parametrisations, spectral norm included, stay as they are)."""
-    ref = copy.deepcopy(disc)
-    for m in ref.convs:
-        if isinstance(m, TwiceDifferentiableConv2d):
-            m._conv_forward = functools.partial(nn.Conv2d._conv_forward, m)
-    return ref
-
-
 @pytest.mark.parametrize("relational,spectral_norm", [(False, False), (False, True), (True, True)])
 def test_discriminator_gradient_penalty_step_equals_plain_convolutions(relational, spectral_norm):
     torch.manual_seed(0)
     disc = Discriminator(4, relational=relational, spectral_norm=spectral_norm)
     assert sum(isinstance(m, TwiceDifferentiableConv2d) for m in disc.convs) == 5
-    ref = _with_plain_convs(disc)
+    ref = with_builtin_double_backward(disc)
     g = torch.Generator().manual_seed(1)
     agent = torch.randint(0, 256, (6, 4, 84, 84), generator=g, dtype=torch.uint8)
     expert = torch.randint(0, 256, (6, 4, 84, 84), generator=g, dtype=torch.uint8)

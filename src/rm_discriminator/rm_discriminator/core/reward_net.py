@@ -60,7 +60,10 @@ class Discriminator(nn.Module):
         width = in_channels
         for i, c in enumerate(channels):
             layers += [
-                maybe_sn(ortho_init(TwiceDifferentiableConv2d(width, c, 4, stride=2, padding=1), gain), spectral_norm),
+                maybe_sn(
+                    ortho_init(TwiceDifferentiableConv2d(width, c, 4, stride=2, padding=1), gain),
+                    spectral_norm,
+                ),
                 nn.LeakyReLU(LEAKY_SLOPE),
             ]
             if relational and i in (2, 3):

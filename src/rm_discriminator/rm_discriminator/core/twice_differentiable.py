@@ -13,6 +13,9 @@ other parametrisation of its weight work as for ``nn.Conv2d``.
 
 from __future__ import annotations
 
+import copy
+import functools
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -46,11 +49,25 @@ class _InputGrad(torch.autograd.Function):
     def forward(ctx, gz, weight, input_shape, stride, padding, dilation, groups):
         ctx.save_for_backward(gz, weight)
         ctx.conv = (stride, padding, dilation, groups)
-        fmt = torch.channels_last if gz.is_contiguous(memory_format=torch.channels_last) else torch.contiguous_format
+        fmt = (
+            torch.channels_last
+            if gz.is_contiguous(memory_format=torch.channels_last)
+            else torch.contiguous_format
+        )
         # read for its shape and layout only
         shape_only = torch.empty(input_shape, dtype=gz.dtype, device=gz.device, memory_format=fmt)
         gx, _, _ = _aten.convolution_backward(
-            gz, shape_only, weight, None, stride, padding, dilation, False, [0, 0], groups, [True, False, False]
+            gz,
+            shape_only,
+            weight,
+            None,
+            stride,
+            padding,
+            dilation,
+            False,
+            [0, 0],
+            groups,
+            [True, False, False],
         )
         return gx
 
@@ -86,18 +103,40 @@ class _Conv2d(torch.autograd.Function):
         need_b = ctx.has_bias and _will_compute(ctx, 2)
         if not torch.is_grad_enabled():  # an ordinary backward: one call, as nn.Conv2d's
             gx, gw, gb = _aten.convolution_backward(
-                gz, x, weight, [weight.shape[0]] if ctx.has_bias else None, stride, padding, dilation, False,
-                [0, 0], groups, [need_x, need_w, need_b],
+                gz,
+                x,
+                weight,
+                [weight.shape[0]] if ctx.has_bias else None,
+                stride,
+                padding,
+                dilation,
+                False,
+                [0, 0],
+                groups,
+                [need_x, need_w, need_b],
             )
             return gx, gw, gb, None, None, None, None
         # create_graph: the input gradient through _InputGrad; weight and bias gradients (when this backward
         # asks for them) by the convolution's own differentiable kernel
-        gx = _InputGrad.apply(gz, weight, tuple(x.shape), stride, padding, dilation, groups) if need_x else None
+        gx = (
+            _InputGrad.apply(gz, weight, tuple(x.shape), stride, padding, dilation, groups)
+            if need_x
+            else None
+        )
         gw = gb = None
         if need_w or need_b:
             _, gw, gb = _aten.convolution_backward(
-                gz, x, weight, [weight.shape[0]] if ctx.has_bias else None, stride, padding, dilation, False,
-                [0, 0], groups, [False, need_w, need_b],
+                gz,
+                x,
+                weight,
+                [weight.shape[0]] if ctx.has_bias else None,
+                stride,
+                padding,
+                dilation,
+                False,
+                [0, 0],
+                groups,
+                [False, need_w, need_b],
             )
         return gx, gw, gb, None, None, None, None
 
@@ -117,7 +156,20 @@ class TwiceDifferentiableConv2d(nn.Conv2d):
                 "expected an explicit numeric padding with padding_mode 'zeros' (use nn.Conv2d otherwise)"
             )
 
-    def _conv_forward(self, input: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    def _conv_forward(
+        self, input: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None
+    ) -> torch.Tensor:
         return _Conv2d.apply(
             input, weight, bias, list(self.stride), list(self.padding), list(self.dilation), self.groups
         )
+
+
+def with_builtin_double_backward(module: nn.Module) -> nn.Module:
+    """A deep copy of ``module`` whose TwiceDifferentiableConv2d layers compute with ``nn.Conv2d``'s own method
+    (PyTorch's built-in double backward); parameters and parametrisations, spectral norm included, are copied as
+    they are. The reference for checking and timing TwiceDifferentiableConv2d."""
+    ref = copy.deepcopy(module)
+    for m in ref.modules():
+        if isinstance(m, TwiceDifferentiableConv2d):
+            m._conv_forward = functools.partial(nn.Conv2d._conv_forward, m)
+    return ref
