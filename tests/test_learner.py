@@ -66,6 +66,10 @@ def flat_params(learner: Learner) -> torch.Tensor:
     return torch.cat([p.detach().flatten() for m in learner.modules for p in m.parameters()])
 
 
+def flat_params_of(module: torch.nn.Module) -> torch.Tensor:
+    return torch.cat([p.detach().flatten() for p in module.parameters()])
+
+
 @pytest.mark.parametrize("variant", list(VARIANTS))
 def test_update_runs_for_every_variant_and_changes_every_network(variant):
     learner = Learner(tiny_config(variant=variant), ACTION_DIM, tiny_ppo())
@@ -140,6 +144,36 @@ def test_same_seed_same_result_different_seed_different_result():
     assert {"time/values_s", "time/disc_s", "time/rewards_s", "time/gae_s", "time/ppo_s"} <= set(ma)
 
 
+def test_a_deferred_critic_update_gives_the_same_parameters_and_metrics():
+    """update(defer_critic=True) returns with the policy updated and the critic not; finish_update takes the
+    critic's steps: after two iterations both learners hold the same parameters, and report the same metrics."""
+    rollouts, sampler = [random_rollout(1), random_rollout(5)], random_sampler(2)
+    a = Learner(tiny_config(seed=3, t_max=2), ACTION_DIM, tiny_ppo())
+    b = Learner(tiny_config(seed=3, t_max=2), ACTION_DIM, tiny_ppo())
+    assert b.finish_update() == {}  # nothing left
+    critic_before = [p.detach().clone() for p in b.critic.parameters()]
+    ma = a.update(rollouts[0], sampler)
+    mb = b.update(rollouts[0], sampler, defer_critic=True)
+    assert torch.equal(flat_params_of(a.actor), flat_params_of(b.actor))  # the policy is done
+    assert all(torch.equal(p, q) for p, q in zip(critic_before, b.critic.parameters()))  # the critic is not
+    assert "ppo/value_loss" not in mb and "ppo/value_loss" in ma
+    mb.update(b.finish_update())
+    assert b.finish_update() == {}
+    assert torch.equal(flat_params(a), flat_params(b))
+    timing = ("charts/learner", "time/")
+    assert {k: v for k, v in ma.items() if not k.startswith(timing)} == {
+        k: v for k, v in mb.items() if not k.startswith(timing)
+    }
+    assert mb["time/ppo_critic_s"] > 0 and mb["charts/learner_seconds"] > mb["time/ppo_s"]
+    # a second update takes the critic's steps left by the first before it starts
+    a.update(rollouts[1], sampler)
+    b.update(rollouts[1], sampler, defer_critic=True)
+    b.update(rollouts[0], sampler, defer_critic=True)
+    a.update(rollouts[0], sampler)
+    b.finish_update()
+    assert torch.equal(flat_params(a), flat_params(b))
+
+
 def test_values_given_by_the_collector_give_the_same_update():
     rollout, sampler = random_rollout(1), random_sampler(2)
     a = Learner(tiny_config(seed=3), ACTION_DIM, tiny_ppo())
@@ -190,13 +224,13 @@ def test_terminal_is_absorbing_and_truncation_bootstraps():
     learner = Learner(tiny_config(reward_mode="constant", t_max=1, g_max=1), ACTION_DIM, ppo)
     rollout = random_rollout(1)
     captured = {}
-    original = learner.ppo.update
+    original = learner.ppo.update_actor
 
     def spy(batch, **kwargs):
         captured.update({k: v.clone() for k, v in batch.items()})
         return original(batch, **kwargs)
 
-    learner.ppo.update = spy
+    learner.ppo.update_actor = spy
     learner.update(rollout)
     returns = captured["returns"].view(T, N)
     assert float(returns[2, 0]) == pytest.approx(1.0)  # terminated: no bootstrap

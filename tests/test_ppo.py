@@ -240,7 +240,8 @@ def test_grad_hook_runs_after_backward_before_the_step():
                 p.grad.zero_()  # the step must see these grads: Adam on zero grads leaves params unchanged
 
     m = ppo.update(batch, torch.Generator().manual_seed(0), grad_hook=zero_grads)
-    assert seen == [2, 2, 2] and m["ppo/num_updates"] == 3.0
+    # once per network and minibatch: the policy's three steps, then the value network's
+    assert seen == [1] * 6 and m["ppo/num_updates"] == 3.0
     torch.testing.assert_close(_params(ppo), before, rtol=0, atol=0)
 
 

@@ -41,7 +41,7 @@ from rm_discriminator.core import distributed
 from rm_discriminator.core.augment import random_shift
 from rm_discriminator.core.config import LearnerConfig, PPOConfig
 from rm_discriminator.core.gail import discriminator_loss, gradient_penalty, reward_stats, surrogate_reward
-from rm_discriminator.core.ppo import PPO, compute_gae, normalize
+from rm_discriminator.core.ppo import PPO, GradHook, compute_gae, normalize
 from rm_discriminator.core.reward_net import build_discriminator
 from rm_msgs_py.errors import ConfigError
 from rm_msgs_py.runtime import resolve_device
@@ -230,6 +230,8 @@ class Learner:
         self.augment_generator = (
             _seeded_generator(config.seed + 2, self.device) if config.augment != "none" else None
         )
+        self._deferred_critic: tuple[list, int, float] | None = None
+        """The critic's PPO steps left by ``update(..., defer_critic=True)``, for :meth:`finish_update`."""
         self.iteration = 0
         """Algorithm-1 iterations done."""
         self.env_steps = 0
@@ -330,9 +332,18 @@ class Learner:
         stats["losses/disc_total"] = float(loss.detach())
         return stats
 
-    def update(self, rollout: Rollout, expert_sampler: ExpertSampler | None = None) -> dict[str, float]:
+    def update(
+        self, rollout: Rollout, expert_sampler: ExpertSampler | None = None, defer_critic: bool = False
+    ) -> dict[str, float]:
         """One Algorithm-1 iteration on ``rollout``; returns namespaced metrics (``disc/``, ``losses/``,
-        ``reward/``, ``ppo/``, ``charts/``)."""
+        ``reward/``, ``ppo/``, ``charts/``).
+
+        ``defer_critic``: return once the policy is updated and leave the value network's PPO steps to
+        :meth:`finish_update` (its metrics come from there). The next rollout needs only the new policy, so a
+        caller can publish it first and update the critic while that rollout is collected: the same steps as
+        without deferring, in the same order.
+        """
+        self.finish_update()  # a deferred critic update always comes before the next iteration
         cfg = self.config
         if rollout.obs.shape[2] != cfg.in_channels:
             raise ValueError(
@@ -385,6 +396,7 @@ class Learner:
         sums: dict[str, float] = {}
         n_disc = 0
         metrics: dict[str, float] = {}
+        critic_work: list[tuple[dict[str, torch.Tensor], list, GradHook | None]] = []
         for _ in range(cfg.t_max):
             if cfg.learns_reward:
                 with clock("disc"):
@@ -425,7 +437,7 @@ class Learner:
                 "values": values.reshape(m),
             }
             with clock("ppo"):
-                ppo_metrics = self.ppo.update(
+                ppo_metrics, minibatches = self.ppo.update_actor(
                     batch,
                     generator=self.torch_generator,
                     progress=progress,
@@ -433,6 +445,9 @@ class Learner:
                     num_minibatch_updates=g_max,
                     augment=self.augment if cfg.augment == "all" else None,
                 )
+                critic_work.append((batch, minibatches, grad_hook))
+                if not defer_critic:
+                    ppo_metrics.update(self.ppo.update_critic(batch, minibatches, grad_hook))
             for k_, v_ in ppo_metrics.items():
                 sums[k_] = sums.get(k_, 0.0) + v_
         for k_, v_ in sums.items():
@@ -454,6 +469,29 @@ class Learner:
         metrics.update(clock.metrics())
         if cfg.learns_reward:
             metrics["disc/num_updates"] = float(n_disc)
+        if defer_critic:
+            self._deferred_critic = (critic_work, m, elapsed)
+        return metrics
+
+    def finish_update(self) -> dict[str, float]:
+        """The value network's PPO steps that ``update(..., defer_critic=True)`` left, and their metrics
+        (``ppo/value_loss``, ``ppo/grad_norm_critic``, ``ppo/explained_variance``, ``time/ppo_critic_s``, and
+        ``charts/learner_seconds`` / ``charts/learner_steps_per_s`` of the whole iteration); ``{}`` when
+        nothing is left."""
+        if self._deferred_critic is None:
+            return {}
+        critic_work, m, elapsed = self._deferred_critic
+        self._deferred_critic = None
+        start = time.perf_counter()
+        sums: dict[str, float] = {}
+        for batch, minibatches, grad_hook in critic_work:
+            for k_, v_ in self.ppo.update_critic(batch, minibatches, grad_hook).items():
+                sums[k_] = sums.get(k_, 0.0) + v_
+        seconds = time.perf_counter() - start
+        metrics = {k_: v_ / len(critic_work) for k_, v_ in sums.items()}
+        metrics["time/ppo_critic_s"] = seconds
+        metrics["charts/learner_seconds"] = elapsed + seconds
+        metrics["charts/learner_steps_per_s"] = m / (elapsed + seconds)
         return metrics
 
     # ---------------------------------------------------------------------------------------- state

@@ -153,8 +153,9 @@ def set_learning_rate(optimizers: Sequence[torch.optim.Optimizer], lr: float) ->
 
 
 GradHook = Callable[[Sequence[nn.Module]], None]
-"""Called as ``grad_hook([actor, critic])`` after ``backward()`` and before gradient clipping and the optimiser
-steps (gradient averaging across learners lives there, in rm_discriminator.core.distributed)."""
+"""Called as ``grad_hook([actor])`` after the policy's ``backward()`` and ``grad_hook([critic])`` after the value
+network's, each before its gradient clipping and optimiser step (gradient averaging across learners lives there,
+in rm_discriminator.core.distributed)."""
 
 
 def _log_prob_and_entropy(actor: nn.Module, obs: torch.Tensor, actions: torch.Tensor):
@@ -181,9 +182,13 @@ class PPO:
         """Run the forward passes under ``torch.autocast`` in bfloat16 (losses and optimiser steps stay float32)."""
         self.critic = critic
         self.config = config
+        self.actor_optimizer = actor_optimizer
+        self.critic_optimizer = critic_optimizer if critic_optimizer is not None else actor_optimizer
+        """Steps the value network (the actor's optimiser when one optimiser holds both: Adam skips the
+        parameters without a gradient, so each pass steps only its own network)."""
         self.optimizers: list[torch.optim.Optimizer] = [actor_optimizer]
-        if critic_optimizer is not None and critic_optimizer is not actor_optimizer:
-            self.optimizers.append(critic_optimizer)
+        if self.critic_optimizer is not actor_optimizer:
+            self.optimizers.append(self.critic_optimizer)
         self._actor_params = [p for p in actor.parameters() if p.requires_grad]
         self._critic_params = [p for p in critic.parameters() if p.requires_grad]
 
@@ -212,7 +217,28 @@ class PPO:
         ``generator`` (a CPU ``torch.Generator``) draws the minibatch permutations. ``progress`` in [0, 1] sets
         the annealed learning rate when ``config.anneal_lr``. ``num_minibatch_updates`` overrides the config's.
         ``augment`` (e.g. a random shift of stacked states) is applied to each minibatch's observations.
+
+        The policy's and the value network's parameters are disjoint and each has its own loss term, so the
+        update is :meth:`update_actor` (every minibatch of the policy) then :meth:`update_critic` (the same
+        minibatches, the same states, for the value network): the same steps as one loop over both.
         """
+        metrics, minibatches = self.update_actor(
+            batch, generator, progress, grad_hook, num_minibatch_updates, augment
+        )
+        metrics.update(self.update_critic(batch, minibatches, grad_hook))
+        return metrics
+
+    def update_actor(
+        self,
+        batch: dict[str, torch.Tensor],
+        generator: torch.Generator,
+        progress: float | None = None,
+        grad_hook: GradHook | None = None,
+        num_minibatch_updates: int | None = None,
+        augment: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    ) -> tuple[dict[str, float], list[tuple[torch.Tensor, torch.Tensor]]]:
+        """The policy's part of :meth:`update`: its metrics, and the ``(indices, states)`` of every minibatch
+        it stepped on, for :meth:`update_critic`. An early stop on ``target_kl`` stops both networks there."""
         cfg = self.config
         missing = [k for k in BATCH_KEYS if k not in batch]
         if missing:
@@ -237,13 +263,12 @@ class PPO:
         total = limit if limit > 0 else cfg.update_epochs * per_epoch
 
         sums: dict[str, float] = {}
-        done = 0
+        minibatches: list[tuple[torch.Tensor, torch.Tensor]] = []
         early_stopped = 0.0
-        modules = [self.actor, self.critic]
-        while done < total and not early_stopped:
+        while len(minibatches) < total and not early_stopped:
             perm = torch.randperm(n, generator=generator).to(device)
             for i in range(per_epoch):
-                if done >= total:
+                if len(minibatches) >= total:
                     break
                 idx = perm[i * mb : (i + 1) * mb]
                 obs = batch["obs"][idx]
@@ -254,43 +279,62 @@ class PPO:
                     adv = normalize(adv)
                 with autocast_context(device, self.autocast_bf16):
                     new_log_prob, entropy = _log_prob_and_entropy(self.actor, obs, batch["actions"][idx])
-                    new_values = self.critic(obs)
-                new_log_prob, entropy, new_values = new_log_prob.float(), entropy.float(), new_values.float()
+                new_log_prob, entropy = new_log_prob.float(), entropy.float()
                 pg_loss, stats = policy_loss(new_log_prob, batch["old_log_prob"][idx], adv, cfg.clip_coef)
                 if cfg.target_kl is not None and stats["approx_kl"] > cfg.target_kl:
                     early_stopped = 1.0
                     break
-                v_loss = value_loss(
-                    new_values,
-                    batch["returns"][idx],
-                    batch["values"][idx] if cfg.clip_value_loss else None,
-                    cfg.clip_coef if cfg.clip_value_loss else None,
-                )
                 ent = entropy.mean()
-                loss = pg_loss + cfg.vf_coef * v_loss - cfg.ent_coef * ent
-                for opt in self.optimizers:
-                    opt.zero_grad(set_to_none=True)
+                loss = pg_loss - cfg.ent_coef * ent
+                self.actor_optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 if grad_hook is not None:
-                    grad_hook(modules)
+                    grad_hook([self.actor])
                 grad_actor = nn.utils.clip_grad_norm_(self._actor_params, cfg.max_grad_norm)
-                grad_critic = nn.utils.clip_grad_norm_(self._critic_params, cfg.max_grad_norm)
-                for opt in self.optimizers:
-                    opt.step()
+                self.actor_optimizer.step()
                 stats.update(
                     policy_loss=float(pg_loss.detach()),
-                    value_loss=float(v_loss.detach()),
                     entropy=float(ent.detach()),
                     grad_norm_actor=float(grad_actor),
-                    grad_norm_critic=float(grad_critic),
                 )
                 for k, v in stats.items():
                     sums[k] = sums.get(k, 0.0) + v
-                done += 1
+                minibatches.append((idx, obs))
+        done = len(minibatches)
         metrics = {f"ppo/{k}": v / max(done, 1) for k, v in sums.items()}
         metrics["ppo/num_updates"] = float(done)
         metrics["ppo/early_stopped"] = early_stopped
         metrics["ppo/learning_rate"] = float(self.optimizers[0].param_groups[0]["lr"])
+        return metrics, minibatches
+
+    def update_critic(
+        self,
+        batch: dict[str, torch.Tensor],
+        minibatches: Sequence[tuple[torch.Tensor, torch.Tensor]],
+        grad_hook: GradHook | None = None,
+    ) -> dict[str, float]:
+        """The value network's part of :meth:`update`, on the minibatches :meth:`update_actor` stepped on."""
+        cfg = self.config
+        device = batch["obs"].device
+        sums: dict[str, float] = {}
+        for idx, obs in minibatches:
+            with autocast_context(device, self.autocast_bf16):
+                new_values = self.critic(obs)
+            v_loss = value_loss(
+                new_values.float(),
+                batch["returns"][idx],
+                batch["values"][idx] if cfg.clip_value_loss else None,
+                cfg.clip_coef if cfg.clip_value_loss else None,
+            )
+            self.critic_optimizer.zero_grad(set_to_none=True)
+            (cfg.vf_coef * v_loss).backward()
+            if grad_hook is not None:
+                grad_hook([self.critic])
+            grad_critic = nn.utils.clip_grad_norm_(self._critic_params, cfg.max_grad_norm)
+            self.critic_optimizer.step()
+            sums["value_loss"] = sums.get("value_loss", 0.0) + float(v_loss.detach())
+            sums["grad_norm_critic"] = sums.get("grad_norm_critic", 0.0) + float(grad_critic)
+        metrics = {f"ppo/{k}": v / max(len(minibatches), 1) for k, v in sums.items()}
         with torch.no_grad():
             ev = explained_variance(batch["values"].float(), batch["returns"].float())
         metrics["ppo/explained_variance"] = float(ev)

@@ -322,6 +322,7 @@ class LearnerNode(Node):
 
         if self.checkpoint_dir is None or self.learner.iteration == self.last_checkpoint_iteration:
             return None
+        self.learner.finish_update()  # a checkpoint holds whole iterations
         self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
         extra = {"version": self.version, "global_step": self.global_step, "env_id": self.config.env_id}
         path = save_learner(
@@ -519,21 +520,23 @@ class LearnerNode(Node):
                     self.buffer.set_values(refs, values.cpu().numpy())
                 continue
             try:
-                metrics = self.learner.update(rollout, self.demos)
-                metrics = distributed.mean_metrics(metrics)
+                metrics = self.learner.update(rollout, self.demos, defer_critic=cfg.critic_during_collection)
             except Exception as exc:  # a broken update must not leave a silently idle learner
-                self.get_logger().fatal(f"learner update failed: {type(exc).__name__}: {exc}")
-                self._training = False
-                os._exit(1)  # the supervisor restarts the learner from its last checkpoint
+                self._update_failed(exc)
             with self._wake:
                 self.version = self.learner.iteration
                 self.global_step = self.learner.env_steps * cfg.world_size
                 self.buffer.set_version(self.version)
                 self._training = False
                 self._mark_progress()
+            self.publish_weights()  # the next rollout starts now
+            try:
+                metrics.update(self.learner.finish_update())  # the critic's steps, while it is collected
+                metrics = distributed.mean_metrics(metrics)
+            except Exception as exc:
+                self._update_failed(exc)
             if self._attention is not None:
                 self._refresh_attention()
-            self.publish_weights()
             metrics.pop("charts/env_reward_mean", None)  # true rewards are not sent to the learner: always 0
             self._last_metrics = dict(metrics)
             row = {**metrics, **self._chart_values(), "charts/wall_time_s": time.time()}
@@ -553,6 +556,11 @@ class LearnerNode(Node):
                 # races with the executor building its wait set (RCLError, exit status 1: a needless restart)
                 request_stop()
                 return
+
+    def _update_failed(self, exc: Exception) -> None:
+        self.get_logger().fatal(f"learner update failed: {type(exc).__name__}: {exc}")
+        self._training = False
+        os._exit(1)  # the supervisor restarts the learner from its last checkpoint
 
     def shutdown(self) -> None:
         """Stop training (the update in progress completes), write the final checkpoint, close the files."""
