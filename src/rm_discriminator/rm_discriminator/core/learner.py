@@ -473,20 +473,27 @@ class Learner:
             self._deferred_critic = (critic_work, m, elapsed)
         return metrics
 
-    def finish_update(self) -> dict[str, float]:
+    def finish_update(self, threads: int | None = None) -> dict[str, float]:
         """The value network's PPO steps that ``update(..., defer_critic=True)`` left, and their metrics
         (``ppo/value_loss``, ``ppo/grad_norm_critic``, ``ppo/explained_variance``, ``time/ppo_critic_s``, and
         ``charts/learner_seconds`` / ``charts/learner_steps_per_s`` of the whole iteration); ``{}`` when
-        nothing is left."""
+        nothing is left. ``threads``: torch's intra-op threads for these steps (restored after), e.g. 1 while
+        the other cores collect the next rollout."""
         if self._deferred_critic is None:
             return {}
         critic_work, m, elapsed = self._deferred_critic
         self._deferred_critic = None
         start = time.perf_counter()
         sums: dict[str, float] = {}
-        for batch, minibatches, grad_hook in critic_work:
-            for k_, v_ in self.ppo.update_critic(batch, minibatches, grad_hook).items():
-                sums[k_] = sums.get(k_, 0.0) + v_
+        before = torch.get_num_threads()
+        if threads is not None and self.device.type == "cpu":
+            torch.set_num_threads(threads)
+        try:
+            for batch, minibatches, grad_hook in critic_work:
+                for k_, v_ in self.ppo.update_critic(batch, minibatches, grad_hook).items():
+                    sums[k_] = sums.get(k_, 0.0) + v_
+        finally:
+            torch.set_num_threads(before)
         seconds = time.perf_counter() - start
         metrics = {k_: v_ / len(critic_work) for k_, v_ in sums.items()}
         metrics["time/ppo_critic_s"] = seconds

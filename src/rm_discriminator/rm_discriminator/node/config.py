@@ -71,9 +71,9 @@ class LearnerNodeConfig:
     """Evaluate the critic's V(s_t) on completed transitions while the rollout is still being collected (the
     critic does not change then), so that the update starts without that pass; off: the update computes them."""
     critic_during_collection: bool = True
-    """Publish the new policy as soon as its PPO steps are done and take the critic's PPO steps while the next
-    rollout is collected (the same steps in the same order: the rollout needs only the policy); off: both before
-    publishing."""
+    """Publish the new policy as soon as its PPO steps are done and take the critic's PPO steps, on one torch
+    thread, while the next rollout is collected (the same steps in the same order: the rollout needs only the
+    policy); off: both before publishing."""
     attention_hz: float = 0.0
     """Publish the value and reward networks' attention maps on /rm/w{worker}/attention/<net>/<block> at this rate
     (Hz), on env 0's latest stacked state; 0 = off."""

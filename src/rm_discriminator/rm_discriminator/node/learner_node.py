@@ -531,7 +531,8 @@ class LearnerNode(Node):
                 self._mark_progress()
             self.publish_weights()  # the next rollout starts now
             try:
-                metrics.update(self.learner.finish_update())  # the critic's steps, while it is collected
+                # the critic's steps while it is collected, on one core: the policy and simulator use the other
+                metrics.update(self.learner.finish_update(threads=1))
                 metrics = distributed.mean_metrics(metrics)
             except Exception as exc:
                 self._update_failed(exc)
