@@ -102,42 +102,22 @@ class _Conv2d(torch.autograd.Function):
         need_x, need_w = _will_compute(ctx, 0), _will_compute(ctx, 1)
         need_b = ctx.has_bias and _will_compute(ctx, 2)
         if not torch.is_grad_enabled():  # an ordinary backward: one call, as nn.Conv2d's
-            gx, gw, gb = _aten.convolution_backward(
-                gz,
-                x,
-                weight,
-                [weight.shape[0]] if ctx.has_bias else None,
-                stride,
-                padding,
-                dilation,
-                False,
-                [0, 0],
-                groups,
-                [need_x, need_w, need_b],
+            gx, mask = None, [need_x, need_w, need_b]
+        else:  # create_graph: the input gradient through _InputGrad; the weight's and bias's (when this backward
+            # asks for them) by the convolution's own differentiable kernel
+            gx = (
+                _InputGrad.apply(gz, weight, tuple(x.shape), stride, padding, dilation, groups)
+                if need_x
+                else None
             )
-            return gx, gw, gb, None, None, None, None
-        # create_graph: the input gradient through _InputGrad; weight and bias gradients (when this backward
-        # asks for them) by the convolution's own differentiable kernel
-        gx = (
-            _InputGrad.apply(gz, weight, tuple(x.shape), stride, padding, dilation, groups)
-            if need_x
-            else None
-        )
+            mask = [False, need_w, need_b]
         gw = gb = None
-        if need_w or need_b:
-            _, gw, gb = _aten.convolution_backward(
-                gz,
-                x,
-                weight,
-                [weight.shape[0]] if ctx.has_bias else None,
-                stride,
-                padding,
-                dilation,
-                False,
-                [0, 0],
-                groups,
-                [False, need_w, need_b],
+        if any(mask):
+            bias_sizes = [weight.shape[0]] if ctx.has_bias else None
+            gx_, gw, gb = _aten.convolution_backward(
+                gz, x, weight, bias_sizes, stride, padding, dilation, False, [0, 0], groups, mask
             )
+            gx = gx if gx is not None else gx_
         return gx, gw, gb, None, None, None, None
 
 
