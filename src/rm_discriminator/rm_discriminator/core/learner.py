@@ -445,8 +445,9 @@ class Learner:
                     num_minibatch_updates=g_max,
                     augment=self.augment if cfg.augment == "all" else None,
                 )
-                critic_work.append((batch, minibatches, grad_hook))
-                if not defer_critic:
+                if defer_critic:
+                    critic_work.append((batch, minibatches, grad_hook))
+                else:
                     ppo_metrics.update(self.ppo.update_critic(batch, minibatches, grad_hook))
             for k_, v_ in ppo_metrics.items():
                 sums[k_] = sums.get(k_, 0.0) + v_
