@@ -241,3 +241,26 @@ def test_help_of_each_node_prints_its_options_and_starts_no_node(module, option,
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.startswith(f"usage: {module} ") and option in proc.stdout
     assert "[INFO]" not in proc.stdout + proc.stderr  # the node never started
+
+
+def test_correlated_noise_carries_through_each_episode_and_restarts_at_its_start(system):
+    tester, make_policy = system
+    make_policy(noise_correlation=0.9)
+    tester.publish(0.0, 0)  # mean action 0: each action is std * eps_t
+    tester.wait(lambda: len(tester.actions) >= 1200, 180, "1200 actions")
+    with tester.lock:
+        unique = dedupe(list(tester.actions))
+    std = float(weights_with_constant_mean(0.0)["log_std"].exp())
+    within, across = [], []
+    for env in range(N_ENVS):
+        mine = sorted((t.ep, t.t, a[0] / std) for t, a in unique if t.env == env)
+        for (ep0, t0, e0), (ep1, t1, e1) in zip(mine, mine[1:]):
+            if ep1 == ep0 and t1 == t0 + 1:
+                within.append((e0, e1))
+            elif ep1 == ep0 + 1 and t1 == 0:
+                across.append((e0, e1))
+    within_corr = np.corrcoef(np.array(within).T)[0, 1]
+    across_corr = np.corrcoef(np.array(across).T)[0, 1]
+    assert len(across) >= 30, f"only {len(across)} episode starts seen"
+    assert within_corr > 0.75, (within_corr, len(within))  # the process runs on from step to step
+    assert abs(across_corr) < 0.45, (across_corr, len(across))  # and starts afresh with each episode

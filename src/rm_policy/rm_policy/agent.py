@@ -7,7 +7,7 @@ tensors decoded from safetensors bytes (rm_msgs_py.convert.msg_to_weights); noth
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 import torch
@@ -15,6 +15,7 @@ import torch
 from rm_msgs_py.errors import MessageValidationError
 from rm_policy.loading import StateDictMismatch, load_state_dict_checked
 from rm_policy.nets import configure_speed
+from rm_policy.noise import CorrelatedNoise
 from rm_policy.variants import build_actor
 
 INITIAL_VERSION = 0
@@ -31,10 +32,20 @@ class Agent:
         action_dim: number of actuators.
         device: torch device for inference.
         seed: seed of the sampling generator (reproducible action noise).
+        num_envs: environments whose noise processes this agent keeps (only with ``noise_correlation > 0``).
+        noise_correlation: lag-1 autocorrelation of each environment's action noise (rm_policy.noise); 0 draws
+            independent noise per step, as the paper does.
     """
 
     def __init__(
-        self, variant: str, in_channels: int, action_dim: int, device: torch.device, seed: int
+        self,
+        variant: str,
+        in_channels: int,
+        action_dim: int,
+        device: torch.device,
+        seed: int,
+        num_envs: int = 1,
+        noise_correlation: float = 0.0,
     ) -> None:
         self.device = torch.device(device)
         # channels_last float32: at batch 1 on CPU 1.4 ms per Non-Local action against 2.0 ms NCHW, while bf16
@@ -47,6 +58,12 @@ class Agent:
         """True once weights from the learner were loaded."""
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(int(seed))
+        self.noise = (
+            CorrelatedNoise(num_envs, self.action_dim, noise_correlation, self.generator)
+            if noise_correlation > 0
+            else None
+        )
+        """Per-environment correlated noise, or None for independent draws."""
 
     def load(self, state_dict: Mapping[str, torch.Tensor], version: int) -> None:
         """Replace the weights and take their version, all or nothing: every key, shape, dtype and value is
@@ -64,13 +81,25 @@ class Agent:
         self.version = int(version)
         self.has_weights = True
 
+    def start_episode(self, env: int) -> None:
+        """``env`` starts a new episode: its correlated noise (if any) restarts at the next action."""
+        if self.noise is not None:
+            self.noise.restart(env)
+
     @torch.no_grad()
-    def act(self, stacks: np.ndarray, deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    def act(
+        self, stacks: np.ndarray, deterministic: bool = False, envs: Sequence[int] | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """``stacks (B, C*k, H, W) uint8 -> (actions (B, A) float64, log pi(a|s) (B,) float64)``.
 
         ``deterministic`` takes the mean action (evaluation mode); the log-probability is then that of the mean.
+        ``envs`` names the environment of each stack (default ``0 .. B-1``): with correlated noise each one
+        continues its own process.
         """
         obs = torch.from_numpy(np.ascontiguousarray(stacks)).to(self.device)  # (B, C*k, H, W) uint8
         obs = obs.contiguous(memory_format=torch.channels_last)
-        action, logp = self.actor.act(obs, deterministic=deterministic, generator=self.generator)
+        noise = None
+        if self.noise is not None and not deterministic:
+            noise = self.noise.draw(range(len(stacks)) if envs is None else envs)
+        action, logp = self.actor.act(obs, deterministic=deterministic, generator=self.generator, noise=noise)
         return action.double().cpu().numpy(), logp.double().cpu().numpy()

@@ -98,6 +98,9 @@ class PolicyNodeConfig:
     """Torch device for inference: auto (CUDA when present), cpu or cuda."""
     deterministic: bool = False
     """Evaluation mode: publish the mean action instead of a sample."""
+    noise_correlation: float = 0.0
+    """Lag-1 autocorrelation of each environment's action noise in [0, 0.999] (rm_policy.noise; a push lasts about
+    1 / (1 - value) steps, restarted per episode); 0 = independent noise per step, as in the paper."""
     steps_per_version: int = 0
     """Transitions to produce per policy version over all envs (the learner's c_max), then wait for new weights; 0 = no limit."""
     wait_for_weights: bool = True
@@ -123,6 +126,7 @@ class PolicyNodeConfig:
         check_range("num_envs", self.num_envs, 1, 256)
         check_range("seed", self.seed, 0)
         check_choice("device", self.device, DEVICES)
+        check_range("noise_correlation", self.noise_correlation, 0.0, 0.999)
         check_range("steps_per_version", self.steps_per_version, 0)
         check_range("batch_wait_ms", self.batch_wait_ms, 0.0, 1000.0)
         check_range("torch_threads", self.torch_threads, 0, 256)

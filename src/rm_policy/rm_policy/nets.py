@@ -173,19 +173,29 @@ class Actor(nn.Module):
 
     @torch.no_grad()
     def act(
-        self, obs: torch.Tensor, deterministic: bool = False, generator: torch.Generator | None = None
+        self,
+        obs: torch.Tensor,
+        deterministic: bool = False,
+        generator: torch.Generator | None = None,
+        noise: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Sample (or take the mean of) the policy: ``(action (B, A), log_prob (B,))``.
 
-        ``generator`` makes the sampling reproducible; it must live on the same device as ``obs``.
+        ``generator`` makes the sampling reproducible; it must live on the same device as ``obs``. ``noise``
+        ``(B, A)``, standard normal per step, replaces the fresh draw (e.g. ``rm_policy.noise.CorrelatedNoise``).
         """
         mean, log_std = self(obs)
         std = log_std.exp()
         if deterministic:
             action = mean
         else:
-            noise = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
-            action = mean + std * noise
+            if noise is None:
+                noise = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+            elif noise.shape != mean.shape:
+                raise ValueError(
+                    f"Actor.act: noise of shape {tuple(noise.shape)}, expected {tuple(mean.shape)}"
+                )
+            action = mean + std * noise.to(mean.dtype)
         logp = torch.distributions.Normal(mean, std).log_prob(action).sum(-1)
         return action, logp
 

@@ -77,8 +77,9 @@ class PolicyNode(Node):
         self.action_names = tuple(spec.actuator_names)
         self.topics = Topics(cfg.worker)
         self.agent = Agent(
-            cfg.variant, cfg.in_channels, spec.action_dim, resolve_device(cfg.device), cfg.seed
-        )
+            cfg.variant, cfg.in_channels, spec.action_dim, resolve_device(cfg.device), cfg.seed,
+            num_envs=cfg.num_envs, noise_correlation=cfg.noise_correlation,
+        )  # fmt: skip
         self.stacks = FrameStack(cfg.num_envs, cfg.k, (cfg.colors, cfg.size, cfg.size))
 
         self._lock = threading.Condition()
@@ -262,6 +263,7 @@ class PolicyNode(Node):
             return  # an episode's last frame takes no action; t=0 of the next one follows
         if tag.t == 0:
             self._episode[e] = tag.ep
+            self.agent.start_episode(e)
         elif self._episode[e] != tag.ep:
             # joined mid-episode (this node restarted): no faithful stack; ask the simulator for a new episode
             self._ask_reset(e)
@@ -289,7 +291,7 @@ class PolicyNode(Node):
         stacks = self.stacks.stacks(envs)  # (B, C*k, H, W)
         tap = self._attention if self._attention is not None and self._attention.due() else None
         with tap.capture() if tap is not None else contextlib.nullcontext() as block_inputs:
-            actions, logps = self.agent.act(stacks, deterministic=cfg.deterministic)
+            actions, logps = self.agent.act(stacks, deterministic=cfg.deterministic, envs=envs)
         version = self.agent.version
         for i, e in enumerate(envs):
             tag, stamp_ns = self._waiting.pop(e)
