@@ -57,14 +57,14 @@ def main(argv: list[str] | None = None) -> int:
     policy = conditioned(load_offset_expert(), 0.0)
     rows = []
     if not args.json:
-        print(f"{'sigma':>6} {'rho':>5} {'length':>7} {'std x (m)':>10} {'max |x| (m)':>12}")
+        print(f"{'sigma':>6} {'rho':>6} {'length':>7} {'std x (m)':>10} {'max |x| (m)':>12}")
     for sigma in (float(s) for s in args.sigmas.split(",")):
         for rho in (float(r) for r in args.rhos.split(",")):
             row = rollout_stats(policy, sigma, rho, args.episodes, args.seed)
             rows.append(row)
             if not args.json:
                 print(
-                    f"{sigma:6.2f} {rho:5.2f} {row['length']:7.0f} {row['x_std']:10.3f} {row['max_abs_x']:12.3f}"
+                    f"{sigma:6.2f} {rho:6.3f} {row['length']:7.0f} {row['x_std']:10.3f} {row['max_abs_x']:12.3f}"
                 )
     if args.json:
         print(json.dumps(rows))

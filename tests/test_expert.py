@@ -157,7 +157,34 @@ def test_cli_errors_are_clear(capsys, tmp_path):
     assert "unknown environment 'NoSuchEnv-v9': expected one of" in capsys.readouterr().err
 
 
+def test_correlated_noise_changes_the_rollouts_and_stays_reproducible(tmp_path):
+    cfg = dict(
+        env="InvertedPendulum-v5",
+        steps=1024,
+        num_envs=4,
+        eval_every=0,
+        eval_episodes=2,
+        progress=False,
+        seed=5,
+    )
+    weights = {}
+    for name, rho in (("white", 0.0), ("red", 0.9), ("red_again", 0.9)):
+        out = tmp_path / name
+        train(
+            TrainConfig(out=str(out), noise_correlation=rho, **cfg),
+            PPOConfig(minibatch_size=64),
+            log=lambda s: None,
+        )
+        weights[name] = load_file(str(out / "InvertedPendulum-v5.safetensors"))
+    same = lambda a, b: all(bool((weights[a][k] == weights[b][k]).all()) for k in weights[a])  # noqa: E731
+    assert same("red", "red_again") and not same("white", "red")
+
+
 def test_config_validation():
+    with pytest.raises(
+        ConfigError, match=r"invalid noise_correlation 1.0: expected a value in \[0.0, 0.999\]"
+    ):
+        TrainConfig(noise_correlation=1.0)
     with pytest.raises(ConfigError, match=r"invalid device 'tpu': expected one of auto, cpu, cuda"):
         TrainConfig(device="tpu")
     with pytest.raises(ConfigError, match=r"invalid num_envs 0: expected an integer >= 1"):

@@ -34,11 +34,12 @@ from tqdm import tqdm
 
 from rm_discriminator.core.config import PPOConfig
 from rm_discriminator.core.ppo import PPO, compute_gae
-from rm_msgs_py.config import add_arguments, check_choice, namespace_to_config, to_dict
+from rm_msgs_py.config import add_arguments, check_choice, check_range, namespace_to_config, to_dict
 from rm_msgs_py.errors import ConfigError
 from rm_msgs_py.runtime import DEVICES, resolve_device, set_random_seed
 from rm_policy.loading import StateDictMismatch, load_state_dict_checked
 from rm_policy.nets import Actor, Critic, MLPEncoder
+from rm_policy.noise import CorrelatedNoise
 from rm_sim.pixel_env import PixelEnv
 
 EXPERTS_DIR = Path(__file__).resolve().parent / "shipped"
@@ -102,6 +103,9 @@ class TrainConfig:
     """Hidden activation of the MLPs (tanh: Schulman 2017; Andrychowicz et al. 2021)."""
     log_std_init: float = math.log(0.6)
     """Initial log-std of the Gaussian policy (ppo-gail-pytorch: log 0.6)."""
+    noise_correlation: float = 0.0
+    """Lag-1 autocorrelation of each environment's action noise in [0, 0.999] (rm_policy.noise, restarted per
+    episode); 0 = independent noise per step."""
     obs_clip: float = 10.0
     """Normalised observations are clipped to [-obs_clip, obs_clip] (baselines' VecNormalize: 10)."""
     reward_clip: float = 10.0
@@ -124,6 +128,7 @@ class TrainConfig:
     def __post_init__(self) -> None:
         check_choice("device", self.device, DEVICES)
         check_choice("activation", self.activation, ("tanh", "relu"))
+        check_range("noise_correlation", self.noise_correlation, 0.0, 0.999)
         for name in ("steps", "num_envs", "num_steps", "eval_episodes", "threads"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"invalid {name} {getattr(self, name)!r}: expected an integer >= 1")
@@ -426,11 +431,14 @@ def train(
     gen = torch.Generator().manual_seed(cfg.seed)
     device = resolve_device(cfg.device)
     sample_gen = torch.Generator(device=device).manual_seed(cfg.seed + 1)
+    noise = None
     envs = VecEnv(cfg.env, cfg.num_envs, cfg.seed, make=make_env)
     n, t_len, obs_dim, act_dim = cfg.num_envs, cfg.num_steps, envs.obs_dim, envs.action_dim
     actor = build_actor(obs_dim, act_dim, cfg.hidden, cfg.activation, cfg.log_std_init).to(device)
     critic = Critic(MLPEncoder(obs_dim, cfg.hidden, cfg.activation)).to(device)
     ppo = PPO(actor, critic, *PPO.make_optimizers(actor, critic, ppo_cfg), ppo_cfg)
+    if cfg.noise_correlation > 0:
+        noise = CorrelatedNoise(n, act_dim, cfg.noise_correlation, sample_gen)
     obs_rms, ret_rms = RunningMeanStd((obs_dim,)), RunningMeanStd(())
     disc_return = np.zeros(n)
 
@@ -501,9 +509,13 @@ def train(
         for t in range(t_len):
             obs_n = normalize_obs(raw_obs, obs_rms.mean, obs_rms.var, cfg.obs_clip)
             with torch.no_grad():
-                action, logp = actor.act(torch.from_numpy(obs_n).to(device), generator=sample_gen)
+                eps = None if noise is None else noise.draw(range(n))
+                action, logp = actor.act(torch.from_numpy(obs_n).to(device), generator=sample_gen, noise=eps)
             action_np = action.cpu().numpy()
             raw_obs, rew, term, trunc, true_next, finished = envs.step(action_np)
+            if noise is not None:
+                for e in np.flatnonzero(term | trunc):
+                    noise.restart(int(e))
             obs_rms.update(raw_obs)
             buf_obs[t] = obs_n
             buf_next[t] = normalize_obs(true_next, obs_rms.mean, obs_rms.var, cfg.obs_clip)
