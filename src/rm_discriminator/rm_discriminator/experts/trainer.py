@@ -431,14 +431,14 @@ def train(
     gen = torch.Generator().manual_seed(cfg.seed)
     device = resolve_device(cfg.device)
     sample_gen = torch.Generator(device=device).manual_seed(cfg.seed + 1)
-    noise = None
     envs = VecEnv(cfg.env, cfg.num_envs, cfg.seed, make=make_env)
     n, t_len, obs_dim, act_dim = cfg.num_envs, cfg.num_steps, envs.obs_dim, envs.action_dim
     actor = build_actor(obs_dim, act_dim, cfg.hidden, cfg.activation, cfg.log_std_init).to(device)
     critic = Critic(MLPEncoder(obs_dim, cfg.hidden, cfg.activation)).to(device)
     ppo = PPO(actor, critic, *PPO.make_optimizers(actor, critic, ppo_cfg), ppo_cfg)
-    if cfg.noise_correlation > 0:
-        noise = CorrelatedNoise(n, act_dim, cfg.noise_correlation, sample_gen)
+    noise = (
+        CorrelatedNoise(n, act_dim, cfg.noise_correlation, sample_gen) if cfg.noise_correlation > 0 else None
+    )
     obs_rms, ret_rms = RunningMeanStd((obs_dim,)), RunningMeanStd(())
     disc_return = np.zeros(n)
 
