@@ -121,6 +121,8 @@ OFFSET_CONTROL_MIN = 0.3
 
 
 def parse() -> argparse.Namespace:
+    from rm_discriminator.core.config import AUGMENT_CHOICES
+
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--parts", nargs="+", default=list(PARTS), choices=PARTS, help="which parts to run")
     p.add_argument("--only", nargs="*", default=[], help="run only these run names (e.g. pendulum-rm-nl-nl)")
@@ -138,8 +140,8 @@ def parse() -> argparse.Namespace:
     p.add_argument(
         "--augment",
         default="none",
-        choices=("none", "reward", "all"),
-        help="LearnerConfig.augment of every run (reward applies to the imitation runs only); run names get "
+        choices=AUGMENT_CHOICES,
+        help="LearnerConfig.augment of every run (reward and all's reward part apply to the imitation runs only); run names get "
         "a suffix -aug-<mode>",
     )
     p.add_argument(
@@ -189,7 +191,9 @@ def run_config_file(out: Path, spec: dict, extra: Path | None) -> Path | None:
     if spec.get("algo"):
         data["algo"] = {**spec["algo"], **(data.get("algo") or {})}  # the user's file wins
     augment = spec.get("augment", "none")
-    if augment != "none" and not (augment == "reward" and spec["reward"] != "gail"):
+    if augment != "none" and not (
+        augment == "reward" and spec["reward"] != "gail"
+    ):  # no reward network to shift
         data["algo"] = {"augment": augment, **(data.get("algo") or {})}
     if spec.get("target_x") is not None and "demos" not in data:
         from rm_discriminator.experts.offset import offset_demos

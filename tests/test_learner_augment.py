@@ -82,10 +82,12 @@ def test_random_shift_errors_are_clear():
 def test_augment_is_off_by_default_and_validated():
     assert LearnerConfig().augment == "none"
     assert from_dict(LearnerConfig, {"augment": "all"}, source="test").augment == "all"  # a YAML key
-    with pytest.raises(ConfigError, match=r"invalid augment 'shift': expected one of none, reward, all"):
+    with pytest.raises(
+        ConfigError, match=r"invalid augment 'shift': expected one of none, reward, policy, all"
+    ):
         LearnerConfig(augment="shift")
     with pytest.raises(
-        ConfigError, match=r"invalid augment 'reward' with reward_mode 'env'.*use augment all"
+        ConfigError, match=r"invalid augment 'reward' with reward_mode 'env'.*use augment policy"
     ):
         LearnerConfig(augment="reward", reward_mode="env")
     assert LearnerConfig().augment_pad == 4
@@ -137,7 +139,7 @@ def test_augment_none_is_bit_identical_and_draws_from_no_stream():
         assert a == b if isinstance(a, str) else torch.equal(a, b)
 
 
-@pytest.mark.parametrize("mode", ["reward", "all"])
+@pytest.mark.parametrize("mode", ["reward", "policy", "all"])
 def test_augment_changes_the_update_from_its_own_stream_only(mode):
     off = Learner(tiny_config(), ACTION_DIM, tiny_ppo())
     on = Learner(tiny_config(augment=mode), ACTION_DIM, tiny_ppo())
@@ -149,16 +151,25 @@ def test_augment_changes_the_update_from_its_own_stream_only(mode):
     # the minibatches, the gradient penalty's interpolation and the actions drew exactly as without augmentation
     for a, b in zip(rng_streams(off), rng_streams(on), strict=True):
         assert a == b if isinstance(a, str) else torch.equal(a, b)
-    assert m_on["losses/disc_bce"] != m_off["losses/disc_bce"]  # the reward network saw shifted stacks
     disc_off = torch.cat([p.flatten() for p in off.disc.parameters()])
     disc_on = torch.cat([p.flatten() for p in on.disc.parameters()])
-    assert not torch.equal(disc_off, disc_on)
-    if mode == "all":
-        # with the same rewards the policy/value minibatches alone differ: compare against augment reward
-        rew = Learner(tiny_config(augment="reward"), ACTION_DIM, tiny_ppo())
-        m_rew = rew.update(random_rollout(1), random_sampler(2))
-        assert m_rew["losses/disc_bce"] == m_on["losses/disc_bce"]
-        assert m_rew["ppo/value_loss"] != m_on["ppo/value_loss"]
+    if mode == "policy":
+        # the reward network saw the stacks as they are, so it and the rewards are those of augment none
+        assert m_on["losses/disc_bce"] == m_off["losses/disc_bce"] and torch.equal(disc_off, disc_on)
+        assert m_on["reward/mean"] == m_off["reward/mean"]
+    else:
+        assert m_on["losses/disc_bce"] != m_off["losses/disc_bce"]  # the reward network saw shifted stacks
+        assert not torch.equal(disc_off, disc_on)
+    if mode == "reward":
+        return
+    # with the same rewards the policy/value minibatches alone differ: compare against augment reward / none
+    same_rewards = Learner(tiny_config(augment="reward" if mode == "all" else "none"), ACTION_DIM, tiny_ppo())
+    m_same = same_rewards.update(random_rollout(1), random_sampler(2))
+    assert m_same["losses/disc_bce"] == m_on["losses/disc_bce"]
+    assert m_same["ppo/value_loss"] != m_on["ppo/value_loss"]
+    actor_same = torch.cat([p.flatten() for p in same_rewards.actor.parameters()])
+    actor_on = torch.cat([p.flatten() for p in on.actor.parameters()])
+    assert not torch.equal(actor_same, actor_on)
 
 
 def test_checkpoint_keeps_the_augment_stream(tmp_path):

@@ -179,7 +179,10 @@ def test_compose_fills_in_every_linked_field(tmp_path):
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["--algo.augment", "bogus"], "invalid algo.augment 'bogus': expected one of none, reward, all"),
+        (
+            ["--algo.augment", "bogus"],
+            "invalid algo.augment 'bogus': expected one of none, reward, policy, all",
+        ),
         (["--ppo.update-epochs", "two"], "invalid ppo.update_epochs 'two': expected a value of type int"),
         (["--ppo.learning-rate", "-1"], "invalid ppo.learning_rate -1.0: expected a value > 0"),
         (["--sim.executor", "fast"], "invalid sim.executor 'fast': expected one of single, multi, events"),

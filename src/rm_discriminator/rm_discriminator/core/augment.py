@@ -1,8 +1,8 @@
 """Random-shift augmentation of stacked states (DrQ, Kostrikov et al. 2020; RAD, Laskin et al. 2020).
 
 Beyond the paper, off by default (``LearnerConfig.augment = "none"``): ``reward`` shifts the reward network's
-inputs (agent and expert stacks alike, before the gradient penalty interpolates between them), ``all`` also the
-states of the policy/value minibatches of PPO.
+inputs (agent and expert stacks alike, before the gradient penalty interpolates between them), ``policy`` the
+states of PPO's policy/value minibatches, ``all`` both.
 
 :func:`random_shift` pads each stacked state by ``pad`` pixels, replicating its border, and crops a random
 ``H x W`` window back out, i.e. it translates the image by up to ``pad`` pixels in each direction. All ``C*k``

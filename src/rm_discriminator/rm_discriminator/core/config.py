@@ -19,9 +19,13 @@ from rm_sim.framestack import check_k
 REWARD_MODES = ("gail", "env", "constant")
 """``gail``: Algorithm 1's learned reward; ``env``: the environment's reward (plain RL); ``constant``: a constant
 reward (survival-bias control)."""
-AUGMENT_CHOICES = ("none", "reward", "all")
-"""Random-shift augmentation (rm_discriminator.core.augment): none, the reward network's inputs, or also PPO's
-minibatches."""
+AUGMENT_CHOICES = ("none", "reward", "policy", "all")
+"""Random-shift augmentation (rm_discriminator.core.augment): none, the reward network's inputs, PPO's
+policy/value minibatches, or both."""
+AUGMENTS_REWARD = ("reward", "all")
+"""The augment choices that shift the reward network's inputs."""
+AUGMENTS_POLICY = ("policy", "all")
+"""The augment choices that shift the states of PPO's policy/value minibatches."""
 
 
 @dataclass
@@ -75,7 +79,7 @@ class LearnerConfig:
     seed: int = 0
     """Seed of the networks' initialisation and of the learner's random draws."""
     augment: str = "none"
-    """Random-shift augmentation: none, reward (the reward network's inputs) or all (also PPO's minibatches)."""
+    """Random-shift augmentation: none, reward (the reward network's inputs), policy (PPO's minibatches) or all."""
     augment_pad: int = 4
     """Largest shift of the augmentation in pixels, each direction (DrQ / RAD: 4)."""
 
@@ -85,7 +89,7 @@ class LearnerConfig:
         if self.augment == "reward" and self.reward_mode != "gail":
             raise ConfigError(
                 f"invalid augment 'reward' with reward_mode {self.reward_mode!r}: there is no reward network to "
-                "augment; use augment all (the policy/value minibatches) or none"
+                "augment; use augment policy (the policy/value minibatches) or none"
             )
         if not (isinstance(self.augment_pad, int) and 0 <= self.augment_pad <= 42):
             raise ConfigError(

@@ -39,7 +39,7 @@ from torch.nn.utils import parametrize
 
 from rm_discriminator.core import distributed
 from rm_discriminator.core.augment import random_shift
-from rm_discriminator.core.config import LearnerConfig, PPOConfig
+from rm_discriminator.core.config import AUGMENTS_POLICY, AUGMENTS_REWARD, LearnerConfig, PPOConfig
 from rm_discriminator.core.gail import discriminator_loss, gradient_penalty, reward_stats, surrogate_reward
 from rm_discriminator.core.ppo import PPO, GradHook, compute_gae, normalize
 from rm_discriminator.core.reward_net import build_discriminator
@@ -407,7 +407,9 @@ class Learner:
                             _check_expert(expert_sampler.sample(b, self.rng), b, stack_shape)
                         )
                         agent = next_obs[idx]
-                        if cfg.augment != "none":  # the reward network's inputs, before the gradient penalty
+                        if (
+                            cfg.augment in AUGMENTS_REWARD
+                        ):  # the reward network's inputs, before the gradient penalty
                             agent, expert = self.augment(agent), self.augment(expert)
                         for k_, v_ in self.discriminator_update(agent, expert).items():
                             sums[k_] = sums.get(k_, 0.0) + v_
@@ -443,7 +445,7 @@ class Learner:
                     progress=progress,
                     grad_hook=grad_hook,
                     num_minibatch_updates=g_max,
-                    augment=self.augment if cfg.augment == "all" else None,
+                    augment=self.augment if cfg.augment in AUGMENTS_POLICY else None,
                 )
                 if defer_critic:
                     critic_work.append((batch, minibatches, grad_hook))
