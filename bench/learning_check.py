@@ -25,7 +25,8 @@ Parts (``--parts``, default all, in this order):
   and termination are unchanged, so surviving is not enough. Target: ``rm-nl-nl`` brings the mean |x - x*| of
   its evaluation episodes below 0.1 m with a return >= 800 within 60 minutes; the constant-reward control, same
   budget, must stay above 0.3 m; ``baseline`` is reported beside them, and so are the offset expert and zero
-  actions (true return and mean |x - x*| on the evaluation seeds).
+  actions (true return and mean |x - x*| on the evaluation seeds). Its runs use ``--augment all`` unless told
+  otherwise (``PART_AUGMENT``).
 - ``hopper``: a longer Hopper-v5 run of the default configuration (``python run_system.py`` defaults), its
   curve in ``OUT/hopper/plots`` and in the report.
 
@@ -110,6 +111,11 @@ RUNS = {
 }
 """The runs of each part (name = folder under --out)."""
 
+PART_AUGMENT = {"offset": "all"}
+"""The augmentation a part's runs get unless ``--augment`` says otherwise: the offset probe needs the random
+shift of PPO's minibatches, without which the pixel policy balances only near where every episode starts
+(docs/learning-check.md)."""
+
 TARGETS = {"InvertedPendulum-v5": 800.0}
 """Absolute evaluation-return targets of the imitation runs (rm-nl-nl)."""
 
@@ -139,10 +145,12 @@ def parse() -> argparse.Namespace:
     p.add_argument("--target-x", type=float, default=0.5, help="offset part: the cart position x* (m)")
     p.add_argument(
         "--augment",
-        default="none",
+        default=None,
         choices=AUGMENT_CHOICES,
-        help="LearnerConfig.augment of every run (reward and all's reward part apply to the imitation runs only); run names get "
-        "a suffix -aug-<mode>",
+        help="LearnerConfig.augment of every run (reward and all's reward part apply to the imitation runs only); "
+        "default: each part's own ("
+        + ", ".join(f"{mode} for {part}" for part, mode in PART_AUGMENT.items())
+        + ", none for the others); run names get a suffix -aug-<mode>",
     )
     p.add_argument(
         "--eval-episodes", type=int, default=10, help="evaluation episodes of each final checkpoint"
@@ -395,9 +403,10 @@ def with_options(part: str, spec: dict, args: argparse.Namespace) -> dict:
     spec = dict(spec)
     if part == "offset":
         spec["target_x"] = args.target_x
-    if args.augment != "none":
-        spec["augment"] = args.augment
-        spec["name"] = f"{spec['name']}-aug-{args.augment}"
+    augment = args.augment if args.augment is not None else PART_AUGMENT.get(part, "none")
+    if augment != "none":
+        spec["augment"] = augment
+        spec["name"] = f"{spec['name']}-aug-{augment}"
     return spec
 
 
