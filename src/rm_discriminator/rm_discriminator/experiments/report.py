@@ -8,6 +8,8 @@ writes to ``--out``:
 - ``curves_<env>_k<k>.png``: the learning curves, mean true return across seeds vs environment steps with a
   +/- one standard deviation envelope, one colour per method (the paper's figures);
 - ``ccdf_<env>_k<k>.png``: the empirical CCDF of the pooled returns of each method (``rm_discriminator.experiments.ccdf``);
+- ``probe_<env>_k<k>.png``: where runs have evaluation records of the offset probe (``evaluate --target-x``), their
+  mean |x - x*| against the environment step, one line per run;
 - ``summary.md``: the "area under CCDF" table per method x environment in the paper's layout (one table per k),
   the details behind it (seeds, step budget, final return), and the robustness results when evaluation
   records (``evaluations/*.json`` written by ``rm_discriminator.experiments.evaluate --record``) exist;
@@ -361,6 +363,22 @@ def robustness_rows(runs: Sequence[RunRecord]) -> list[dict[str, Any]]:
     return rows
 
 
+def probe_curve(run: RunRecord) -> tuple[np.ndarray, np.ndarray]:
+    """The offset probe's curve of a run: ``(steps, mean |x - x*|)`` of its clean evaluation records that carry
+    the probe metric (``rm_discriminator.experiments.evaluate --target-x``), ascending in step; of two records of
+    one step the one with more episodes. Empty arrays when the run has none."""
+    best: dict[float, tuple[int, float]] = {}
+    for ev in run.evaluations:
+        step, offset = ev.get("global_step"), ev.get("mean_abs_offset")
+        if condition_label(ev) != "clean" or not (_finite(step) and _finite(offset)):
+            continue
+        episodes = int(ev.get("episodes", 0)) if _finite(ev.get("episodes")) else 0
+        if float(step) not in best or episodes > best[float(step)][0]:
+            best[float(step)] = (episodes, float(offset))
+    steps = np.array(sorted(best), dtype=float)
+    return steps, np.array([best[s][1] for s in steps], dtype=float)
+
+
 def condition_label(record: dict[str, Any]) -> str:
     """``clean`` or ``occlusion period=P duration=D size=S`` (+ ``sampled`` for stochastic evaluation)."""
     occ = record.get("occlusion")
@@ -413,6 +431,10 @@ def write_summary(
             path = out / f"{kind}_{env}_k{k}.png"
             fn(env, k, methods, budget, path)
             plots.append(path.name)
+        if any(probe_curve(r)[0].size for rs in methods.values() for r in rs):
+            path = out / f"probe_{env}_k{k}.png"
+            report_plots.plot_probe(env, k, methods, path)
+            plots.append(path.name)
     if attention:  # one figure per run that kept checkpoints of relational networks
         for i, r in enumerate(runs):
             path = out / f"attention_{i:03d}_{r.path.name}.png"
@@ -456,9 +478,33 @@ def write_summary(
                 f"{r['mean_return']:,.1f} +/- {r['std_return']:,.1f} |"
             )
         md.append("")
+    probe = [(r, *probe_curve(r)) for r in runs]
+    probe = [(r, steps, offsets) for r, steps, offsets in probe if steps.size]
+    if probe:
+        md += [
+            "## Offset probe (evaluation records with --target-x)",
+            "",
+            "| env | k | method | run | steps | mean \\|x - x*\\| (m) |",
+            "| --- | --- | --- | --- | --- | --- |",
+        ]
+        for r, steps, offsets in probe:
+            points = ", ".join(f"{o:.3f} at {s:,.0f}" for s, o in zip(steps, offsets, strict=True))
+            md.append(
+                f"| {r.env} | {r.k} | {method_name(r.method)} | {r.path.name} | {steps.size} | {points} |"
+            )
+        md.append("")
     md += ["## Plots", ""] + [f"![{p}]({p})" for p in plots] + [""]
     (out / "summary.md").write_text("\n".join(md))
-    summary = {"runs": [str(r.path) for r in runs], "table": rows, "robustness": robust, "plots": plots}
+    summary = {
+        "runs": [str(r.path) for r in runs],
+        "table": rows,
+        "robustness": robust,
+        "probe": [
+            {"run": str(r.path), "steps": steps.tolist(), "mean_abs_offset": offsets.tolist()}
+            for r, steps, offsets in probe
+        ],
+        "plots": plots,
+    }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 

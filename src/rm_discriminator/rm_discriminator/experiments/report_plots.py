@@ -19,7 +19,7 @@ import torch
 from rm_discriminator.experiments.ccdf import area_under_ccdf, ccdf_points, pool_returns
 from rm_discriminator.experiments.evaluate import DEFAULT_EVAL_SEED
 from rm_discriminator.experiments.evaluation import load_network, load_policy
-from rm_discriminator.experiments.report import RunRecord, mean_std_curve, method_name
+from rm_discriminator.experiments.report import RunRecord, mean_std_curve, method_name, probe_curve
 from rm_msgs_py import run_folder
 from rm_policy.attention import attention_maps
 from rm_policy.framestack import FrameStack
@@ -49,6 +49,34 @@ def plot_curves(env: str, k: int, methods: dict[str, list[RunRecord]], budget: f
     ax.set_xlabel("environment steps")
     ax.set_ylabel("true return (mean across seeds, +/- std)")
     ax.set_title(f"{env}, k={k}")
+    ax.ticklabel_format(axis="x", style="sci", scilimits=(-2, 3))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_probe(env: str, k: int, methods: dict[str, list[RunRecord]], path: Path) -> None:
+    """The offset probe's mean |x - x*| of each run's evaluation records vs environment steps, one line per run."""
+    colors = _colors(list(methods))
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    for method, rs in methods.items():
+        for r in rs:
+            steps, offsets = probe_curve(r)
+            if steps.size:
+                ax.plot(
+                    steps,
+                    offsets,
+                    "o-",
+                    color=colors[method],
+                    lw=1.4,
+                    label=f"{method_name(method)}: {r.path.name}",
+                )
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("mean |x - x*| of the evaluation episodes (m)")
+    ax.set_title(f"{env}, k={k}: the offset probe")
+    ax.set_ylim(bottom=0)
     ax.ticklabel_format(axis="x", style="sci", scilimits=(-2, 3))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="best")
