@@ -37,6 +37,15 @@ def _colors(methods: Sequence[str]) -> dict[str, Any]:
     return {m: cmap(i % 10) for i, m in enumerate(methods)}
 
 
+def _finish(fig, ax, path: Path) -> None:
+    """Grid and legend, then write the figure to ``path`` and close it."""
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def plot_curves(env: str, k: int, methods: dict[str, list[RunRecord]], budget: float, path: Path) -> None:
     """Mean true return across seeds vs environment steps, +/- std envelope, one colour per method."""
     colors = _colors(list(methods))
@@ -50,11 +59,7 @@ def plot_curves(env: str, k: int, methods: dict[str, list[RunRecord]], budget: f
     ax.set_ylabel("true return (mean across seeds, +/- std)")
     ax.set_title(f"{env}, k={k}")
     ax.ticklabel_format(axis="x", style="sci", scilimits=(-2, 3))
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="best")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _finish(fig, ax, path)
 
 
 def plot_probe(env: str, k: int, methods: dict[str, list[RunRecord]], path: Path) -> None:
@@ -78,11 +83,7 @@ def plot_probe(env: str, k: int, methods: dict[str, list[RunRecord]], path: Path
     ax.set_title(f"{env}, k={k}: the offset probe")
     ax.set_ylim(bottom=0)
     ax.ticklabel_format(axis="x", style="sci", scilimits=(-2, 3))
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="best")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _finish(fig, ax, path)
 
 
 def plot_ccdf(env: str, k: int, methods: dict[str, list[RunRecord]], budget: float, path: Path) -> None:
@@ -104,11 +105,7 @@ def plot_ccdf(env: str, k: int, methods: dict[str, list[RunRecord]], budget: flo
     ax.set_ylabel("P(return > x)")
     ax.set_ylim(-0.02, 1.02)
     ax.set_title(f"CCDF of returns, {env}, k={k} (steps <= {budget:,.0f})")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="best")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _finish(fig, ax, path)
 
 
 ATTENTION_POINTS = 3
