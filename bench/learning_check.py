@@ -199,9 +199,8 @@ def run_config_file(out: Path, spec: dict, extra: Path | None) -> Path | None:
     if spec.get("algo"):
         data["algo"] = {**spec["algo"], **(data.get("algo") or {})}  # the user's file wins
     augment = spec.get("augment", "none")
-    if augment != "none" and not (
-        augment == "reward" and spec["reward"] != "gail"
-    ):  # no reward network to shift
+    no_reward_network = spec["reward"] != "gail"
+    if augment != "none" and not (augment == "reward" and no_reward_network):
         data["algo"] = {"augment": augment, **(data.get("algo") or {})}
     if spec.get("target_x") is not None and "demos" not in data:
         from rm_discriminator.experts.offset import offset_demos

@@ -407,9 +407,8 @@ class Learner:
                             _check_expert(expert_sampler.sample(b, self.rng), b, stack_shape)
                         )
                         agent = next_obs[idx]
-                        if (
-                            cfg.augment in AUGMENTS_REWARD
-                        ):  # the reward network's inputs, before the gradient penalty
+                        # the reward network's inputs, before the gradient penalty
+                        if cfg.augment in AUGMENTS_REWARD:
                             agent, expert = self.augment(agent), self.augment(expert)
                         for k_, v_ in self.discriminator_update(agent, expert).items():
                             sums[k_] = sums.get(k_, 0.0) + v_
