@@ -24,6 +24,7 @@ def test_tiny_rl_run_writes_metrics_and_checkpoint_and_resumes(tmp_path):
     common = ["--env", "InvertedPendulum-v5", "--arch", "nature", "--k", "2", "--c-max", "16", "--envs", "2"]
     common += ["--device", "cpu", "--threads", "1", "--no-progress", "--out", str(out)]
     flags = ["--log-std-init", "-1.5", "--standardize-rewards", "--gamma", "0.9", "--target-kl", "0.05"]
+    flags += ["--augment", "policy"]
     proc = run_rl(*common, "--steps", "32", *flags)
     assert proc.returncode == 0, proc.stderr
     lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
@@ -34,6 +35,7 @@ def test_tiny_rl_run_writes_metrics_and_checkpoint_and_resumes(tmp_path):
     assert meta["learner_config"]["reward_mode"] == "env" and meta["learner_config"]["arch"] == "nature"
     assert meta["learner_config"]["log_std_init"] == -1.5 and meta["learner_config"]["standardize_rewards"]
     assert meta["ppo_config"]["gamma"] == 0.9 and meta["ppo_config"]["target_kl"] == 0.05
+    assert meta["learner_config"]["augment"] == "policy"
     # the evaluation command reads the step count of a plain-RL checkpoint from the learner's counter
     from rm_discriminator.experiments.evaluation import load_policy
 
@@ -58,6 +60,10 @@ def test_bad_arch_fails_with_the_valid_choices(tmp_path):
     assert proc.returncode == 2
     assert "invalid gamma 1.5: expected a value in [0.0, 1.0]" in proc.stderr
     assert not (tmp_path / "z").exists()
+    proc = run_rl("--augment", "reward", "--out", str(tmp_path / "w"), timeout=120)
+    assert proc.returncode == 2
+    assert "invalid augment 'reward': expected one of none, policy" in proc.stderr
+    assert not (tmp_path / "w").exists()
 
 
 def test_ctrl_c_ends_the_run_with_a_line_that_says_how_to_resume(tmp_path):

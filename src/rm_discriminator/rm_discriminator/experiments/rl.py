@@ -34,6 +34,8 @@ from rm_sim.pixel_env import PixelEnv
 from rm_sim.specs import ENV_IDS
 
 ARCH_CHOICES = ("nature", "impala", "local", "nonlocal")
+RL_AUGMENT_CHOICES = ("none", "policy")
+"""LearnerConfig.augment choices that apply without a reward network."""
 
 
 @dataclass
@@ -62,6 +64,8 @@ class RLConfig:
     """Discount factor (PPOConfig.gamma)."""
     target_kl: float | None = PPOConfig.target_kl
     """Stop each PPO update early once a minibatch's approx-KL exceeds this (PPOConfig.target_kl); None: never."""
+    augment: str = "none"
+    """Random shift of the states of PPO's minibatches (LearnerConfig.augment): none or policy."""
     seed: int = 0
     """Seed of the networks, the learner's RNGs and the environments (env e starts with seed + e)."""
     device: str = "auto"
@@ -81,6 +85,7 @@ class RLConfig:
         check_choice("arch", self.arch, ARCH_CHOICES)
         check_choice("colors", self.colors, (1, 3))
         check_choice("device", self.device, ("auto", "cpu", "cuda"))
+        check_choice("augment", self.augment, RL_AUGMENT_CHOICES)
         for name in ("steps", "envs", "k", "c_max"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"invalid {name} {getattr(self, name)!r}: expected an integer >= 1")
@@ -109,6 +114,7 @@ class RLConfig:
             total_steps=self.steps,
             log_std_init=self.log_std_init,
             standardize_rewards=self.standardize_rewards,
+            augment=self.augment,
             device=self.device,
             seed=self.seed,
         )
