@@ -224,7 +224,7 @@ def probe_record(step: int, offset: float, episodes: int = 10, **extra) -> str:
     return json.dumps({**rec, "global_step": step, "mean_abs_offset": offset, "episodes": episodes, **extra})
 
 
-def test_probe_curve_takes_the_clean_probe_records_in_step_order(tmp_path: Path):
+def test_evaluation_curve_takes_the_clean_records_in_step_order(tmp_path: Path):
     run = write_run(tmp_path / "InvertedPendulum-v5/rm-nl-nl/k4/seed0", [1000, 2000], [10.0, 20.0])
     ev = run / "evaluations"
     ev.mkdir()
@@ -236,28 +236,41 @@ def test_probe_curve_takes_the_clean_probe_records_in_step_order(tmp_path: Path)
     (ev / "d.json").write_text(probe_record(3000, 0.7, occlusion={"period": 20, "duration": 5, "size": 30}))
     (ev / "e.json").write_text(probe_record(3000, 0.6, sample=True))  # not the clean condition
     (ev / "f.json").write_text(json.dumps({"mean_return": 5.0, "occlusion": None, "global_step": 3000}))
-    from rm_discriminator.experiments.report import probe_curve
+    from rm_discriminator.experiments.report import evaluation_curve
 
-    steps, offsets = probe_curve(load_run(run))
+    steps, offsets = evaluation_curve(load_run(run), "mean_abs_offset")
     assert steps.tolist() == [1000.0, 2000.0] and offsets.tolist() == [0.5, 0.2]
+    steps, returns = evaluation_curve(load_run(run))  # the return: f has no probe metric but counts here
+    assert steps.tolist() == [1000.0, 2000.0, 3000.0] and returns.tolist() == [1000.0, 1000.0, 5.0]
     plain = write_run(tmp_path / "InvertedPendulum-v5/baseline/k4/seed0", [1000], [10.0])
-    assert probe_curve(load_run(plain))[0].size == 0
+    assert evaluation_curve(load_run(plain), "mean_abs_offset")[0].size == 0
 
 
-def test_report_plots_the_offset_probe_where_runs_have_its_records(tmp_path: Path):
+def test_report_plots_the_evaluation_curves_where_runs_have_two_records(tmp_path: Path):
     from rm_discriminator.experiments.report import write_summary
 
     run = write_run(tmp_path / "runs/InvertedPendulum-v5/rm-nl-nl/k4/seed0", [1000, 2000], [10.0, 20.0])
     (run / "evaluations").mkdir()
     for i, (step, offset) in enumerate([(1000, 0.45), (2000, 0.04)]):
         (run / "evaluations" / f"{i}.json").write_text(probe_record(step, offset))
-    write_run(tmp_path / "runs/Hopper-v5/rm-nl-nl/k4/seed0", [1000, 2000], [10.0, 20.0])
+    hopper = write_run(tmp_path / "runs/Hopper-v5/rm-nl-nl/k4/seed0", [1000, 2000], [10.0, 20.0])
+    (hopper / "evaluations").mkdir()
+    (hopper / "evaluations" / "final.json").write_text(
+        json.dumps({"mean_return": 50.0, "occlusion": None, "global_step": 2000, "episodes": 10})
+    )  # one checkpoint: no curve
     runs = [load_run(d) for d in find_run_dirs([tmp_path / "runs"])]
     summary = write_summary(runs, tmp_path / "out", attention=False)
     assert "probe_InvertedPendulum-v5_k4.png" in summary["plots"]
-    assert not any(p.startswith("probe_Hopper") for p in summary["plots"])
+    assert "evaluation_InvertedPendulum-v5_k4.png" in summary["plots"]
+    assert not any(p.startswith(("probe_Hopper", "evaluation_Hopper")) for p in summary["plots"])
+    assert summary["evaluation"] == [
+        {"run": str(run), "steps": [1000.0, 2000.0], "mean_return": [1000.0, 1000.0]}
+    ]
     data = (tmp_path / "out" / "probe_InvertedPendulum-v5_k4.png").read_bytes()
     assert data[:8] == PNG_MAGIC and len(data) > 5000
     assert summary["probe"] == [{"run": str(run), "steps": [1000.0, 2000.0], "mean_abs_offset": [0.45, 0.04]}]
     md = (tmp_path / "out" / "summary.md").read_text()
     assert "| InvertedPendulum-v5 | 4 | RM-NL-NL (ours) | seed0 | 2 | 0.450 at 1,000, 0.040 at 2,000 |" in md
+    assert (
+        "| InvertedPendulum-v5 | 4 | RM-NL-NL (ours) | seed0 | 2 | 1000.0 at 1,000, 1000.0 at 2,000 |" in md
+    )

@@ -8,8 +8,9 @@ writes to ``--out``:
 - ``curves_<env>_k<k>.png``: the learning curves, mean true return across seeds vs environment steps with a
   +/- one standard deviation envelope, one colour per method (the paper's figures);
 - ``ccdf_<env>_k<k>.png``: the empirical CCDF of the pooled returns of each method (``rm_discriminator.experiments.ccdf``);
-- ``probe_<env>_k<k>.png``: where runs have evaluation records of the offset probe (``evaluate --target-x``), their
-  mean |x - x*| against the environment step, one line per run;
+- ``evaluation_<env>_k<k>.png``: where runs have clean evaluation records (``evaluate --record``) of two or more
+  checkpoints, their mean return against the environment step, one line per run;
+- ``probe_<env>_k<k>.png``: the same for the offset probe's records (``evaluate --target-x``): mean |x - x*|;
 - ``summary.md``: the "area under CCDF" table per method x environment in the paper's layout (one table per k),
   the details behind it (seeds, step budget, final return), and the robustness results when evaluation
   records (``evaluations/*.json`` written by ``rm_discriminator.experiments.evaluate --record``) exist;
@@ -363,18 +364,57 @@ def robustness_rows(runs: Sequence[RunRecord]) -> list[dict[str, Any]]:
     return rows
 
 
-def probe_curve(run: RunRecord) -> tuple[np.ndarray, np.ndarray]:
-    """The offset probe's curve of a run: ``(steps, mean |x - x*|)`` of its clean evaluation records that carry
-    the probe metric (``rm_discriminator.experiments.evaluate --target-x``), ascending in step; of two records of
+@dataclass(frozen=True)
+class EvaluationCurve:
+    """How one key of the evaluation records is reported along a run."""
+
+    prefix: str
+    """File name prefix of its figure: ``<prefix>_<env>_k<k>.png``, and its key in summary.json."""
+    column: str
+    """Its column heading in summary.md."""
+    section: str
+    """Its section heading in summary.md."""
+    ylabel: str
+    """The figure's y-axis label."""
+    title: str
+    """The figure's title after ``<env>, k=<k>:``."""
+    digits: int
+    """Decimals of its values in summary.md."""
+
+
+EVALUATION_CURVES = {
+    "mean_return": EvaluationCurve(
+        "evaluation",
+        "mean return",
+        "Evaluation return (clean evaluation records, mean action)",
+        "mean return of the evaluation episodes (mean action)",
+        "evaluation return",
+        1,
+    ),
+    "mean_abs_offset": EvaluationCurve(
+        "probe",
+        "mean \\|x - x*\\| (m)",
+        "Offset probe (evaluation records with --target-x)",
+        "mean |x - x*| of the evaluation episodes (m)",
+        "the offset probe",
+        3,
+    ),
+}
+"""The curves drawn from evaluation records, by record key."""
+
+
+def evaluation_curve(run: RunRecord, key: str = "mean_return") -> tuple[np.ndarray, np.ndarray]:
+    """``(steps, values)`` of ``key`` in a run's clean evaluation records (``rm_discriminator.experiments.evaluate
+    --record``; ``mean_abs_offset`` for the offset probe's ``--target-x``), ascending in step; of two records of
     one step the one with more episodes. Empty arrays when the run has none."""
     best: dict[float, tuple[int, float]] = {}
     for ev in run.evaluations:
-        step, offset = ev.get("global_step"), ev.get("mean_abs_offset")
-        if condition_label(ev) != "clean" or not (_finite(step) and _finite(offset)):
+        step, value = ev.get("global_step"), ev.get(key)
+        if condition_label(ev) != "clean" or not (_finite(step) and _finite(value)):
             continue
         episodes = int(ev.get("episodes", 0)) if _finite(ev.get("episodes")) else 0
         if float(step) not in best or episodes > best[float(step)][0]:
-            best[float(step)] = (episodes, float(offset))
+            best[float(step)] = (episodes, float(value))
     steps = np.array(sorted(best), dtype=float)
     return steps, np.array([best[s][1] for s in steps], dtype=float)
 
@@ -431,10 +471,11 @@ def write_summary(
             path = out / f"{kind}_{env}_k{k}.png"
             fn(env, k, methods, budget, path)
             plots.append(path.name)
-        if any(probe_curve(r)[0].size for rs in methods.values() for r in rs):
-            path = out / f"probe_{env}_k{k}.png"
-            report_plots.plot_probe(env, k, methods, path)
-            plots.append(path.name)
+        for key, curve in EVALUATION_CURVES.items():
+            if any(evaluation_curve(r, key)[0].size >= 2 for rs in methods.values() for r in rs):
+                path = out / f"{curve.prefix}_{env}_k{k}.png"
+                report_plots.plot_evaluation_curve(env, k, methods, key, path)
+                plots.append(path.name)
     if attention:  # one figure per run that kept checkpoints of relational networks
         for i, r in enumerate(runs):
             path = out / f"attention_{i:03d}_{r.path.name}.png"
@@ -478,31 +519,32 @@ def write_summary(
                 f"{r['mean_return']:,.1f} +/- {r['std_return']:,.1f} |"
             )
         md.append("")
-    probe = [(r, *probe_curve(r)) for r in runs]
-    probe = [(r, steps, offsets) for r, steps, offsets in probe if steps.size]
-    if probe:
-        md += [
-            "## Offset probe (evaluation records with --target-x)",
-            "",
-            "| env | k | method | run | steps | mean \\|x - x*\\| (m) |",
-            "| --- | --- | --- | --- | --- | --- |",
-        ]
-        for r, steps, offsets in probe:
-            points = ", ".join(f"{o:.3f} at {s:,.0f}" for s, o in zip(steps, offsets, strict=True))
+    curves: dict[str, list[dict[str, Any]]] = {}
+    for key, curve in EVALUATION_CURVES.items():
+        found = [(r, *evaluation_curve(r, key)) for r in runs]
+        found = [(r, steps, values) for r, steps, values in found if steps.size >= 2]
+        if not found:
+            continue
+        md += [f"## {curve.section}", "", f"| env | k | method | run | points | {curve.column} |"]
+        md += ["| --- | --- | --- | --- | --- | --- |"]
+        for r, steps, values in found:
+            points = ", ".join(
+                f"{v:.{curve.digits}f} at {s:,.0f}" for s, v in zip(steps, values, strict=True)
+            )
             md.append(
                 f"| {r.env} | {r.k} | {method_name(r.method)} | {r.path.name} | {steps.size} | {points} |"
             )
         md.append("")
+        curves[curve.prefix] = [
+            {"run": str(r.path), "steps": st.tolist(), key: v.tolist()} for r, st, v in found
+        ]
     md += ["## Plots", ""] + [f"![{p}]({p})" for p in plots] + [""]
     (out / "summary.md").write_text("\n".join(md))
     summary = {
         "runs": [str(r.path) for r in runs],
         "table": rows,
         "robustness": robust,
-        "probe": [
-            {"run": str(r.path), "steps": steps.tolist(), "mean_abs_offset": offsets.tolist()}
-            for r, steps, offsets in probe
-        ],
+        **{c.prefix: curves.get(c.prefix, []) for c in EVALUATION_CURVES.values()},
         "plots": plots,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")

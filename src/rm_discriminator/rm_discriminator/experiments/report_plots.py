@@ -19,7 +19,13 @@ import torch
 from rm_discriminator.experiments.ccdf import area_under_ccdf, ccdf_points, pool_returns
 from rm_discriminator.experiments.evaluate import DEFAULT_EVAL_SEED
 from rm_discriminator.experiments.evaluation import load_network, load_policy
-from rm_discriminator.experiments.report import RunRecord, mean_std_curve, method_name, probe_curve
+from rm_discriminator.experiments.report import (
+    EVALUATION_CURVES,
+    RunRecord,
+    evaluation_curve,
+    mean_std_curve,
+    method_name,
+)
 from rm_msgs_py import run_folder
 from rm_policy.attention import attention_maps
 from rm_policy.framestack import FrameStack
@@ -62,26 +68,30 @@ def plot_curves(env: str, k: int, methods: dict[str, list[RunRecord]], budget: f
     _finish(fig, ax, path)
 
 
-def plot_probe(env: str, k: int, methods: dict[str, list[RunRecord]], path: Path) -> None:
-    """The offset probe's mean |x - x*| of each run's evaluation records vs environment steps, one line per run."""
+def plot_evaluation_curve(
+    env: str, k: int, methods: dict[str, list[RunRecord]], key: str, path: Path
+) -> None:
+    """``key`` of each run's clean evaluation records vs environment steps, one line per run."""
     colors = _colors(list(methods))
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     for method, rs in methods.items():
         for r in rs:
-            steps, offsets = probe_curve(r)
+            steps, values = evaluation_curve(r, key)
             if steps.size:
                 ax.plot(
                     steps,
-                    offsets,
+                    values,
                     "o-",
                     color=colors[method],
                     lw=1.4,
                     label=f"{method_name(method)}: {r.path.name}",
                 )
+    curve = EVALUATION_CURVES[key]
     ax.set_xlabel("environment steps")
-    ax.set_ylabel("mean |x - x*| of the evaluation episodes (m)")
-    ax.set_title(f"{env}, k={k}: the offset probe")
-    ax.set_ylim(bottom=0)
+    ax.set_ylabel(curve.ylabel)
+    ax.set_title(f"{env}, k={k}: {curve.title}")
+    if key == "mean_abs_offset":
+        ax.set_ylim(bottom=0)
     ax.ticklabel_format(axis="x", style="sci", scilimits=(-2, 3))
     _finish(fig, ax, path)
 
