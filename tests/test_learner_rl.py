@@ -40,6 +40,11 @@ def test_tiny_rl_run_writes_metrics_and_checkpoint_and_resumes(tmp_path):
     from rm_discriminator.experiments.evaluation import load_policy
 
     assert load_policy(out / "checkpoint.safetensors").global_step == 32
+    # the report groups the run as plain RL on the environment's reward, beside the imitation runs
+    from rm_discriminator.experiments.report import read_run_identity
+
+    ident = {"env": "InvertedPendulum-v5", "method": "rl-nature+env-reward", "k": 2, "seed": 0}
+    assert read_run_identity(out) == ident
     proc = run_rl(*common, "--steps", "48", "--resume")
     assert proc.returncode == 0, proc.stderr
     lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]

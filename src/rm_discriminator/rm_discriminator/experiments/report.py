@@ -62,7 +62,8 @@ of the run together, as the learner node writes it)."""
 
 CONFIG_FILES = ("sweep_run.json", "run_config.yaml", "config.yaml", "run.yaml", "config.json", "run.json")
 """Files of a run folder that may hold the run's identity (env, variant, k, seed, tag), first found wins:
-``sweep_run.json`` (written by rm_discriminator.experiments.sweep, has the study tag), ``run_config.yaml`` (run_system.py)."""
+``sweep_run.json`` (written by rm_discriminator.experiments.sweep, has the study tag), ``run_config.yaml`` (run_system.py), ``run.yaml``
+(rm_discriminator.experiments.rl)."""
 
 METHOD_ORDER = ("baseline", "rm-l-l", "rm-l-nl", "rm-nl-nl")
 """Row order of the tables (the paper's); other methods follow alphabetically."""

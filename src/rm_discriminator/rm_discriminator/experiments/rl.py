@@ -7,7 +7,8 @@ Each iteration collects ``c_max`` transitions from ``--envs`` in-process :class:
 k-frame stacks (:class:`rm_discriminator.core.learner.Collector`) and runs :meth:`Learner.update` with
 ``reward_mode="env"``. Writes ``metrics.jsonl`` (one JSON object per iteration: the learner's namespaced metrics
 plus ``charts/episode_return`` over the episodes finished in the iteration) and ``checkpoint.safetensors``
-(rm_discriminator.core.checkpoint; ``--resume`` continues from it) into ``--out``.
+(rm_discriminator.core.checkpoint; ``--resume`` continues from it) into ``--out``, and ``run.yaml``: the run's
+identity for ``rm_discriminator.experiments.report`` (method ``rl-<arch>+env-reward``) and its whole configuration.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+import yaml
 from tqdm import tqdm
 
 from rm_discriminator.core.checkpoint import restore_learner, save_learner
@@ -124,6 +126,23 @@ class RLConfig:
         return PPOConfig(gamma=self.gamma, target_kl=self.target_kl)
 
 
+RUN_FILE = "run.yaml"
+"""The run's identity and configuration in its output folder (one of report.CONFIG_FILES)."""
+
+
+def run_identity(cfg: RLConfig) -> dict:
+    """What ``RUN_FILE`` holds: env, variant ``rl-<arch>``, k, seed and the tag ``env-reward`` that the report
+    groups the run by, then the whole configuration under ``rl``."""
+    return {
+        "env": cfg.env,
+        "variant": f"rl-{cfg.arch}",
+        "k": cfg.k,
+        "seed": cfg.seed,
+        "tag": "env-reward",
+        "rl": to_dict(cfg),
+    }
+
+
 def train(cfg: RLConfig) -> Path:
     """Train; returns the output folder."""
     set_random_seed(cfg.seed)
@@ -131,6 +150,7 @@ def train(cfg: RLConfig) -> Path:
         torch.set_num_threads(cfg.threads)
     out = cfg.out_dir
     out.mkdir(parents=True, exist_ok=True)
+    run_folder.atomic_write(out / RUN_FILE, yaml.safe_dump(run_identity(cfg), sort_keys=False))
     ckpt = out / "checkpoint.safetensors"
     learner_cfg = cfg.learner_config()
     first = PixelEnv(cfg.env, seed=cfg.seed, colors=cfg.colors)
