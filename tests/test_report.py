@@ -45,7 +45,9 @@ def sweep(tmp_path: Path) -> Path:
         write_run(root / "Hopper-v5/rm-l-l/k8" / f"seed{seed}", steps, [1.0, 2.0, 3.0])
     ev = root / "Hopper-v5/rm-nl-nl/k4/seed0/evaluations"
     ev.mkdir()
-    (ev / "clean.json").write_text(json.dumps({"mean_return": 310.0, "occlusion": None}))
+    (ev / "clean.json").write_text(json.dumps({"mean_return": 310.0, "occlusion": None, "global_step": 3000}))
+    # a copy of an earlier checkpoint evaluated along the run: in its curve, not in the robustness table
+    (ev / "early.json").write_text(json.dumps({"mean_return": 90.0, "occlusion": None, "global_step": 1000}))
     (ev / "occ.json").write_text(
         json.dumps({"mean_return": 150.0, "occlusion": {"period": 20, "duration": 5, "size": 30}})
     )

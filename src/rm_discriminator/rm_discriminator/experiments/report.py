@@ -341,11 +341,19 @@ def summarize(
 
 
 def robustness_rows(runs: Sequence[RunRecord]) -> list[dict[str, Any]]:
-    """Evaluation records grouped by (env, k, method, condition), averaged over seeds."""
+    """Each run's last evaluation per condition (the record of its latest checkpoint; of two at that step the one
+    with more episodes), grouped by (env, k, method, condition) and averaged over the runs."""
     acc: dict[tuple[str, int, str, str], list[float]] = defaultdict(list)
     for r in runs:
+        last: dict[str, tuple[float, int, float]] = {}
         for ev in r.evaluations:
-            acc[(r.env, r.k, r.method, condition_label(ev))].append(float(ev["mean_return"]))
+            step = float(ev["global_step"]) if _finite(ev.get("global_step")) else -math.inf
+            episodes = int(ev["episodes"]) if _finite(ev.get("episodes")) else 0
+            cond = condition_label(ev)
+            if cond not in last or (step, episodes) > last[cond][:2]:
+                last[cond] = (step, episodes, float(ev["mean_return"]))
+        for cond, (_, _, ret) in last.items():
+            acc[(r.env, r.k, r.method, cond)].append(ret)
     rows = []
     for (env, k, method, cond), vals in sorted(
         acc.items(), key=lambda kv: (kv[0][0], kv[0][1], method_key(kv[0][2]), kv[0][3])
