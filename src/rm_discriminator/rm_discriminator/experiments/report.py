@@ -345,15 +345,12 @@ def robustness_rows(runs: Sequence[RunRecord]) -> list[dict[str, Any]]:
     with more episodes), grouped by (env, k, method, condition) and averaged over the runs."""
     acc: dict[tuple[str, int, str, str], list[float]] = defaultdict(list)
     for r in runs:
-        last: dict[str, tuple[float, int, float]] = {}
+        by_condition: dict[str, list[dict[str, Any]]] = defaultdict(list)
         for ev in r.evaluations:
-            step = float(ev["global_step"]) if _finite(ev.get("global_step")) else -math.inf
-            episodes = int(ev["episodes"]) if _finite(ev.get("episodes")) else 0
-            cond = condition_label(ev)
-            if cond not in last or (step, episodes) > last[cond][:2]:
-                last[cond] = (step, episodes, float(ev["mean_return"]))
-        for cond, (_, _, ret) in last.items():
-            acc[(r.env, r.k, r.method, cond)].append(ret)
+            by_condition[condition_label(ev)].append(ev)
+        for cond, records in by_condition.items():
+            per_step = one_record_per_step(records)
+            acc[(r.env, r.k, r.method, cond)].append(float(per_step[max(per_step)]["mean_return"]))
     rows = []
     for (env, k, method, cond), vals in sorted(
         acc.items(), key=lambda kv: (kv[0][0], kv[0][1], method_key(kv[0][2]), kv[0][3])
@@ -416,16 +413,29 @@ def evaluation_curve(run: RunRecord, key: str = "mean_return") -> tuple[np.ndarr
     """``(steps, values)`` of ``key`` in a run's clean evaluation records (``rm_discriminator.experiments.evaluate
     --record``; ``mean_abs_offset`` for the offset probe's ``--target-x``), ascending in step; of two records of
     one step the one with more episodes. Empty arrays when the run has none."""
-    best: dict[float, tuple[int, float]] = {}
-    for ev in run.evaluations:
-        step, value = ev.get("global_step"), ev.get(key)
-        if condition_label(ev) != "clean" or not (_finite(step) and _finite(value)):
-            continue
-        episodes = int(ev.get("episodes", 0)) if _finite(ev.get("episodes")) else 0
-        if float(step) not in best or episodes > best[float(step)][0]:
-            best[float(step)] = (episodes, float(value))
-    steps = np.array(sorted(best), dtype=float)
-    return steps, np.array([best[s][1] for s in steps], dtype=float)
+    clean = [
+        ev
+        for ev in run.evaluations
+        if condition_label(ev) == "clean" and _finite(ev.get("global_step")) and _finite(ev.get(key))
+    ]
+    per_step = one_record_per_step(clean)
+    steps = np.array(sorted(per_step), dtype=float)
+    return steps, np.array([float(per_step[s][key]) for s in steps], dtype=float)
+
+
+def one_record_per_step(records: Iterable[dict[str, Any]]) -> dict[float, dict[str, Any]]:
+    """The evaluation records by their checkpoint's step (-inf where a record has none); of two at one step the
+    one with more episodes."""
+    out: dict[float, dict[str, Any]] = {}
+    for ev in records:
+        step = float(ev["global_step"]) if _finite(ev.get("global_step")) else -math.inf
+        if step not in out or _episodes(ev) > _episodes(out[step]):
+            out[step] = ev
+    return out
+
+
+def _episodes(record: dict[str, Any]) -> int:
+    return int(record["episodes"]) if _finite(record.get("episodes")) else 0
 
 
 def condition_label(record: dict[str, Any]) -> str:
