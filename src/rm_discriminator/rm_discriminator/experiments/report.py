@@ -386,6 +386,8 @@ class EvaluationCurve:
     """The figure's title after ``<env>, k=<k>:``."""
     digits: int
     """Decimals of its values in summary.md."""
+    y_from_zero: bool
+    """Start the figure's y axis at 0 (a distance)."""
 
 
 EVALUATION_CURVES = {
@@ -396,6 +398,7 @@ EVALUATION_CURVES = {
         "mean return of the evaluation episodes (mean action)",
         "evaluation return",
         1,
+        False,
     ),
     "mean_abs_offset": EvaluationCurve(
         "probe",
@@ -404,6 +407,7 @@ EVALUATION_CURVES = {
         "mean |x - x*| of the evaluation episodes (m)",
         "the offset probe",
         3,
+        True,
     ),
 }
 """The curves drawn from evaluation records, by record key."""

@@ -90,7 +90,7 @@ def plot_evaluation_curve(
     ax.set_xlabel("environment steps")
     ax.set_ylabel(curve.ylabel)
     ax.set_title(f"{env}, k={k}: {curve.title}")
-    if key == "mean_abs_offset":
+    if curve.y_from_zero:
         ax.set_ylim(bottom=0)
     ax.ticklabel_format(axis="x", style="sci", scilimits=(-2, 3))
     _finish(fig, ax, path)
