@@ -102,3 +102,28 @@ def test_discriminator_gradient_penalty_step_equals_plain_convolutions(relationa
     assert len(grads[0]) == len(grads[1])
     for a, b in zip(*grads):
         assert torch.allclose(a, b, rtol=1e-4, atol=1e-7)
+
+
+def test_under_bf16_autocast_it_computes_in_bf16_as_nn_conv2d_does():
+    """Under CPU bf16 autocast (``precision: bf16``), a discriminator update with the gradient penalty runs and
+    gives nn.Conv2d's autocast gradients (float32, on the float32 parameters), up to bf16 rounding."""
+    torch.manual_seed(0)
+    disc = Discriminator(4, relational=True, spectral_norm=True)
+    ref = with_builtin_double_backward(disc)
+    g = torch.Generator().manual_seed(1)
+    agent = torch.randint(0, 256, (4, 4, 84, 84), generator=g, dtype=torch.uint8)
+    expert = torch.randint(0, 256, (4, 4, 84, 84), generator=g, dtype=torch.uint8)
+    grads, dtypes = [], []
+    for net in (disc, ref):
+        with parametrize.cached(), torch.autocast("cpu", dtype=torch.bfloat16):
+            dtypes.append(net.convs[0](expert.float()).dtype)
+            logits = net(torch.cat([agent, expert]))
+            loss, _ = discriminator_loss(logits[:4], logits[4:])
+            gp, _ = gradient_penalty(net, expert, agent, generator=torch.Generator().manual_seed(2))
+        net.zero_grad(set_to_none=True)
+        (loss + 10.0 * gp).backward()
+        grads.append(torch.cat([p.grad.flatten() for p in net.parameters()]))
+    assert dtypes == [torch.bfloat16, torch.bfloat16]
+    assert grads[0].dtype == torch.float32
+    cosine = float(torch.nn.functional.cosine_similarity(grads[0], grads[1], dim=0))
+    assert cosine > 0.999, cosine

@@ -139,9 +139,18 @@ class TwiceDifferentiableConv2d(nn.Conv2d):
     def _conv_forward(
         self, input: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None
     ) -> torch.Tensor:
-        return _Conv2d.apply(
-            input, weight, bias, list(self.stride), list(self.padding), list(self.dilation), self.groups
-        )
+        conv = (list(self.stride), list(self.padding), list(self.dilation), self.groups)
+        device = input.device.type
+        if not torch.is_autocast_enabled(device):
+            return _Conv2d.apply(input, weight, bias, *conv)
+        # autocast would cast inside _Conv2d's forward only, and its backward would then meet the float32 tensors
+        # it saved: cast here as autocast casts nn.Conv2d's operands (differentiably, so the gradients reach the
+        # float32 parameters), and run the kernels on those
+        dtype = torch.get_autocast_dtype(device)
+        input, weight = input.to(dtype), weight.to(dtype)
+        bias = bias.to(dtype) if bias is not None else None
+        with torch.autocast(device, enabled=False):
+            return _Conv2d.apply(input, weight, bias, *conv)
 
 
 def with_builtin_double_backward(module: nn.Module) -> nn.Module:
