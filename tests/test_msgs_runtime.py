@@ -58,3 +58,39 @@ def test_run_node_main_loop_runs_on_the_main_thread_and_stops_cleanly(spawn, mod
     assert "shutdown" in out, out
     if mode == "callback-error":
         assert "ValueError: a callback failed" in out, out
+
+
+FREED_MEMORY_PROBE = """
+import resource, sys
+import numpy as np
+from rm_msgs_py.runtime import keep_freed_memory
+
+if sys.argv[1] == "kept":
+    assert keep_freed_memory() is True
+
+def step():  # 160 MB alive at once, then freed: a training step's activations
+    alive = [np.ones(2 * 2**20, np.float32) for _ in range(20)]
+    del alive
+
+for _ in range(3):
+    step()
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+step()
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+def test_keep_freed_memory_lets_a_repeated_step_reuse_its_pages() -> None:
+    """A fresh process each (the setting is process-wide): with it a repeated step takes no new pages; without
+    it glibc trims the freed heap and the step touches its 160 MB afresh (about 40,000 faults of 4 KB)."""
+    import subprocess
+    import sys
+
+    faults = {}
+    for mode in ("default", "kept"):
+        out = subprocess.run(
+            [sys.executable, "-c", FREED_MEMORY_PROBE, mode], capture_output=True, text=True, check=True
+        )
+        faults[mode] = int(out.stdout.strip())
+    assert faults["kept"] < 100, faults
+    assert faults["default"] > 5_000, faults  # the probe shows the difference on this C library

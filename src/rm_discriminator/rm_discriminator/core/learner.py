@@ -44,7 +44,7 @@ from rm_discriminator.core.gail import discriminator_loss, gradient_penalty, rew
 from rm_discriminator.core.ppo import PPO, GradHook, compute_gae, normalize
 from rm_discriminator.core.reward_net import build_discriminator
 from rm_msgs_py.errors import ConfigError
-from rm_msgs_py.runtime import resolve_device
+from rm_msgs_py.runtime import keep_freed_memory, resolve_device
 from rm_policy.framestack import FrameStack
 from rm_policy.nets import autocast_context, configure_speed, resolve_precision
 from rm_policy.variants import build_actor, build_critic
@@ -194,6 +194,7 @@ class Learner:
                 "stop on one learner would leave the others waiting in the gradient all_reduce; use target_kl None"
             )
         self.device = resolve_device(config.device)
+        keep_freed_memory()  # each step reuses its predecessor's tensors' pages (no page fault per new tensor)
         cin = config.in_channels
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(config.seed)
