@@ -8,6 +8,9 @@
   (the reward network's gradient penalty) uses the explicit softmax.
 - :func:`channel_max_pool`: the channel half of the paper's MaxPool3D on a channels_last tensor, float32 or
   bfloat16, with max-pooling's gradient (to the first maximum of each window).
+- :func:`space_channel_max_pool`: the whole MaxPool3D (spatial window, then channel window) in one pass over a
+  channels_last tensor, and its gradient written in one pass: about 3x faster forward + backward than a spatial
+  ``max_pool2d`` followed by the channel pool, whose backward fills and scatters the large input gradient twice.
 
 The kernel is compiled with the system C compiler (``$CC`` or ``cc``, ``-O3 -march=native``) into
 ``$RM_CACHE_DIR/kernels/`` the first time a process needs it (under a second), keyed by the source, the flags,
@@ -20,6 +23,7 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import math
 import os
 import platform
 import shutil
@@ -114,6 +118,9 @@ def _load() -> ctypes.CDLL | None:
     lib.rm_channel_pool_forward.restype = None
     lib.rm_channel_pool_backward.argtypes = [f] * 3 + [i64] * 3 + [ctypes.c_int] * 2
     lib.rm_channel_pool_backward.restype = ctypes.c_int
+    lib.rm_space_channel_pool_forward.argtypes = [f] * 3 + [i64] * 16 + [ctypes.c_int] * 2
+    lib.rm_space_channel_pool_backward.argtypes = [f] * 3 + [i64] * 3 + [ctypes.c_int] * 2
+    lib.rm_space_channel_pool_forward.restype = lib.rm_space_channel_pool_backward.restype = ctypes.c_int
     return lib
 
 
@@ -257,3 +264,94 @@ def channel_max_pool(x: torch.Tensor, kernel: int, stride: int, pad: int) -> tor
     ):
         return None
     return _ChannelMaxPool.apply(x, int(kernel), int(stride), int(pad))
+
+
+POOL_MAX_CHANNELS = 256
+"""Channels the (channel, space) pool's row buffers hold."""
+
+
+class _SpaceChannelMaxPool(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, kernel: tuple, stride: tuple, padding: tuple) -> torch.Tensor:
+        b, c, h, w = x.shape
+        (kc, kh, kw), (sc, sh, sw), (pc, ph, pw) = kernel, stride, padding
+        c_out = (c + 2 * pc - kc) // sc + 1
+        h_out, w_out = (h + 2 * ph - kh) // sh + 1, (w + 2 * pw - kw) // sw + 1
+        y = torch.empty((b, c_out, h_out, w_out), dtype=x.dtype, memory_format=torch.channels_last)
+        arg = torch.empty(
+            (b, h_out, w_out, c_out), dtype=torch.int32
+        )  # winner's (h W + w) C + c in its sample
+        rows = b * h_out * w_out
+        library().rm_space_channel_pool_forward(
+            x.data_ptr(),
+            y.data_ptr(),
+            arg.data_ptr(),
+            b,
+            h,
+            w,
+            c,
+            h_out,
+            w_out,
+            c_out,
+            kh,
+            kw,
+            sh,
+            sw,
+            ph,
+            pw,
+            kc,
+            sc,
+            pc,
+            int(x.dtype == torch.bfloat16),
+            _threads(rows, x.numel()),
+        )
+        ctx.save_for_backward(arg)
+        ctx.in_shape = (b, c, h, w)
+        return y  # (B, C', H', W') channels_last
+
+    @staticmethod
+    def backward(ctx, dy: torch.Tensor):
+        if torch.is_grad_enabled():
+            raise RuntimeError(
+                "space_channel_max_pool is differentiable once, and this backward was asked to build a graph "
+                "(create_graph=True)"
+            )
+        (arg,) = ctx.saved_tensors
+        b, c, h, w = ctx.in_shape
+        dy = dy.contiguous(memory_format=torch.channels_last)  # (B, C', H', W'), in arg's order
+        dx = torch.empty((b, c, h, w), dtype=dy.dtype, memory_format=torch.channels_last)  # (B, C, H, W)
+        if library().rm_space_channel_pool_backward(
+            dy.data_ptr(),
+            dx.data_ptr(),
+            arg.data_ptr(),
+            b,
+            c * h * w,
+            math.prod(arg.shape[1:]),
+            int(dy.dtype == torch.bfloat16),
+            _threads(b, dx.numel()),
+        ):
+            raise MemoryError("space_channel_max_pool: the C kernel could not allocate its scratch rows")
+        return dx, None, None, None
+
+
+def space_channel_max_pool(
+    x: torch.Tensor, kernel: tuple[int, int, int], stride: tuple[int, int, int], padding: tuple[int, int, int]
+) -> torch.Tensor | None:
+    """MaxPool3D over (channels, height, width) of a channels_last ``x (B, C, H, W)`` (``kernel``, ``stride``,
+    ``padding`` as ``(channels, height, width)``): ``(B, C', H', W')`` channels_last, by the C kernel, with the
+    same values and winners as ``max_pool3d``; None where it does not apply (another device, dtype or layout, more
+    than :data:`POOL_MAX_CHANNELS` channels, a sample of 2**31 elements, tracing) or is not available."""
+    if (
+        x.device.type != "cpu"
+        or x.dtype not in (torch.float32, torch.bfloat16)
+        or x.dim() != 4
+        or not x.is_contiguous(memory_format=torch.channels_last)
+        or x.shape[1] > POOL_MAX_CHANNELS
+        or math.prod(x.shape[1:]) >= 2**31
+        or _tracing()
+        or library() is None
+    ):
+        return None
+    return _SpaceChannelMaxPool.apply(
+        x, tuple(map(int, kernel)), tuple(map(int, stride)), tuple(map(int, padding))
+    )

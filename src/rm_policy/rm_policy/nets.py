@@ -289,6 +289,10 @@ class ChannelSpacePool(nn.Module):
         sc, sh, sw = self.stride
         pc, ph, pw = self.padding
         if (kh, kw, sh, sw, ph, pw) != (1, 1, 1, 1, 0, 0):
+            if (
+                y := cpu_kernels.space_channel_max_pool(x, self.kernel, self.stride, self.padding)
+            ) is not None:
+                return y  # (B, C', H', W') channels_last: both windows in one pass (the C kernel)
             x = F.max_pool2d(x, (kh, kw), (sh, sw), (ph, pw))  # (B, C, H', W') spatial pool per channel
         b, c, h, w = x.shape
         if (y := cpu_kernels.channel_max_pool(x, kc, sc, pc)) is not None:  # the C kernel
