@@ -9,8 +9,9 @@ t_max = 1 round of (d_max = 4 discriminator updates on 128 agent + 128 expert st
 the surrogate reward over the rollout, GAE, g_max = 32 PPO minibatch updates of 128 = 4 epochs). env-steps/s =
 c_max / the iteration's wall-clock time. The data are random uint8 stacks (the cost does not depend on the pixels).
 Each row also gives the iteration's phases (``time/*`` of Learner.update: values, discriminator updates with the
-gradient penalty, rewards, GAE, PPO minibatches) and what the learner node adds after it: serialising the
-policy's weights for publishing, and writing a checkpoint.
+gradient penalty, rewards, GAE, the policy's PPO minibatches, then the value network's, ``ppo_critic``, as the
+learner node runs them: the weights are published between the two) and what the learner node adds after it:
+serialising the policy's weights for publishing, and writing a checkpoint.
 
 The FLOPs of an iteration are counted by ``torch.utils.flop_counter.FlopCounterMode`` (2 x multiply-adds, convs
 and matmuls incl. backward and the gradient penalty's double backward; elementwise ops not counted) on one of
@@ -225,7 +226,10 @@ def measure(args: argparse.Namespace, modes: list[str]) -> dict:
         for _ in range(args.repeats):
             for mode in modes:
                 t0 = time.perf_counter()
-                metrics = learners[mode].update(rollout, sampler)
+                # as the learner node does it: the policy's steps (until its weights can be published), then
+                # the value network's (time/ppo_critic_s), the same work as one update without deferring
+                metrics = learners[mode].update(rollout, sampler, defer_critic=True)
+                metrics.update(learners[mode].finish_update())
                 times[mode].append(time.perf_counter() - t0)
                 if times[mode][-1] == min(times[mode]):
                     phases[mode] = {k: v for k, v in metrics.items() if k.startswith("time/")}

@@ -21,7 +21,11 @@ Target: ros / inproc >= 0.9. Prints a table, and JSON with ``--json``.
 ``--default-run`` measures instead the default ``python run_system.py`` (Hopper-v5, rm-nl-nl, k=4, 20,480 steps
 unless ``--steps``): its wall-clock, the average CPU use of all its processes (user + system time of the run's
 process tree over its wall-clock, 100% = one core), ``charts/learner_steps_per_s`` inside the system against
-``bench/learner.py`` on the same configuration (the learner alone), and ``charts/stale_transitions``.
+``bench/learner.py`` on the same configuration (the learner alone), and ``charts/stale_transitions``. As the value
+network's steps run beside the next rollout (on one core, where the code defers them), the learner's whole work
+per iteration takes longer in the system than alone on two free cores by design; the table therefore also gives
+the update itself, the phases until the new policy's weights are published (what the next rollout waits for), in
+the system against the same phases alone, and the seconds per iteration.
 ``--baseline-rev REV`` runs the same for the code of git revision REV (a temporary git worktree) right before,
 so both sides are measured on this machine in one run.
 
@@ -102,17 +106,32 @@ def default_run(tree: Path, steps: int, out: Path) -> dict:
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     inside = [r["charts/learner_steps_per_s"] for r in rows[1:]]  # the first update pays warm-up costs
+    walls = [r["charts/wall_time_s"] for r in rows]
     return {
         "wall_s": wall,
         "cpu_percent": 100.0 * cpu / wall,
         "learner_steps_per_s_in_system": statistics.median(inside),
+        "seconds_per_iteration": statistics.median(b - a for a, b in zip(walls[1:], walls[2:])),
+        "update_s_in_system": statistics.median(update_seconds(r) for r in rows[1:]),
+        "critic_s_in_system": statistics.median(r.get("time/ppo_critic_s", 0.0) for r in rows[1:]),
         "stale_transitions": max(r.get("charts/stale_transitions", 0) for r in rows),
         "iterations": len(rows),
     }
 
 
-def learner_alone(tree: Path) -> float:
-    """env-steps/s of bench/learner.py of checkout ``tree`` on the default configuration and its default mode."""
+UPDATE_PHASES = ("time/values_s", "time/disc_s", "time/rewards_s", "time/gae_s", "time/ppo_s")
+"""The phases of an iteration from the rollout's end until the new policy's weights are published: what the next
+rollout waits for. The value network's deferred steps (``time/ppo_critic_s``) run beside that rollout."""
+
+
+def update_seconds(phases: dict) -> float:
+    """Seconds of an iteration's :data:`UPDATE_PHASES` in a metrics row or a bench/learner.py row's phases."""
+    return sum(phases.get(k, 0.0) for k in UPDATE_PHASES)
+
+
+def learner_alone(tree: Path) -> dict:
+    """bench/learner.py of checkout ``tree`` on the default configuration and its default mode: its row (env-steps/s
+    and the phases of its best iteration)."""
     probe = (  # LearnerConfig moved into rm_discriminator.core with the package layout
         "try:\n    from rm_discriminator.core.config import LearnerConfig as C\n"
         "except ImportError:\n    from rm_discriminator.learner import LearnerConfig as C\n"
@@ -137,7 +156,7 @@ def learner_alone(tree: Path) -> float:
          "--repeats", "2", "--no-bf16-check", "--json"],
         env=tree_env(tree), capture_output=True, text=True, check=True,
     )  # fmt: skip
-    return json.loads(res.stdout.strip().splitlines()[-1])["rows"][0]["env_steps_per_s"]
+    return json.loads(res.stdout.strip().splitlines()[-1])["rows"][0]
 
 
 def main_default_run(args) -> int:
@@ -153,10 +172,13 @@ def main_default_run(args) -> int:
         try:
             for label, tree in trees:
                 row = {"code": label, **default_run(tree, args.steps, tmp / f"run_{len(sides)}")}
-                row["learner_alone_steps_per_s"] = learner_alone(tree)
+                alone = learner_alone(tree)
+                row["learner_alone_steps_per_s"] = alone["env_steps_per_s"]
                 row["in_system_over_alone"] = (
                     row["learner_steps_per_s_in_system"] / row["learner_alone_steps_per_s"]
                 )
+                row["update_s_alone"] = update_seconds(alone["phases"])
+                row["update_alone_over_in_system"] = row["update_s_alone"] / row["update_s_in_system"]
                 sides.append(row)
                 print(f"{label}: {row}", file=sys.stderr, flush=True)
         finally:
@@ -169,13 +191,20 @@ def main_default_run(args) -> int:
         return 0
     print(f"default run (python run_system.py --steps {args.steps}), {os.cpu_count()} CPUs:")
     print(
-        f"{'code':10} {'wall':>8} {'CPU':>6} {'learner in system':>18} {'alone':>7} {'ratio':>6} {'stale':>6}"
+        f"{'code':10} {'wall':>8} {'CPU':>6} {'learner in system':>18} {'alone':>7} {'ratio':>6} {'stale':>6} "
+        f"{'s/iter':>7} {'update in system':>17} {'alone':>6} {'ratio':>6} {'critic':>7}"
     )
     for r in sides:
         print(
             f"{r['code']:10} {r['wall_s']:7.0f}s {r['cpu_percent']:5.0f}% {r['learner_steps_per_s_in_system']:14.1f}/s "
-            f"{r['learner_alone_steps_per_s']:6.1f} {r['in_system_over_alone']:6.2f} {r['stale_transitions']:6d}"
+            f"{r['learner_alone_steps_per_s']:6.1f} {r['in_system_over_alone']:6.2f} {r['stale_transitions']:6d} "
+            f"{r['seconds_per_iteration']:6.2f}s {r['update_s_in_system']:16.2f}s {r['update_s_alone']:5.2f}s "
+            f"{r['update_alone_over_in_system']:6.2f} {r['critic_s_in_system']:6.2f}s"
         )
+    print(
+        "update = the phases until the new weights are published (values, disc, rewards, gae, ppo); critic = the "
+        "value network's steps, beside the next rollout where the code defers them"
+    )
     if len(sides) == 2:
         print(f"wall-clock {sides[0]['wall_s'] / sides[1]['wall_s']:.2f}x shorter than {sides[0]['code']}")
     return 0
