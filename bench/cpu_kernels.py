@@ -7,8 +7,10 @@ Attention: the C kernel, PyTorch's flash kernel and the explicit map;
 21 positions, d = 4 channels). Each form's largest error against a float64 explicit softmax (values and the
 three input gradients, relative to the largest reference entry) is printed beside it. Channel max-pool: the C
 kernel and PyTorch's ``max_pool1d`` over the channels of the agents' two pools (16 -> 8 and 8 -> 4 channels at
-21 x 21, channels_last), float32 and bfloat16. Forward alone and forward + backward, best of ``--repeats`` with
-the forms alternating, so the printed ratios hold on a loaded machine.
+21 x 21, channels_last), float32 and bfloat16. The whole first pool of the agents (MaxPool3D 3x3x3, stride 2,
+padding 1: 16 x 42 x 42 -> 8 x 21 x 21): the one-pass C kernel, a spatial ``max_pool2d`` then the channel C kernel
+(the form before it), and ``max_pool3d``. Forward alone and forward + backward, best of ``--repeats`` with the
+forms alternating, so the printed ratios hold on a loaded machine.
 """
 
 from __future__ import annotations
@@ -88,6 +90,7 @@ def main(argv: list[str] | None = None) -> None:
             f"{errors[name]:11.1e}"
         )
     pools(args)
+    space_channel_pools(args)
 
 
 def torch_channel_pool(x: torch.Tensor) -> torch.Tensor:
@@ -126,6 +129,43 @@ def pools(args: argparse.Namespace) -> None:
                     f"{c:>2d} -> {c // 2:<4d} {str(dtype)[6:]:9s} {name:12s} {1e3 * fwd:8.2f} {1e3 * both:8.2f} "
                     f"{ratio:11.2f} {str(equal):>6s}"
                 )
+
+
+def space_channel_pools(args: argparse.Namespace) -> None:
+    """The agents' first MaxPool3D in its three forms (values checked equal to max_pool3d's)."""
+    kernel, stride, pad = (3, 3, 3), (2, 2, 2), (1, 1, 1)
+    print(
+        f"\nMaxPool3D 3x3x3 stride 2 pad 1, B={args.batch} 16x42x42 -> 8x21x21, channels_last "
+        f"(best of {args.repeats}, ms)"
+    )
+    print(f"{'dtype':9s} {'form':22s} {'forward':>8s} {'fwd+bwd':>8s} {'x 2-pass f+b':>12s} {'equal':>6s}")
+    forms = {
+        "c-kernel (one pass)": lambda x: cpu_kernels.space_channel_max_pool(x, kernel, stride, pad),
+        "max_pool2d + channel": lambda x: cpu_kernels.channel_max_pool(F.max_pool2d(x, 3, 2, 1), 3, 2, 1),
+        "max_pool3d": lambda x: F.max_pool3d(x.unsqueeze(1), kernel, stride, pad).squeeze(1),
+    }
+    for dtype in (torch.float32, torch.bfloat16):
+        g = torch.Generator().manual_seed(42)
+        x = torch.randn(args.batch, 16, 42, 42, generator=g).to(dtype)
+        x = x.contiguous(memory_format=torch.channels_last).requires_grad_()
+        ref = forms["max_pool3d"](x)
+        equal = {name: torch.equal(f(x), ref) for name, f in forms.items()}
+        best = {name: [float("inf"), float("inf")] for name in forms}
+        for _ in range(args.repeats):
+            for name, f in forms.items():
+                t0 = time.perf_counter()
+                y = f(x)
+                t1 = time.perf_counter()
+                torch.autograd.grad(y, x, torch.ones_like(y))
+                t2 = time.perf_counter()
+                best[name][0] = min(best[name][0], t1 - t0)
+                best[name][1] = min(best[name][1], t2 - t0)
+        for name, (fwd, both) in best.items():
+            ratio = best["max_pool2d + channel"][1] / both
+            print(
+                f"{str(dtype)[6:]:9s} {name:22s} {1e3 * fwd:8.2f} {1e3 * both:8.2f} {ratio:12.2f} "
+                f"{str(equal[name]):>6s}"
+            )
 
 
 if __name__ == "__main__":

@@ -177,8 +177,11 @@ def main_default_run(args) -> int:
                 row["in_system_over_alone"] = (
                     row["learner_steps_per_s_in_system"] / row["learner_alone_steps_per_s"]
                 )
-                row["update_s_alone"] = update_seconds(alone["phases"])
-                row["update_alone_over_in_system"] = row["update_s_alone"] / row["update_s_in_system"]
+                # an older checkout's bench may report no phases: no update comparison for it
+                row["update_s_alone"] = update_seconds(alone["phases"]) if "phases" in alone else None
+                row["update_alone_over_in_system"] = (
+                    row["update_s_alone"] / row["update_s_in_system"] if row["update_s_alone"] else None
+                )
                 sides.append(row)
                 print(f"{label}: {row}", file=sys.stderr, flush=True)
         finally:
@@ -198,8 +201,13 @@ def main_default_run(args) -> int:
         print(
             f"{r['code']:10} {r['wall_s']:7.0f}s {r['cpu_percent']:5.0f}% {r['learner_steps_per_s_in_system']:14.1f}/s "
             f"{r['learner_alone_steps_per_s']:6.1f} {r['in_system_over_alone']:6.2f} {r['stale_transitions']:6d} "
-            f"{r['seconds_per_iteration']:6.2f}s {r['update_s_in_system']:16.2f}s {r['update_s_alone']:5.2f}s "
-            f"{r['update_alone_over_in_system']:6.2f} {r['critic_s_in_system']:6.2f}s"
+            f"{r['seconds_per_iteration']:6.2f}s {r['update_s_in_system']:16.2f}s "
+            + (
+                f"{r['update_s_alone']:5.2f}s {r['update_alone_over_in_system']:6.2f}"
+                if r["update_s_alone"]
+                else f"{'-':>6} {'-':>6}"
+            )
+            + f" {r['critic_s_in_system']:6.2f}s"
         )
     print(
         "update = the phases until the new weights are published (values, disc, rewards, gae, ppo); critic = the "
