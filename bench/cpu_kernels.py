@@ -144,7 +144,7 @@ def space_channel_pools(args: argparse.Namespace) -> None:
         "max_pool2d + channel": lambda x: cpu_kernels.channel_max_pool(F.max_pool2d(x, 3, 2, 1), 3, 2, 1),
         "max_pool3d": lambda x: F.max_pool3d(x.unsqueeze(1), kernel, stride, pad).squeeze(1),
     }
-    for dtype in (torch.float32, torch.bfloat16):
+    for dtype in (torch.float32,):  # the C kernel is float32 only (in bf16 the two-step form is faster)
         g = torch.Generator().manual_seed(42)
         x = torch.randn(args.batch, 16, 42, 42, generator=g).to(dtype)
         x = x.contiguous(memory_format=torch.channels_last).requires_grad_()

@@ -172,28 +172,22 @@ POOLS_3D = [  # (kernel, stride, padding) as (channels, height, width), input (B
 ]
 
 
-@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 @pytest.mark.parametrize(("kernel", "stride", "padding", "shape"), POOLS_3D)
-def test_space_channel_pool_equals_max_pool3d_values_and_gradients(
-    dtype, kernel, stride, padding, shape
-) -> None:
+def test_space_channel_pool_equals_max_pool3d_values_and_gradients(kernel, stride, padding, shape) -> None:
     g = torch.Generator().manual_seed(sum(shape))
     # integer values make ties common: the first maximum in (c, h, w) order must win, as in max_pool3d
-    base = torch.randint(-3, 4, shape, generator=g).to(dtype).contiguous(memory_format=torch.channels_last)
+    base = torch.randint(-3, 4, shape, generator=g).float().contiguous(memory_format=torch.channels_last)
     x1, x2 = base.clone().requires_grad_(), base.clone().contiguous().requires_grad_()
     y = space_channel_max_pool(x1, kernel, stride, padding)
     ref = F.max_pool3d(x2.unsqueeze(1), kernel, stride, padding).squeeze(1)
-    assert y is not None and y.dtype == dtype and y.is_contiguous(memory_format=torch.channels_last)
+    assert y is not None and y.is_contiguous(memory_format=torch.channels_last)
     assert torch.equal(y, ref)
-    dy = torch.randn(ref.shape, generator=g).to(dtype)
+    dy = torch.randn(ref.shape, generator=g)
     (dx,) = torch.autograd.grad(y, x1, dy)
     (dx_ref,) = torch.autograd.grad(ref, x2, dy)
-    assert dx.dtype == dtype and dx.is_contiguous(memory_format=torch.channels_last)
+    assert dx.is_contiguous(memory_format=torch.channels_last)
     assert torch.equal(dx != 0, dx_ref != 0)  # the same winners receive the gradient
-    tol = (
-        1e-6 if dtype == torch.float32 else 1e-2
-    )  # overlapping windows add in another order (bf16: rounded once)
-    torch.testing.assert_close(dx.float(), dx_ref.float(), rtol=tol, atol=tol)
+    torch.testing.assert_close(dx, dx_ref, rtol=1e-6, atol=1e-6)  # overlapping windows add in another order
 
 
 def test_space_channel_pool_propagates_nan_and_inf_as_max_pool3d() -> None:
@@ -215,9 +209,9 @@ def test_space_channel_pool_leaves_other_layouts_dtypes_and_widths_to_the_caller
     args = ((3, 3, 3), (2, 2, 2), (1, 1, 1))
     assert space_channel_max_pool(torch.randn(1, 8, 5, 5), *args) is None  # NCHW
     cl = torch.channels_last
-    assert (
-        space_channel_max_pool(torch.randn(1, 8, 5, 5).double().contiguous(memory_format=cl), *args) is None
-    )
+    for dtype in (torch.float64, torch.bfloat16):  # bf16: the two-step form (faster there) stays in use
+        x = torch.randn(1, 8, 5, 5).to(dtype).contiguous(memory_format=cl)
+        assert space_channel_max_pool(x, *args) is None
     assert space_channel_max_pool(torch.randn(1, 257, 3, 3).contiguous(memory_format=cl), *args) is None
 
 

@@ -361,15 +361,15 @@ int rm_channel_pool_backward(const void *dy, void *dx, const uint8_t *arg, int64
 
 #define POOL_MAX_C 256
 
-/* The whole MaxPool3D over (channels, height, width) of a channels_last x (B, H, W, C), in one pass: y (B, Ho, Wo,
- * Co) and arg, per output, the index (h * W + w) * C + c of its winner within the sample. Each window of kh x kw
- * positions (stride sh, sw; padding ph, pw: outside positions are skipped) gives every channel its spatial maximum,
- * then each window of kc channels (stride sc, padding pc) the maximum of those: the same winners as max_pool3d
- * (the first maximum in (c, h, w) order, a NaN over any number). bf16: x and y hold bfloat16 bits, else float32.
- * Returns 0, or 1 when C is larger than the kernel's row buffer. */
-int rm_space_channel_pool_forward(const void *x, void *y, int32_t *arg, int64_t B, int64_t H, int64_t W, int64_t C,
-                                  int64_t Ho, int64_t Wo, int64_t Co, int64_t kh, int64_t kw, int64_t sh,
-                                  int64_t sw, int64_t ph, int64_t pw, int64_t kc, int64_t sc, int64_t pc, int bf16,
+/* The whole MaxPool3D over (channels, height, width) of a float32 channels_last x (B, H, W, C), in one pass: y (B,
+ * Ho, Wo, Co) and arg, per output, the index (h * W + w) * C + c of its winner within the sample. Each window of
+ * kh x kw positions (stride sh, sw; padding ph, pw: outside positions are skipped) gives every channel its spatial
+ * maximum, then each window of kc channels (stride sc, padding pc) the maximum of those: the same winners as
+ * max_pool3d (the first maximum in (c, h, w) order, a NaN over any number). Returns 0, or 1 when C is larger than
+ * the kernel's row buffer. */
+int rm_space_channel_pool_forward(const float *x, float *y, int32_t *arg, int64_t B, int64_t H, int64_t W,
+                                  int64_t C, int64_t Ho, int64_t Wo, int64_t Co, int64_t kh, int64_t kw, int64_t sh,
+                                  int64_t sw, int64_t ph, int64_t pw, int64_t kc, int64_t sc, int64_t pc,
                                   int threads) {
   if (C > POOL_MAX_C) return 1;
 #pragma omp parallel for num_threads(threads) schedule(static)
@@ -385,24 +385,15 @@ int rm_space_channel_pool_forward(const void *x, void *y, int32_t *arg, int64_t 
     for (int64_t ih = h0; ih < h1; ++ih) {
       for (int64_t iw = w0; iw < w1; ++iw) {
         const int32_t at = (int32_t)((ih * W + iw) * C);
-        const int64_t base = b * H * W * C + at;
-        if (bf16) {
-          const uint16_t *xp = (const uint16_t *)x + base;
-          for (int64_t c = 0; c < C; ++c) {
-            const float v = bf16_to_float(xp[c]);
-            if (first || v > m[c] || v != v) m[c] = v, a[c] = at + (int32_t)c;
-          }
+        const float *xp = x + b * H * W * C + at;
+        if (first) {
+          for (int64_t c = 0; c < C; ++c) m[c] = xp[c], a[c] = at + (int32_t)c;
         } else {
-          const float *xp = (const float *)x + base;
-          if (first) {
-            for (int64_t c = 0; c < C; ++c) m[c] = xp[c], a[c] = at + (int32_t)c;
-          } else {
-            for (int64_t c = 0; c < C; ++c) {
-              const float v = xp[c];
-              const int take = v > m[c] || v != v;
-              m[c] = take ? v : m[c];
-              a[c] = take ? at + (int32_t)c : a[c];
-            }
+          for (int64_t c = 0; c < C; ++c) {
+            const float v = xp[c];
+            const int take = v > m[c] || v != v;
+            m[c] = take ? v : m[c];
+            a[c] = take ? at + (int32_t)c : a[c];
           }
         }
         first = 0;
@@ -415,44 +406,23 @@ int rm_space_channel_pool_forward(const void *x, void *y, int32_t *arg, int64_t 
       int64_t best = c0;
       for (int64_t c = c0 + 1; c < c1; ++c)
         if (m[c] > m[best] || m[c] != m[c]) best = c;
-      const int32_t win = a[best];
-      arg[r * Co + o] = win;
-      if (bf16)
-        ((uint16_t *)y)[r * Co + o] = ((const uint16_t *)x)[b * H * W * C + win];
-      else
-        ((float *)y)[r * Co + o] = m[best];
+      arg[r * Co + o] = a[best];
+      y[r * Co + o] = m[best];
     }
   }
   return 0;
 }
 
 /* dx (B, in_size) = the sum of dy (B, out_size) at each output's winner arg, zeros elsewhere (written whole), one
- * sample per thread at a time; a bf16 dx is summed in float32 and rounded once. Returns 0, or 1 when a float32
- * scratch row could not be allocated. */
-int rm_space_channel_pool_backward(const void *dy, void *dx, const int32_t *arg, int64_t B, int64_t in_size,
-                                   int64_t out_size, int bf16, int threads) {
-  int failed = 0;
-#pragma omp parallel num_threads(threads) reduction(| : failed)
-  {
-    float *scratch = bf16 ? (float *)malloc(sizeof(float) * (size_t)in_size) : NULL;
-    if (bf16 && scratch == NULL) failed = 1;
-#pragma omp for schedule(static)
-    for (int64_t b = 0; b < B; ++b) {
-      if (bf16 && scratch == NULL) continue;
-      float *acc = bf16 ? scratch : (float *)dx + b * in_size;
-      memset(acc, 0, sizeof(float) * (size_t)in_size);
-      const int32_t *ab = arg + b * out_size;
-      if (bf16) {
-        const uint16_t *dyb = (const uint16_t *)dy + b * out_size;
-        for (int64_t j = 0; j < out_size; ++j) acc[ab[j]] += bf16_to_float(dyb[j]);
-        uint16_t *dxb = (uint16_t *)dx + b * in_size;
-        for (int64_t i = 0; i < in_size; ++i) dxb[i] = float_to_bf16(acc[i]);
-      } else {
-        const float *dyb = (const float *)dy + b * out_size;
-        for (int64_t j = 0; j < out_size; ++j) acc[ab[j]] += dyb[j];
-      }
-    }
-    free(scratch);
+ * sample per thread at a time (float32). */
+void rm_space_channel_pool_backward(const float *dy, float *dx, const int32_t *arg, int64_t B, int64_t in_size,
+                                    int64_t out_size, int threads) {
+#pragma omp parallel for num_threads(threads) schedule(static)
+  for (int64_t b = 0; b < B; ++b) {
+    float *acc = dx + b * in_size;
+    memset(acc, 0, sizeof(float) * (size_t)in_size);
+    const int32_t *ab = arg + b * out_size;
+    const float *dyb = dy + b * out_size;
+    for (int64_t j = 0; j < out_size; ++j) acc[ab[j]] += dyb[j];
   }
-  return failed;
 }
