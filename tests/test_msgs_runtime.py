@@ -1,8 +1,10 @@
-"""rm_msgs_py.runtime.run_node with a main loop: a real rclpy node in its own process."""
+"""rm_msgs_py.runtime: run_node with a main loop (a real rclpy node in its own process); keep_freed_memory."""
 
 from __future__ import annotations
 
 import signal
+import subprocess
+import sys
 import time
 
 import pytest
@@ -83,9 +85,6 @@ print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 def test_keep_freed_memory_lets_a_repeated_step_reuse_its_pages() -> None:
     """A fresh process each (the setting is process-wide): with it a repeated step takes no new pages; without
     it glibc trims the freed heap and the step touches its 160 MB afresh (about 40,000 faults of 4 KB)."""
-    import subprocess
-    import sys
-
     faults = {}
     for mode in ("default", "kept"):
         out = subprocess.run(

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import os
 import random
 import signal
@@ -82,9 +84,6 @@ def keep_freed_memory() -> bool:
     :data:`REUSED_ALLOCATION_BYTES` and no trimming, a step reuses the heap its predecessor freed; the process
     keeps its peak heap. A no-op (False) where the C library is not glibc.
     """
-    import ctypes
-    import ctypes.util
-
     name = ctypes.util.find_library("c")
     try:
         libc = ctypes.CDLL(name) if name else None
