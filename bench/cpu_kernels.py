@@ -99,6 +99,21 @@ def torch_channel_pool(x: torch.Tensor) -> torch.Tensor:
     return y.view(b, h, w, -1).permute(0, 3, 1, 2)
 
 
+def best_pool_times(forms: dict, x: torch.Tensor, repeats: int) -> dict[str, list[float]]:
+    """Per form, the best forward and forward + backward seconds over ``repeats`` (the forms alternating)."""
+    best = {name: [float("inf"), float("inf")] for name in forms}
+    for _ in range(repeats):
+        for name, f in forms.items():
+            t0 = time.perf_counter()
+            y = f(x)
+            t1 = time.perf_counter()
+            torch.autograd.grad(y, x, torch.ones_like(y))
+            t2 = time.perf_counter()
+            best[name][0] = min(best[name][0], t1 - t0)
+            best[name][1] = min(best[name][1], t2 - t0)
+    return best
+
+
 def pools(args: argparse.Namespace) -> None:
     print(
         f"\nchannel max-pool, kernel 3 stride 2 pad 1, B={args.batch} at 21x21, channels_last (best of {args.repeats}, ms)"
@@ -113,16 +128,7 @@ def pools(args: argparse.Namespace) -> None:
             x = torch.randn(args.batch, c, 21, 21, generator=g).to(dtype)
             x = x.contiguous(memory_format=torch.channels_last).requires_grad_()
             equal = torch.equal(forms["c-kernel"](x), torch_channel_pool(x))
-            best = {name: [float("inf"), float("inf")] for name in forms}
-            for _ in range(args.repeats):
-                for name, f in forms.items():
-                    t0 = time.perf_counter()
-                    y = f(x)
-                    t1 = time.perf_counter()
-                    torch.autograd.grad(y, x, torch.ones_like(y))
-                    t2 = time.perf_counter()
-                    best[name][0] = min(best[name][0], t1 - t0)
-                    best[name][1] = min(best[name][1], t2 - t0)
+            best = best_pool_times(forms, x, args.repeats)
             for name, (fwd, both) in best.items():
                 ratio = best["max_pool1d"][1] / both
                 print(
@@ -150,16 +156,7 @@ def space_channel_pools(args: argparse.Namespace) -> None:
         x = x.contiguous(memory_format=torch.channels_last).requires_grad_()
         ref = forms["max_pool3d"](x)
         equal = {name: torch.equal(f(x), ref) for name, f in forms.items()}
-        best = {name: [float("inf"), float("inf")] for name in forms}
-        for _ in range(args.repeats):
-            for name, f in forms.items():
-                t0 = time.perf_counter()
-                y = f(x)
-                t1 = time.perf_counter()
-                torch.autograd.grad(y, x, torch.ones_like(y))
-                t2 = time.perf_counter()
-                best[name][0] = min(best[name][0], t1 - t0)
-                best[name][1] = min(best[name][1], t2 - t0)
+        best = best_pool_times(forms, x, args.repeats)
         for name, (fwd, both) in best.items():
             ratio = best["max_pool2d + channel"][1] / both
             print(

@@ -197,6 +197,14 @@ def small_head_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> t
     return _SmallHeadAttention.apply(q, k, v)
 
 
+def _refuse_a_graph(name: str) -> None:
+    """Raise in a pool's backward asked to build a graph: its gradient is not differentiable again."""
+    if torch.is_grad_enabled():
+        raise RuntimeError(
+            f"{name} is differentiable once, and this backward was asked to build a graph (create_graph=True)"
+        )
+
+
 class _ChannelMaxPool(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x: torch.Tensor, kernel: int, stride: int, pad: int) -> torch.Tensor:
@@ -225,11 +233,7 @@ class _ChannelMaxPool(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, dy: torch.Tensor):
-        if torch.is_grad_enabled():
-            raise RuntimeError(
-                "channel_max_pool is differentiable once, and this backward was asked to build a graph "
-                "(create_graph=True)"
-            )
+        _refuse_a_graph("channel_max_pool")
         (arg,) = ctx.saved_tensors
         b, c, h, w = ctx.in_shape
         dy = dy.contiguous(memory_format=torch.channels_last)  # (B, C', H, W)
@@ -312,15 +316,10 @@ class _SpaceChannelMaxPool(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, dy: torch.Tensor):
-        if torch.is_grad_enabled():
-            raise RuntimeError(
-                "space_channel_max_pool is differentiable once, and this backward was asked to build a graph "
-                "(create_graph=True)"
-            )
+        _refuse_a_graph("space_channel_max_pool")
         (arg,) = ctx.saved_tensors
         b, c, h, w = ctx.in_shape
         dy = dy.contiguous(memory_format=torch.channels_last)  # (B, C', H', W'), in arg's order
-        dy = dy.float()
         dx = torch.empty((b, c, h, w), dtype=dy.dtype, memory_format=torch.channels_last)  # (B, C, H, W)
         library().rm_space_channel_pool_backward(
             dy.data_ptr(),
