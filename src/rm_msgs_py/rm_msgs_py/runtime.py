@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import os
 import random
 import signal
@@ -84,13 +83,9 @@ def keep_freed_memory() -> bool:
     :data:`REUSED_ALLOCATION_BYTES` and no trimming, a step reuses the heap its predecessor freed; the process
     keeps its peak heap. A no-op (False) where the C library is not glibc.
     """
-    name = ctypes.util.find_library("c")
     try:
-        libc = ctypes.CDLL(name) if name else None
-        mallopt = libc.mallopt if libc is not None else None
+        mallopt = ctypes.CDLL(None).mallopt  # the C library this process runs on
     except (OSError, AttributeError):  # not glibc (macOS, musl without mallopt)
-        return False
-    if mallopt is None:
         return False
     m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
     trimmed = mallopt(m_trim_threshold, 2**31 - 1)  # (an int) the heap's free top is trimmed only past 2 GB
