@@ -284,11 +284,10 @@ class _SpaceChannelMaxPool(torch.autograd.Function):
         c_out = (c + 2 * pc - kc) // sc + 1
         h_out, w_out = (h + 2 * ph - kh) // sh + 1, (w + 2 * pw - kw) // sw + 1
         y = torch.empty((b, c_out, h_out, w_out), dtype=x.dtype, memory_format=torch.channels_last)
-        arg = torch.empty(
-            (b, h_out, w_out, c_out), dtype=torch.int32
-        )  # winner's (h W + w) C + c in its sample
+        # per output, its winner's index (h W + w) C + c within the sample
+        arg = torch.empty((b, h_out, w_out, c_out), dtype=torch.int32)
         rows = b * h_out * w_out
-        library().rm_space_channel_pool_forward(
+        if library().rm_space_channel_pool_forward(
             x.data_ptr(),
             y.data_ptr(),
             arg.data_ptr(),
@@ -309,7 +308,10 @@ class _SpaceChannelMaxPool(torch.autograd.Function):
             sc,
             pc,
             _threads(rows, x.numel()),
-        )
+        ):
+            raise ValueError(
+                f"space_channel_max_pool: {c} channels; the kernel handles at most {POOL_MAX_CHANNELS}"
+            )
         ctx.save_for_backward(arg)
         ctx.in_shape = (b, c, h, w)
         return y  # (B, C', H', W') channels_last
