@@ -180,7 +180,9 @@ def main_default_run(args) -> int:
                 # an older checkout's bench may report no phases: no update comparison for it
                 row["update_s_alone"] = update_seconds(alone["phases"]) if "phases" in alone else None
                 row["update_alone_over_in_system"] = (
-                    row["update_s_alone"] / row["update_s_in_system"] if row["update_s_alone"] else None
+                    row["update_s_alone"] / row["update_s_in_system"]
+                    if row["update_s_alone"] and row["update_s_in_system"]  # an old run's metrics: no phases
+                    else None
                 )
                 sides.append(row)
                 print(f"{label}: {row}", file=sys.stderr, flush=True)
@@ -204,7 +206,7 @@ def main_default_run(args) -> int:
             f"{r['seconds_per_iteration']:6.2f}s {r['update_s_in_system']:16.2f}s "
             + (
                 f"{r['update_s_alone']:5.2f}s {r['update_alone_over_in_system']:6.2f}"
-                if r["update_s_alone"]
+                if r["update_alone_over_in_system"]
                 else f"{'-':>6} {'-':>6}"
             )
             + f" {r['critic_s_in_system']:6.2f}s"
