@@ -6,6 +6,7 @@ plays the learner's part: it publishes weights and records every frame and actio
 
 from __future__ import annotations
 
+import signal
 import threading
 import time
 
@@ -264,3 +265,26 @@ def test_correlated_noise_carries_through_each_episode_and_restarts_at_its_start
     assert len(across) >= 30, f"only {len(across)} episode starts seen"
     assert within_corr > 0.75, (within_corr, len(within))  # the process runs on from step to step
     assert abs(across_corr) < 0.45, (across_corr, len(across))  # and starts afresh with each episode
+
+
+@pytest.mark.parametrize("executor", ["events", "single"])
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["sigint", "sigterm"])
+def test_node_process_stops_cleanly_on_sigint_and_sigterm(spawn, executor, sig):
+    """``python -m rm_policy`` spins the executor its ``executor`` parameter names and leaves through the clean
+    shutdown path (inference thread stopped, exit status 0) on Ctrl-C and on SIGTERM."""
+    proc = spawn(
+        ["-m", "rm_policy", "--ros-args", "-p", f"env_id:={ENV}", "-p", "variant:=baseline", "-p", f"k:={K}",
+         "-p", "device:=cpu", "-p", f"executor:={executor}"],
+    )  # fmt: skip
+    lines = []
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:  # the start-up line: the node is built and about to spin
+        line = proc.stdout.readline()
+        lines.append(line)
+        if "policy baseline" in line or not line:
+            break
+    time.sleep(0.5)
+    proc.send_signal(sig)
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 0, "".join(lines) + out
+    assert "Traceback" not in out, out

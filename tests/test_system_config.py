@@ -187,6 +187,14 @@ def test_compose_fills_in_every_linked_field(tmp_path):
         (["--ppo.learning-rate", "-1"], "invalid ppo.learning_rate -1.0: expected a value > 0"),
         (["--sim.executor", "fast"], "invalid sim.executor 'fast': expected one of single, multi, events"),
         (
+            ["--policy.executor", "fast"],
+            "invalid policy.executor 'fast': expected one of single, multi, events",
+        ),
+        (
+            ["--learner.executor", "fast"],
+            "invalid learner.executor 'fast': expected one of single, multi, events",
+        ),
+        (
             ["--variant", "rm-xx"],
             "invalid variant 'rm-xx': expected one of baseline, rm-l-l, rm-l-nl, rm-nl-nl",
         ),

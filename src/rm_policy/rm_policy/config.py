@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 from rm_msgs_py.config import check_choice, check_range
 from rm_msgs_py.errors import ConfigError
+from rm_msgs_py.runtime import EXECUTORS
 from rm_msgs_py.topics import DEPLOY_ACTION
 from rm_policy.overlay import parse_query
 from rm_sim.framestack import check_k
@@ -109,6 +110,8 @@ class PolicyNodeConfig:
     """How long a batch waits for the frames of the other environments once one arrived (milliseconds)."""
     torch_threads: int = 1
     """CPU threads for inference (torch.set_num_threads); 0 leaves torch's default."""
+    executor: str = "events"
+    """rclpy executor of the node: events (rclpy.experimental's EventsExecutor, the fastest), single or multi."""
     attention_hz: float = 0.0
     """Publish the policy's attention maps on /rm/w{worker}/attention/policy/<block> at this rate (Hz); 0 = off."""
     attention_query: str = "centre"
@@ -130,6 +133,7 @@ class PolicyNodeConfig:
         check_range("steps_per_version", self.steps_per_version, 0)
         check_range("batch_wait_ms", self.batch_wait_ms, 0.0, 1000.0)
         check_range("torch_threads", self.torch_threads, 0, 256)
+        check_choice("executor", self.executor, EXECUTORS)
         check_range("attention_hz", self.attention_hz, 0.0, 1000.0)
         check_range("attention_scale", self.attention_scale, 1, 16)
         parse_query(self.attention_query, self.size)

@@ -318,7 +318,9 @@ def main(args=None) -> int:
     """Console script ``rm_policy`` / ``python -m rm_policy``: run the node until SIGINT/SIGTERM (``--help``: its
     ROS parameters)."""
     exit_on_help(PolicyNodeConfig, args, "rm_policy")
-    return run_node(PolicyNode, args, on_shutdown=lambda node: node.stop())
+    return run_node(
+        PolicyNode, args, executor=lambda node: node.config.executor, on_shutdown=lambda node: node.stop()
+    )
 
 
 if __name__ == "__main__":

@@ -11,7 +11,7 @@ from rm_discriminator.core.config import LearnerConfig, PPOConfig
 from rm_msgs_py import run_folder
 from rm_msgs_py.config import check_choice, check_range, qualify, section
 from rm_msgs_py.errors import ConfigError
-from rm_msgs_py.runtime import DEVICES
+from rm_msgs_py.runtime import DEVICES, EXECUTORS
 from rm_policy.overlay import parse_query
 from rm_sim.specs import check_env_id
 
@@ -67,6 +67,9 @@ class LearnerNodeConfig:
     """Seconds without a new transition (not training, rollout incomplete) before the policy is granted the missing steps."""
     torch_threads: int = 0
     """CPU threads of the learner (torch.set_num_threads); 0 = torch's default."""
+    executor: str = "events"
+    """rclpy executor of the node (it spins beside the updates, receiving every frame and action): events
+    (rclpy.experimental's EventsExecutor, the fastest), single or multi."""
     values_during_collection: bool = True
     """Evaluate the critic's V(s_t) on completed transitions while the rollout is still being collected (the
     critic does not change then), so that the update starts without that pass; off: the update computes them."""
@@ -114,6 +117,7 @@ class LearnerNodeConfig:
         check_range("checkpoint_every", self.checkpoint_every, 1)
         check_range("regrant_s", self.regrant_s, 0.1)
         check_range("torch_threads", self.torch_threads, 0, 256)
+        check_choice("executor", self.executor, EXECUTORS)
         check_range("attention_hz", self.attention_hz, 0.0, 1000.0)
         check_range("attention_scale", self.attention_scale, 1, 16)
 

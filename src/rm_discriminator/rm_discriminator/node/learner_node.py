@@ -587,6 +587,7 @@ def main(args=None) -> int:
     return run_node(
         functools.partial(LearnerNode, train_in_thread=False),
         args,
+        executor=lambda node: node.config.executor,
         on_shutdown=lambda node: node.shutdown(),
         config_errors=(ConfigError, DemoError, CheckpointError),
         main_loop=lambda node: node.train(),
