@@ -103,9 +103,13 @@ RESUME_OVERRIDES = (
     *MULTIHOST_OVERRIDES,
     "policy.torch_threads",
     "learner.torch_threads",
+    "sim.executor",
+    "policy.executor",
+    "learner.executor",
 )
 """Options a resumed run may change: none of them changes the learned state (a checkpoint loads on any device;
-attention maps are only drawn for a viewer; a multi-host run may get new addresses). Any other option given with
+attention maps are only drawn for a viewer; a multi-host run may get new addresses; threads and executors only
+schedule the same work). Any other option given with
 ``--resume`` must equal the run's value, until the run's first checkpoint."""
 
 EXIT_OK, EXIT_CRASH_LOOP, EXIT_INTERRUPTED = 0, 3, 130
