@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -67,6 +68,28 @@ def spawn(ros_env):
             proc.communicate(timeout=10)
         except (subprocess.TimeoutExpired, ValueError):
             pass
+
+
+@pytest.fixture
+def signal_after_start():
+    """``signal(proc, marker, sig) -> (returncode, output)`` for a node process started by ``spawn``: wait for its
+    start-up line (the first one containing ``marker``: the node is built and about to spin), send ``sig`` half
+    a second later, and return its exit status and its whole output."""
+
+    def _signal(proc: subprocess.Popen, marker: str, sig: int, timeout: float = 90.0) -> tuple[int, str]:
+        lines = []
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            lines.append(line)
+            if marker in line or not line:
+                break
+        time.sleep(0.5)
+        proc.send_signal(sig)
+        out, _ = proc.communicate(timeout=timeout)
+        return proc.returncode, "".join(lines) + out
+
+    return _signal
 
 
 @pytest.fixture(scope="module")

@@ -269,22 +269,13 @@ def test_correlated_noise_carries_through_each_episode_and_restarts_at_its_start
 
 @pytest.mark.parametrize("executor", ["events", "single"])
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["sigint", "sigterm"])
-def test_node_process_stops_cleanly_on_sigint_and_sigterm(spawn, executor, sig):
+def test_node_process_stops_cleanly_on_sigint_and_sigterm(spawn, signal_after_start, executor, sig):
     """``python -m rm_policy`` spins the executor its ``executor`` parameter names and leaves through the clean
     shutdown path (inference thread stopped, exit status 0) on Ctrl-C and on SIGTERM."""
     proc = spawn(
         ["-m", "rm_policy", "--ros-args", "-p", f"env_id:={ENV}", "-p", "variant:=baseline", "-p", f"k:={K}",
          "-p", "device:=cpu", "-p", f"executor:={executor}"],
     )  # fmt: skip
-    lines = []
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:  # the start-up line: the node is built and about to spin
-        line = proc.stdout.readline()
-        lines.append(line)
-        if "policy baseline" in line or not line:
-            break
-    time.sleep(0.5)
-    proc.send_signal(sig)
-    out, _ = proc.communicate(timeout=60)
-    assert proc.returncode == 0, "".join(lines) + out
+    code, out = signal_after_start(proc, "policy baseline", sig)
+    assert code == 0, out
     assert "Traceback" not in out, out

@@ -345,23 +345,14 @@ def test_bad_configuration_exits_with_the_valid_choices(ros_env):
 
 @pytest.mark.parametrize("executor", ["events", "single"])
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["sigint", "sigterm"])
-def test_node_stops_cleanly_on_sigint_and_sigterm(spawn, executor, sig):
+def test_node_stops_cleanly_on_sigint_and_sigterm(spawn, signal_after_start, executor, sig):
     """Ctrl-C / SIGTERM end the node through its clean shutdown path with either executor, also while its
     watchdog timer fires every 50 ms (the EventsExecutor swallows exceptions raised inside callbacks)."""
     proc = start_sim(
         spawn, "--env", "InvertedPendulum-v5", "--executor", executor, "--action-timeout-s", "0.05"
     )
-    deadline = time.monotonic() + SAFETY_S
-    lines = []
-    while time.monotonic() < deadline:  # wait for the start-up line: the node is spinning
-        line = proc.stdout.readline()
-        lines.append(line)
-        if "InvertedPendulum-v5 x1" in line or not line:
-            break
-    time.sleep(0.5)
-    proc.send_signal(sig)
-    out, _ = proc.communicate(timeout=SAFETY_S)
-    assert proc.returncode == 0, "".join(lines) + out
+    code, out = signal_after_start(proc, "InvertedPendulum-v5 x1", sig, SAFETY_S)
+    assert code == 0, out
     assert "stopping: actions_applied=0" in out, out
 
 
