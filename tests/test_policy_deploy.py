@@ -303,12 +303,9 @@ def test_deploy_mode_of_python_m_rm_policy_on_jpeg_frames(ros_env, spawn, checkp
         spinner = threading.Thread(target=executor.spin, daemon=True)
         spinner.start()
         cam.wait(lambda: cam.pub.get_subscription_count() > 0, 120, "the deploy process's subscription")
-        for i, bgr in enumerate(
-            camera_frames(12)
-        ):  # each frame once the previous one is answered: on a loaded
-            cam.pub.publish(
-                jpeg_msg(bgr, T0 + i * PERIOD_NS)
-            )  # machine a newer frame would replace it (dropped)
+        # each frame once the previous one is answered: on a loaded machine a newer frame would replace it
+        for i, bgr in enumerate(camera_frames(12)):
+            cam.pub.publish(jpeg_msg(bgr, T0 + i * PERIOD_NS))
             cam.wait(lambda n=i + 1: len(cam.actions) >= n, 30, f"the deploy process's action {i + 1}")
         efforts = [float(a[0]) for _, _, a in cam.actions]
         assert efforts[:3] == [3.0, 3.0, 3.0]  # clipped (and within max_delta of each other)

@@ -73,8 +73,8 @@ class RunConfig:
     """Run folder (metrics, checkpoints, logs, plots); empty = runs/<env>-<variant>-k<k>-s<seed>-<time>."""
     resume: str = ""
     """Run folder of a stopped run to continue at the same step with the same state; only --steps (a larger budget),
-    --device, the supervision flags and the sections' torch_threads and executor may change (any flag, while the run has no
-    checkpoint yet), everything else comes from the run's run_config.yaml."""
+    --device, the supervision flags and the sections' torch_threads and executor may change (any flag, while the
+    run has no checkpoint yet), everything else comes from the run's run_config.yaml."""
     checkpoint_every: int = 5
     """Write a checkpoint every N learner iterations (and always at the end and on Ctrl-C)."""
     max_restarts: int = 3

@@ -109,8 +109,8 @@ RESUME_OVERRIDES = (
 )
 """Options a resumed run may change: none of them changes the learned state (a checkpoint loads on any device;
 attention maps are only drawn for a viewer; a multi-host run may get new addresses; threads and executors only
-schedule the same work). Any other option given with
-``--resume`` must equal the run's value, until the run's first checkpoint."""
+schedule the same work). Any other option given with ``--resume`` must equal the run's value, until the run's
+first checkpoint."""
 
 EXIT_OK, EXIT_CRASH_LOOP, EXIT_INTERRUPTED = 0, 3, 130
 """Exit statuses of run_system.py besides EXIT_CONFIG (2: failed at start; docs/system.md, Exit status)."""
