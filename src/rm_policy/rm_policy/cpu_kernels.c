@@ -190,10 +190,31 @@ static void backward_sample(const float *dout, const float *q, const float *kt, 
   }
 }
 
-/* backward_sample for D = 4, one pass over the positions per row, fused across the 4 channels: p_ij and
- * d logits_ij are recomputed, added to dq_i, dk_j and dv_j in the same pass. (A pass shared by two rows, each
- * load and store of dk_j, dv_j serving both, needs more live values than AVX2's 16 vector registers and was
- * 8% slower.) */
+/* backward_sample for D = 4, one pass over the positions per pair of rows, fused across the 4 channels: each
+ * load of k_j, v_j and each update of dk_j, dv_j serves two query rows. */
+#define ROW4(r, i)                                                                                              \
+  const float *q_##r = q + (b * N + (i)) * 4, *do_##r = dout + (b * N + (i)) * 4, *o_##r = out + (b * N + (i)) * 4; \
+  const float q0##r = q_##r[0], q1##r = q_##r[1], q2##r = q_##r[2], q3##r = q_##r[3];                           \
+  const float d0##r = do_##r[0], d1##r = do_##r[1], d2##r = do_##r[2], d3##r = do_##r[3];                       \
+  const float delta##r = d0##r * o_##r[0] + d1##r * o_##r[1] + d2##r * o_##r[2] + d3##r * o_##r[3];            \
+  const float l##r = lse[b * N + (i)];                                                                          \
+  float a0##r = 0.0f, a1##r = 0.0f, a2##r = 0.0f, a3##r = 0.0f
+
+/* p_ij and d logits_ij of row r at position j */
+#define PDS4(r)                                                                                                 \
+  const float p##r = exp_nonpositive(q0##r * k0[j] + q1##r * k1[j] + q2##r * k2[j] + q3##r * k3[j] - l##r);       \
+  const float ds##r = p##r * (d0##r * v0[j] + d1##r * v1[j] + d2##r * v2[j] + d3##r * v3[j] - delta##r);        \
+  a0##r += ds##r * k0[j];                                                                                       \
+  a1##r += ds##r * k1[j];                                                                                       \
+  a2##r += ds##r * k2[j];                                                                                       \
+  a3##r += ds##r * k3[j]
+
+#define STORE_DQ4(r, i)                                                                                         \
+  do {                                                                                                          \
+    float *dq_ = dq + (b * N + (i)) * 4;                                                                        \
+    dq_[0] = a0##r, dq_[1] = a1##r, dq_[2] = a2##r, dq_[3] = a3##r;                                             \
+  } while (0)
+
 static void backward4_sample(const float *dout, const float *q, const float *kt, const float *vt, const float *out,
                              const float *lse, float *dq, float *dkt, float *dvt, int64_t b, int64_t N) {
   const float *k0 = kt + b * 4 * N, *k1 = k0 + N, *k2 = k1 + N, *k3 = k2 + N;
@@ -202,32 +223,41 @@ static void backward4_sample(const float *dout, const float *q, const float *kt,
   float *dv0 = dvt + b * 4 * N, *dv1 = dv0 + N, *dv2 = dv1 + N, *dv3 = dv2 + N;
   memset(dk0, 0, sizeof(float) * 4 * N);
   memset(dv0, 0, sizeof(float) * 4 * N);
-  for (int64_t i = 0; i < N; ++i) {
-    const float *qi = q + (b * N + i) * 4, *doi = dout + (b * N + i) * 4, *oi = out + (b * N + i) * 4;
-    const float q0 = qi[0], q1 = qi[1], q2 = qi[2], q3 = qi[3];
-    const float d0 = doi[0], d1 = doi[1], d2 = doi[2], d3 = doi[3];
-    const float delta = d0 * oi[0] + d1 * oi[1] + d2 * oi[2] + d3 * oi[3]; /* sum_j p_ij dP_ij */
-    const float li = lse[b * N + i];
-    float a0 = 0.0f, a1 = 0.0f, a2 = 0.0f, a3 = 0.0f;
-#pragma omp simd reduction(+ : a0, a1, a2, a3)
+  int64_t i = 0;
+  for (; i + 1 < N; i += 2) {
+    ROW4(A, i);
+    ROW4(B, i + 1);
+#pragma omp simd reduction(+ : a0A, a1A, a2A, a3A, a0B, a1B, a2B, a3B)
     for (int64_t j = 0; j < N; ++j) {
-      const float p = exp_nonpositive(q0 * k0[j] + q1 * k1[j] + q2 * k2[j] + q3 * k3[j] - li);
-      const float ds = p * (d0 * v0[j] + d1 * v1[j] + d2 * v2[j] + d3 * v3[j] - delta); /* d logits_ij */
-      a0 += ds * k0[j];
-      a1 += ds * k1[j];
-      a2 += ds * k2[j];
-      a3 += ds * k3[j];
-      dk0[j] += ds * q0;
-      dk1[j] += ds * q1;
-      dk2[j] += ds * q2;
-      dk3[j] += ds * q3;
-      dv0[j] += p * d0;
-      dv1[j] += p * d1;
-      dv2[j] += p * d2;
-      dv3[j] += p * d3;
+      PDS4(A);
+      PDS4(B);
+      dk0[j] += dsA * q0A + dsB * q0B;
+      dk1[j] += dsA * q1A + dsB * q1B;
+      dk2[j] += dsA * q2A + dsB * q2B;
+      dk3[j] += dsA * q3A + dsB * q3B;
+      dv0[j] += pA * d0A + pB * d0B;
+      dv1[j] += pA * d1A + pB * d1B;
+      dv2[j] += pA * d2A + pB * d2B;
+      dv3[j] += pA * d3A + pB * d3B;
     }
-    float *dqi = dq + (b * N + i) * 4;
-    dqi[0] = a0, dqi[1] = a1, dqi[2] = a2, dqi[3] = a3;
+    STORE_DQ4(A, i);
+    STORE_DQ4(B, i + 1);
+  }
+  if (i < N) { /* the last row of an odd N */
+    ROW4(A, i);
+#pragma omp simd reduction(+ : a0A, a1A, a2A, a3A)
+    for (int64_t j = 0; j < N; ++j) {
+      PDS4(A);
+      dk0[j] += dsA * q0A;
+      dk1[j] += dsA * q1A;
+      dk2[j] += dsA * q2A;
+      dk3[j] += dsA * q3A;
+      dv0[j] += pA * d0A;
+      dv1[j] += pA * d1A;
+      dv2[j] += pA * d2A;
+      dv3[j] += pA * d3A;
+    }
+    STORE_DQ4(A, i);
   }
 }
 
