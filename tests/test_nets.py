@@ -24,6 +24,7 @@ from rm_policy.nets import (
     LargeImpala,
     MLPEncoder,
     NatureCNN,
+    PixelConv2d,
     RelationalBlock,
     ResidualBlock,
     autocast_context,
@@ -54,6 +55,37 @@ ONE_THREAD_ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
 def pixels(batch: int, channels: int, seed: int = 0) -> torch.Tensor:
     g = torch.Generator().manual_seed(seed)
     return torch.randint(0, 256, (batch, channels, 84, 84), generator=g, dtype=torch.uint8)
+
+
+# ----------------------------------------------------------------------------------------------- pixels
+
+
+@pytest.mark.parametrize("conv_cls", [PixelConv2d, "reward"])
+def test_pixel_conv_is_the_convolution_of_pixels_over_255(conv_cls) -> None:
+    """The first layer folds 1/255 into its weight: conv(x, W/255) == conv(x/255, W) for uint8 pixels and for the
+    gradient penalty's float interpolates (values, weight gradients, input gradients)."""
+    from rm_discriminator.core.reward_net import PixelTwiceDifferentiableConv2d
+
+    torch.manual_seed(0)
+    cls = PixelTwiceDifferentiableConv2d if conv_cls == "reward" else conv_cls
+    conv = cls(4, 16, 7, stride=2, padding=3)
+    x = pixels(3, 4)
+    interp = (x.float() + torch.rand(x.shape)).requires_grad_(True)  # in [0, 256)
+    for inp in (x, interp):
+        out = conv(inp)
+        ref = nn.Conv2d.forward(conv, inp.float() / 255.0)
+        torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-6)
+        grads = torch.autograd.grad(out.square().sum(), [conv.weight, conv.bias] + [inp] * inp.requires_grad)
+        ref_grads = torch.autograd.grad(
+            ref.square().sum(), [conv.weight, conv.bias] + [inp] * inp.requires_grad
+        )
+        for g, r in zip(grads, ref_grads, strict=True):
+            torch.testing.assert_close(g, r, rtol=1e-4, atol=1e-6)
+    with autocast_context("cpu", True):  # bf16: the pixels enter exactly (8-bit integers), the weight rounds
+        out = conv(x)
+        assert out.dtype == torch.bfloat16
+    ref = nn.Conv2d.forward(conv, x.float() / 255.0)
+    torch.testing.assert_close(out.float(), ref, rtol=0.05, atol=0.02)
 
 
 # ----------------------------------------------------------------------------------------------- shapes
@@ -191,7 +223,8 @@ def test_agent_stack_equals_the_paper_layer_order(relational: bool) -> None:
     x = torch.randint(0, 256, (3, 4, 84, 84), dtype=torch.uint8)
 
     def paper_order(x: torch.Tensor) -> torch.Tensor:
-        h, mods, i = x.float() / 255.0, list(enc.convs), 0
+        mods = list(enc.convs)
+        h, i = nn.Conv2d.forward(mods[0], x.float() / 255.0), 1  # x/255, then the first conv as a plain one
         while i < len(mods):
             if isinstance(mods[i], ChannelSpacePool):
                 assert isinstance(mods[i + 1], nn.ReLU)

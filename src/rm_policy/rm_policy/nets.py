@@ -15,7 +15,7 @@ layers (ReLU / tanh torsos), ``0.01`` for the policy-mean head (the initial poli
 exploration is driven by the log-std), ``1.0`` for the value head and the discriminator logit.
 
 Every pixel network takes ``uint8`` stacked states of shape ``(B, C*k, 84, 84)`` and divides by 255 inside
-``forward``. Every encoder exposes ``out_dim`` (its feature width).
+``forward``: its first convolution is a ``PixelConv2d``, which folds the 1/255 into its weight. Every encoder exposes ``out_dim`` (its feature width).
 """
 
 from __future__ import annotations
@@ -240,11 +240,32 @@ def check_pixels(x: torch.Tensor, in_channels: int, who: str) -> None:
         )
 
 
-def scale_pixels(x: torch.Tensor) -> torch.Tensor:
-    """``x / 255`` in float32 (uint8 stacked states, or float interpolates in [0, 255] for the gradient penalty).
+PIXEL_SCALE = 1.0 / 255.0
+"""Pixels in [0, 255] enter every network as ``x * PIXEL_SCALE``."""
 
-    Computed as ``x * (1 / 255)``: one pass from uint8 to float32 (``x.float() / 255`` makes two)."""
-    return (x if x.dtype == torch.uint8 else x.float()) * (1.0 / 255.0)
+
+def pixels_as_input(x: torch.Tensor) -> torch.Tensor:
+    """uint8 pixels (or float interpolates in [0, 255], for the gradient penalty) as the first layer's operand,
+    unscaled: in the autocast dtype where autocast is on (bfloat16 holds every 8-bit value exactly), else float32.
+    One pass from uint8, none for a float input."""
+    device = x.device.type
+    if x.dtype == torch.uint8 and torch.is_autocast_enabled(device):
+        return x.to(torch.get_autocast_dtype(device))
+    return x.float()
+
+
+class PixelInput:
+    """Makes a convolution the first layer of a pixel network: ``forward(x) = conv(x / 255)`` for pixels ``x`` in
+    [0, 255]. The 1/255 is folded into the weight (``conv(x, W / 255)``, the same function), so the pixels are
+    converted once and never scaled elementwise. Put it before ``nn.Conv2d`` (or a subclass) in the bases; the
+    parameters and their names are the convolution's own."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self._conv_forward(pixels_as_input(x), self.weight * PIXEL_SCALE, self.bias)
+
+
+class PixelConv2d(PixelInput, nn.Conv2d):
+    """``nn.Conv2d`` applied to ``x / 255`` of pixels ``x`` in [0, 255] (see :class:`PixelInput`)."""
 
 
 SN_POWER_ITERATIONS = 2
@@ -424,7 +445,8 @@ def _attention_map(q: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
 class PixelEncoder(nn.Module):
     """Common frame of the pixel encoders: ``convs`` (ending in Flatten), then FC + LayerNorm + ReLU.
 
-    Subclasses build ``self.convs`` and call ``_add_dense_head``; the flatten size comes from a dry forward pass.
+    Subclasses build ``self.convs``, starting with a :class:`PixelConv2d` (which takes the [0, 255] pixels), and
+    call ``_add_dense_head``; the flatten size comes from a dry forward pass.
     """
 
     def __init__(self, in_channels: int):
@@ -440,7 +462,7 @@ class PixelEncoder(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         check_pixels(x, self.in_channels, type(self).__name__)
-        return self.fc(self.convs(scale_pixels(x)))  # (B, features)
+        return self.fc(self.convs(x))  # (B, features); convs[0] is a PixelConv2d: it divides by 255
 
 
 class AgentStack(PixelEncoder):
@@ -469,7 +491,7 @@ class AgentStack(PixelEncoder):
         # max-pooling and ReLU commute (both are monotone), so each ReLU runs after its pool, on 8x (then 2x)
         # fewer elements: the same values and gradients as the paper's conv -> ReLU -> pool order
         layers: list[nn.Module] = [
-            ortho_init(nn.Conv2d(in_channels, conv_channels, 7, stride=2, padding=3)),
+            ortho_init(PixelConv2d(in_channels, conv_channels, 7, stride=2, padding=3)),
             ChannelSpacePool((3, 3, 3), (2, 2, 2), (1, 1, 1)),
             nn.ReLU(),
             ResidualBlock(c1, inner1),
@@ -496,7 +518,7 @@ class NatureCNN(PixelEncoder):
         super().__init__(in_channels)
         self.convs = ortho_init(
             nn.Sequential(
-                nn.Conv2d(in_channels, 32, 8, stride=4),
+                PixelConv2d(in_channels, 32, 8, stride=4),
                 nn.ReLU(),
                 nn.Conv2d(32, 64, 4, stride=2),
                 nn.ReLU(),
@@ -519,9 +541,10 @@ class LargeImpala(PixelEncoder):
         super().__init__(in_channels)
         layers: list[nn.Module] = []
         width = in_channels
-        for c in channels:
+        for i, c in enumerate(channels):
+            conv = PixelConv2d if i == 0 else nn.Conv2d
             layers += [
-                ortho_init(nn.Conv2d(width, c, 3, stride=1, padding=0)),
+                ortho_init(conv(width, c, 3, stride=1, padding=0)),
                 nn.MaxPool2d(3, stride=2, padding=0),
                 ResidualBlock(c, c, kernel_sizes=(3, 3)),
                 ResidualBlock(c, c, kernel_sizes=(3, 3)),

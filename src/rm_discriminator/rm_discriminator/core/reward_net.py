@@ -17,14 +17,19 @@ from rm_msgs_py.errors import ConfigError
 from rm_policy.nets import (
     LEAKY_SLOPE,
     VALUE_GAIN,
+    PixelInput,
     RelationalBlock,
     check_pixels,
     dry_out_shape,
     maybe_sn,
     ortho_init,
-    scale_pixels,
 )
 from rm_policy.variants import get_variant
+
+
+class PixelTwiceDifferentiableConv2d(PixelInput, TwiceDifferentiableConv2d):
+    """The reward network's first convolution: a ``TwiceDifferentiableConv2d`` of ``x / 255`` for pixels ``x`` in
+    [0, 255] (``PixelInput``: the 1/255 is folded into the weight)."""
 
 
 class Discriminator(nn.Module):
@@ -59,9 +64,10 @@ class Discriminator(nn.Module):
         layers: list[nn.Module] = []
         width = in_channels
         for i, c in enumerate(channels):
+            conv = PixelTwiceDifferentiableConv2d if i == 0 else TwiceDifferentiableConv2d
             layers += [
                 maybe_sn(
-                    ortho_init(TwiceDifferentiableConv2d(width, c, 4, stride=2, padding=1), gain),
+                    ortho_init(conv(width, c, 4, stride=2, padding=1), gain),
                     spectral_norm,
                 ),
                 nn.LeakyReLU(LEAKY_SLOPE),
@@ -84,7 +90,7 @@ class Discriminator(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """``(B, C*k, 84, 84)`` in [0, 255] -> ``logits_expert_is_high (B,)`` float32."""
         check_pixels(x, self.in_channels, type(self).__name__)
-        return self.logit(self.fc(self.convs(scale_pixels(x)))).float().squeeze(-1)
+        return self.logit(self.fc(self.convs(x))).float().squeeze(-1)  # convs[0] divides by 255
 
 
 def build_discriminator(variant: str, in_channels: int, spectral_norm: bool = True) -> Discriminator:
