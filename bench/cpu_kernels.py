@@ -21,6 +21,7 @@ import time
 import torch
 import torch.nn.functional as F
 
+from rm_msgs_py.runtime import keep_freed_memory
 from rm_policy import cpu_kernels
 from rm_policy.nets import ATTENTION_CHUNK_BYTES, _attention_map
 
@@ -49,6 +50,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--repeats", type=int, default=10)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
+    keep_freed_memory()  # as a Learner does: a new tensor reuses freed pages instead of faulting fresh ones in
     if cpu_kernels.library() is None:
         raise SystemExit("attention_kernels: the C kernel could not be built here (see the warning above)")
     forms = {"c-kernel": cpu_kernels.small_head_attention, "sdpa-flash": flash, "explicit": explicit}
@@ -150,17 +152,18 @@ def space_channel_pools(args: argparse.Namespace) -> None:
         "max_pool2d + channel": lambda x: cpu_kernels.channel_max_pool(F.max_pool2d(x, 3, 2, 1), 3, 2, 1),
         "max_pool3d": lambda x: F.max_pool3d(x.unsqueeze(1), kernel, stride, pad).squeeze(1),
     }
-    # float32 only: the C kernel's dtype (in bf16 the two-step form is faster and stays in use)
-    x = torch.randn(args.batch, 16, 42, 42, generator=torch.Generator().manual_seed(42))
-    x = x.contiguous(memory_format=torch.channels_last).requires_grad_()
-    ref = forms["max_pool3d"](x)
-    equal = {name: torch.equal(f(x), ref) for name, f in forms.items()}
-    best = best_pool_times(forms, x, args.repeats)
-    for name, (fwd, both) in best.items():
-        ratio = best["max_pool2d + channel"][1] / both
-        print(
-            f"{'float32':9s} {name:22s} {1e3 * fwd:8.2f} {1e3 * both:8.2f} {ratio:12.2f} {str(equal[name]):>6s}"
-        )
+    for dtype in (torch.float32, torch.bfloat16):
+        x = torch.randn(args.batch, 16, 42, 42, generator=torch.Generator().manual_seed(42)).to(dtype)
+        x = x.contiguous(memory_format=torch.channels_last).requires_grad_()
+        ref = forms["max_pool3d"](x)
+        equal = {name: torch.equal(f(x), ref) for name, f in forms.items()}
+        best = best_pool_times(forms, x, args.repeats)
+        for name, (fwd, both) in best.items():
+            ratio = best["max_pool2d + channel"][1] / both
+            print(
+                f"{str(dtype)[6:]:9s} {name:22s} {1e3 * fwd:8.2f} {1e3 * both:8.2f} {ratio:12.2f} "
+                f"{str(equal[name]):>6s}"
+            )
 
 
 if __name__ == "__main__":

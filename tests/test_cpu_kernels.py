@@ -167,69 +167,83 @@ def test_channel_pool_leaves_other_layouts_and_devices_to_the_caller() -> None:
 POOLS_3D = [  # (kernel, stride, padding) as (channels, height, width), input (B, C, H, W)
     ((3, 3, 3), (2, 2, 2), (1, 1, 1), (3, 16, 42, 42)),  # the agents' first pool
     ((3, 3, 3), (2, 2, 2), (1, 1, 1), (2, 7, 9, 6)),  # odd sizes: clipped windows at every edge
+    ((3, 3, 3), (2, 2, 2), (1, 1, 1), (2, 16, 9, 7)),  # 16 channels (one vector per pixel), clipped windows
     ((2, 3, 2), (1, 2, 3), (0, 1, 1), (2, 5, 8, 7)),
+    ((2, 3, 2), (1, 2, 3), (0, 1, 1), (2, 16, 8, 7)),
     ((1, 2, 2), (1, 2, 2), (0, 0, 0), (1, 3, 4, 4)),
 ]
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 @pytest.mark.parametrize(("kernel", "stride", "padding", "shape"), POOLS_3D)
-def test_space_channel_pool_equals_max_pool3d_values_and_gradients(kernel, stride, padding, shape) -> None:
+def test_space_channel_pool_equals_max_pool3d_values_and_gradients(
+    kernel, stride, padding, shape, dtype
+) -> None:
+    """The reference is max_pool3d in float32 on the same values (bf16 values are exact in float32); a bf16
+    gradient is that float32 sum rounded once."""
     g = torch.Generator().manual_seed(sum(shape))
     # integer values make ties common: the first maximum in (c, h, w) order must win, as in max_pool3d
-    base = torch.randint(-3, 4, shape, generator=g).float().contiguous(memory_format=torch.channels_last)
-    x1, x2 = base.clone().requires_grad_(), base.clone().contiguous().requires_grad_()
+    base = torch.randint(-3, 4, shape, generator=g).to(dtype).contiguous(memory_format=torch.channels_last)
+    x1, x2 = base.clone().requires_grad_(), base.float().contiguous().requires_grad_()
     y = space_channel_max_pool(x1, kernel, stride, padding)
     ref = F.max_pool3d(x2.unsqueeze(1), kernel, stride, padding).squeeze(1)
-    assert y is not None and y.is_contiguous(memory_format=torch.channels_last)
-    assert torch.equal(y, ref)
-    dy = torch.randn(ref.shape, generator=g)
+    assert y is not None and y.dtype == dtype and y.is_contiguous(memory_format=torch.channels_last)
+    assert torch.equal(y.float(), ref)
+    dy = torch.randn(ref.shape, generator=g).to(dtype)
     (dx,) = torch.autograd.grad(y, x1, dy)
-    (dx_ref,) = torch.autograd.grad(ref, x2, dy)
-    assert dx.is_contiguous(memory_format=torch.channels_last)
+    (dx_ref,) = torch.autograd.grad(ref, x2, dy.float())
+    assert dx.dtype == dtype and dx.is_contiguous(memory_format=torch.channels_last)
     assert torch.equal(dx != 0, dx_ref != 0)  # the same winners receive the gradient
-    torch.testing.assert_close(dx, dx_ref, rtol=1e-6, atol=1e-6)  # overlapping windows add in another order
+    # overlapping windows add in another order
+    torch.testing.assert_close(dx, dx_ref.to(dtype), rtol=1e-6 if dtype == torch.float32 else 8e-3, atol=1e-6)
 
 
-def test_space_channel_pool_propagates_nan_and_inf_as_max_pool3d() -> None:
-    x = torch.zeros(1, 6, 4, 4)
+@pytest.mark.parametrize("channels", [6, 16])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_space_channel_pool_propagates_nan_and_inf_as_max_pool3d(dtype, channels) -> None:
+    x = torch.zeros(1, channels, 4, 4)
     x[0, 1, 1, 1] = float("nan")
     x[0, 1, 2, 2] = float("nan")  # two NaNs in one window: max_pool3d's gradient goes to the later one
     x[0, 4, 3, 0] = float("inf")
-    x1 = x.contiguous(memory_format=torch.channels_last).requires_grad_()
+    x1 = x.to(dtype).contiguous(memory_format=torch.channels_last).requires_grad_()
     x2 = x.clone().requires_grad_()
     y = space_channel_max_pool(x1, (3, 3, 3), (2, 2, 2), (1, 1, 1))
     ref = F.max_pool3d(x2.unsqueeze(1), 3, 2, 1).squeeze(1)
-    torch.testing.assert_close(y, ref, equal_nan=True)
+    torch.testing.assert_close(y.float(), ref, equal_nan=True)
     assert y[0, 0, 1, 1].isnan() and y[0, 2, 1, 0] == float("inf")
     dy = torch.ones(ref.shape)
-    torch.testing.assert_close(torch.autograd.grad(y, x1, dy)[0], torch.autograd.grad(ref, x2, dy)[0])
+    torch.testing.assert_close(
+        torch.autograd.grad(y, x1, dy.to(dtype))[0].float(), torch.autograd.grad(ref, x2, dy)[0]
+    )
 
 
 def test_space_channel_pool_leaves_other_layouts_dtypes_and_widths_to_the_caller() -> None:
     args = ((3, 3, 3), (2, 2, 2), (1, 1, 1))
     assert space_channel_max_pool(torch.randn(1, 8, 5, 5), *args) is None  # NCHW
     cl = torch.channels_last
-    for dtype in (torch.float64, torch.bfloat16):  # bf16: the two-step form (faster there) stays in use
-        x = torch.randn(1, 8, 5, 5).to(dtype).contiguous(memory_format=cl)
-        assert space_channel_max_pool(x, *args) is None
+    x = torch.randn(1, 8, 5, 5).double().contiguous(memory_format=cl)
+    assert space_channel_max_pool(x, *args) is None
     assert space_channel_max_pool(torch.randn(1, 257, 3, 3).contiguous(memory_format=cl), *args) is None
 
 
-def test_the_agents_pool_uses_it_and_still_equals_max_pool3d(monkeypatch) -> None:
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_the_agents_pool_uses_it_and_still_equals_max_pool3d(monkeypatch, dtype) -> None:
     pool = ChannelSpacePool((3, 3, 3), (2, 2, 2), (1, 1, 1))
-    x = torch.randn(2, 16, 42, 42).contiguous(memory_format=torch.channels_last).requires_grad_()
+    x = torch.randn(2, 16, 42, 42).to(dtype).contiguous(memory_format=torch.channels_last).requires_grad_()
     with (
         counted(monkeypatch, cpu_kernels._SpaceChannelMaxPool) as fused,
         counted(monkeypatch, cpu_kernels._ChannelMaxPool) as channel_only,
     ):
         y = pool(x)
     assert fused == [1] and channel_only == []
-    x3 = x.detach().clone().requires_grad_()
+    x3 = x.detach().float().requires_grad_()
     ref = F.max_pool3d(x3.unsqueeze(1), (3, 3, 3), (2, 2, 2), (1, 1, 1)).squeeze(1)
-    assert torch.equal(y, ref)
-    g = torch.randn(ref.shape)
-    # the same winners; an input in several windows sums its gradients in another order
-    torch.testing.assert_close(torch.autograd.grad(y, x, g)[0], torch.autograd.grad(ref, x3, g)[0])
+    assert torch.equal(y.float(), ref)
+    g = torch.randn(ref.shape).to(dtype)
+    # the same winners; an input in several windows sums its gradients in another order (bf16: rounded once)
+    torch.testing.assert_close(
+        torch.autograd.grad(y, x, g)[0], torch.autograd.grad(ref, x3, g.float())[0].to(dtype)
+    )
 
 
 PROBE = (

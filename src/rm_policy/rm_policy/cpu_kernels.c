@@ -361,68 +361,165 @@ int rm_channel_pool_backward(const void *dy, void *dx, const uint8_t *arg, int64
 
 #define POOL_MAX_C 256
 
-/* The whole MaxPool3D over (channels, height, width) of a float32 channels_last x (B, H, W, C), in one pass: y (B,
- * Ho, Wo, Co) and arg, per output, the index (h * W + w) * C + c of its winner within the sample. Each window of
- * kh x kw positions (stride sh, sw; padding ph, pw: outside positions are skipped) gives every channel its spatial
+/* The whole MaxPool3D over (channels, height, width) of a channels_last x (B, H, W, C), in one pass: y (B, Ho, Wo,
+ * Co) and arg, per output, the index (h * W + w) * C + c of its winner within the sample. Each window of kh x kw
+ * positions (stride sh, sw; padding ph, pw: outside positions are skipped) gives every channel its spatial
  * maximum, then each window of kc channels (stride sc, padding pc) the maximum of those: the same winners as
- * max_pool3d (the first maximum in (c, h, w) order, a NaN over any number). Returns 0, or 1 when C is larger than
- * the kernel's row buffer. */
-int rm_space_channel_pool_forward(const float *x, float *y, int32_t *arg, int64_t B, int64_t H, int64_t W,
-                                  int64_t C, int64_t Ho, int64_t Wo, int64_t Co, int64_t kh, int64_t kw, int64_t sh,
-                                  int64_t sw, int64_t ph, int64_t pw, int64_t kc, int64_t sc, int64_t pc,
+ * max_pool3d (the first maximum in (c, h, w) order, a NaN over any number). bf16: x and y hold bfloat16 bits
+ * (compared as the float32 values they are exactly), else float32. Returns 0, or 1 when C is larger than the
+ * kernel's row buffer. */
+static inline __attribute__((always_inline)) void space_channel_pool_row(
+    const void *x, void *y, int32_t *arg, int64_t r, int64_t H, int64_t W, int64_t C, int64_t Ho, int64_t Wo,
+    int64_t Co, int64_t kh, int64_t kw, int64_t sh, int64_t sw, int64_t ph, int64_t pw, int64_t kc, int64_t sc,
+    int64_t pc, const int bf16) {
+  const int64_t b = r / (Ho * Wo), oh = (r / Wo) % Ho, ow = r % Wo;
+  int64_t h0 = oh * sh - ph, w0 = ow * sw - pw;
+  const int64_t h1 = h0 + kh < H ? h0 + kh : H, w1 = w0 + kw < W ? w0 + kw : W;
+  h0 = h0 < 0 ? 0 : h0;
+  w0 = w0 < 0 ? 0 : w0;
+  const float *xf = (const float *)x + b * H * W * C;
+  const uint16_t *xh = (const uint16_t *)x + b * H * W * C;
+  float m[POOL_MAX_C];
+  int32_t a[POOL_MAX_C];
+  { /* the window's first position (every window holds one: padding < kernel) */
+    const int32_t at = (int32_t)((h0 * W + w0) * C);
+#pragma omp simd
+    for (int64_t c = 0; c < C; ++c) {
+      m[c] = bf16 ? bf16_to_float(xh[at + c]) : xf[at + c];
+      a[c] = at + (int32_t)c;
+    }
+  }
+  for (int64_t ih = h0; ih < h1; ++ih) {
+    for (int64_t iw = ih == h0 ? w0 + 1 : w0; iw < w1; ++iw) {
+      const int32_t at = (int32_t)((ih * W + iw) * C);
+#pragma omp simd
+      for (int64_t c = 0; c < C; ++c) {
+        const float v = bf16 ? bf16_to_float(xh[at + c]) : xf[at + c];
+        const int take = v > m[c] || v != v;
+        m[c] = take ? v : m[c];
+        a[c] = take ? at + (int32_t)c : a[c];
+      }
+    }
+  }
+  for (int64_t o = 0; o < Co; ++o) {
+    int64_t c0 = o * sc - pc, c1 = c0 + kc;
+    c0 = c0 < 0 ? 0 : c0;
+    c1 = c1 > C ? C : c1;
+    int64_t best = c0;
+    for (int64_t c = c0 + 1; c < c1; ++c)
+      if (m[c] > m[best] || m[c] != m[c]) best = c;
+    arg[r * Co + o] = a[best];
+    if (bf16)
+      ((uint16_t *)y)[r * Co + o] = xh[a[best]];
+    else
+      ((float *)y)[r * Co + o] = m[best];
+  }
+}
+
+typedef float f32x16 __attribute__((vector_size(64)));
+typedef int32_t i32x16 __attribute__((vector_size(64)));
+
+/* The 16 channels at x[at] (float32, or bfloat16 bits widened exactly) as one vector. */
+static inline f32x16 load16(const void *x, int64_t at, const int bf16) {
+  f32x16 v;
+  if (bf16) {
+    const uint16_t *h = (const uint16_t *)x + at;
+    i32x16 bits;
+    for (int c = 0; c < 16; ++c) bits[c] = (int32_t)((uint32_t)h[c] << 16);
+    v = (f32x16)bits;
+  } else {
+    memcpy(&v, (const float *)x + at, sizeof(v));
+  }
+  return v;
+}
+
+/* space_channel_pool_row for C = 16 (the agents' first pool): the spatial maxima and their indices in one vector
+ * register each, the same winners. */
+static inline __attribute__((always_inline)) void space_channel_pool_row16(
+    const void *x, void *y, int32_t *arg, int64_t r, int64_t H, int64_t W, int64_t Ho, int64_t Wo, int64_t Co,
+    int64_t kh, int64_t kw, int64_t sh, int64_t sw, int64_t ph, int64_t pw, int64_t kc, int64_t sc, int64_t pc,
+    const int bf16) {
+  const int64_t C = 16, b = r / (Ho * Wo), oh = (r / Wo) % Ho, ow = r % Wo;
+  int64_t h0 = oh * sh - ph, w0 = ow * sw - pw;
+  const int64_t h1 = h0 + kh < H ? h0 + kh : H, w1 = w0 + kw < W ? w0 + kw : W;
+  h0 = h0 < 0 ? 0 : h0;
+  w0 = w0 < 0 ? 0 : w0;
+  const int64_t base = b * H * W * C;
+  const i32x16 lane = {0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15};
+  int32_t at = (int32_t)((h0 * W + w0) * C);
+  f32x16 m = load16(x, base + at, bf16);
+  i32x16 a = lane + at;
+  for (int64_t ih = h0; ih < h1; ++ih) {
+    for (int64_t iw = ih == h0 ? w0 + 1 : w0; iw < w1; ++iw) {
+      at = (int32_t)((ih * W + iw) * C);
+      const f32x16 v = load16(x, base + at, bf16);
+      const i32x16 take = (v > m) | (v != v); /* -1 where v wins (the first maximum, or a NaN) */
+      m = (f32x16)(((i32x16)v & take) | ((i32x16)m & ~take));
+      a = ((lane + at) & take) | (a & ~take);
+    }
+  }
+  for (int64_t o = 0; o < Co; ++o) {
+    int64_t c0 = o * sc - pc, c1 = c0 + kc;
+    c0 = c0 < 0 ? 0 : c0;
+    c1 = c1 > C ? C : c1;
+    int64_t best = c0;
+    for (int64_t c = c0 + 1; c < c1; ++c)
+      if (m[c] > m[best] || m[c] != m[c]) best = c;
+    arg[r * Co + o] = a[best];
+    if (bf16)
+      ((uint16_t *)y)[r * Co + o] = ((const uint16_t *)x)[base + a[best]];
+    else
+      ((float *)y)[r * Co + o] = m[best];
+  }
+}
+
+int rm_space_channel_pool_forward(const void *x, void *y, int32_t *arg, int64_t B, int64_t H, int64_t W, int64_t C,
+                                  int64_t Ho, int64_t Wo, int64_t Co, int64_t kh, int64_t kw, int64_t sh,
+                                  int64_t sw, int64_t ph, int64_t pw, int64_t kc, int64_t sc, int64_t pc, int bf16,
                                   int threads) {
   if (C > POOL_MAX_C) return 1;
 #pragma omp parallel for num_threads(threads) schedule(static)
   for (int64_t r = 0; r < B * Ho * Wo; ++r) {
-    const int64_t b = r / (Ho * Wo), oh = (r / Wo) % Ho, ow = r % Wo;
-    int64_t h0 = oh * sh - ph, w0 = ow * sw - pw;
-    const int64_t h1 = h0 + kh < H ? h0 + kh : H, w1 = w0 + kw < W ? w0 + kw : W;
-    h0 = h0 < 0 ? 0 : h0;
-    w0 = w0 < 0 ? 0 : w0;
-    float m[POOL_MAX_C];
-    int32_t a[POOL_MAX_C];
-    int first = 1;
-    for (int64_t ih = h0; ih < h1; ++ih) {
-      for (int64_t iw = w0; iw < w1; ++iw) {
-        const int32_t at = (int32_t)((ih * W + iw) * C);
-        const float *xp = x + b * H * W * C + at;
-        if (first) {
-          for (int64_t c = 0; c < C; ++c) m[c] = xp[c], a[c] = at + (int32_t)c;
-        } else {
-          for (int64_t c = 0; c < C; ++c) {
-            const float v = xp[c];
-            const int take = v > m[c] || v != v;
-            m[c] = take ? v : m[c];
-            a[c] = take ? at + (int32_t)c : a[c];
-          }
-        }
-        first = 0;
-      }
-    }
-    for (int64_t o = 0; o < Co; ++o) {
-      int64_t c0 = o * sc - pc, c1 = c0 + kc;
-      c0 = c0 < 0 ? 0 : c0;
-      c1 = c1 > C ? C : c1;
-      int64_t best = c0;
-      for (int64_t c = c0 + 1; c < c1; ++c)
-        if (m[c] > m[best] || m[c] != m[c]) best = c;
-      arg[r * Co + o] = a[best];
-      y[r * Co + o] = m[best];
-    }
+    /* the agents' first pool (16 channels) with its channel count known to the compiler: one vector per pixel */
+    if (bf16 && C == 16)
+      space_channel_pool_row16(x, y, arg, r, H, W, Ho, Wo, Co, kh, kw, sh, sw, ph, pw, kc, sc, pc, 1);
+    else if (C == 16)
+      space_channel_pool_row16(x, y, arg, r, H, W, Ho, Wo, Co, kh, kw, sh, sw, ph, pw, kc, sc, pc, 0);
+    else if (bf16)
+      space_channel_pool_row(x, y, arg, r, H, W, C, Ho, Wo, Co, kh, kw, sh, sw, ph, pw, kc, sc, pc, 1);
+    else
+      space_channel_pool_row(x, y, arg, r, H, W, C, Ho, Wo, Co, kh, kw, sh, sw, ph, pw, kc, sc, pc, 0);
   }
   return 0;
 }
 
 /* dx (B, in_size) = the sum of dy (B, out_size) at each output's winner arg, zeros elsewhere (written whole), one
- * sample per thread at a time (float32). */
-void rm_space_channel_pool_backward(const float *dy, float *dx, const int32_t *arg, int64_t B, int64_t in_size,
-                                    int64_t out_size, int threads) {
-#pragma omp parallel for num_threads(threads) schedule(static)
-  for (int64_t b = 0; b < B; ++b) {
-    float *acc = dx + b * in_size;
-    memset(acc, 0, sizeof(float) * (size_t)in_size);
-    const int32_t *ab = arg + b * out_size;
-    const float *dyb = dy + b * out_size;
-    for (int64_t j = 0; j < out_size; ++j) acc[ab[j]] += dyb[j];
+ * sample per thread at a time. bf16: dy and dx hold bfloat16 bits, each dx summed in float32 and rounded once.
+ * Returns 0, or 1 when the float32 row of a bf16 sample could not be allocated. */
+int rm_space_channel_pool_backward(const void *dy, void *dx, const int32_t *arg, int64_t B, int64_t in_size,
+                                   int64_t out_size, int bf16, int threads) {
+  int failed = 0;
+#pragma omp parallel num_threads(threads) reduction(| : failed)
+  {
+    float *row = bf16 ? malloc(sizeof(float) * (size_t)in_size) : NULL;
+    failed = bf16 && row == NULL;
+#pragma omp for schedule(static)
+    for (int64_t b = 0; b < B; ++b) {
+      if (failed) continue;
+      float *acc = bf16 ? row : (float *)dx + b * in_size;
+      memset(acc, 0, sizeof(float) * (size_t)in_size);
+      const int32_t *ab = arg + b * out_size;
+      if (bf16) {
+        const uint16_t *dyb = (const uint16_t *)dy + b * out_size;
+        for (int64_t j = 0; j < out_size; ++j) acc[ab[j]] += bf16_to_float(dyb[j]);
+        uint16_t *dxb = (uint16_t *)dx + b * in_size;
+        for (int64_t i = 0; i < in_size; ++i) dxb[i] = float_to_bf16(acc[i]);
+      } else {
+        const float *dyb = (const float *)dy + b * out_size;
+        for (int64_t j = 0; j < out_size; ++j) acc[ab[j]] += dyb[j];
+      }
+    }
+    free(row);
   }
+  return failed;
 }

@@ -9,9 +9,10 @@
 - :func:`channel_max_pool`: the channel half of the paper's MaxPool3D on a channels_last tensor, float32 or
   bfloat16, with max-pooling's gradient (to the first maximum of each window).
 - :func:`space_channel_max_pool`: the whole MaxPool3D (spatial window, then channel window) in one pass over a
-  float32 channels_last tensor, and its gradient written in one pass: about 1.2x faster forward + backward than a
+  float32 or bfloat16 channels_last tensor (16 channels, the agents' first pool, held in one vector per pixel),
+  and its gradient written in one pass: forward + backward about 1.4x (float32) and 2.2x (bfloat16) faster than a
   spatial ``max_pool2d`` followed by the channel pool, whose backward fills and scatters the large input gradient
-  twice (``python bench/cpu_kernels.py``). In bfloat16 the two-step form stays faster, and is used.
+  twice (``python bench/cpu_kernels.py``).
 
 The kernel is compiled with the system C compiler (``$CC`` or ``cc``, ``-O3 -march=native``) into
 ``$RM_CACHE_DIR/kernels/`` the first time a process needs it (under a second), keyed by the source, the flags,
@@ -119,10 +120,10 @@ def _load() -> ctypes.CDLL | None:
     lib.rm_channel_pool_forward.restype = None
     lib.rm_channel_pool_backward.argtypes = [f] * 3 + [i64] * 3 + [ctypes.c_int] * 2
     lib.rm_channel_pool_backward.restype = ctypes.c_int
-    lib.rm_space_channel_pool_forward.argtypes = [f] * 3 + [i64] * 16 + [ctypes.c_int]
+    lib.rm_space_channel_pool_forward.argtypes = [f] * 3 + [i64] * 16 + [ctypes.c_int] * 2
     lib.rm_space_channel_pool_forward.restype = ctypes.c_int
-    lib.rm_space_channel_pool_backward.argtypes = [f] * 3 + [i64] * 3 + [ctypes.c_int]
-    lib.rm_space_channel_pool_backward.restype = None
+    lib.rm_space_channel_pool_backward.argtypes = [f] * 3 + [i64] * 3 + [ctypes.c_int] * 2
+    lib.rm_space_channel_pool_backward.restype = ctypes.c_int
     return lib
 
 
@@ -307,6 +308,7 @@ class _SpaceChannelMaxPool(torch.autograd.Function):
             kc,
             sc,
             pc,
+            int(x.dtype == torch.bfloat16),
             _threads(rows, x.numel()),
         ):
             raise ValueError(
@@ -323,29 +325,31 @@ class _SpaceChannelMaxPool(torch.autograd.Function):
         b, c, h, w = ctx.in_shape
         dy = dy.contiguous(memory_format=torch.channels_last)  # (B, C', H', W'), in arg's order
         dx = torch.empty((b, c, h, w), dtype=dy.dtype, memory_format=torch.channels_last)  # (B, C, H, W)
-        library().rm_space_channel_pool_backward(
+        if library().rm_space_channel_pool_backward(
             dy.data_ptr(),
             dx.data_ptr(),
             arg.data_ptr(),
             b,
             c * h * w,
             math.prod(arg.shape[1:]),
+            int(dy.dtype == torch.bfloat16),
             _threads(b, dx.numel()),
-        )
+        ):
+            raise MemoryError("space_channel_max_pool: the C kernel could not allocate its float32 row")
         return dx, None, None, None
 
 
 def space_channel_max_pool(
     x: torch.Tensor, kernel: tuple[int, int, int], stride: tuple[int, int, int], padding: tuple[int, int, int]
 ) -> torch.Tensor | None:
-    """MaxPool3D over (channels, height, width) of a float32 channels_last ``x (B, C, H, W)`` (``kernel``,
+    """MaxPool3D over (channels, height, width) of a float32 or bfloat16 channels_last ``x (B, C, H, W)`` (``kernel``,
     ``stride``, ``padding`` as ``(channels, height, width)``): ``(B, C', H', W')`` channels_last, by the C kernel,
     with the same values and winners as ``max_pool3d``; None where it does not apply (another device, dtype or
     layout, more than :data:`POOL_MAX_CHANNELS` channels, a sample of 2**31 elements, tracing) or is not
     available."""
     if (
         x.device.type != "cpu"
-        or x.dtype != torch.float32
+        or x.dtype not in (torch.float32, torch.bfloat16)
         or x.dim() != 4
         or not x.is_contiguous(memory_format=torch.channels_last)
         or x.shape[1] > POOL_MAX_CHANNELS
