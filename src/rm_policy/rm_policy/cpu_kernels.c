@@ -299,36 +299,46 @@ static inline uint16_t float_to_bf16(float f) { /* round to nearest even (finite
 }
 
 /* y[r, o] = max over c in [o*stride - pad, o*stride - pad + kernel) of x[r, c], for rows r of C (input) and
- * Cout (output) channels; arg[r, o] = the winning c. bf16: x and y hold bfloat16 bits, else float32. */
+ * Cout (output) channels; arg[r, o] = the winning c. bf16: x and y hold bfloat16 bits, else float32. The row is
+ * widened into a float32 buffer first; with the agents' sizes known to the compiler the windows then compile to
+ * selects (random data would mispredict branches): 8 -> 4 channels 5x faster than a loop over runtime sizes. */
+static inline __attribute__((always_inline)) void channel_pool_row(const void *x, void *y, uint8_t *arg, int64_t r,
+                                                                   int64_t C, int64_t Cout, int64_t kernel,
+                                                                   int64_t stride, int64_t pad, const int bf16) {
+  float v[256];
+  if (bf16)
+    for (int64_t c = 0; c < C; ++c) v[c] = bf16_to_float(((const uint16_t *)x)[r * C + c]);
+  else
+    for (int64_t c = 0; c < C; ++c) v[c] = ((const float *)x)[r * C + c];
+  for (int64_t o = 0; o < Cout; ++o) {
+    int64_t c0 = o * stride - pad, c1 = c0 + kernel;
+    c0 = c0 < 0 ? 0 : c0;
+    c1 = c1 > C ? C : c1;
+    int64_t best = c0;
+    float m = v[c0];
+    for (int64_t c = c0 + 1; c < c1; ++c)
+      if (v[c] > m || v[c] != v[c]) m = v[c], best = c;
+    if (bf16)
+      ((uint16_t *)y)[r * Cout + o] = ((const uint16_t *)x)[r * C + best];
+    else
+      ((float *)y)[r * Cout + o] = m;
+    arg[r * Cout + o] = (uint8_t)best;
+  }
+}
+
 void rm_channel_pool_forward(const void *x, void *y, uint8_t *arg, int64_t rows, int64_t C, int64_t Cout,
                              int64_t kernel, int64_t stride, int64_t pad, int bf16, int threads) {
+  /* the agents' pools: kernel 3, stride 2, padding 1 over 16 or 8 channels */
+  const int agents = kernel == 3 && stride == 2 && pad == 1 && (C == 16 || C == 8) && Cout == C / 2;
 #pragma omp parallel for num_threads(threads) schedule(static)
   for (int64_t r = 0; r < rows; ++r) {
-    for (int64_t o = 0; o < Cout; ++o) {
-      int64_t c0 = o * stride - pad, c1 = c0 + kernel;
-      c0 = c0 < 0 ? 0 : c0;
-      c1 = c1 > C ? C : c1;
-      int64_t best = c0;
-      float m;
-      if (bf16) {
-        const uint16_t *xr = (const uint16_t *)x + r * C;
-        m = bf16_to_float(xr[c0]);
-        for (int64_t c = c0 + 1; c < c1; ++c) {
-          const float v = bf16_to_float(xr[c]);
-          if (v > m || v != v) m = v, best = c;
-        }
-        ((uint16_t *)y)[r * Cout + o] = xr[best];
-      } else {
-        const float *xr = (const float *)x + r * C;
-        m = xr[c0];
-        for (int64_t c = c0 + 1; c < c1; ++c) {
-          const float v = xr[c];
-          if (v > m || v != v) m = v, best = c;
-        }
-        ((float *)y)[r * Cout + o] = m;
-      }
-      arg[r * Cout + o] = (uint8_t)best;
-    }
+    if (agents && C == 16)
+      bf16 ? channel_pool_row(x, y, arg, r, 16, 8, 3, 2, 1, 1) : channel_pool_row(x, y, arg, r, 16, 8, 3, 2, 1, 0);
+    else if (agents)
+      bf16 ? channel_pool_row(x, y, arg, r, 8, 4, 3, 2, 1, 1) : channel_pool_row(x, y, arg, r, 8, 4, 3, 2, 1, 0);
+    else
+      bf16 ? channel_pool_row(x, y, arg, r, C, Cout, kernel, stride, pad, 1)
+           : channel_pool_row(x, y, arg, r, C, Cout, kernel, stride, pad, 0);
   }
 }
 
