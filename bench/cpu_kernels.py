@@ -129,14 +129,22 @@ def pools(args: argparse.Namespace) -> None:
             g = torch.Generator().manual_seed(c)
             x = torch.randn(args.batch, c, 21, 21, generator=g).to(dtype)
             x = x.contiguous(memory_format=torch.channels_last).requires_grad_()
-            equal = torch.equal(forms["c-kernel"](x), torch_channel_pool(x))
+            equal = {name: torch.equal(f(x), torch_channel_pool(x)) for name, f in forms.items()}
             best = best_pool_times(forms, x, args.repeats)
-            for name, (fwd, both) in best.items():
-                ratio = best["max_pool1d"][1] / both
-                print(
-                    f"{c:>2d} -> {c // 2:<4d} {str(dtype)[6:]:9s} {name:12s} {1e3 * fwd:8.2f} {1e3 * both:8.2f} "
-                    f"{ratio:11.2f} {str(equal):>6s}"
-                )
+            print_pool_rows(f"{c:>2d} -> {c // 2:<4d} {str(dtype)[6:]:9s}", best, "max_pool1d", 12, 11, equal)
+
+
+def print_pool_rows(
+    label: str, best: dict, reference: str, name_width: int, ratio_width: int, equal: dict[str, bool]
+) -> None:
+    """One row per form: forward and forward + backward (ms), the reference's forward + backward over the form's,
+    whether its values equal the reference operator's."""
+    for name, (fwd, both) in best.items():
+        ratio = best[reference][1] / both
+        print(
+            f"{label} {name:{name_width}s} {1e3 * fwd:8.2f} {1e3 * both:8.2f} {ratio:{ratio_width}.2f} "
+            f"{str(equal[name]):>6s}"
+        )
 
 
 def space_channel_pools(args: argparse.Namespace) -> None:
@@ -158,12 +166,7 @@ def space_channel_pools(args: argparse.Namespace) -> None:
         ref = forms["max_pool3d"](x)
         equal = {name: torch.equal(f(x), ref) for name, f in forms.items()}
         best = best_pool_times(forms, x, args.repeats)
-        for name, (fwd, both) in best.items():
-            ratio = best["max_pool2d + channel"][1] / both
-            print(
-                f"{str(dtype)[6:]:9s} {name:22s} {1e3 * fwd:8.2f} {1e3 * both:8.2f} {ratio:12.2f} "
-                f"{str(equal[name]):>6s}"
-            )
+        print_pool_rows(f"{str(dtype)[6:]:9s}", best, "max_pool2d + channel", 22, 12, equal)
 
 
 if __name__ == "__main__":
