@@ -371,6 +371,25 @@ int rm_channel_pool_backward(const void *dy, void *dx, const uint8_t *arg, int64
 
 #define POOL_MAX_C 256
 
+/* The channel windows of output row r: from the C spatial maxima m[c] and their indices a[c] (arrays, or vectors
+ * of the 16-channel form: the same subscripts) the Co outputs y and their winners arg; a bf16 winner is copied bit
+ * for bit from xh, the sample's bfloat16 bits. A macro, not a function: the two row functions keep the code gcc
+ * generates for them inline (a shared inline function made the bf16 form 1.5x slower). */
+#define CHANNEL_WINDOWS(m, a, xh)                                                                              \
+  for (int64_t o = 0; o < Co; ++o) {                                                                           \
+    int64_t c0 = o * sc - pc, c1 = c0 + kc;                                                                    \
+    c0 = c0 < 0 ? 0 : c0;                                                                                      \
+    c1 = c1 > C ? C : c1;                                                                                      \
+    int64_t best = c0;                                                                                         \
+    for (int64_t c = c0 + 1; c < c1; ++c)                                                                      \
+      if (m[c] > m[best] || m[c] != m[c]) best = c;                                                            \
+    arg[r * Co + o] = a[best];                                                                                 \
+    if (bf16)                                                                                                  \
+      ((uint16_t *)y)[r * Co + o] = (xh)[a[best]];                                                             \
+    else                                                                                                       \
+      ((float *)y)[r * Co + o] = m[best];                                                                      \
+  }
+
 /* The whole MaxPool3D over (channels, height, width) of a channels_last x (B, H, W, C), in one pass: y (B, Ho, Wo,
  * Co) and arg, per output, the index (h * W + w) * C + c of its winner within the sample. Each window of kh x kw
  * positions (stride sh, sw; padding ph, pw: outside positions are skipped) gives every channel its spatial
@@ -411,19 +430,7 @@ static inline __attribute__((always_inline)) void space_channel_pool_row(
       }
     }
   }
-  for (int64_t o = 0; o < Co; ++o) {
-    int64_t c0 = o * sc - pc, c1 = c0 + kc;
-    c0 = c0 < 0 ? 0 : c0;
-    c1 = c1 > C ? C : c1;
-    int64_t best = c0;
-    for (int64_t c = c0 + 1; c < c1; ++c)
-      if (m[c] > m[best] || m[c] != m[c]) best = c;
-    arg[r * Co + o] = a[best];
-    if (bf16)
-      ((uint16_t *)y)[r * Co + o] = xh[a[best]];
-    else
-      ((float *)y)[r * Co + o] = m[best];
-  }
+  CHANNEL_WINDOWS(m, a, xh)
 }
 
 typedef float f32x16 __attribute__((vector_size(64)));
@@ -468,19 +475,7 @@ static inline __attribute__((always_inline)) void space_channel_pool_row16(
       a = ((lane + at) & take) | (a & ~take);
     }
   }
-  for (int64_t o = 0; o < Co; ++o) {
-    int64_t c0 = o * sc - pc, c1 = c0 + kc;
-    c0 = c0 < 0 ? 0 : c0;
-    c1 = c1 > C ? C : c1;
-    int64_t best = c0;
-    for (int64_t c = c0 + 1; c < c1; ++c)
-      if (m[c] > m[best] || m[c] != m[c]) best = c;
-    arg[r * Co + o] = a[best];
-    if (bf16)
-      ((uint16_t *)y)[r * Co + o] = ((const uint16_t *)x)[base + a[best]];
-    else
-      ((float *)y)[r * Co + o] = m[best];
-  }
+  CHANNEL_WINDOWS(m, a, (const uint16_t *)x + base)
 }
 
 int rm_space_channel_pool_forward(const void *x, void *y, int32_t *arg, int64_t B, int64_t H, int64_t W, int64_t C,
