@@ -15,7 +15,8 @@ layers (ReLU / tanh torsos), ``0.01`` for the policy-mean head (the initial poli
 exploration is driven by the log-std), ``1.0`` for the value head and the discriminator logit.
 
 Every pixel network takes ``uint8`` stacked states of shape ``(B, C*k, 84, 84)`` and divides by 255 inside
-``forward``: its first convolution is a ``PixelConv2d``, which folds the 1/255 into its weight. Every encoder exposes ``out_dim`` (its feature width).
+``forward``: its first convolution is a ``PixelConv2d``, which folds the 1/255 into its weight. Every encoder
+exposes ``out_dim`` (its feature width).
 """
 
 from __future__ import annotations
@@ -240,8 +241,8 @@ def check_pixels(x: torch.Tensor, in_channels: int, who: str) -> None:
         )
 
 
-PIXEL_SCALE = 1.0 / 255.0
-"""Pixels in [0, 255] enter every network as ``x * PIXEL_SCALE``."""
+PIXEL_SCALE = 255.0
+"""The networks divide their uint8 input by this inside ``forward`` (DEVELOPERS.md, "Frames")."""
 
 
 def pixels_as_input(x: torch.Tensor) -> torch.Tensor:
@@ -261,7 +262,7 @@ class PixelInput:
     parameters and their names are the convolution's own."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self._conv_forward(pixels_as_input(x), self.weight * PIXEL_SCALE, self.bias)
+        return self._conv_forward(pixels_as_input(x), self.weight * (1.0 / PIXEL_SCALE), self.bias)
 
 
 class PixelConv2d(PixelInput, nn.Conv2d):

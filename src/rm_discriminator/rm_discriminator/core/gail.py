@@ -14,6 +14,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from rm_policy.nets import PIXEL_SCALE
+
 __all__ = [
     "PIXEL_SCALE",
     "bernoulli_entropy",
@@ -22,9 +24,6 @@ __all__ = [
     "reward_stats",
     "surrogate_reward",
 ]
-
-PIXEL_SCALE = 255.0
-"""The networks divide their uint8 input by this inside ``forward`` (DEVELOPERS.md, "Frames")."""
 
 
 def bernoulli_entropy(logits: torch.Tensor) -> torch.Tensor:
