@@ -179,3 +179,45 @@ def test_late_and_lost_actions_cost_no_stale_transition_and_no_second_rollout(
         second["charts/quota_grants"] - first["charts/quota_grants"] == 1 and relay.count(1) == C_MAX + 1
     ), out
     assert "granting the policy the 1 missing step(s) of v=1 (per env [0, 1])" in out
+
+
+REGRANT_S = 3.0
+
+
+def test_no_grant_before_the_version_is_served_until_three_periods(tmp_path, spawn, demos):
+    """Frames arrive, no policy answers: no grant for 3 x regrant_s (a policy still starting would get it on top of
+    the actions it is about to send), then one (a learner restarted after the policy spent its quota recovers)."""
+    run_dir = tmp_path / "run"
+    learner = spawn(
+        ["-m", "rm_discriminator", "--ros-args",
+         "-p", f"env_id:={ENV}", "-p", "variant:=baseline", "-p", f"k:={K}", "-p", f"num_envs:={N_ENVS}",
+         "-p", f"demos:={demos}", "-p", "num_demos:=4", "-p", f"c_max:={C_MAX}", "-p", f"steps:={C_MAX}",
+         "-p", "device:=cpu", "-p", f"run_dir:={run_dir}", "-p", f"regrant_s:={REGRANT_S}", "-p", "torch_threads:=1"],
+    )  # fmt: skip
+    sim = spawn(
+        ["-m", "rm_sim", "--ros-args", "-p", f"env:={ENV}", "-p", f"num_envs:={N_ENVS}",
+         "-p", "action_timeout_s:=0.3", "-p", "publish_state:=false"],
+    )  # fmt: skip
+    deadline = time.monotonic() + 180
+    while not (run_dir / "metrics.jsonl").is_file() and not any(run_dir.glob("**/params*")):
+        assert learner.poll() is None and sim.poll() is None, "a node died"
+        assert time.monotonic() < deadline, "the learner did not start"
+        time.sleep(0.2)
+    time.sleep(
+        4 * REGRANT_S + 4
+    )  # the learner's clock starts when it publishes version 0; frames flow meanwhile
+    learner.terminate()
+    out = learner.communicate(timeout=120)[0]
+    lines = [line for line in out.splitlines() if "granting the policy" in line]
+    assert lines, f"no grant after 3 x regrant_s without any action:\n{out}"
+    assert "0/16 collected" in lines[0], out
+    stamps = [
+        float(line.split("[", 2)[2].split("]", 1)[0])
+        for line in out.splitlines()
+        if line.startswith("[INFO]")
+    ]
+    first_grant = float(lines[0].split("[", 2)[2].split("]", 1)[0])
+    # before the fix the grant came as soon as frames had flowed for regrant_s: about 5 s after the start here
+    assert first_grant - stamps[0] > 3 * REGRANT_S, (
+        f"a grant {first_grant - stamps[0]:.1f} s after the start:\n{out}"
+    )

@@ -112,6 +112,8 @@ class RolloutBuffer:
         self._next_id = 0
         self._envs = [_EnvState(self.k) for _ in range(self.num_envs)]
         self.current_version = 0
+        self.actions_of_version = 0
+        """Actions of ``current_version`` received (repeats included)."""
         self.counters = {
             "frames": 0,
             "repeated_frames": 0,
@@ -131,6 +133,7 @@ class RolloutBuffer:
     def set_version(self, version: int) -> None:
         """The learner's current policy version: completed transitions of other versions are dropped."""
         self.current_version = int(version)
+        self.actions_of_version = 0
         for st in self._envs:  # completed transitions were made by another version: discard them
             self.counters["stale"] += len(st.done)
             st.done.clear()
@@ -169,6 +172,7 @@ class RolloutBuffer:
         self, env: int, ep: int, t: int, version: int, log_prob: float, action: np.ndarray
     ) -> None:
         """An action from the policy, answering frame ``(env, ep, t)``."""
+        self.actions_of_version += int(version) == self.current_version
         st = self._envs[env]
         stack = st.stacks.get((ep, t))
         if stack is not None and stack.used:

@@ -64,7 +64,8 @@ class LearnerNodeConfig:
     checkpoint_every: int = 5
     """Checkpoint every N iterations (and on shutdown)."""
     regrant_s: float = 5.0
-    """Seconds without a new transition (not training, rollout incomplete) before the policy is granted the missing steps."""
+    """Seconds without a new transition (not training, rollout incomplete) before the policy is granted the missing steps
+    (three times as long while no action of the current version has arrived: the policy may still be starting)."""
     torch_threads: int = 0
     """CPU threads of the learner (torch.set_num_threads); 0 = torch's default."""
     executor: str = "events"

@@ -227,7 +227,7 @@ class LearnerNode(Node):
         )
         self.buffer.set_version(self.version)
         self._mark_progress()
-        self._last_grant = time.monotonic()
+        self._last_grant = self._weights_at = time.monotonic()
         self._stall_seen = False
         self._reset_sent: dict[int, float] = {}
         self._steps_at_start = self.global_step
@@ -352,7 +352,7 @@ class LearnerNode(Node):
 
         msg = weights_to_msg(self.learner.policy_state_dict(), self.version, {"variant": self.config.variant})
         self._weights_pub.publish(msg)
-        self._last_grant = time.monotonic()
+        self._last_grant = self._weights_at = time.monotonic()
 
     def publish_grant(self, missing: list[int]) -> None:
         """Grant the policy ``missing[e]`` more steps of the current version for environment e."""
@@ -443,12 +443,19 @@ class LearnerNode(Node):
             training = self._training
             unsynced = self.buffer.unsynced_envs()
             # a stall: frames keep coming (the simulator republishes one it got no action for) and no
-            # transition completes; before any frame arrives the simulator or the policy is still starting
+            # transition completes; before any frame arrives the simulator or the policy is still starting.
+            # Before the first action of this version the policy is starting or loading the weights with its
+            # quota unspent, and a grant could add to actions still on their way; a learner restarted after the
+            # policy spent that quota receives none, and grants after three periods
+            served = (
+                self.buffer.actions_of_version > 0 or now - self._weights_at > 3 * self.config.regrant_s
+            )
             stalled = (
                 not training
                 and not self.buffer.ready
                 and now - self._last_progress > self.config.regrant_s
                 and self.buffer.frames_received > self._frames_at_progress
+                and served
             )
             counts = self.buffer.ready_counts()
             missing = self.buffer.missing_counts()
