@@ -447,9 +447,7 @@ class LearnerNode(Node):
             # Before the first action of this version the policy is starting or loading the weights with its
             # quota unspent, and a grant could add to actions still on their way; a learner restarted after the
             # policy spent that quota receives none, and grants after three periods
-            served = (
-                self.buffer.actions_of_version > 0 or now - self._weights_at > 3 * self.config.regrant_s
-            )
+            served = self.buffer.actions_of_version > 0 or now - self._weights_at > 3 * self.config.regrant_s
             stalled = (
                 not training
                 and not self.buffer.ready
