@@ -10,6 +10,8 @@
  * 2. Max-pooling over the channels of a channels_last tensor (the channel half of the paper's MaxPool3D): every
  *    pixel's C channels are contiguous, and PyTorch's pooling spends its time on the many 16-wide rows. float32
  *    or bfloat16, the first maximum of a window wins (as in PyTorch's max-pooling), NaN propagates.
+ * 3. The whole MaxPool3D (spatial window, then channel window) in one pass over a channels_last tensor, float32 or
+ *    bfloat16, with max_pool3d's winners; 16 channels (the agents' first pool) in one vector per position.
  *
  * The samples (rows) are split over `threads` OpenMP threads: the library is linked against the OpenMP runtime
  * PyTorch has loaded (libgomp.so.1), so both share one thread pool; one sample's gradient sums stay on one thread

@@ -10,7 +10,7 @@
   bfloat16, with max-pooling's gradient (to the first maximum of each window).
 - :func:`space_channel_max_pool`: the whole MaxPool3D (spatial window, then channel window) in one pass over a
   float32 or bfloat16 channels_last tensor (16 channels, the agents' first pool, held in one vector per pixel),
-  and its gradient written in one pass: forward + backward about 1.4x (float32) and 2.2x (bfloat16) faster than a
+  and its gradient written in one pass: forward + backward 1.0-1.4x (float32) and 1.8-2.6x (bfloat16) faster than a
   spatial ``max_pool2d`` followed by the channel pool, whose backward fills and scatters the large input gradient
   twice (``python bench/cpu_kernels.py``).
 
