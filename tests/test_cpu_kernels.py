@@ -32,7 +32,9 @@ def test_the_kernel_builds_here() -> None:
     assert cpu_kernels.library() is not None, "the C kernel did not build on this machine (see the warning)"
 
 
-@pytest.mark.parametrize(("b", "n", "d"), [(3, 441, 4), (2, 100, 4), (5, 25, 1), (1, 37, 3), (2, 64, 9)])
+@pytest.mark.parametrize(
+    ("b", "n", "d"), [(3, 441, 4), (2, 100, 4), (2, 48, 4), (3, 7, 4), (5, 25, 1), (1, 37, 3), (2, 64, 9)]
+)
 def test_values_and_gradients_match_the_explicit_softmax(b: int, n: int, d: int) -> None:
     q, k, v = inputs(b, n, d, seed=n + d)
     out = small_head_attention(q, k, v)
@@ -265,6 +267,51 @@ def run_probe(tmp_path, **env: str) -> subprocess.CompletedProcess:
         timeout=120,
         check=True,
     )
+
+
+PORTABLE_PROBE = (
+    "import torch\n"
+    "from rm_policy import cpu_kernels\n"
+    "print('avx512', cpu_kernels.library().rm_kernels_avx512())\n"
+    "worst = 0.0\n"
+    "for b, n in ((3, 441), (2, 48), (3, 7)):\n"
+    "    g = torch.Generator().manual_seed(n)\n"
+    "    q, k, v = (torch.randn(b, n, 4, generator=g, dtype=torch.float64) for _ in range(3))\n"
+    "    do = torch.randn(b, n, 4, generator=g, dtype=torch.float64)\n"
+    "    ins = [t.float().requires_grad_() for t in (q, k, v)]\n"
+    "    out = cpu_kernels.small_head_attention(*ins)\n"
+    "    got = [out, *torch.autograd.grad(out, ins, do.float())]\n"
+    "    ref_ins = [t.requires_grad_() for t in (q, k, v)]\n"
+    "    ref = torch.softmax(ref_ins[0] @ ref_ins[1].transpose(1, 2), -1) @ ref_ins[2]\n"
+    "    want = [ref, *torch.autograd.grad(ref, ref_ins, do)]\n"
+    "    for x, y in zip(got, want):\n"
+    "        x, y = x.detach(), y.detach()\n"
+    "        worst = max(worst, float((x.double() - y).abs().max() / y.abs().max()))\n"
+    "print('worst', worst)\n"
+)
+
+
+def test_the_portable_attention_loops_match_the_reference_too(tmp_path) -> None:
+    """The kernel built without AVX-512 (a compiler wrapper adds -mno-avx512f): the loops every other CPU runs."""
+    wrapper = tmp_path / "cc-without-avx512"
+    wrapper.write_text(f'#!/bin/sh\nexec {os.environ.get("CC") or "cc"} "$@" -mno-avx512f\n')
+    wrapper.chmod(0o755)
+    done = subprocess.run(
+        [sys.executable, "-c", PORTABLE_PROBE],
+        env={**os.environ, "RM_CACHE_DIR": str(tmp_path), "CC": str(wrapper), "OMP_NUM_THREADS": "2"},
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    )
+    assert "avx512 0" in done.stdout, done.stdout + done.stderr
+    assert float(done.stdout.split("worst")[1]) < 1e-5, done.stdout
+
+
+def test_the_avx512_attention_is_built_where_the_cpu_has_it() -> None:
+    with open("/proc/cpuinfo") as f:
+        has = " avx512f" in f.read()
+    assert cpu_kernels.library().rm_kernels_avx512() == int(has)
 
 
 def test_without_a_compiler_one_warning_names_the_fix_and_the_block_still_works(tmp_path) -> None:

@@ -113,9 +113,11 @@ def _load() -> ctypes.CDLL | None:
         )
         return None
     f, i64 = ctypes.c_void_p, ctypes.c_int64
-    lib.rm_attention_forward.argtypes = [f] * 5 + [i64] * 3 + [ctypes.c_int]
-    lib.rm_attention_backward.argtypes = [f] * 9 + [i64] * 3 + [ctypes.c_int]
+    lib.rm_attention_forward.argtypes = [f] * 5 + [i64] * 4 + [ctypes.c_int]
+    lib.rm_attention_backward.argtypes = [f] * 9 + [i64] * 4 + [ctypes.c_int]
     lib.rm_attention_forward.restype = lib.rm_attention_backward.restype = ctypes.c_int
+    lib.rm_kernels_avx512.argtypes = []
+    lib.rm_kernels_avx512.restype = ctypes.c_int
     lib.rm_channel_pool_forward.argtypes = [f] * 3 + [i64] * 6 + [ctypes.c_int] * 2
     lib.rm_channel_pool_forward.restype = None
     lib.rm_channel_pool_backward.argtypes = [f] * 3 + [i64] * 3 + [ctypes.c_int] * 2
@@ -148,9 +150,27 @@ def _threads(rows: int, elements: int) -> int:
     return max(1, min(torch.get_num_threads(), rows))
 
 
+POSITION_PADDING = 16
+"""The rows of k^T and v^T (and of their gradients) the attention kernel reads are padded with zeros to a multiple
+of this many positions (one AVX-512 vector of float32)."""
+
+
+def _padded(n: int) -> int:
+    return -(-n // POSITION_PADDING) * POSITION_PADDING
+
+
+def _transposed(x: torch.Tensor) -> torch.Tensor:
+    """``x (B, N, d) -> x^T (B, d, NP)``, NP = N padded with zeros to a multiple of :data:`POSITION_PADDING`."""
+    b, n, d = x.shape
+    xt = x.new_empty(b, d, _padded(n))
+    xt[:, :, :n] = x.transpose(1, 2)
+    xt[:, :, n:] = 0.0
+    return xt
+
+
 def _run(fn, pointers: tuple[int, ...], batch: int, n: int, d: int) -> None:
-    """``fn(*pointers, batch, n, d, threads)``: one kernel call over the batch on the intra-op threads."""
-    if fn(*pointers, batch, n, d, _threads(batch, batch * n * n)):
+    """``fn(*pointers, batch, n, NP, d, threads)``: one kernel call over the batch on the intra-op threads."""
+    if fn(*pointers, batch, n, _padded(n), d, _threads(batch, batch * n * n)):
         raise MemoryError("small_head_attention: the C kernel could not allocate its scratch rows")
 
 
@@ -164,8 +184,7 @@ class _SmallHeadAttention(torch.autograd.Function):
         lib = library()
         b, n, d = q.shape
         q = q.contiguous()  # (B, N, d)
-        kt = k.transpose(1, 2).contiguous()  # (B, d, N)
-        vt = v.transpose(1, 2).contiguous()  # (B, d, N)
+        kt, vt = _transposed(k), _transposed(v)  # (B, d, NP) each
         out = torch.empty_like(q)  # (B, N, d)
         lse = q.new_empty(b, n)  # (B, N) log-sum-exp of each row's logits
         _run(lib.rm_attention_forward, tuple(t.data_ptr() for t in (q, kt, vt, out, lse)), b, n, d)
@@ -183,10 +202,10 @@ class _SmallHeadAttention(torch.autograd.Function):
         q, kt, vt, out, lse = ctx.saved_tensors
         b, n, d = q.shape
         dout = dout.contiguous().float()  # (B, N, d)
-        dq, dkt, dvt = torch.empty_like(q), torch.empty_like(kt), torch.empty_like(vt)
+        dq, dkt, dvt = torch.empty_like(q), torch.empty_like(kt), torch.empty_like(vt)  # dkt, dvt (B, d, NP)
         ptrs = tuple(t.data_ptr() for t in (dout, q, kt, vt, out, lse, dq, dkt, dvt))
         _run(library().rm_attention_backward, ptrs, b, n, d)
-        return dq, dkt.transpose(1, 2), dvt.transpose(1, 2)  # (B, N, d) each
+        return dq, dkt[:, :, :n].transpose(1, 2), dvt[:, :, :n].transpose(1, 2)  # (B, N, d) each
 
 
 def small_head_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor | None:
