@@ -327,7 +327,9 @@ class Learner:
                 loss = loss + cfg.nu * gp
                 stats.update(gp_stats)
         self.disc_optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        # the parameters' gradients only: the penalty's interpolates are a leaf of the graph too, and their
+        # gradient (through the first convolution's slow 4-channel input-gradient kernel) would be thrown away
+        loss.backward(inputs=[p for group in self.disc_optimizer.param_groups for p in group["params"]])
         distributed.average_gradients([self.disc])
         self.disc_optimizer.step()
         stats["losses/disc_total"] = float(loss.detach())
