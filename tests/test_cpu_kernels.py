@@ -336,3 +336,124 @@ def test_it_is_built_once_into_the_cache(tmp_path) -> None:
     stamp = built.stat().st_mtime_ns
     assert "kernel True" in run_probe(tmp_path).stdout
     assert built.stat().st_mtime_ns == stamp and len(list(tmp_path.glob("kernels/*"))) == 1
+
+
+# ------------------------------------------------------------------------------- convolution + (channel, space) pool
+
+AGENTS_POOL = ((3, 3, 3), (2, 2, 2), (1, 1, 1))
+
+
+def conv_pool_case(b, ci, h, cz, k, stride, padding, seed):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randint(0, 256, (b, ci, h, h), dtype=torch.uint8, generator=g)
+    x = x.contiguous(memory_format=torch.channels_last)
+    torch.manual_seed(seed)
+    conv = torch.nn.Conv2d(ci, cz, k, stride, padding).to(memory_format=torch.channels_last)
+    return x, conv
+
+
+@pytest.mark.parametrize(
+    ("b", "ci", "h", "cz", "k", "stride", "padding", "pool"),
+    [
+        (3, 4, 84, 16, 7, 2, 3, AGENTS_POOL),  # the agents' stem (the kernel's fixed-size path)
+        (2, 3, 20, 6, 5, 1, 2, AGENTS_POOL),
+        (2, 2, 17, 5, 3, 2, 0, ((2, 3, 3), (1, 2, 2), (0, 1, 1))),
+    ],
+)
+def test_conv_pool_equals_the_convolution_then_max_pool3d(b, ci, h, cz, k, stride, padding, pool) -> None:
+    x, conv = conv_pool_case(b, ci, h, cz, k, stride, padding, seed=h)
+    y = cpu_kernels.conv_space_channel_max_pool(x, conv, conv.weight, pool)
+    assert y is not None and y.is_contiguous(memory_format=torch.channels_last)
+    z = F.conv2d(
+        x.float(), conv.weight, conv.bias, stride, padding
+    )  # the same kernel: the same z, the same winners
+    ref = F.max_pool3d(z.unsqueeze(1), *pool).squeeze(1)
+    assert torch.equal(y, ref)
+    dy = torch.relu(torch.randn(ref.shape, generator=torch.Generator().manual_seed(1)))  # half of it zero
+    got = torch.autograd.grad(y, (conv.weight, conv.bias), dy)
+    want = torch.autograd.grad(ref, (conv.weight, conv.bias), dy)
+    for name, g, w in zip(("weight", "bias"), got, want, strict=True):
+        assert g.dtype == torch.float32 and g.shape == w.shape, name
+        torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-4, msg=lambda m, name=name: f"d{name}: {m}")
+
+
+def test_conv_pool_under_bf16_autocast_sums_the_gradient_in_float32() -> None:
+    """Under autocast the convolution runs in bf16 as PyTorch's would; the weight gradient is summed in float32
+    from the bf16 output gradient (the composed layers round the convolution's gradient to bf16 first)."""
+    x, conv = conv_pool_case(4, 4, 84, 16, 7, 2, 3, seed=5)
+    pool = ChannelSpacePool(*AGENTS_POOL)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y = cpu_kernels.conv_space_channel_max_pool(x, conv, conv.weight, AGENTS_POOL)
+        ref = pool(conv(x.to(torch.bfloat16)))
+    assert y.dtype == torch.bfloat16 and torch.equal(y, ref)
+    dy = torch.relu(torch.randn(ref.shape, generator=torch.Generator().manual_seed(2))).to(torch.bfloat16)
+    got = torch.autograd.grad(y, conv.weight, dy)[0]
+    want = torch.autograd.grad(ref, conv.weight, dy)[0]
+    assert got.dtype == torch.float32
+    cos = F.cosine_similarity(got.flatten(), want.flatten(), dim=0)
+    assert cos > 0.99999 and (got - want).norm() / want.norm() < 1e-2, (
+        float(cos),
+        float((got - want).norm()),
+    )
+
+
+def test_conv_pool_gives_the_same_bits_on_one_or_two_threads() -> None:
+    x, conv = conv_pool_case(20, 4, 84, 16, 7, 2, 3, seed=6)  # 20 samples: three partial-sum blocks
+    threads = torch.get_num_threads()
+    grads = []
+    try:
+        for t in (1, 2):
+            torch.set_num_threads(t)
+            y = cpu_kernels.conv_space_channel_max_pool(x, conv, conv.weight, AGENTS_POOL)
+            grads.append(torch.autograd.grad(y.sum(), (conv.weight, conv.bias)))
+    finally:
+        torch.set_num_threads(threads)
+    assert all(torch.equal(a, b) for a, b in zip(*grads, strict=True))
+
+
+def test_conv_pool_leaves_other_inputs_and_layers_to_the_caller() -> None:
+    x, conv = conv_pool_case(1, 4, 84, 16, 7, 2, 3, seed=7)
+    assert cpu_kernels.conv_space_channel_max_pool(x.float(), conv, conv.weight, AGENTS_POOL) is None
+    wide = torch.nn.Conv2d(8, 16, 7, 2, 3)  # 7 x 8 = 56 floats per kernel row
+    x8 = torch.zeros(1, 8, 84, 84, dtype=torch.uint8)
+    assert cpu_kernels.conv_space_channel_max_pool(x8, wide, wide.weight, AGENTS_POOL) is None
+    dilated = torch.nn.Conv2d(4, 16, 3, 2, 2, dilation=2)
+    assert cpu_kernels.conv_space_channel_max_pool(x, dilated, dilated.weight, AGENTS_POOL) is None
+    y = cpu_kernels.conv_space_channel_max_pool(x, conv, conv.weight, AGENTS_POOL)
+    with pytest.raises(RuntimeError, match="differentiable once"):
+        torch.autograd.grad(y.sum(), conv.weight, create_graph=True)
+
+
+@pytest.mark.parametrize("relational", [False, True])
+@pytest.mark.parametrize("bf16", [False, True])
+def test_the_agents_stack_uses_it_with_the_same_values_and_gradients(monkeypatch, relational, bf16) -> None:
+    from rm_policy.nets import AgentStack
+
+    torch.manual_seed(0)
+    stack = AgentStack(4, relational=relational).to(memory_format=torch.channels_last)
+    x = torch.randint(0, 256, (6, 4, 84, 84), dtype=torch.uint8, generator=torch.Generator().manual_seed(3))
+    calls = []
+    fused = cpu_kernels.conv_space_channel_max_pool
+
+    def counting(*args, **kwargs):
+        calls.append(1)
+        return fused(*args, **kwargs)
+
+    def run(use_it: bool):
+        monkeypatch.setattr(
+            cpu_kernels, "conv_space_channel_max_pool", counting if use_it else lambda *a: None
+        )
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            out = stack(x)
+        grads = torch.autograd.grad(out.float().square().sum(), list(stack.parameters()))
+        return out, grads
+
+    out_fused, g_fused = run(True)
+    assert calls, "AgentStack did not take the fused convolution + pool"
+    out_plain, g_plain = run(False)
+    assert torch.equal(out_fused, out_plain)
+    for (name, _), a, b in zip(stack.named_parameters(), g_fused, g_plain, strict=True):
+        if name.startswith("convs.0.") and bf16:  # float32 sums against bf16-rounded ones
+            assert F.cosine_similarity(a.flatten(), b.flatten(), dim=0) > 0.9999, name
+        else:
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5, msg=lambda m, name=name: f"{name}: {m}")

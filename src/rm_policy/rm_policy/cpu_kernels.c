@@ -14,6 +14,9 @@
  *    or bfloat16, the first maximum of a window wins (as in PyTorch's max-pooling), NaN propagates.
  * 3. The whole MaxPool3D (spatial window, then channel window) in one pass over a channels_last tensor, float32 or
  *    bfloat16, with max_pool3d's winners; 16 channels (the agents' first pool) in one vector per position.
+ * 4. The weight and bias gradients of a convolution of uint8 pixels followed by that pool (the agents' 7x7 stem),
+ *    straight from the pool's output gradient and winners: the convolution's output gradient, zero but at one
+ *    position in 8, is never formed.
  *
  * The samples (rows) are split over `threads` OpenMP threads: the library is linked against the OpenMP runtime
  * PyTorch has loaded (libgomp.so.1), so both share one thread pool; one sample's gradient sums stay on one thread
@@ -714,4 +717,133 @@ int rm_space_channel_pool_backward(const void *dy, void *dx, const int32_t *arg,
     free(row);
   }
   return failed;
+}
+
+/* ------------------------------------------------------------------------- convolution + pool weight gradient */
+
+#define WGRAD_BLOCK 8   /* samples per partial sum: the result does not depend on the thread count */
+#define WGRAD_ROW 32    /* floats per kernel row (KW * Ci of them used) in the partial sums: two vectors */
+#define WGRAD_MAX_KH 16 /* kernel rows the register sums hold */
+
+/* The patches of one output channel's winners (offsets into the bordered image xf, weights g), summed into that
+ * channel's KH rows of partial sums ar: the 2 KH vector sums stay in registers over the winners (KH, a constant
+ * where inlined for the agents' 7, unrolls). */
+static inline __attribute__((always_inline)) void channel_patches(f32x16 *ar, const float *xf, const float *g,
+                                                                  const int32_t *off, int64_t n, int64_t row_stride,
+                                                                  const int64_t KH) {
+  f32x16 s[2 * WGRAD_MAX_KH];
+  for (int64_t r = 0; r < 2 * KH; ++r) s[r] = ar[r];
+  for (int64_t e = 0; e < n; ++e) {
+    const float *xr = xf + off[e];
+    const float ge = g[e];
+    for (int64_t kh = 0; kh < KH; ++kh) {
+      f32x16 x0, x1;
+      memcpy(&x0, xr + kh * row_stride, sizeof(x0));
+      memcpy(&x1, xr + kh * row_stride + 16, sizeof(x1));
+      s[2 * kh] += ge * x0;
+      s[2 * kh + 1] += ge * x1;
+    }
+  }
+  for (int64_t r = 0; r < 2 * KH; ++r) ar[r] = s[r];
+}
+
+/* One sample's share: its winners sorted by channel (a counting sort into g, off), then each channel's patches
+ * summed (channel_patches) into acc, and the gradients into bacc. Inline, so that the agents' sizes compile to
+ * constants (Cz and Wz decode arg: no integer division at run time). */
+static inline __attribute__((always_inline)) void wgrad_sample(float *acc, float *bacc, const float *xf, float *g,
+                                                                int32_t *off, float *tg, int32_t *ta,
+                                                                int64_t *count, const void *dy,
+                                                                const int32_t *ab, int64_t at, int64_t n_out,
+                                                                int64_t row_stride, int64_t Ci, const int64_t Wz,
+                                                                const int64_t Cz, const int64_t KH, const int64_t s,
+                                                                const int bf16) {
+  /* the winners with a nonzero gradient (the ReLU after the pool zeroes about half), compacted without a branch
+   * into (ta, tg), then sorted by channel into (off, g) */
+  int64_t n = 0;
+  for (int64_t j = 0; j < n_out; ++j) {
+    const float gj = bf16 ? bf16_to_float(((const uint16_t *)dy)[at + j]) : ((const float *)dy)[at + j];
+    ta[n] = ab[j];
+    tg[n] = gj;
+    n += gj != 0.0f;
+  }
+  for (int64_t c = 0; c <= Cz; ++c) count[c] = 0;
+  for (int64_t i = 0; i < n; ++i) ++count[ta[i] % Cz + 1];
+  for (int64_t c = 0; c < Cz; ++c) count[c + 1] += count[c];
+  for (int64_t i = 0; i < n; ++i) {
+    const int64_t a = ta[i], c = a % Cz, hw = a / Cz, h = hw / Wz, w = hw % Wz;
+    const int64_t e = count[c]++;
+    g[e] = tg[i];
+    off[e] = (int32_t)(s * h * row_stride + s * w * Ci); /* the patch's top-left in the bordered image */
+    bacc[c] += tg[i];
+  }
+  /* count[c] is now the end of channel c's winners */
+  for (int64_t c = 0, e0 = 0; c < Cz; e0 = count[c], ++c)
+    channel_patches((f32x16 *)(acc + c * KH * WGRAD_ROW), xf, g + e0, off + e0, count[c] - e0, row_stride, KH);
+}
+
+/* The weight and bias gradients of z = conv(x, W) + b (kernel KH x KW, stride s, padding p on both axes)
+ * followed by a max-pool whose winners are arg (per pool output, the position (h * Wz + w) * Cz + c in z), from
+ * the pool's output gradient dy, without forming z's gradient (zero but at the winners): dw[c, kh, kw, ci] =
+ * sum over the pool outputs z[h, w, c] won of dy * x[s h - p + kh, s w - p + kw, ci], db[c] = the sum of those dy.
+ * Each sample's pixels are first widened to float32 with a zero border of p, so that every kernel row of a patch
+ * is KW * Ci <= 32 contiguous floats (two vectors) wherever the patch is; its winners are then sorted by channel,
+ * and each channel's patches summed with the partial sums in registers.
+ * x: (B, H, W, Ci) uint8 pixels; dy, arg: (B, n_out), dy bfloat16 bits or float32; dw (Cz, KH, KW, Ci) and db (Cz)
+ * float32, overwritten. Blocks of WGRAD_BLOCK samples are summed apart and then in order. Returns 0, 1 when
+ * memory could not be allocated, 2 when KW * Ci > 32, KH > 16 or Cz > 256. */
+int rm_conv_pool_weight_grad(const void *dy, const int32_t *arg, const uint8_t *x, float *dw, float *db, int64_t B,
+                             int64_t n_out, int64_t H, int64_t W, int64_t Ci, int64_t Wz, int64_t Cz, int64_t KH,
+                             int64_t KW, int64_t s, int64_t p, int bf16, int threads) {
+  const int64_t L = KW * Ci;
+  if (L > WGRAD_ROW || KH > WGRAD_MAX_KH || Cz > POOL_MAX_C) return 2;
+  const int64_t Hp = H + 2 * p, Wp = W + 2 * p, img = Hp * Wp * Ci + WGRAD_ROW; /* + a vector read past the end */
+  const int64_t per = Cz * KH * WGRAD_ROW + Cz, blocks = (B + WGRAD_BLOCK - 1) / WGRAD_BLOCK;
+  float *part = aligned_alloc(64, sizeof(float) * (size_t)((blocks * per + 15) / 16 * 16));
+  if (part == NULL) return 1;
+  memset(part, 0, sizeof(float) * (size_t)(blocks * per));
+  int failed = 0;
+#pragma omp parallel num_threads(threads) reduction(| : failed)
+  {
+    float *xf = calloc((size_t)img, sizeof(float)); /* the border stays zero */
+    float *g = malloc(sizeof(float) * (size_t)(2 * n_out)); /* the sorted gradients, then the compacted ones */
+    int32_t *off = malloc(sizeof(int32_t) * (size_t)(2 * n_out)); /* the sorted offsets, then the winners */
+    failed = xf == NULL || g == NULL || off == NULL;
+    int64_t count[POOL_MAX_C + 1];
+#pragma omp for schedule(static)
+    for (int64_t k = 0; k < blocks; ++k) {
+      if (failed) continue;
+      float *acc = part + k * per, *bacc = acc + Cz * KH * WGRAD_ROW;
+      const int64_t b1 = (k + 1) * WGRAD_BLOCK < B ? (k + 1) * WGRAD_BLOCK : B;
+      for (int64_t b = k * WGRAD_BLOCK; b < b1; ++b) {
+        const uint8_t *xb = x + b * H * W * Ci;
+        for (int64_t h = 0; h < H; ++h) {
+          float *row = xf + ((h + p) * Wp + p) * Ci;
+#pragma omp simd
+          for (int64_t t = 0; t < W * Ci; ++t) row[t] = (float)xb[h * W * Ci + t];
+        }
+        const int64_t at = b * n_out;
+        if (Cz == 16 && Wz == 42 && KH == 7 && s == 2) /* the agents' stem: no integer division at run time */
+          wgrad_sample(acc, bacc, xf, g, off, g + n_out, off + n_out, count, dy, arg + at, at, n_out, Wp * Ci, Ci, 42, 16, 7, 2, bf16);
+        else
+          wgrad_sample(acc, bacc, xf, g, off, g + n_out, off + n_out, count, dy, arg + at, at, n_out, Wp * Ci, Ci, Wz, Cz, KH, s, bf16);
+      }
+    }
+    free(xf);
+    free(g);
+    free(off);
+  }
+  if (failed) {
+    free(part);
+    return 1;
+  }
+  for (int64_t k = 1; k < blocks; ++k) {
+    const float *src = part + k * per;
+    for (int64_t i = 0; i < per; ++i) part[i] += src[i];
+  }
+  for (int64_t c = 0; c < Cz; ++c)
+    for (int64_t kh = 0; kh < KH; ++kh)
+      memcpy(dw + (c * KH + kh) * L, part + (c * KH + kh) * WGRAD_ROW, sizeof(float) * (size_t)L);
+  memcpy(db, part + Cz * KH * WGRAD_ROW, sizeof(float) * (size_t)Cz);
+  free(part);
+  return 0;
 }

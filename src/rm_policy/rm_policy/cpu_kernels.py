@@ -2,8 +2,8 @@
 
 - :func:`small_head_attention`: the relational blocks attend over N = 441 positions with 4-channel queries.
   PyTorch's flash kernel tiles over the head dimension and spends most of its time around its tiny matrix products
-  there; the C kernel loops over the positions instead (vectorised by the compiler) and is about 3.7x faster
-  forward + backward (``python bench/cpu_kernels.py``). float32, single-head, unscaled (the paper's block has
+  there; the C kernel loops over the positions instead (vectorised by the compiler; for 4 channels on a CPU with
+  AVX-512, written with its intrinsics) and is 4-8x faster forward + backward (``python bench/cpu_kernels.py``). float32, single-head, unscaled (the paper's block has
   no 1/sqrt(d)), and, like the flash kernel, differentiable once: a network whose gradient is differentiated again
   (the reward network's gradient penalty) uses the explicit softmax.
 - :func:`channel_max_pool`: the channel half of the paper's MaxPool3D on a channels_last tensor, float32 or
@@ -13,10 +13,14 @@
   and its gradient written in one pass: forward + backward 1.0-1.4x (float32) and 1.8-2.6x (bfloat16) faster than a
   spatial ``max_pool2d`` followed by the channel pool, whose backward fills and scatters the large input gradient
   twice (``python bench/cpu_kernels.py``).
+- :func:`conv_space_channel_max_pool`: a convolution of uint8 pixels followed by that pool (the agents' 7x7 stem and
+  first pool), whose backward gives the weight and bias gradients straight from the pool's output gradient and
+  winners, without the convolution's mostly-zero output gradient: 2.5x faster than the pool's backward followed by
+  PyTorch's weight-gradient kernel.
 
 The kernel is compiled with the system C compiler (``$CC`` or ``cc``, ``-O3 -march=native``) into
 ``$RM_CACHE_DIR/kernels/`` the first time a process needs it (under a second), keyed by the source, the flags,
-the compiler and the CPU, and loaded with ctypes. Without a compiler, or with ``RM_ATTENTION_KERNEL=off``,
+the compiler and the CPU, and loaded with ctypes. Without a compiler, or with ``RM_CPU_KERNELS=off``,
 the functions return None and the callers use PyTorch's operators (a warning says why, once per process). The batch is split over ``torch.get_num_threads()`` OpenMP threads of PyTorch's own
 runtime, so the kernels and PyTorch's operators share one thread pool.
 """
@@ -36,6 +40,7 @@ import warnings
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 from torch.utils._python_dispatch import _get_current_dispatch_mode
 
 from rm_sim.demos.defaults import cache_root
@@ -116,6 +121,8 @@ def _load() -> ctypes.CDLL | None:
     lib.rm_attention_forward.argtypes = [f] * 5 + [i64] * 4 + [ctypes.c_int]
     lib.rm_attention_backward.argtypes = [f] * 9 + [i64] * 4 + [ctypes.c_int]
     lib.rm_attention_forward.restype = lib.rm_attention_backward.restype = ctypes.c_int
+    lib.rm_conv_pool_weight_grad.argtypes = [f] * 5 + [i64] * 11 + [ctypes.c_int] * 2
+    lib.rm_conv_pool_weight_grad.restype = ctypes.c_int
     lib.rm_kernels_avx512.argtypes = []
     lib.rm_kernels_avx512.restype = ctypes.c_int
     lib.rm_channel_pool_forward.argtypes = [f] * 3 + [i64] * 6 + [ctypes.c_int] * 2
@@ -296,45 +303,53 @@ POOL_MAX_CHANNELS = 256
 """Channels the (channel, space) pool's row buffers hold."""
 
 
+def _space_channel_pool_forward(
+    x: torch.Tensor, kernel: tuple, stride: tuple, padding: tuple
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The C forward of the (channel, space) pool: ``(y (B, C', H', W') channels_last, arg (B, H', W', C') int32)``,
+    arg the index ``(h W + w) C + c`` of each output's winner within its sample."""
+    b, c, h, w = x.shape
+    (kc, kh, kw), (sc, sh, sw), (pc, ph, pw) = kernel, stride, padding
+    c_out = (c + 2 * pc - kc) // sc + 1
+    h_out, w_out = (h + 2 * ph - kh) // sh + 1, (w + 2 * pw - kw) // sw + 1
+    y = torch.empty((b, c_out, h_out, w_out), dtype=x.dtype, memory_format=torch.channels_last)
+    arg = torch.empty((b, h_out, w_out, c_out), dtype=torch.int32)
+    rows = b * h_out * w_out
+    if library().rm_space_channel_pool_forward(
+        x.data_ptr(),
+        y.data_ptr(),
+        arg.data_ptr(),
+        b,
+        h,
+        w,
+        c,
+        h_out,
+        w_out,
+        c_out,
+        kh,
+        kw,
+        sh,
+        sw,
+        ph,
+        pw,
+        kc,
+        sc,
+        pc,
+        int(x.dtype == torch.bfloat16),
+        _threads(rows, x.numel()),
+    ):
+        raise ValueError(
+            f"space_channel_max_pool: {c} channels; the kernel handles at most {POOL_MAX_CHANNELS}"
+        )
+    return y, arg
+
+
 class _SpaceChannelMaxPool(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x: torch.Tensor, kernel: tuple, stride: tuple, padding: tuple) -> torch.Tensor:
-        b, c, h, w = x.shape
-        (kc, kh, kw), (sc, sh, sw), (pc, ph, pw) = kernel, stride, padding
-        c_out = (c + 2 * pc - kc) // sc + 1
-        h_out, w_out = (h + 2 * ph - kh) // sh + 1, (w + 2 * pw - kw) // sw + 1
-        y = torch.empty((b, c_out, h_out, w_out), dtype=x.dtype, memory_format=torch.channels_last)
-        # per output, its winner's index (h W + w) C + c within the sample
-        arg = torch.empty((b, h_out, w_out, c_out), dtype=torch.int32)
-        rows = b * h_out * w_out
-        if library().rm_space_channel_pool_forward(
-            x.data_ptr(),
-            y.data_ptr(),
-            arg.data_ptr(),
-            b,
-            h,
-            w,
-            c,
-            h_out,
-            w_out,
-            c_out,
-            kh,
-            kw,
-            sh,
-            sw,
-            ph,
-            pw,
-            kc,
-            sc,
-            pc,
-            int(x.dtype == torch.bfloat16),
-            _threads(rows, x.numel()),
-        ):
-            raise ValueError(
-                f"space_channel_max_pool: {c} channels; the kernel handles at most {POOL_MAX_CHANNELS}"
-            )
+        y, arg = _space_channel_pool_forward(x, kernel, stride, padding)
         ctx.save_for_backward(arg)
-        ctx.in_shape = (b, c, h, w)
+        ctx.in_shape = tuple(x.shape)
         return y  # (B, C', H', W') channels_last
 
     @staticmethod
@@ -380,3 +395,103 @@ def space_channel_max_pool(
     return _SpaceChannelMaxPool.apply(
         x, tuple(map(int, kernel)), tuple(map(int, stride)), tuple(map(int, padding))
     )
+
+
+WGRAD_MAX_ROW = 32
+"""Floats per kernel row (kernel width x input channels) the convolution + pool weight gradient handles."""
+
+
+class _ConvSpaceChannelMaxPool(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, weight, bias, stride, padding, pool, dtype):
+        # (B, Ci, H, W) uint8 pixels, channels_last -> the convolution in dtype (PyTorch's kernel) -> the pool
+        b = bias.to(dtype) if bias is not None else None
+        z = F.conv2d(x.to(dtype), weight.to(dtype), b, stride, padding)  # (B, Cz, Hz, Wz)
+        z = z.contiguous(memory_format=torch.channels_last)
+        y, arg = _space_channel_pool_forward(z, *pool)  # arg: each output's winner's position in z
+        ctx.save_for_backward(x, arg)
+        ctx.conv = (tuple(weight.shape), stride, padding, z.shape[3], bias is not None)
+        return y  # (B, C', H', W') channels_last
+
+    @staticmethod
+    def backward(ctx, dy: torch.Tensor):
+        _refuse_a_graph("conv_space_channel_max_pool")
+        x, arg = ctx.saved_tensors
+        (cz, ci, kh, kw), stride, padding, z_width, has_bias = ctx.conv
+        b, _, h, w = x.shape
+        dy = dy.contiguous(memory_format=torch.channels_last)  # (B, C', H', W'), in arg's order
+        dw = torch.empty((cz, kh, kw, ci), dtype=torch.float32)  # (Cz, KH, KW, Ci)
+        db = torch.empty(cz, dtype=torch.float32)
+        if library().rm_conv_pool_weight_grad(
+            dy.data_ptr(),
+            arg.data_ptr(),
+            x.data_ptr(),  # (B, H, W, Ci) in memory
+            dw.data_ptr(),
+            db.data_ptr(),
+            b,
+            math.prod(arg.shape[1:]),
+            h,
+            w,
+            ci,
+            z_width,
+            cz,
+            kh,
+            kw,
+            stride,
+            padding,
+            int(dy.dtype == torch.bfloat16),
+            _threads(b, dy.numel() * kh * kw * ci),
+        ):
+            raise MemoryError(
+                "conv_space_channel_max_pool: the C kernel could not allocate its scratch memory"
+            )
+        # dw as (Cz, Ci, KH, KW), channels_last in memory
+        return None, dw.permute(0, 3, 1, 2), db if has_bias else None, None, None, None, None
+
+
+def conv_space_channel_max_pool(
+    x: torch.Tensor,
+    conv: torch.nn.Conv2d,
+    weight: torch.Tensor,
+    pool: tuple[tuple[int, int, int], tuple[int, int, int], tuple[int, int, int]],
+) -> torch.Tensor | None:
+    """``space_channel_max_pool(conv2d(x, weight, conv.bias, ...), *pool)`` for uint8 pixels ``x (B, Ci, H, W)``
+    on CPU, with ``conv``'s stride and padding and ``weight`` in place of its own (a pixel convolution passes
+    ``conv.weight / 255``). Its backward gives the weight and bias gradients straight from the pool's output
+    gradient and winners, in float32: the convolution's output gradient (zero but at one position in 8 for the
+    agents' pool) is never formed, and pixels get no gradient. The convolution runs in the autocast dtype where
+    autocast is on, else in float32. None where it does not apply (another device or input dtype, a non-square
+    stride or padding, dilation or groups, a kernel row over :data:`WGRAD_MAX_ROW` floats, tracing, the kernels
+    unavailable): the caller composes the two layers."""
+    cz, ci, kh, kw = weight.shape
+    if (
+        x.device.type != "cpu"
+        or x.dtype != torch.uint8
+        or x.dim() != 4
+        or weight.dtype != torch.float32
+        or conv.stride[0] != conv.stride[1]
+        or not isinstance(conv.padding, tuple)
+        or conv.padding[0] != conv.padding[1]
+        or conv.dilation != (1, 1)
+        or conv.groups != 1
+        or conv.padding_mode != "zeros"
+        or kw * ci > WGRAD_MAX_ROW
+        or kh > 16
+        or cz > POOL_MAX_CHANNELS
+        or math.prod(x.shape[1:]) >= 2**31
+        or _tracing()
+        or library() is None
+    ):
+        return None
+    dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else torch.float32
+    x = x.contiguous(memory_format=torch.channels_last)
+    with torch.autocast("cpu", enabled=False):
+        return _ConvSpaceChannelMaxPool.apply(
+            x,
+            weight,
+            conv.bias,
+            int(conv.stride[0]),
+            int(conv.padding[0]),
+            tuple(tuple(map(int, t)) for t in pool),
+            dtype,
+        )

@@ -22,12 +22,14 @@ exposes ``out_dim`` (its feature width).
 from __future__ import annotations
 
 import contextlib
+import itertools
 import math
 from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.nn.modules import module as torch_module
 
 from rm_msgs_py.errors import ConfigError
 from rm_policy import cpu_kernels
@@ -510,6 +512,30 @@ class AgentStack(PixelEncoder):
         ]
         self.convs = nn.Sequential(*layers)
         self._add_dense_head(features)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        check_pixels(x, self.in_channels, type(self).__name__)
+        stem, pool = self.convs[0], self.convs[1]
+        # the 7x7 convolution and the first pool as one node on CPU: its backward takes the convolution's weight
+        # gradient straight from the pool's winners (cpu_kernels.conv_space_channel_max_pool); modules with hooks
+        # are called as modules
+        h = None
+        if not _has_hooks(stem, pool):
+            h = cpu_kernels.conv_space_channel_max_pool(
+                x, stem, stem.weight * (1.0 / PIXEL_SCALE), (pool.kernel, pool.stride, pool.padding)
+            )
+        if h is None:
+            return self.fc(self.convs(x))
+        for layer in itertools.islice(self.convs, 2, None):
+            h = layer(h)
+        return self.fc(h)  # (B, features)
+
+
+def _has_hooks(*modules: nn.Module) -> bool:
+    """Whether a forward hook (global, or on any of ``modules``) would see these modules called."""
+    if torch_module._global_forward_hooks or torch_module._global_forward_pre_hooks:
+        return True
+    return any(m._forward_hooks or m._forward_pre_hooks for m in modules)
 
 
 class NatureCNN(PixelEncoder):
