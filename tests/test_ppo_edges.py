@@ -250,7 +250,7 @@ def test_make_optimizers_are_separate_adams_at_the_config_rate_with_eps_1e_5():
     for opt, params in ((a_opt, list(actor.parameters())), (c_opt, list(critic.parameters()))):
         assert isinstance(opt, torch.optim.Adam)
         (group,) = opt.param_groups
-        assert group["lr"] == 0.003 and group["eps"] == 1e-5
+        assert group["lr"] == 0.003 and group["eps"] == 1e-5 and group["fused"]
         assert [id(p) for p in group["params"]] == [id(p) for p in params]
 
 

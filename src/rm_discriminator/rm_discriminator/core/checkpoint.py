@@ -117,6 +117,22 @@ def restore_rng_state(
         np_rng.bit_generator.state = meta["numpy_generator"]
 
 
+def _state_in_parameter_layout(opt: torch.optim.Optimizer) -> None:
+    """Give every per-parameter state tensor (Adam's moments) its parameter's memory layout. The file stores every
+    tensor contiguous, and the fused Adam kernel walks a parameter, its gradient and its moments as flat buffers:
+    a channels_last convolution's moments must be channels_last too."""
+    for group in opt.param_groups:
+        for p in group["params"]:
+            state = opt.state.get(p, {})
+            for key, value in state.items():
+                if (
+                    isinstance(value, torch.Tensor)
+                    and value.shape == p.shape
+                    and value.stride() != p.stride()
+                ):
+                    state[key] = torch.empty_like(p, dtype=value.dtype).copy_(value)
+
+
 def _check_optimizer_state(name: str, opt: torch.optim.Optimizer, sd: dict) -> None:
     """Raise ValueError unless ``sd`` fits ``opt``: the same parameter groups and sizes, and every per-parameter
     state tensor (Adam's moments) of its parameter's shape and finite."""
@@ -232,6 +248,7 @@ def restore_learner(path: str | Path, learner) -> dict[str, Any]:
         getattr(learner, name).load_state_dict(sd, strict=True)
     for name, opt in learner.optimizers.items():
         opt.load_state_dict(opt_sds[name])
+        _state_in_parameter_layout(opt)
     restore_rng_state(tensors, meta["rng"], learner.rng, _learner_generators(learner))
     learner.set_counters(meta["counters"])
     return meta["extra"]

@@ -41,7 +41,7 @@ from rm_discriminator.core import distributed
 from rm_discriminator.core.augment import random_shift
 from rm_discriminator.core.config import AUGMENTS_POLICY, AUGMENTS_REWARD, LearnerConfig, PPOConfig
 from rm_discriminator.core.gail import discriminator_loss, gradient_penalty, reward_stats, surrogate_reward
-from rm_discriminator.core.ppo import PPO, GradHook, compute_gae, normalize
+from rm_discriminator.core.ppo import PPO, GradHook, adam, compute_gae, normalize
 from rm_discriminator.core.reward_net import build_discriminator
 from rm_msgs_py.errors import ConfigError
 from rm_msgs_py.runtime import keep_freed_memory, resolve_device
@@ -214,9 +214,7 @@ class Learner:
         self.actor_optimizer, self.critic_optimizer = PPO.make_optimizers(
             self.actor, self.critic, self.ppo_config
         )
-        self.disc_optimizer = (
-            torch.optim.Adam(self.disc.parameters(), lr=config.disc_lr) if self.disc else None
-        )
+        self.disc_optimizer = adam(self.disc.parameters(), config.disc_lr) if self.disc else None
         self.bf16 = resolve_precision(config.precision, self.device)
         """Whether the network passes autocast to bfloat16 (``config.precision`` resolved on this device)."""
         self.ppo = PPO(
