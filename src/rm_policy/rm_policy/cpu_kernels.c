@@ -276,7 +276,7 @@ static inline __mmask16 lanes(int64_t j, int64_t N) {
   return j + 16 <= N ? (__mmask16)0xFFFF : (__mmask16)((1u << (N - j)) - 1u);
 }
 
-/* 4 logits rows in base 2: t = (log2e q) . k_j - c, one FMA per channel */
+/* a0 K0 + a1 K1 + a2 K2 + a3 K3 + c: a row's base-2 logits at 16 positions (plus c), one FMA per channel */
 #define DOT4(a, c) \
   _mm512_fmadd_ps(a##3, K3, _mm512_fmadd_ps(a##2, K2, _mm512_fmadd_ps(a##1, K1, _mm512_fmadd_ps(a##0, K0, c))))
 

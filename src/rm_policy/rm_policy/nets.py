@@ -264,7 +264,11 @@ class PixelInput:
     parameters and their names are the convolution's own."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self._conv_forward(pixels_as_input(x), self.weight * (1.0 / PIXEL_SCALE), self.bias)
+        return self._conv_forward(pixels_as_input(x), self.pixel_weight(), self.bias)
+
+    def pixel_weight(self) -> torch.Tensor:
+        """The weight applied to the unscaled pixels: ``W / 255``."""
+        return self.weight * (1.0 / PIXEL_SCALE)
 
 
 class PixelConv2d(PixelInput, nn.Conv2d):
@@ -522,7 +526,7 @@ class AgentStack(PixelEncoder):
         h = None
         if not _has_hooks(stem, pool):
             h = cpu_kernels.conv_space_channel_max_pool(
-                x, stem, stem.weight * (1.0 / PIXEL_SCALE), (pool.kernel, pool.stride, pool.padding)
+                x, stem, stem.pixel_weight(), (pool.kernel, pool.stride, pool.padding)
             )
         if h is None:
             return self.fc(self.convs(x))
