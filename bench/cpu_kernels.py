@@ -10,7 +10,9 @@ kernel and PyTorch's ``max_pool1d`` over the channels of the agents' two pools (
 21 x 21, channels_last), float32 and bfloat16. The whole first pool of the agents (MaxPool3D 3x3x3, stride 2,
 padding 1: 16 x 42 x 42 -> 8 x 21 x 21): the one-pass C kernel, a spatial ``max_pool2d`` then the channel C kernel
 (the form before it), and ``max_pool3d``. Forward alone and forward + backward, best of ``--repeats`` with the
-forms alternating, so the printed ratios hold on a loaded machine.
+forms alternating, so the printed ratios hold on a loaded machine. The agents' stem (7x7 convolution of the uint8
+pixels) and first pool: the fused node, whose backward sums the weight gradient from the pool's winners, against
+the convolution followed by the one-pass pool (and the gradient's relative difference between the two).
 """
 
 from __future__ import annotations
@@ -93,6 +95,7 @@ def main(argv: list[str] | None = None) -> None:
         )
     pools(args)
     space_channel_pools(args)
+    stem_pools(args)
 
 
 def torch_channel_pool(x: torch.Tensor) -> torch.Tensor:
@@ -167,6 +170,57 @@ def space_channel_pools(args: argparse.Namespace) -> None:
         equal = {name: torch.equal(f(x), ref) for name, f in forms.items()}
         best = best_pool_times(forms, x, args.repeats)
         print_pool_rows(f"{str(dtype)[6:]:9s}", best, "max_pool2d + channel", 22, 12, equal)
+
+
+def stem_pools(args: argparse.Namespace) -> None:
+    """The agents' 7x7 stem and first pool: the fused node (its weight gradient from the pool's winners) against the
+    convolution followed by the one-pass pool, timed to the stem's weight and bias gradients."""
+    from rm_policy.nets import ChannelSpacePool, pixels_as_input
+
+    pool_args = ((3, 3, 3), (2, 2, 2), (1, 1, 1))
+    pool = ChannelSpacePool(*pool_args)
+    torch.manual_seed(0)
+    conv = torch.nn.Conv2d(4, 16, 7, 2, 3).to(memory_format=torch.channels_last)
+    x = torch.randint(
+        0, 256, (args.batch, 4, 84, 84), dtype=torch.uint8, generator=torch.Generator().manual_seed(1)
+    )
+    x = x.contiguous(memory_format=torch.channels_last)
+    forms = {
+        "c-kernel (fused)": lambda: cpu_kernels.conv_space_channel_max_pool(x, conv, conv.weight, pool_args),
+        "conv + pool": lambda: pool(conv(pixels_as_input(x))),
+    }
+    print(
+        f"\nstem conv 7x7 s2 (4 -> 16 channels, 84x84) + MaxPool3D, B={args.batch}, to the weight gradient "
+        f"(best of {args.repeats}, ms)"
+    )
+    print(
+        f"{'mode':6s} {'form':18s} {'forward':>8s} {'fwd+bwd':>8s} {'x composed':>10s} {'equal':>6s} {'grad rel':>9s}"
+    )
+    for bf16 in (False, True):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            outs = {name: f() for name, f in forms.items()}
+            dy = torch.relu(
+                torch.randn(outs["conv + pool"].shape, generator=torch.Generator().manual_seed(2))
+            )
+            dy = dy.to(outs["conv + pool"].dtype)  # half of it zero, as after the stack's ReLU
+            grads = {name: torch.autograd.grad(y, conv.weight, dy)[0] for name, y in outs.items()}
+            best = {name: [float("inf"), float("inf")] for name in forms}
+            for _ in range(args.repeats):
+                for name, f in forms.items():
+                    t0 = time.perf_counter()
+                    y = f()
+                    t1 = time.perf_counter()
+                    torch.autograd.grad(y, (conv.weight, conv.bias), dy)
+                    t2 = time.perf_counter()
+                    best[name][0] = min(best[name][0], t1 - t0)
+                    best[name][1] = min(best[name][1], t2 - t0)
+        ref = grads["conv + pool"]
+        for name, (fwd, both) in best.items():
+            rel = float((grads[name] - ref).norm() / ref.norm())
+            print(
+                f"{'bf16' if bf16 else 'fp32':6s} {name:18s} {1e3 * fwd:8.2f} {1e3 * both:8.2f} "
+                f"{best['conv + pool'][1] / both:10.2f} {str(torch.equal(outs[name], outs['conv + pool'])):>6s} {rel:9.1e}"
+            )
 
 
 if __name__ == "__main__":
