@@ -3,9 +3,10 @@
 - :func:`small_head_attention`: the relational blocks attend over N = 441 positions with 4-channel queries.
   PyTorch's flash kernel tiles over the head dimension and spends most of its time around its tiny matrix products
   there; the C kernel loops over the positions instead (vectorised by the compiler; for 4 channels on a CPU with
-  AVX-512, written with its intrinsics) and is 4-8x faster forward + backward (``python bench/cpu_kernels.py``). float32, single-head, unscaled (the paper's block has
-  no 1/sqrt(d)), and, like the flash kernel, differentiable once: a network whose gradient is differentiated again
-  (the reward network's gradient penalty) uses the explicit softmax.
+  AVX-512, written with its intrinsics) and is 4-8x faster forward + backward (``python bench/cpu_kernels.py``).
+  float32, single-head, unscaled (the paper's block has no 1/sqrt(d)), and, like the flash kernel, differentiable
+  once: a network whose gradient is differentiated again (the reward network's gradient penalty) uses the explicit
+  softmax.
 - :func:`channel_max_pool`: the channel half of the paper's MaxPool3D on a channels_last tensor, float32 or
   bfloat16, with max-pooling's gradient (to the first maximum of each window).
 - :func:`space_channel_max_pool`: the whole MaxPool3D (spatial window, then channel window) in one pass over a
@@ -20,9 +21,10 @@
 
 The kernel is compiled with the system C compiler (``$CC`` or ``cc``, ``-O3 -march=native``) into
 ``$RM_CACHE_DIR/kernels/`` the first time a process needs it (under a second), keyed by the source, the flags,
-the compiler and the CPU, and loaded with ctypes. Without a compiler, or with ``RM_CPU_KERNELS=off``,
-the functions return None and the callers use PyTorch's operators (a warning says why, once per process). The batch is split over ``torch.get_num_threads()`` OpenMP threads of PyTorch's own
-runtime, so the kernels and PyTorch's operators share one thread pool.
+the compiler and the CPU, and loaded with ctypes. Without a compiler, or with ``RM_CPU_KERNELS=off``, the
+functions return None and the callers use PyTorch's operators (a warning says why, once per process). The batch is
+split over ``torch.get_num_threads()`` OpenMP threads of PyTorch's own runtime, so the kernels and PyTorch's
+operators share one thread pool.
 """
 
 from __future__ import annotations
