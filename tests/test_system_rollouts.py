@@ -142,6 +142,10 @@ def test_late_and_lost_actions_cost_no_stale_transition_and_no_second_rollout(
             assert learner.poll() is None, f"the learner died:\n{learner.communicate()[0]}"
             assert time.monotonic() < deadline, "the learner did not subscribe to the relay's topics"
             time.sleep(0.2)
+        # the relay's writers see the learner's readers; give the readers the moment they may need to see the
+        # writers back (a frame sent before that is not delivered, and the learner would resynchronise that
+        # environment: a legitimate second rollout this test would count)
+        time.sleep(2.0)
         sim = spawn(
             ["-m", "rm_sim", "--ros-args", "-p", f"env:={ENV}", "-p", f"num_envs:={N_ENVS}",
              "-p", "action_timeout_s:=0.5", "-p", "publish_state:=false"],

@@ -463,6 +463,10 @@ class LearnerNode(Node):
         # environments whose episode start this learner did not see: ask the simulator to restart them
         for e in unsynced:
             if now - self._reset_sent.get(e, 0.0) > 3.0:
+                self.get_logger().info(
+                    f"environment {e}: this learner did not see its episode start; asking the simulator to "
+                    "restart it (its transitions until then are not used)"
+                )
                 self._reset_pub.publish(Int32(data=e))
                 self._reset_sent[e] = now
         if stalled and now - self._last_grant > self.config.regrant_s and any(missing):
