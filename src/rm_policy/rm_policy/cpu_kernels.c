@@ -797,7 +797,8 @@ int rm_conv_pool_weight_grad(const void *dy, const int32_t *arg, const uint8_t *
   const int64_t L = KW * Ci;
   if (L > WGRAD_ROW || KH > WGRAD_MAX_KH || Cz > POOL_MAX_C) return 2;
   const int64_t Hp = H + 2 * p, Wp = W + 2 * p, img = Hp * Wp * Ci + WGRAD_ROW; /* + a vector read past the end */
-  const int64_t per = Cz * KH * WGRAD_ROW + Cz, blocks = (B + WGRAD_BLOCK - 1) / WGRAD_BLOCK;
+  /* per block: the weight sums, then the bias sums padded to whole vectors (every block's sums stay 64-byte aligned) */
+  const int64_t per = Cz * KH * WGRAD_ROW + (Cz + 15) / 16 * 16, blocks = (B + WGRAD_BLOCK - 1) / WGRAD_BLOCK;
   float *part = aligned_alloc(64, sizeof(float) * (size_t)((blocks * per + 15) / 16 * 16));
   if (part == NULL) return 1;
   memset(part, 0, sizeof(float) * (size_t)(blocks * per));
@@ -822,10 +823,12 @@ int rm_conv_pool_weight_grad(const void *dy, const int32_t *arg, const uint8_t *
           for (int64_t t = 0; t < W * Ci; ++t) row[t] = (float)xb[h * W * Ci + t];
         }
         const int64_t at = b * n_out;
+        float *tg = g + n_out;
+        int32_t *ta = off + n_out;
         if (Cz == 16 && Wz == 42 && KH == 7 && s == 2) /* the agents' stem: no integer division at run time */
-          wgrad_sample(acc, bacc, xf, g, off, g + n_out, off + n_out, count, dy, arg + at, at, n_out, Wp * Ci, Ci, 42, 16, 7, 2, bf16);
+          wgrad_sample(acc, bacc, xf, g, off, tg, ta, count, dy, arg + at, at, n_out, Wp * Ci, Ci, 42, 16, 7, 2, bf16);
         else
-          wgrad_sample(acc, bacc, xf, g, off, g + n_out, off + n_out, count, dy, arg + at, at, n_out, Wp * Ci, Ci, Wz, Cz, KH, s, bf16);
+          wgrad_sample(acc, bacc, xf, g, off, tg, ta, count, dy, arg + at, at, n_out, Wp * Ci, Ci, Wz, Cz, KH, s, bf16);
       }
     }
     free(xf);
