@@ -401,6 +401,8 @@ def space_channel_max_pool(
 
 WGRAD_MAX_ROW = 32
 """Floats per kernel row (kernel width x input channels) the convolution + pool weight gradient handles."""
+WGRAD_MAX_KERNEL_ROWS = 16
+"""Kernel rows (kernel height) it handles: its register sums (``WGRAD_MAX_KH`` in cpu_kernels.c)."""
 
 
 class _ConvSpaceChannelMaxPool(torch.autograd.Function):
@@ -463,8 +465,8 @@ def conv_space_channel_max_pool(
     gradient and winners, in float32: the convolution's output gradient (zero but at one position in 8 for the
     agents' pool) is never formed, and pixels get no gradient. The convolution runs in the autocast dtype where
     autocast is on, else in float32. None where it does not apply (another device or input dtype, a non-square
-    stride or padding, dilation or groups, a kernel row over :data:`WGRAD_MAX_ROW` floats, tracing, the kernels
-    unavailable): the caller composes the two layers."""
+    stride or padding, dilation or groups, a kernel row over :data:`WGRAD_MAX_ROW` floats or more than
+    :data:`WGRAD_MAX_KERNEL_ROWS` rows, tracing, the kernels unavailable): the caller composes the two layers."""
     cz, ci, kh, kw = weight.shape
     if (
         x.device.type != "cpu"
@@ -478,7 +480,7 @@ def conv_space_channel_max_pool(
         or conv.groups != 1
         or conv.padding_mode != "zeros"
         or kw * ci > WGRAD_MAX_ROW
-        or kh > 16
+        or kh > WGRAD_MAX_KERNEL_ROWS
         or cz > POOL_MAX_CHANNELS
         or math.prod(x.shape[1:]) >= 2**31
         or _tracing()
