@@ -46,6 +46,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from rm_discriminator.core.config import LearnerConfig, PPOConfig
 from rm_discriminator.core.learner import Learner, Rollout, StackSampler
+from rm_policy.nets import native_bf16
 
 MODES = {"fp32": (False, "fp32"), "bf16": (False, "bf16"), "cl+bf16": (True, "bf16"), "cl": (True, "fp32")}
 """Mode name -> (channels_last, LearnerConfig.precision)."""
@@ -199,7 +200,9 @@ def measure(args: argparse.Namespace, modes: list[str]) -> dict:
     """Time every variant x mode of this checkout; the rows and the machine's peaks."""
     torch.set_num_threads(args.threads)
     peak_fp32 = matmul_peak(torch.float32)
-    peak_bf16 = matmul_peak(torch.bfloat16)
+    # a CPU without bf16 instructions emulates it at a small fraction of fp32 (minutes for the 2048^2 product):
+    # no bf16 peak there, and its fraction is not given
+    peak_bf16 = matmul_peak(torch.bfloat16) if native_bf16("cpu") else float("nan")
     rows = []
     variants = [v for v in args.variants.split(",") if v]
     for variant in variants:
@@ -348,6 +351,7 @@ def main() -> None:
     print(
         f"threads={args.threads} c_max={args.c_max} d_max={args.d_max} k={args.k}  matmul peak: "
         f"fp32 {res['peak_fp32_gflop_s']:.1f} GFLOP/s, bf16 {res['peak_bf16_gflop_s']:.1f} GFLOP/s"
+        + ("" if native_bf16("cpu") else " (this CPU has no bf16 instructions: bf16 is emulated)")
     )
     print(
         f"{'variant':10} {'mode':8} {'s/iter':>8} {'steps/s':>8} {'GFLOP/it':>9} {'GFLOP/s':>8} {'%fp32pk':>8} "

@@ -623,25 +623,41 @@ static inline __attribute__((always_inline)) void space_channel_pool_row(
   CHANNEL_WINDOWS(m, a, xh)
 }
 
-typedef float f32x16 __attribute__((vector_size(64)));
-typedef int32_t i32x16 __attribute__((vector_size(64)));
+typedef float f32x8 __attribute__((vector_size(32)));
+typedef int32_t i32x8 __attribute__((vector_size(32)));
 
-/* The 16 channels at x[at] (float32, or bfloat16 bits widened exactly) as one vector. */
-static inline f32x16 load16(const void *x, int64_t at, const int bf16) {
-  f32x16 v;
+/* 16 channels as PARTS vectors of the CPU's width (one AVX-512 register, or two AVX2 ones): gcc lowers a
+ * comparison of a vector wider than the CPU's registers to scalar code, so the 16-channel pool works in parts.
+ * SHUFFLE16(v, ...) picks lanes 0..15 of the 16 channels held in v[0..PARTS). */
+#if defined(__AVX512F__)
+#define PARTS 1
+typedef float f32xP __attribute__((vector_size(64)));
+typedef int32_t i32xP __attribute__((vector_size(64)));
+#define SHUFFLE16(v, ...) __builtin_shufflevector(v[0], v[0], __VA_ARGS__)
+#else
+#define PARTS 2
+typedef float f32xP __attribute__((vector_size(32)));
+typedef int32_t i32xP __attribute__((vector_size(32)));
+#define SHUFFLE16(v, ...) __builtin_shufflevector(v[0], v[1], __VA_ARGS__)
+#endif
+#define LANES (16 / PARTS)
+
+/* The 16 channels at x[at] (float32, or bfloat16 bits widened exactly) into v[0..PARTS). */
+static inline __attribute__((always_inline)) void load16(f32xP *v, const void *x, int64_t at, const int bf16) {
   if (bf16) {
     const uint16_t *h = (const uint16_t *)x + at;
-    i32x16 bits;
-    for (int c = 0; c < 16; ++c) bits[c] = (int32_t)((uint32_t)h[c] << 16);
-    v = (f32x16)bits;
+    for (int k = 0; k < PARTS; ++k) {
+      i32xP bits;
+      for (int c = 0; c < LANES; ++c) bits[c] = (int32_t)((uint32_t)h[k * LANES + c] << 16);
+      v[k] = (f32xP)bits;
+    }
   } else {
-    memcpy(&v, (const float *)x + at, sizeof(v));
+    memcpy(v, (const float *)x + at, sizeof(f32xP) * PARTS);
   }
-  return v;
 }
 
-/* space_channel_pool_row for C = 16 (the agents' first pool): the spatial maxima and their indices in one vector
- * register each, the same winners. */
+/* space_channel_pool_row for C = 16 (the agents' first pool): the spatial maxima and their indices in registers,
+ * the same winners. */
 static inline __attribute__((always_inline)) void space_channel_pool_row16(
     const void *x, void *y, int32_t *arg, int64_t r, int64_t H, int64_t W, int64_t Ho, int64_t Wo, int64_t Co,
     int64_t kh, int64_t kw, int64_t sh, int64_t sw, int64_t ph, int64_t pw, int64_t kc, int64_t sc, int64_t pc,
@@ -652,20 +668,51 @@ static inline __attribute__((always_inline)) void space_channel_pool_row16(
   h0 = h0 < 0 ? 0 : h0;
   w0 = w0 < 0 ? 0 : w0;
   const int64_t base = b * H * W * C;
-  const i32x16 lane = {0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15};
+  i32xP lane[PARTS];
+  for (int k = 0; k < PARTS; ++k)
+    for (int c = 0; c < LANES; ++c) lane[k][c] = k * LANES + c;
   int32_t at = (int32_t)((h0 * W + w0) * C);
-  f32x16 m = load16(x, base + at, bf16);
-  i32x16 a = lane + at;
+  f32xP m[PARTS], v[PARTS];
+  i32xP a[PARTS];
+  load16(m, x, base + at, bf16);
+  for (int k = 0; k < PARTS; ++k) a[k] = lane[k] + at;
   for (int64_t ih = h0; ih < h1; ++ih) {
     for (int64_t iw = ih == h0 ? w0 + 1 : w0; iw < w1; ++iw) {
       at = (int32_t)((ih * W + iw) * C);
-      const f32x16 v = load16(x, base + at, bf16);
-      const i32x16 take = (v > m) | (v != v); /* -1 where v wins (the first maximum, or a NaN) */
-      m = (f32x16)(((i32x16)v & take) | ((i32x16)m & ~take));
-      a = ((lane + at) & take) | (a & ~take);
+      load16(v, x, base + at, bf16);
+      for (int k = 0; k < PARTS; ++k) {
+        const i32xP take = (v[k] > m[k]) | (v[k] != v[k]); /* -1 where v wins (the first maximum, or a NaN) */
+        m[k] = (f32xP)(((i32xP)v[k] & take) | ((i32xP)m[k] & ~take));
+        a[k] = ((lane[k] + at) & take) | (a[k] & ~take);
+      }
     }
   }
-  CHANNEL_WINDOWS(m, a, (const uint16_t *)x + base)
+  if (kc == 3 && sc == 2 && pc == 1 && Co == 8) {
+    /* the agents' channel windows {2o - 1, 2o, 2o + 1} as three shuffles, in registers (window 0 starts at
+     * channel 0, so its "left" lane repeats channel 0); the later channel wins if larger, or a NaN */
+    f32x8 best = SHUFFLE16(m, 0, 1, 3, 5, 7, 9, 11, 13);
+    i32x8 won = SHUFFLE16(a, 0, 1, 3, 5, 7, 9, 11, 13);
+    const f32x8 mid = SHUFFLE16(m, 0, 2, 4, 6, 8, 10, 12, 14), right = SHUFFLE16(m, 1, 3, 5, 7, 9, 11, 13, 15);
+    i32x8 take = (mid > best) | (mid != mid);
+    best = (f32x8)(((i32x8)mid & take) | ((i32x8)best & ~take));
+    won = (SHUFFLE16(a, 0, 2, 4, 6, 8, 10, 12, 14) & take) | (won & ~take);
+    take = (right > best) | (right != right);
+    best = (f32x8)(((i32x8)right & take) | ((i32x8)best & ~take));
+    won = (SHUFFLE16(a, 1, 3, 5, 7, 9, 11, 13, 15) & take) | (won & ~take);
+    memcpy(arg + r * 8, &won, sizeof(won));
+    if (bf16) { /* a winner widened from bfloat16 bits narrows back exactly */
+      const i32x8 bits = (i32x8)best >> 16;
+      for (int o = 0; o < 8; ++o) ((uint16_t *)y)[r * 8 + o] = (uint16_t)bits[o];
+    } else {
+      memcpy((float *)y + r * 8, &best, sizeof(best));
+    }
+    return;
+  }
+  float mc[16];
+  int32_t ac[16];
+  memcpy(mc, m, sizeof(mc));
+  memcpy(ac, a, sizeof(ac));
+  CHANNEL_WINDOWS(mc, ac, (const uint16_t *)x + base)
 }
 
 int rm_space_channel_pool_forward(const void *x, void *y, int32_t *arg, int64_t B, int64_t H, int64_t W, int64_t C,
@@ -725,26 +772,37 @@ int rm_space_channel_pool_backward(const void *dy, void *dx, const int32_t *arg,
 #define WGRAD_ROW 32    /* floats per kernel row (KW * Ci of them used) in the partial sums: two vectors */
 #define WGRAD_MAX_KH 16 /* kernel rows the register sums hold */
 
+/* Kernel rows whose WGRAD_ROW floats of sums channel_patches keeps in registers in one pass over the winners: all
+ * of them in AVX-512's 32 registers (2 each); 3 in 12 of the 16 AVX2 registers (4 each) otherwise. */
+#if defined(__AVX512F__)
+#define WGRAD_ROWS_PER_PASS WGRAD_MAX_KH
+#else
+#define WGRAD_ROWS_PER_PASS 3
+#endif
+#define ROW_VECTORS (WGRAD_ROW / LANES)
+
 /* The patches of one output channel's winners (offsets into the bordered image xf, weights g), summed into that
- * channel's KH rows of partial sums ar: the 2 KH vector sums stay in registers over the winners (KH, a constant
- * where inlined for the agents' 7, unrolls). */
-static inline __attribute__((always_inline)) void channel_patches(f32x16 *ar, const float *xf, const float *g,
+ * channel's KH rows of partial sums ar: the sums of WGRAD_ROWS_PER_PASS rows stay in registers over the winners
+ * (KH, a constant where inlined for the agents' 7, unrolls). */
+static inline __attribute__((always_inline)) void channel_patches(f32xP *ar, const float *xf, const float *g,
                                                                   const int32_t *off, int64_t n, int64_t row_stride,
                                                                   const int64_t KH) {
-  f32x16 s[2 * WGRAD_MAX_KH];
-  for (int64_t r = 0; r < 2 * KH; ++r) s[r] = ar[r];
-  for (int64_t e = 0; e < n; ++e) {
-    const float *xr = xf + off[e];
-    const float ge = g[e];
-    for (int64_t kh = 0; kh < KH; ++kh) {
-      f32x16 x0, x1;
-      memcpy(&x0, xr + kh * row_stride, sizeof(x0));
-      memcpy(&x1, xr + kh * row_stride + 16, sizeof(x1));
-      s[2 * kh] += ge * x0;
-      s[2 * kh + 1] += ge * x1;
+  for (int64_t k0 = 0; k0 < KH; k0 += WGRAD_ROWS_PER_PASS) {
+    const int64_t rows = KH - k0 < WGRAD_ROWS_PER_PASS ? KH - k0 : WGRAD_ROWS_PER_PASS;
+    f32xP s[ROW_VECTORS * WGRAD_ROWS_PER_PASS];
+    for (int64_t r = 0; r < ROW_VECTORS * rows; ++r) s[r] = ar[ROW_VECTORS * k0 + r];
+    for (int64_t e = 0; e < n; ++e) {
+      const float *xr = xf + off[e] + k0 * row_stride;
+      const float ge = g[e];
+      for (int64_t kh = 0; kh < rows; ++kh)
+        for (int64_t u = 0; u < ROW_VECTORS; ++u) {
+          f32xP xv;
+          memcpy(&xv, xr + kh * row_stride + u * LANES, sizeof(xv));
+          s[ROW_VECTORS * kh + u] += ge * xv;
+        }
     }
+    for (int64_t r = 0; r < ROW_VECTORS * rows; ++r) ar[ROW_VECTORS * k0 + r] = s[r];
   }
-  for (int64_t r = 0; r < 2 * KH; ++r) ar[r] = s[r];
 }
 
 /* One sample's share: its winners sorted by channel (a counting sort into g, off), then each channel's patches
@@ -778,7 +836,7 @@ static inline __attribute__((always_inline)) void wgrad_sample(float *acc, float
   }
   /* count[c] is now the end of channel c's winners */
   for (int64_t c = 0, e0 = 0; c < Cz; e0 = count[c], ++c)
-    channel_patches((f32x16 *)(acc + c * KH * WGRAD_ROW), xf, g + e0, off + e0, count[c] - e0, row_stride, KH);
+    channel_patches((f32xP *)(acc + c * KH * WGRAD_ROW), xf, g + e0, off + e0, count[c] - e0, row_stride, KH);
 }
 
 /* The weight and bias gradients of z = conv(x, W) + b (kernel KH x KW, stride s, padding p on both axes)
