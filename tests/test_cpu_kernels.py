@@ -288,11 +288,33 @@ PORTABLE_PROBE = (
     "        x, y = x.detach(), y.detach()\n"
     "        worst = max(worst, float((x.double() - y).abs().max() / y.abs().max()))\n"
     "print('worst', worst)\n"
+    "import torch.nn.functional as F\n"
+    "pool = ((3, 3, 3), (2, 2, 2), (1, 1, 1))\n"
+    "g = torch.Generator().manual_seed(0)\n"
+    "same = True\n"
+    "for dtype in (torch.float32, torch.bfloat16):\n"
+    "    x = torch.randn(3, 16, 42, 42, generator=g).to(dtype)\n"
+    "    x[0, 5, 7, 9] = float('nan')\n"
+    "    x = x.contiguous(memory_format=torch.channels_last).requires_grad_()\n"
+    "    y = cpu_kernels.space_channel_max_pool(x, *pool)\n"
+    "    ref = F.max_pool3d(x.float().unsqueeze(1), *pool).squeeze(1)\n"
+    "    same = same and torch.equal(y.float().nan_to_num(7.0), ref.nan_to_num(7.0))\n"
+    "x = torch.randint(0, 256, (3, 4, 84, 84), dtype=torch.uint8, generator=g)\n"
+    "x = x.contiguous(memory_format=torch.channels_last)\n"
+    "conv = torch.nn.Conv2d(4, 16, 7, 2, 3).to(memory_format=torch.channels_last)\n"
+    "y = cpu_kernels.conv_space_channel_max_pool(x, conv, conv.weight, pool)\n"
+    "ref = F.max_pool3d(F.conv2d(x.float(), conv.weight, conv.bias, 2, 3).unsqueeze(1), *pool).squeeze(1)\n"
+    "same = same and torch.equal(y, ref)\n"
+    "dy = torch.relu(torch.randn(ref.shape, generator=g))\n"
+    "got = torch.autograd.grad(y, conv.weight, dy)[0]\n"
+    "want = torch.autograd.grad(ref, conv.weight, dy)[0]\n"
+    "print('pools_equal', same, 'stem_rel', float((got - want).abs().max() / want.abs().max()))\n"
 )
 
 
-def test_the_portable_attention_loops_match_the_reference_too(tmp_path) -> None:
-    """The kernel built without AVX-512 (a compiler wrapper adds -mno-avx512f): the loops every other CPU runs."""
+def test_the_portable_kernels_match_the_references_too(tmp_path) -> None:
+    """The kernels built without AVX-512 (a compiler wrapper adds -mno-avx512f): the loops and 8-float vectors
+    every other CPU runs, for the attention, the 16-channel pool and the stem's weight gradient."""
     wrapper = tmp_path / "cc-without-avx512"
     wrapper.write_text(f'#!/bin/sh\nexec {os.environ.get("CC") or "cc"} "$@" -mno-avx512f\n')
     wrapper.chmod(0o755)
@@ -305,7 +327,9 @@ def test_the_portable_attention_loops_match_the_reference_too(tmp_path) -> None:
         check=True,
     )
     assert "avx512 0" in done.stdout, done.stdout + done.stderr
-    assert float(done.stdout.split("worst")[1]) < 1e-5, done.stdout
+    assert float(done.stdout.split("worst")[1].split()[0]) < 1e-5, done.stdout
+    assert "pools_equal True" in done.stdout, done.stdout
+    assert float(done.stdout.split("stem_rel")[1]) < 1e-5, done.stdout
 
 
 def test_the_avx512_attention_is_built_where_the_cpu_has_it() -> None:
