@@ -13,7 +13,8 @@
  *    pixel's C channels are contiguous, and PyTorch's pooling spends its time on the many 16-wide rows. float32
  *    or bfloat16, the first maximum of a window wins (as in PyTorch's max-pooling), NaN propagates.
  * 3. The whole MaxPool3D (spatial window, then channel window) in one pass over a channels_last tensor, float32 or
- *    bfloat16, with max_pool3d's winners; 16 channels (the agents' first pool) in one vector per position.
+ *    bfloat16, with max_pool3d's winners; 16 channels (the agents' first pool) in registers, in vectors of the
+ *    CPU's width (one AVX-512 register or two AVX2 ones per position).
  * 4. The weight and bias gradients of a convolution of uint8 pixels followed by that pool (the agents' 7x7 stem),
  *    straight from the pool's output gradient and winners: the convolution's output gradient, zero but at one
  *    position in 8, is never formed.
@@ -769,7 +770,7 @@ int rm_space_channel_pool_backward(const void *dy, void *dx, const int32_t *arg,
 /* ------------------------------------------------------------------------- convolution + pool weight gradient */
 
 #define WGRAD_BLOCK 8   /* samples per partial sum: the result does not depend on the thread count */
-#define WGRAD_ROW 32    /* floats per kernel row (KW * Ci of them used) in the partial sums: two vectors */
+#define WGRAD_ROW 32    /* floats per kernel row (KW * Ci of them used) in the partial sums: 2 AVX-512 vectors */
 #define WGRAD_MAX_KH 16 /* kernel rows the register sums hold */
 
 /* Kernel rows whose WGRAD_ROW floats of sums channel_patches keeps in registers in one pass over the winners: all
