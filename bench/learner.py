@@ -16,7 +16,8 @@ serialising the policy's weights for publishing, and writing a checkpoint.
 The FLOPs of an iteration are counted by ``torch.utils.flop_counter.FlopCounterMode`` (2 x multiply-adds, convs
 and matmuls incl. backward and the gradient penalty's double backward; elementwise ops not counted) on one of
 each kind of step, multiplied by how many the iteration does; the achieved FLOP/s is compared with the
-machine's matmul peak measured in the same run (2048^2 fp32 and bf16 matmuls). Modes: ``fp32`` = float32 in
+machine's matmul peak measured in the same run (2048^2 fp32 and bf16 matmuls; bf16 only on a CPU with bf16
+instructions: elsewhere it is emulated, and its peak is given as nan). Modes: ``fp32`` = float32 in
 NCHW layout; ``cl`` = float32 in channels_last layout; ``bf16`` = NCHW with bf16 autocast of every network pass;
 ``cl+bf16`` = channels_last with that autocast (``precision: auto`` picks it where the CPU computes bf16
 natively). Every mode of a variant is timed in the same process, interleaved across repeats, so the ratios
