@@ -771,7 +771,7 @@ int rm_space_channel_pool_backward(const void *dy, void *dx, const int32_t *arg,
 
 #define WGRAD_BLOCK 8   /* samples per partial sum: the result does not depend on the thread count */
 #define WGRAD_ROW 32    /* floats per kernel row (KW * Ci of them used) in the partial sums: 2 AVX-512 vectors */
-#define WGRAD_MAX_KH 16 /* kernel rows the register sums hold */
+#define WGRAD_MAX_KH 16 /* kernel rows handled (with AVX-512 all held in registers in one pass) */
 
 /* Kernel rows whose WGRAD_ROW floats of sums channel_patches keeps in registers in one pass over the winners: all
  * of them in AVX-512's 32 registers (2 each); 3 in 12 of the 16 AVX2 registers (4 each) otherwise. */

@@ -402,7 +402,7 @@ def space_channel_max_pool(
 WGRAD_MAX_ROW = 32
 """Floats per kernel row (kernel width x input channels) the convolution + pool weight gradient handles."""
 WGRAD_MAX_KERNEL_ROWS = 16
-"""Kernel rows (kernel height) it handles: its register sums (``WGRAD_MAX_KH`` in cpu_kernels.c)."""
+"""Kernel rows (kernel height) it handles (``WGRAD_MAX_KH`` in cpu_kernels.c)."""
 
 
 class _ConvSpaceChannelMaxPool(torch.autograd.Function):
