@@ -12,7 +12,9 @@ padding 1: 16 x 42 x 42 -> 8 x 21 x 21): the one-pass C kernel, a spatial ``max_
 (the form before it), and ``max_pool3d``. Forward alone and forward + backward, best of ``--repeats`` with the
 forms alternating, so the printed ratios hold on a loaded machine. The agents' stem (7x7 convolution of the uint8
 pixels) and first pool: the fused node, whose backward sums the weight gradient from the pool's winners, against
-the convolution followed by the one-pass pool (and the gradient's relative difference between the two).
+the convolution followed by the one-pass pool (and the gradient's relative difference between the two). The
+agents' bottleneck residual blocks (8 channels with 4 inside, 4 with 8 inside, at 21 x 21, float32 channels_last):
+the C kernel against PyTorch's seven operators, to the input, weight and bias gradients.
 """
 
 from __future__ import annotations
@@ -96,6 +98,7 @@ def main(argv: list[str] | None = None) -> None:
     pools(args)
     space_channel_pools(args)
     stem_pools(args)
+    residual_blocks(args)
 
 
 def torch_channel_pool(x: torch.Tensor) -> torch.Tensor:
@@ -220,6 +223,52 @@ def stem_pools(args: argparse.Namespace) -> None:
             print(
                 f"{'bf16' if bf16 else 'fp32':6s} {name:18s} {1e3 * fwd:8.2f} {1e3 * both:8.2f} "
                 f"{best['conv + pool'][1] / both:10.2f} {str(torch.equal(outs[name], outs['conv + pool'])):>6s} {rel:9.1e}"
+            )
+
+
+def residual_blocks(args: argparse.Namespace) -> None:
+    """The agents' two bottleneck residual blocks: the C kernel against the composed layers, forward and to every
+    gradient, with the largest relative difference of the values and gradients between the two."""
+    from rm_policy.nets import ResidualBlock
+
+    print(
+        f"\nresidual block ReLU-1x1-ReLU-3x3-ReLU-1x1 + skip, 21x21, B={args.batch} (best of {args.repeats}, ms)"
+    )
+    print(
+        f"{'C/inner':8s} {'form':12s} {'forward':>8s} {'fwd+bwd':>8s} {'x composed':>10s} {'max rel diff':>12s}"
+    )
+    for c, inner in ((8, 4), (4, 8)):
+        torch.manual_seed(0)
+        block = ResidualBlock(c, inner).to(memory_format=torch.channels_last)
+        x = torch.randn(args.batch, c, 21, 21, generator=torch.Generator().manual_seed(1))
+        x = x.contiguous(memory_format=torch.channels_last).requires_grad_()
+        dy = torch.randn(x.shape, generator=torch.Generator().manual_seed(2))
+        dy = dy.contiguous(memory_format=torch.channels_last)
+        convs = block.body[1], block.body[3], block.body[5]
+        forms = {
+            "c-kernel": lambda: cpu_kernels.residual_block(x, *convs),
+            "composed": lambda: x + block.body(x),
+        }
+        inputs = [x, *block.parameters()]
+        results = {name: [f(), *torch.autograd.grad(f(), inputs, dy)] for name, f in forms.items()}
+        diff = max(
+            float((a.detach() - b.detach()).abs().max() / b.detach().abs().max())
+            for a, b in zip(results["c-kernel"], results["composed"], strict=True)
+        )
+        best = {name: [float("inf"), float("inf")] for name in forms}
+        for _ in range(args.repeats):
+            for name, f in forms.items():
+                t0 = time.perf_counter()
+                y = f()
+                t1 = time.perf_counter()
+                torch.autograd.grad(y, inputs, dy)
+                t2 = time.perf_counter()
+                best[name][0] = min(best[name][0], t1 - t0)
+                best[name][1] = min(best[name][1], t2 - t0)
+        for name, (fwd, both) in best.items():
+            print(
+                f"{f'{c}/{inner}':8s} {name:12s} {1e3 * fwd:8.2f} {1e3 * both:8.2f} "
+                f"{best['composed'][1] / both:10.2f} {diff if name == 'c-kernel' else 0.0:12.1e}"
             )
 
 

@@ -1,6 +1,6 @@
 """rm_policy.cpu_kernels: the small-head C attention against a float64 reference, its gradients, stability and
 threads; the channel max-pool and the whole (channel, space) max-pool against PyTorch's pooling (values, winners,
-gradients, ties, NaN, bf16); the once-differentiable guard; the fallback to PyTorch's operators when the kernels cannot be built."""
+gradients, ties, NaN, bf16); the bottleneck residual block against the composed layers in float64; the once-differentiable guard; the fallback to PyTorch's operators when the kernels cannot be built."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ import torch.nn.functional as F
 
 from rm_policy import cpu_kernels
 from rm_policy.cpu_kernels import channel_max_pool, small_head_attention, space_channel_max_pool
-from rm_policy.nets import ChannelSpacePool, RelationalBlock
+from rm_policy.nets import ChannelSpacePool, RelationalBlock, ResidualBlock
 
 
 def reference(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
@@ -481,3 +481,96 @@ def test_the_agents_stack_uses_it_with_the_same_values_and_gradients(monkeypatch
             assert F.cosine_similarity(a.flatten(), b.flatten(), dim=0) > 0.9999, name
         else:
             torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5, msg=lambda m, name=name: f"{name}: {m}")
+
+
+def residual_case(b: int, c: int, inner: int, seed: int) -> tuple[ResidualBlock, torch.Tensor]:
+    """A bottleneck block with random biases (zero at initialisation) and a channels_last input."""
+    torch.manual_seed(seed)
+    block = ResidualBlock(c, inner).to(memory_format=torch.channels_last)
+    for conv in block.body[1::2]:
+        torch.nn.init.normal_(conv.bias)
+    x = torch.randn(b, c, 21, 21).contiguous(memory_format=torch.channels_last).requires_grad_()
+    return block, x
+
+
+def composed(block: ResidualBlock, x: torch.Tensor) -> torch.Tensor:
+    return x + block.body(x)
+
+
+@pytest.mark.parametrize(("b", "c", "inner"), [(1, 8, 4), (10, 8, 4), (3, 4, 8), (2, 5, 3)])
+def test_residual_block_equals_the_composed_layers_in_float64(b, c, inner) -> None:
+    """The agents' two sizes (C, I) = (8, 4) and (4, 8), in vectors, and another, in loops: the values and every
+    gradient (input, weights, biases) against the seven PyTorch operators in float64."""
+    block, x = residual_case(b, c, inner, seed=c * inner)
+    convs = block.body[1], block.body[3], block.body[5]
+    params = list(block.parameters())
+    gy = torch.randn(x.shape).contiguous(memory_format=torch.channels_last)
+    y = cpu_kernels.residual_block(x, *convs)
+    assert y.is_contiguous(memory_format=torch.channels_last)
+    got = [y, *torch.autograd.grad(y, [x, *params], gy)]
+    ref_block = ResidualBlock(c, inner).double()
+    ref_block.load_state_dict(block.state_dict())
+    x64 = x.detach().double().requires_grad_()
+    ref = composed(ref_block, x64)
+    want = [ref, *torch.autograd.grad(ref, [x64, *ref_block.parameters()], gy.double())]
+    names = ["y", "x"] + [name for name, _ in block.named_parameters()]
+    for name, a, r in zip(names, got, want, strict=True):
+        assert a.shape == r.shape, name
+        a, r = a.detach().double(), r.detach()
+        assert float((a - r).abs().max() / r.abs().max()) < 1e-5, name
+
+
+def test_residual_block_propagates_nan_as_the_relus_do() -> None:
+    block, x = residual_case(2, 8, 4, seed=1)
+    x = x.detach().clone()
+    x[0, 3, 10, 10] = float("nan")
+    x[1, 2, 0, 0] = -float("inf")
+    y = cpu_kernels.residual_block(x, block.body[1], block.body[3], block.body[5])
+    ref = composed(block, x).detach()
+    assert torch.equal(y.isnan(), ref.isnan()) and y[0].isnan().any()
+    torch.testing.assert_close(y.nan_to_num(7.0), ref.nan_to_num(7.0), rtol=1e-5, atol=1e-5)
+
+
+def test_residual_block_gives_the_same_bits_on_one_or_two_threads() -> None:
+    block, x = residual_case(20, 4, 8, seed=2)  # 20 samples: three partial-sum blocks
+    threads = torch.get_num_threads()
+    results = []
+    try:
+        for t in (1, 2):
+            torch.set_num_threads(t)
+            y = cpu_kernels.residual_block(x, block.body[1], block.body[3], block.body[5])
+            results.append((y, *torch.autograd.grad(y.square().sum(), [x, *block.parameters()])))
+    finally:
+        torch.set_num_threads(threads)
+    assert all(torch.equal(a, b) for a, b in zip(*results, strict=True))
+
+
+def test_residual_block_leaves_other_inputs_and_blocks_to_the_caller() -> None:
+    block, x = residual_case(1, 8, 4, seed=3)
+    convs = block.body[1], block.body[3], block.body[5]
+    assert cpu_kernels.residual_block(x.double(), *convs) is None
+    assert cpu_kernels.residual_block(x.contiguous(), *convs) is None  # NCHW
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert cpu_kernels.residual_block(x, *convs) is None
+    impala = ResidualBlock(8, 8, kernel_sizes=(3, 3))
+    assert cpu_kernels.residual_block(x, impala.body[1], impala.body[3], impala.body[3]) is None
+    unbiased = torch.nn.Conv2d(8, 4, 1, bias=False)
+    assert cpu_kernels.residual_block(x, unbiased, *convs[1:]) is None
+    wide, wx = residual_case(1, 32, 4, seed=4)
+    assert cpu_kernels.residual_block(wx, wide.body[1], wide.body[3], wide.body[5]) is None
+    y = cpu_kernels.residual_block(x, *convs)
+    with pytest.raises(RuntimeError, match="differentiable once"):
+        torch.autograd.grad(y.sum(), x, create_graph=True)
+
+
+def test_the_residual_block_module_uses_it_unless_hooked(monkeypatch) -> None:
+    block, x = residual_case(3, 8, 4, seed=5)
+    with counted(monkeypatch, cpu_kernels._ResidualBlock) as calls:
+        y = block(x)
+        assert calls == [1]
+        seen = []
+        handle = block.body[3].register_forward_hook(lambda *a: seen.append(1))
+        hooked = block(x)
+        handle.remove()
+    assert calls == [1] and seen == [1]  # a hook on an inner convolution sees it called
+    torch.testing.assert_close(y, hooked, rtol=1e-5, atol=1e-5)

@@ -18,6 +18,9 @@
  * 4. The weight and bias gradients of a convolution of uint8 pixels followed by that pool (the agents' 7x7 stem),
  *    straight from the pool's output gradient and winners: the convolution's output gradient, zero but at one
  *    position in 8, is never formed.
+ * 5. The pre-activation bottleneck residual block (1x1, 3x3, 1x1 convolutions, each after a ReLU, plus the skip),
+ *    forward and backward, float32 channels_last: one sample at a time through all seven operators while it is in
+ *    the cache, with the agents' channel counts (8 and 4) in vectors.
  *
  * The samples (rows) are split over `threads` OpenMP threads: the library is linked against the OpenMP runtime
  * PyTorch has loaded (libgomp.so.1), so both share one thread pool; one sample's gradient sums stay on one thread
@@ -906,6 +909,356 @@ int rm_conv_pool_weight_grad(const void *dy, const int32_t *arg, const uint8_t *
     for (int64_t kh = 0; kh < KH; ++kh)
       memcpy(dw + (c * KH + kh) * L, part + (c * KH + kh) * WGRAD_ROW, sizeof(float) * (size_t)L);
   memcpy(db, part + Cz * KH * WGRAD_ROW, sizeof(float) * (size_t)Cz);
+  free(part);
+  return 0;
+}
+
+/* ------------------------------------------------------------------------------ pre-activation residual block */
+
+/* y = x + conv3(relu(conv2(relu(conv1(relu(x)))))) for a channels_last x (B, H, W, C): conv1 and conv3 1x1
+ * (C -> I, I -> C), conv2 3x3 with padding 1 (I -> I), each with a bias. The agents' blocks have C, I of 4 and 8:
+ * PyTorch runs their seven operators (three convolutions, three ReLUs, the sum) over the whole batch one after
+ * the other, each a pass through memory at a few channels per pixel; here one sample at a time goes through all
+ * of them while it sits in the L1/L2 cache. The forward keeps the pre-activations a1 = conv1(relu(x)) and
+ * a2 = conv2(relu(a1)), (B, H, W, I) each, for the backward. */
+
+#define RES_MAX_C 16 /* channels (C and I) handled */
+
+/* The weights in the orders the loops read (every inner loop runs over output channels):
+ * w1t[c][i] = w1[i][c], w2t[t][i][j] = w2[j][i][t] (t = 3 dh + dw), w3t[j][c] = w3[c][j]. */
+typedef struct {
+  float w1t[RES_MAX_C * RES_MAX_C], w2t[9 * RES_MAX_C * RES_MAX_C], w3t[RES_MAX_C * RES_MAX_C];
+} residual_weights;
+
+static void residual_transpose(residual_weights *t, const float *w1, const float *w2, const float *w3, int64_t C,
+                               int64_t I) {
+  for (int64_t i = 0; i < I; ++i)
+    for (int64_t c = 0; c < C; ++c) t->w1t[c * I + i] = w1[i * C + c], t->w3t[i * C + c] = w3[c * I + i];
+  for (int64_t j = 0; j < I; ++j)
+    for (int64_t i = 0; i < I; ++i)
+      for (int64_t k = 0; k < 9; ++k) t->w2t[(k * I + i) * I + j] = w2[(j * I + i) * 9 + k];
+}
+
+/* relu(a) (a NaN kept, as PyTorch's ReLU does) of one sample (H, W, I) into the interior of rp ((H + 2), (W + 2), I), whose border is zero */
+static inline __attribute__((always_inline)) void relu_bordered(float *rp, const float *a, int64_t H, int64_t W,
+                                                                const int64_t I) {
+  for (int64_t h = 0; h < H; ++h) {
+    float *row = rp + ((h + 1) * (W + 2) + 1) * I;
+    const float *ar = a + h * W * I;
+    for (int64_t t = 0; t < W * I; ++t) row[t] = ar[t] < 0.0f ? 0.0f : ar[t];
+  }
+}
+
+/* One sample's forward; rp: (H + 2) (W + 2) I floats with a zero border. C and I are constants where inlined. */
+static inline __attribute__((always_inline)) void residual_forward_sample(
+    const float *x, float *y, float *a1, float *a2, float *rp, const residual_weights *t, const float *b1,
+    const float *b2, const float *b3, int64_t H, int64_t W, const int64_t C, const int64_t I) {
+  const int64_t N = H * W;
+  for (int64_t n = 0; n < N; ++n) { /* a1 = conv1(relu(x)) */
+    float acc[RES_MAX_C];
+    for (int64_t i = 0; i < I; ++i) acc[i] = b1[i];
+    for (int64_t c = 0; c < C; ++c) {
+      const float r = x[n * C + c] < 0.0f ? 0.0f : x[n * C + c];
+      for (int64_t i = 0; i < I; ++i) acc[i] += r * t->w1t[c * I + i];
+    }
+    for (int64_t i = 0; i < I; ++i) a1[n * I + i] = acc[i];
+  }
+  relu_bordered(rp, a1, H, W, I);
+  for (int64_t h = 0; h < H; ++h) /* a2 = conv2(relu(a1)) */
+    for (int64_t w = 0; w < W; ++w) {
+      float acc[RES_MAX_C];
+      for (int64_t j = 0; j < I; ++j) acc[j] = b2[j];
+      for (int64_t dh = 0; dh < 3; ++dh)
+        for (int64_t dw = 0; dw < 3; ++dw) {
+          const float *r = rp + ((h + dh) * (W + 2) + w + dw) * I, *wt = t->w2t + (dh * 3 + dw) * I * I;
+          for (int64_t i = 0; i < I; ++i)
+            for (int64_t j = 0; j < I; ++j) acc[j] += r[i] * wt[i * I + j];
+        }
+      for (int64_t j = 0; j < I; ++j) a2[(h * W + w) * I + j] = acc[j];
+    }
+  for (int64_t n = 0; n < N; ++n) { /* y = x + conv3(relu(a2)) */
+    float acc[RES_MAX_C];
+    for (int64_t c = 0; c < C; ++c) acc[c] = x[n * C + c] + b3[c];
+    for (int64_t j = 0; j < I; ++j) {
+      const float r = a2[n * I + j] < 0.0f ? 0.0f : a2[n * I + j];
+      for (int64_t c = 0; c < C; ++c) acc[c] += r * t->w3t[j * C + c];
+    }
+    for (int64_t c = 0; c < C; ++c) y[n * C + c] = acc[c];
+  }
+}
+
+/* The same two passes for the agents' sizes in GCC vectors of C and of I floats (VC, VI; 4 or 8 of them): the
+ * sums stay in registers, the weight-gradient sums over all of a sample's positions too (the 3x3 one a kernel
+ * tap at a time), and the 3x3 convolution's input gradient is gathered from a zero-bordered g2 instead of
+ * scattered. relu(v) = v & ~(v < 0) keeps a NaN, and a derivative mask ~(a <= 0) passes its gradient, as
+ * PyTorch's ReLU does. */
+#define LOADV(T, p) ({ T v_; memcpy(&v_, (p), sizeof(v_)); v_; })
+#define STOREV(p, v) do { __typeof__(v) v_ = (v); memcpy((p), &v_, sizeof(v_)); } while (0)
+#define RELUV(T, IT, v) ((T)((IT)(v) & ~(IT)((v) < 0.0f)))
+#define PASSV(T, IT, g, a) ((T)((IT)(g) & ~(IT)((a) <= 0.0f)))
+
+#define RESIDUAL_VECTOR_KERNELS(NAME, C, I, VC, VIC, VI, VII)                                                    \
+  static void NAME##_forward(const float *x, float *y, float *a1, float *a2, float *rp, const residual_weights *t, \
+                             const float *b1, const float *b2, const float *b3, int64_t H, int64_t W) {          \
+    const int64_t N = H * W, Wp = W + 2;                                                                          \
+    VI w1t[C], w2t[9 * I];                                                                                        \
+    VC w3t[I];                                                                                                    \
+    for (int64_t c = 0; c < C; ++c) w1t[c] = LOADV(VI, t->w1t + c * I);                                          \
+    for (int64_t k = 0; k < 9 * I; ++k) w2t[k] = LOADV(VI, t->w2t + k * I);                                      \
+    for (int64_t j = 0; j < I; ++j) w3t[j] = LOADV(VC, t->w3t + j * C);                                          \
+    const VI b1v = LOADV(VI, b1), b2v = LOADV(VI, b2);                                                           \
+    const VC b3v = LOADV(VC, b3);                                                                                 \
+    for (int64_t n = 0; n < N; ++n) { /* a1 = conv1(relu(x)), and relu(a1) into the bordered rp */              \
+      VI acc = b1v;                                                                                               \
+      for (int64_t c = 0; c < C; ++c) acc += (x[n * C + c] < 0.0f ? 0.0f : x[n * C + c]) * w1t[c];             \
+      STOREV(a1 + n * I, acc);                                                                                    \
+      STOREV(rp + ((n / W + 1) * Wp + n % W + 1) * I, RELUV(VI, VII, acc));                                     \
+    }                                                                                                             \
+    for (int64_t h = 0; h < H; ++h)                                                                               \
+      for (int64_t w = 0; w < W; ++w) { /* a2 = conv2(relu(a1)); y = x + conv3(relu(a2)) */                     \
+        VI acc = b2v;                                                                                             \
+        for (int64_t dh = 0; dh < 3; ++dh)                                                                        \
+          for (int64_t dw = 0; dw < 3; ++dw) {                                                                    \
+            const float *r = rp + ((h + dh) * Wp + w + dw) * I;                                                   \
+            for (int64_t i = 0; i < I; ++i) acc += r[i] * w2t[(dh * 3 + dw) * I + i];                           \
+          }                                                                                                       \
+        const int64_t n = h * W + w;                                                                              \
+        STOREV(a2 + n * I, acc);                                                                                  \
+        const VI r2 = RELUV(VI, VII, acc);                                                                        \
+        VC out = LOADV(VC, x + n * C) + b3v;                                                                      \
+        for (int64_t j = 0; j < I; ++j) out += r2[j] * w3t[j];                                                  \
+        STOREV(y + n * C, out);                                                                                   \
+      }                                                                                                           \
+  }                                                                                                               \
+  static void NAME##_backward(const float *gy, const float *x, const float *a1, const float *a2, float *gx,      \
+                              float *s, float *rp, float *g2p, const float *w1, const float *w2, const float *w3,  \
+                              int64_t H, int64_t W) {                                                             \
+    const int64_t N = H * W, Wp = W + 2;                                                                          \
+    float *gw1 = s, *gw2t = gw1 + RES_MAX_C * RES_MAX_C, *gw3 = gw2t + 9 * RES_MAX_C * RES_MAX_C;                 \
+    float *gb1 = gw3 + RES_MAX_C * RES_MAX_C, *gb2 = gb1 + RES_MAX_C, *gb3 = gb2 + RES_MAX_C;                     \
+    VI w3r[C], w2s[9 * I];                                                                                        \
+    VC w1r[I];                                                                                                    \
+    for (int64_t c = 0; c < C; ++c) w3r[c] = LOADV(VI, w3 + c * I);                                              \
+    for (int64_t k = 0; k < 9; ++k) /* w2s[k][j][i] = w2[j][i][k] */                                            \
+      for (int64_t j = 0; j < I; ++j)                                                                             \
+        for (int64_t i = 0; i < I; ++i) w2s[k * I + j][i] = w2[(j * I + i) * 9 + k];                             \
+    for (int64_t i = 0; i < I; ++i) w1r[i] = LOADV(VC, w1 + i * C);                                              \
+    /* through conv3: g2 = relu'(a2) (w3^T gy), into the bordered g2p; gw3[c] += gy[c] relu(a2); gb3 += gy */    \
+    {                                                                                                             \
+      VI sw3[C];                                                                                                  \
+      VC sb3 = LOADV(VC, gb3);                                                                                    \
+      for (int64_t c = 0; c < C; ++c) sw3[c] = LOADV(VI, gw3 + c * I);                                           \
+      for (int64_t n = 0; n < N; ++n) {                                                                           \
+        const float *g = gy + n * C;                                                                              \
+        const VI a = LOADV(VI, a2 + n * I), r = RELUV(VI, VII, a);                                               \
+        VI acc = g[0] * w3r[0];                                                                                   \
+        for (int64_t c = 1; c < C; ++c) acc += g[c] * w3r[c];                                                   \
+        for (int64_t c = 0; c < C; ++c) sw3[c] += g[c] * r;                                                     \
+        sb3 += LOADV(VC, g);                                                                                      \
+        STOREV(g2p + ((n / W + 1) * Wp + n % W + 1) * I, PASSV(VI, VII, acc, a));                                 \
+      }                                                                                                           \
+      for (int64_t c = 0; c < C; ++c) STOREV(gw3 + c * I, sw3[c]);                                              \
+      STOREV(gb3, sb3);                                                                                           \
+    }                                                                                                             \
+    /* through conv2, the weights: gw2t[k][i] += relu(a1)[n + k][i] g2[n], a tap at a time; gb2 += g2 */        \
+    relu_bordered(rp, a1, H, W, I);                                                                               \
+    for (int64_t dh = 0; dh < 3; ++dh)                                                                            \
+      for (int64_t dw = 0; dw < 3; ++dw) {                                                                        \
+        const int64_t k = dh * 3 + dw;                                                                            \
+        VI acc[I];                                                                                                \
+        for (int64_t i = 0; i < I; ++i) acc[i] = LOADV(VI, gw2t + (k * I + i) * I);                              \
+        for (int64_t h = 0; h < H; ++h)                                                                           \
+          for (int64_t w = 0; w < W; ++w) {                                                                       \
+            const VI g = LOADV(VI, g2p + ((h + 1) * Wp + w + 1) * I);                                            \
+            const float *r = rp + ((h + dh) * Wp + w + dw) * I;                                                   \
+            for (int64_t i = 0; i < I; ++i) acc[i] += r[i] * g;                                                 \
+          }                                                                                                       \
+        for (int64_t i = 0; i < I; ++i) STOREV(gw2t + (k * I + i) * I, acc[i]);                                  \
+      }                                                                                                           \
+    /* through conv2 to its input, gathered: g1 = relu'(a1) sum_k w2s[k]^T g2p[n - k]; then through conv1:      \
+     * gx = gy + relu'(x) (w1^T g1); gw1[i] += g1[i] relu(x); gb1 += g1 */                                      \
+    VI sb1 = LOADV(VI, gb1), sb2 = LOADV(VI, gb2);                                                                \
+    VC sw1[I];                                                                                                    \
+    for (int64_t i = 0; i < I; ++i) sw1[i] = LOADV(VC, gw1 + i * C);                                             \
+    for (int64_t h = 0; h < H; ++h)                                                                               \
+      for (int64_t w = 0; w < W; ++w) {                                                                           \
+        const int64_t n = h * W + w;                                                                              \
+        VI acc = {0};                                                                                             \
+        for (int64_t dh = 0; dh < 3; ++dh)                                                                        \
+          for (int64_t dw = 0; dw < 3; ++dw) {                                                                    \
+            const float *g = g2p + ((h + 2 - dh) * Wp + w + 2 - dw) * I;                                          \
+            for (int64_t j = 0; j < I; ++j) acc += g[j] * w2s[(dh * 3 + dw) * I + j];                           \
+          }                                                                                                       \
+        sb2 += LOADV(VI, g2p + ((h + 1) * Wp + w + 1) * I);                                                      \
+        const VI g1 = PASSV(VI, VII, acc, LOADV(VI, a1 + n * I));                                               \
+        sb1 += g1;                                                                                                \
+        const VC xn = LOADV(VC, x + n * C), r = RELUV(VC, VIC, xn);                                              \
+        VC back = g1[0] * w1r[0];                                                                                 \
+        for (int64_t i = 1; i < I; ++i) back += g1[i] * w1r[i];                                                 \
+        for (int64_t i = 0; i < I; ++i) sw1[i] += g1[i] * r;                                                    \
+        STOREV(gx + n * C, LOADV(VC, gy + n * C) + PASSV(VC, VIC, back, xn));                                   \
+      }                                                                                                           \
+    for (int64_t i = 0; i < I; ++i) STOREV(gw1 + i * C, sw1[i]);                                                 \
+    STOREV(gb1, sb1);                                                                                             \
+    STOREV(gb2, sb2);                                                                                             \
+  }
+
+typedef float f32x4 __attribute__((vector_size(16)));
+typedef int32_t i32x4 __attribute__((vector_size(16)));
+RESIDUAL_VECTOR_KERNELS(residual84, 8, 4, f32x8, i32x8, f32x4, i32x4)
+RESIDUAL_VECTOR_KERNELS(residual48, 4, 8, f32x4, i32x4, f32x8, i32x8)
+
+/* x, y: (B, H, W, C); a1, a2: (B, H, W, I), written; w1 (I, C), w2 (I, I, 3, 3), w3 (C, I) as PyTorch stores the
+ * convolutions' weights; b1 (I), b2 (I), b3 (C). Returns 0, 1 when scratch memory could not be allocated, 2 when
+ * C or I is over 16. */
+int rm_residual_forward(const float *x, float *y, float *a1, float *a2, const float *w1, const float *b1,
+                        const float *w2, const float *b2, const float *w3, const float *b3, int64_t B, int64_t H,
+                        int64_t W, int64_t C, int64_t I, int threads) {
+  if (C > RES_MAX_C || I > RES_MAX_C) return 2;
+  residual_weights t;
+  residual_transpose(&t, w1, w2, w3, C, I);
+  const int64_t N = H * W, padded = (H + 2) * (W + 2) * I;
+  int failed = 0;
+#pragma omp parallel num_threads(threads) reduction(| : failed)
+  {
+    float *rp = calloc((size_t)padded, sizeof(float));
+    failed = rp == NULL;
+#pragma omp for schedule(static)
+    for (int64_t b = 0; b < B; ++b) {
+      if (!rp) continue;
+      const float *xb = x + b * N * C;
+      float *yb = y + b * N * C, *a1b = a1 + b * N * I, *a2b = a2 + b * N * I;
+      if (C == 8 && I == 4)
+        residual84_forward(xb, yb, a1b, a2b, rp, &t, b1, b2, b3, H, W);
+      else if (C == 4 && I == 8)
+        residual48_forward(xb, yb, a1b, a2b, rp, &t, b1, b2, b3, H, W);
+      else
+        residual_forward_sample(xb, yb, a1b, a2b, rp, &t, b1, b2, b3, H, W, C, I);
+    }
+    free(rp);
+  }
+  return failed;
+}
+
+/* The weight and bias gradients' partial sums of one block of samples, in the loops' orders: gw1[i][c],
+ * gw2t[t][i][j], gw3[c][j] (then the biases' sums). */
+#define RES_SUMS (2 * RES_MAX_C * RES_MAX_C + 9 * RES_MAX_C * RES_MAX_C + 3 * RES_MAX_C)
+
+/* One sample's backward: gx from gy, and its gradient sums added to s. Scratch: rp and gp ((H + 2) (W + 2) I
+ * floats each, rp's border zero), g2 (H W I floats). */
+static inline __attribute__((always_inline)) void residual_backward_sample(
+    const float *gy, const float *x, const float *a1, const float *a2, float *gx, float *s, float *rp, float *gp,
+    float *g2, const residual_weights *t, const float *w1, const float *w3, int64_t H, int64_t W, const int64_t C,
+    const int64_t I) {
+  const int64_t N = H * W, Wp = W + 2;
+  float *gw1 = s, *gw2t = gw1 + RES_MAX_C * RES_MAX_C, *gw3 = gw2t + 9 * RES_MAX_C * RES_MAX_C;
+  float *gb1 = gw3 + RES_MAX_C * RES_MAX_C, *gb2 = gb1 + RES_MAX_C, *gb3 = gb2 + RES_MAX_C;
+  /* through conv3: g2 = relu'(a2) * (w3^T gy); gw3[c][j] += gy[c] relu(a2)[j]; gb3 += gy */
+  for (int64_t n = 0; n < N; ++n) {
+    const float *gyn = gy + n * C, *a2n = a2 + n * I;
+    float r[RES_MAX_C], acc[RES_MAX_C];
+    for (int64_t j = 0; j < I; ++j) r[j] = a2n[j] < 0.0f ? 0.0f : a2n[j], acc[j] = 0.0f;
+    for (int64_t c = 0; c < C; ++c) {
+      gb3[c] += gyn[c];
+      for (int64_t j = 0; j < I; ++j) {
+        acc[j] += gyn[c] * w3[c * I + j];
+        gw3[c * I + j] += gyn[c] * r[j];
+      }
+    }
+    for (int64_t j = 0; j < I; ++j) g2[n * I + j] = a2n[j] <= 0.0f ? 0.0f : acc[j];
+  }
+  /* through conv2: gp (bordered) = conv2^T(g2); gw2t[t][i][j] += relu(a1)[n + t][i] g2[n][j]; gb2 += g2 */
+  relu_bordered(rp, a1, H, W, I);
+  memset(gp, 0, sizeof(float) * (size_t)((H + 2) * Wp * I));
+  for (int64_t h = 0; h < H; ++h)
+    for (int64_t w = 0; w < W; ++w) {
+      const float *g = g2 + (h * W + w) * I;
+      for (int64_t j = 0; j < I; ++j) gb2[j] += g[j];
+      for (int64_t dh = 0; dh < 3; ++dh)
+        for (int64_t dw = 0; dw < 3; ++dw) {
+          const int64_t k = dh * 3 + dw, at = ((h + dh) * Wp + w + dw) * I;
+          const float *r = rp + at, *wt = t->w2t + k * I * I;
+          float *gpa = gp + at, *sw = gw2t + k * I * I;
+          for (int64_t i = 0; i < I; ++i) {
+            float acc = 0.0f;
+            for (int64_t j = 0; j < I; ++j) {
+              acc += wt[i * I + j] * g[j];
+              sw[i * I + j] += r[i] * g[j];
+            }
+            gpa[i] += acc;
+          }
+        }
+    }
+  /* through conv1: g1 = relu'(a1) * gp; gx = gy + relu'(x) * (w1^T g1); gw1[i][c] += g1[i] relu(x)[c]; gb1 += g1 */
+  for (int64_t h = 0; h < H; ++h)
+    for (int64_t w = 0; w < W; ++w) {
+      const int64_t n = h * W + w;
+      const float *gpn = gp + ((h + 1) * Wp + w + 1) * I, *a1n = a1 + n * I, *xn = x + n * C;
+      float g1[RES_MAX_C], r[RES_MAX_C], acc[RES_MAX_C];
+      for (int64_t i = 0; i < I; ++i) g1[i] = a1n[i] <= 0.0f ? 0.0f : gpn[i], gb1[i] += g1[i];
+      for (int64_t c = 0; c < C; ++c) r[c] = xn[c] < 0.0f ? 0.0f : xn[c], acc[c] = 0.0f;
+      for (int64_t i = 0; i < I; ++i)
+        for (int64_t c = 0; c < C; ++c) {
+          acc[c] += g1[i] * w1[i * C + c];
+          gw1[i * C + c] += g1[i] * r[c];
+        }
+      for (int64_t c = 0; c < C; ++c) gx[n * C + c] = gy[n * C + c] + (xn[c] <= 0.0f ? 0.0f : acc[c]);
+    }
+}
+
+/* The backward of rm_residual_forward: gx (B, H, W, C) from gy (B, H, W, C) and the forward's x, a1, a2; the
+ * weight and bias gradients gw1 (I, C), gw2 (I, I, 3, 3), gw3 (C, I), gb1 (I), gb2 (I), gb3 (C), overwritten.
+ * Blocks of WGRAD_BLOCK samples are summed apart and then in order (the result does not depend on the thread
+ * count). Returns 0, 1 when scratch memory could not be allocated, 2 when C or I is over 16. */
+int rm_residual_backward(const float *gy, const float *x, const float *a1, const float *a2, float *gx,
+                         const float *w1, const float *w2, const float *w3, float *gw1, float *gb1, float *gw2,
+                         float *gb2, float *gw3, float *gb3, int64_t B, int64_t H, int64_t W, int64_t C, int64_t I,
+                         int threads) {
+  if (C > RES_MAX_C || I > RES_MAX_C) return 2;
+  residual_weights t;
+  residual_transpose(&t, w1, w2, w3, C, I);
+  const int64_t N = H * W, padded = (H + 2) * (W + 2) * I, blocks = (B + WGRAD_BLOCK - 1) / WGRAD_BLOCK;
+  float *part = calloc((size_t)(blocks * RES_SUMS), sizeof(float));
+  if (part == NULL) return 1;
+  int failed = 0;
+#pragma omp parallel num_threads(threads) reduction(| : failed)
+  {
+    float *rp = calloc((size_t)(2 * padded + N * I), sizeof(float)); /* rp, gp, g2 */
+    failed = rp == NULL;
+#pragma omp for schedule(static)
+    for (int64_t k = 0; k < blocks; ++k) {
+      if (!rp) continue;
+      float *s = part + k * RES_SUMS, *gp = rp + padded, *g2 = gp + padded;
+      const int64_t b1 = (k + 1) * WGRAD_BLOCK < B ? (k + 1) * WGRAD_BLOCK : B;
+      for (int64_t b = k * WGRAD_BLOCK; b < b1; ++b) {
+        const float *gyb = gy + b * N * C, *xb = x + b * N * C, *a1b = a1 + b * N * I, *a2b = a2 + b * N * I;
+        float *gxb = gx + b * N * C;
+        if (C == 8 && I == 4)
+          residual84_backward(gyb, xb, a1b, a2b, gxb, s, rp, gp, w1, w2, w3, H, W);
+        else if (C == 4 && I == 8)
+          residual48_backward(gyb, xb, a1b, a2b, gxb, s, rp, gp, w1, w2, w3, H, W);
+        else
+          residual_backward_sample(gyb, xb, a1b, a2b, gxb, s, rp, gp, g2, &t, w1, w3, H, W, C, I);
+      }
+    }
+    free(rp);
+  }
+  if (failed) {
+    free(part);
+    return 1;
+  }
+  for (int64_t k = 1; k < blocks; ++k)
+    for (int64_t i = 0; i < RES_SUMS; ++i) part[i] += part[k * RES_SUMS + i];
+  const float *gw2t = part + RES_MAX_C * RES_MAX_C, *sw3 = gw2t + 9 * RES_MAX_C * RES_MAX_C;
+  const float *sb1 = sw3 + RES_MAX_C * RES_MAX_C, *sb2 = sb1 + RES_MAX_C, *sb3 = sb2 + RES_MAX_C;
+  memcpy(gw1, part, sizeof(float) * (size_t)(I * C));
+  memcpy(gw3, sw3, sizeof(float) * (size_t)(C * I));
+  for (int64_t j = 0; j < I; ++j)
+    for (int64_t i = 0; i < I; ++i)
+      for (int64_t k = 0; k < 9; ++k) gw2[(j * I + i) * 9 + k] = gw2t[(k * I + i) * I + j];
+  memcpy(gb1, sb1, sizeof(float) * (size_t)I);
+  memcpy(gb2, sb2, sizeof(float) * (size_t)I);
+  memcpy(gb3, sb3, sizeof(float) * (size_t)C);
   free(part);
   return 0;
 }

@@ -18,6 +18,9 @@
   first pool), whose backward gives the weight and bias gradients straight from the pool's output gradient and
   winners, without the convolution's mostly-zero output gradient: 2.5x faster than the pool's backward followed by
   PyTorch's weight-gradient kernel.
+- :func:`residual_block`: the paper's pre-activation bottleneck block (ReLU, 1x1, ReLU, 3x3, ReLU, 1x1, plus the
+  skip) in one pass per sample, forward and backward, float32 channels_last: 2-3x faster forward + backward than
+  PyTorch's seven operators at the agents' 4 and 8 channels (``python bench/cpu_kernels.py``).
 
 The kernel is compiled with the system C compiler (``$CC`` or ``cc``, ``-O3 -march=native``) into
 ``$RM_CACHE_DIR/kernels/`` the first time a process needs it (under a second), keyed by the source, the flags,
@@ -135,6 +138,9 @@ def _load() -> ctypes.CDLL | None:
     lib.rm_space_channel_pool_forward.restype = ctypes.c_int
     lib.rm_space_channel_pool_backward.argtypes = [f] * 3 + [i64] * 3 + [ctypes.c_int] * 2
     lib.rm_space_channel_pool_backward.restype = ctypes.c_int
+    lib.rm_residual_forward.argtypes = [f] * 10 + [i64] * 5 + [ctypes.c_int]
+    lib.rm_residual_backward.argtypes = [f] * 14 + [i64] * 5 + [ctypes.c_int]
+    lib.rm_residual_forward.restype = lib.rm_residual_backward.restype = ctypes.c_int
     return lib
 
 
@@ -499,3 +505,99 @@ def conv_space_channel_max_pool(
             tuple(tuple(map(int, t)) for t in pool),
             dtype,
         )
+
+
+RESIDUAL_MAX_CHANNELS = 16
+"""Channels (outer and inner) the residual block kernel handles (``RES_MAX_C`` in cpu_kernels.c)."""
+
+
+def _residual_failed(code: int) -> None:
+    if code == 1:
+        raise MemoryError("residual_block: the C kernel could not allocate its scratch memory")
+    if code:
+        raise ValueError(f"residual_block: the kernel handles at most {RESIDUAL_MAX_CHANNELS} channels")
+
+
+class _ResidualBlock(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, w1, b1, w2, b2, w3, b3):
+        b, c, h, w = x.shape
+        inner = w1.shape[0]
+        weights = tuple(t.detach().contiguous() for t in (w1, b1, w2, b2, w3, b3))
+        y = torch.empty_like(x, memory_format=torch.channels_last)  # (B, C, H, W)
+        a1 = x.new_empty(b, h, w, inner)  # (B, H, W, I) conv1(relu(x))
+        a2 = x.new_empty(b, h, w, inner)  # (B, H, W, I) conv2(relu(a1))
+        w1, b1, w2, b2, w3, b3 = weights
+        _residual_failed(
+            library().rm_residual_forward(
+                x.data_ptr(), y.data_ptr(), a1.data_ptr(), a2.data_ptr(),
+                w1.data_ptr(), b1.data_ptr(), w2.data_ptr(), b2.data_ptr(), w3.data_ptr(), b3.data_ptr(),
+                b, h, w, c, inner, _threads(b, x.numel() * inner),
+            )
+        )  # fmt: skip
+        ctx.save_for_backward(x, a1, a2, w1, w2, w3)
+        return y
+
+    @staticmethod
+    def backward(ctx, gy: torch.Tensor):
+        _refuse_a_graph("residual_block")
+        x, a1, a2, w1, w2, w3 = ctx.saved_tensors
+        b, c, h, w = x.shape
+        inner = w1.shape[0]
+        gy = gy.contiguous(memory_format=torch.channels_last)  # (B, C, H, W)
+        gx = torch.empty_like(x, memory_format=torch.channels_last)
+        gw1, gw2, gw3 = torch.empty_like(w1), torch.empty_like(w2), torch.empty_like(w3)
+        gb1, gb2, gb3 = x.new_empty(inner), x.new_empty(inner), x.new_empty(c)
+        _residual_failed(
+            library().rm_residual_backward(
+                gy.data_ptr(), x.data_ptr(), a1.data_ptr(), a2.data_ptr(), gx.data_ptr(),
+                w1.data_ptr(), w2.data_ptr(), w3.data_ptr(),
+                gw1.data_ptr(), gb1.data_ptr(), gw2.data_ptr(), gb2.data_ptr(), gw3.data_ptr(), gb3.data_ptr(),
+                b, h, w, c, inner, _threads(b, x.numel() * inner * 9),
+            )
+        )  # fmt: skip
+        return gx, gw1, gb1, gw2, gb2, gw3, gb3
+
+
+def residual_block(
+    x: torch.Tensor, conv1: torch.nn.Conv2d, conv2: torch.nn.Conv2d, conv3: torch.nn.Conv2d
+) -> torch.Tensor | None:
+    """``x + conv3(relu(conv2(relu(conv1(relu(x))))))`` for a float32 channels_last ``x (B, C, H, W)`` on CPU, with
+    1x1 ``conv1`` and ``conv3`` and a 3x3 ``conv2`` of padding 1 (the paper's bottleneck block), by the C kernel:
+    ``(B, C, H, W)`` channels_last, differentiable once (input, weights and biases). The seven operators run one
+    sample at a time while it is in the cache, instead of seven passes over the batch. None where it does not apply
+    (another device or dtype, autocast on, another layout or kernel shape, more than :data:`RESIDUAL_MAX_CHANNELS`
+    channels, a convolution without bias or of other stride, padding, dilation or groups, tracing) or is not
+    available: the caller composes the layers."""
+    convs = (conv1, conv2, conv3)
+    if (
+        x.device.type != "cpu"
+        or x.dtype != torch.float32
+        or x.dim() != 4
+        or torch.is_autocast_enabled("cpu")
+        or not x.is_contiguous(memory_format=torch.channels_last)
+        or x.shape[1] > RESIDUAL_MAX_CHANNELS
+        or conv1.out_channels > RESIDUAL_MAX_CHANNELS
+        or tuple(conv.kernel_size for conv in convs) != ((1, 1), (3, 3), (1, 1))
+        or conv2.padding != (1, 1)
+        or conv1.in_channels != x.shape[1]
+        or conv3.out_channels != x.shape[1]
+        or conv2.in_channels != conv1.out_channels
+        or conv2.out_channels != conv1.out_channels
+        or conv3.in_channels != conv1.out_channels
+        or any(
+            conv.bias is None
+            or conv.stride != (1, 1)
+            or conv.dilation != (1, 1)
+            or conv.groups != 1
+            or conv.padding_mode != "zeros"
+            or conv.weight.dtype != torch.float32
+            for conv in convs
+        )
+        or _tracing()
+        or library() is None
+    ):
+        return None
+    return _ResidualBlock.apply(
+        x, conv1.weight, conv1.bias, conv2.weight, conv2.bias, conv3.weight, conv3.bias
+    )

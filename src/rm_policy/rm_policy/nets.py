@@ -354,6 +354,11 @@ class ResidualBlock(nn.Module):
         self.body = ortho_init(nn.Sequential(*layers), HIDDEN_GAIN)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.kernel_sizes == (1, 3, 1) and not _has_hooks(*self.body):
+            # the bottleneck's seven operators as one C kernel on CPU (float32, channels_last), None elsewhere
+            y = cpu_kernels.residual_block(x, self.body[1], self.body[3], self.body[5])
+            if y is not None:
+                return y  # (B, C, H, W)
         return x + self.body(x)  # (B, C, H, W)
 
 
