@@ -246,8 +246,8 @@ def residual_blocks(args: argparse.Namespace) -> None:
         dy = dy.contiguous(memory_format=torch.channels_last)
         convs = block.body[1], block.body[3], block.body[5]
         forms = {
-            "c-kernel": lambda: cpu_kernels.residual_block(x, *convs),
-            "composed": lambda: x + block.body(x),
+            "c-kernel": lambda x=x, convs=convs: cpu_kernels.residual_block(x, *convs),
+            "composed": lambda x=x, block=block: x + block.body(x),
         }
         inputs = [x, *block.parameters()]
         results = {name: [f(), *torch.autograd.grad(f(), inputs, dy)] for name, f in forms.items()}
