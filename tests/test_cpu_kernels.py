@@ -86,12 +86,18 @@ def counted(monkeypatch, function: type[torch.autograd.Function]):
         yield calls
 
 
-def test_the_relational_block_uses_it_and_agrees_with_the_explicit_block(monkeypatch) -> None:
+@pytest.mark.parametrize("whole_block", [True, False])
+def test_the_relational_block_uses_it_and_agrees_with_the_explicit_block(monkeypatch, whole_block) -> None:
+    """The fused block takes the whole-block kernel, or, where that one does not apply (here: switched off), the
+    attention kernel between PyTorch's projections."""
     torch.manual_seed(5)
     fused, explicit = RelationalBlock(8, fused=True), RelationalBlock(8, fused=False)
     explicit.load_state_dict(fused.state_dict())
     u = torch.randn(2, 8, 21, 21).contiguous(memory_format=torch.channels_last).requires_grad_()
-    with counted(monkeypatch, cpu_kernels._SmallHeadAttention) as calls:
+    if not whole_block:
+        monkeypatch.setattr(cpu_kernels, "relational_block", lambda *a: None)
+    kernel = cpu_kernels._RelationalBlock if whole_block else cpu_kernels._SmallHeadAttention
+    with counted(monkeypatch, kernel) as calls:
         out = fused(u)
     assert calls == [1]
     torch.testing.assert_close(out, explicit(u), rtol=1e-5, atol=1e-5)
@@ -573,4 +579,88 @@ def test_the_residual_block_module_uses_it_unless_hooked(monkeypatch) -> None:
         hooked = block(x)
         handle.remove()
     assert calls == [1] and seen == [1]  # a hook on an inner convolution sees it called
+    torch.testing.assert_close(y, hooked, rtol=1e-5, atol=1e-5)
+
+
+def relational_case(b: int, c: int, h: int, w: int, seed: int) -> tuple[RelationalBlock, torch.Tensor]:
+    """A fused relational block with random biases and a channels_last input."""
+    torch.manual_seed(seed)
+    block = RelationalBlock(c, fused=True)
+    for conv in (block.q, block.k, block.v, block.e):
+        torch.nn.init.normal_(conv.bias)
+    u = torch.randn(b, c, h, w).contiguous(memory_format=torch.channels_last).requires_grad_()
+    return block, u
+
+
+@pytest.mark.parametrize(("b", "c", "h", "w"), [(1, 8, 21, 21), (10, 8, 21, 21), (3, 6, 5, 7), (2, 8, 3, 3)])
+def test_the_whole_relational_block_equals_the_explicit_block_in_float64(b, c, h, w) -> None:
+    """The agents' size (8 channels, d = 4, 21 x 21) and others (d = 3; fewer positions than a vector): the values
+    and every gradient (input, the four projections' weights and biases) against the explicit softmax in float64."""
+    block, u = relational_case(b, c, h, w, seed=b + c)
+    convs = block.q, block.k, block.v, block.e
+    dy = torch.randn(u.shape).contiguous(memory_format=torch.channels_last)
+    y = cpu_kernels.relational_block(u, *convs)
+    assert y.is_contiguous(memory_format=torch.channels_last)
+    got = [y, *torch.autograd.grad(y, [u, *block.parameters()], dy)]
+    ref_block = RelationalBlock(c, fused=False).double()
+    ref_block.load_state_dict(block.state_dict())
+    u64 = u.detach().double().requires_grad_()
+    ref = ref_block(u64)
+    want = [ref, *torch.autograd.grad(ref, [u64, *ref_block.parameters()], dy.double())]
+    names = ["y", "u"] + [name for name, _ in block.named_parameters()]
+    scale = {name: r.detach().abs().max() for name, r in zip(names, want, strict=True)}
+    # k's bias adds q_i . b_k to a whole row of logits, which the softmax ignores: its gradient is 0 up to the
+    # rounding of its sums, measured on the scale of k's weight gradient
+    scale["k.bias"] = scale["k.weight"]
+    for name, a, r in zip(names, got, want, strict=True):
+        assert a.shape == r.shape, name
+        a, r = a.detach().double(), r.detach()
+        assert float((a - r).abs().max() / scale[name]) < 1e-5, name
+
+
+def test_the_whole_relational_block_gives_the_same_bits_on_one_or_two_threads() -> None:
+    block, u = relational_case(20, 8, 21, 21, seed=8)  # 20 samples: three partial-sum blocks
+    convs = block.q, block.k, block.v, block.e
+    threads = torch.get_num_threads()
+    results = []
+    try:
+        for t in (1, 2):
+            torch.set_num_threads(t)
+            y = cpu_kernels.relational_block(u, *convs)
+            results.append((y, *torch.autograd.grad(y.square().sum(), [u, *block.parameters()])))
+    finally:
+        torch.set_num_threads(threads)
+    assert all(torch.equal(a, b) for a, b in zip(*results, strict=True))
+
+
+def test_the_whole_relational_block_leaves_other_inputs_to_the_caller() -> None:
+    block, u = relational_case(1, 8, 5, 5, seed=9)
+    convs = block.q, block.k, block.v, block.e
+    assert cpu_kernels.relational_block(u.double(), *convs) is None
+    assert cpu_kernels.relational_block(u.contiguous(), *convs) is None  # NCHW
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert cpu_kernels.relational_block(u, *convs) is None
+    unbiased = torch.nn.Conv2d(8, 4, 1, bias=False)
+    assert cpu_kernels.relational_block(u, unbiased, *convs[1:]) is None
+    wide, wu = relational_case(1, 32, 5, 5, seed=10)
+    assert cpu_kernels.relational_block(wu, wide.q, wide.k, wide.v, wide.e) is None
+    y = cpu_kernels.relational_block(u, *convs)
+    with pytest.raises(RuntimeError, match="differentiable once"):
+        torch.autograd.grad(y.sum(), u, create_graph=True)
+
+
+def test_a_hook_on_a_projection_sees_it_called_and_one_on_the_block_keeps_the_kernel(monkeypatch) -> None:
+    """The attention maps' capture hooks the block itself (its input): the kernel still runs. A hook on q, k, v or
+    e must see that module called: the block then composes its layers."""
+    block, u = relational_case(2, 8, 7, 7, seed=11)
+    inputs, seen = [], []
+    with counted(monkeypatch, cpu_kernels._RelationalBlock) as calls:
+        handle = block.register_forward_pre_hook(lambda module, args: inputs.append(args[0]))
+        y = block(u)
+        handle.remove()
+        assert calls == [1] and inputs[0] is u
+        handle = block.k.register_forward_hook(lambda *a: seen.append(1))
+        hooked = block(u)
+        handle.remove()
+    assert calls == [1] and seen == [1]
     torch.testing.assert_close(y, hooked, rtol=1e-5, atol=1e-5)

@@ -1262,3 +1262,240 @@ int rm_residual_backward(const float *gy, const float *x, const float *a1, const
   free(part);
   return 0;
 }
+
+/* ---------------------------------------------------------------------------------- the whole relational block */
+
+/* y = u + e(attention(q(u), k(u), v(u))) for a channels_last u (B, N = H W, C), q, k, v 1x1 convolutions C -> D and
+ * e one D -> C, each with a bias: the relational block with its four projections and its skip inside the
+ * attention kernel's pass over each sample. q, k^T and v^T are computed into per-thread scratch (and again in the
+ * backward: they cost a small fraction of the attention), so neither the projections' outputs nor their layout
+ * copies go through memory for the batch. The forward keeps the attention's output att (B, N, D) and its
+ * log-sum-exps lse (B, N) for the backward. */
+
+#define REL_MAX_C 16 /* channels C handled (D <= C) */
+
+typedef struct {
+  float wqkv[REL_MAX_C * 3 * REL_MAX_C]; /* [c][o]: the 3 D outputs q, k, v per input channel */
+  float bqkv[3 * REL_MAX_C];
+  float wet[REL_MAX_C * REL_MAX_C]; /* [o][c] = we[c][o] */
+  float wrows[3 * REL_MAX_C * REL_MAX_C]; /* [o][c]: wq's rows, then wk's, then wv's */
+} relational_weights;
+
+static void relational_layout(relational_weights *t, const float *wq, const float *bq, const float *wk,
+                              const float *bk, const float *wv, const float *bv, const float *we, int64_t C,
+                              int64_t D) {
+  for (int64_t c = 0; c < C; ++c)
+    for (int64_t o = 0; o < D; ++o) {
+      t->wqkv[c * 3 * D + o] = wq[o * C + c];
+      t->wqkv[c * 3 * D + D + o] = wk[o * C + c];
+      t->wqkv[c * 3 * D + 2 * D + o] = wv[o * C + c];
+      t->wet[o * C + c] = we[c * D + o];
+      t->wrows[o * C + c] = wq[o * C + c];
+      t->wrows[(D + o) * C + c] = wk[o * C + c];
+      t->wrows[(2 * D + o) * C + c] = wv[o * C + c];
+    }
+  for (int64_t o = 0; o < D; ++o) t->bqkv[o] = bq[o], t->bqkv[D + o] = bk[o], t->bqkv[2 * D + o] = bv[o];
+}
+
+/* q (N, D), kt and vt (D, NP; the padding zero) of one sample ub (N, C). */
+static inline __attribute__((always_inline)) void relational_project(const float *ub, float *q, float *kt,
+                                                                     float *vt, const relational_weights *t,
+                                                                     int64_t N, int64_t NP, const int64_t C,
+                                                                     const int64_t D) {
+  for (int64_t n = 0; n < N; ++n) {
+    float acc[3 * REL_MAX_C];
+    for (int64_t o = 0; o < 3 * D; ++o) acc[o] = t->bqkv[o];
+    for (int64_t c = 0; c < C; ++c) {
+      const float x = ub[n * C + c];
+      for (int64_t o = 0; o < 3 * D; ++o) acc[o] += x * t->wqkv[c * 3 * D + o];
+    }
+    for (int64_t o = 0; o < D; ++o) q[n * D + o] = acc[o], kt[o * NP + n] = acc[D + o], vt[o * NP + n] = acc[2 * D + o];
+  }
+  for (int64_t o = 0; o < D; ++o)
+    for (int64_t n = N; n < NP; ++n) kt[o * NP + n] = 0.0f, vt[o * NP + n] = 0.0f;
+}
+
+static inline void attention_forward_one(const float *q, const float *kt, const float *vt, float *out, float *lse,
+                                         float *s, int64_t N, int64_t NP, int64_t D) {
+#ifdef ATTENTION4_AVX512
+  if (D == 4 && NP % 16 == 0) {
+    forward4_avx512(q, kt, vt, out, lse, s, 0, N, NP);
+    return;
+  }
+#endif
+  if (D == 4)
+    forward4_sample(q, kt, vt, out, lse, s, 0, N, NP);
+  else
+    forward_sample(q, kt, vt, out, lse, s, 0, N, NP, D);
+}
+
+static inline void attention_backward_one(const float *dout, const float *q, const float *kt, const float *vt,
+                                          const float *out, const float *lse, float *dq, float *dkt, float *dvt,
+                                          float *p, int64_t N, int64_t NP, int64_t D) {
+#ifdef ATTENTION4_AVX512
+  if (D == 4 && NP % 16 == 0) {
+    backward4_avx512(dout, q, kt, vt, out, lse, dq, dkt, dvt, 0, N, NP);
+    return;
+  }
+#endif
+  if (D == 4)
+    backward4_sample(dout, q, kt, vt, out, lse, dq, dkt, dvt, 0, N, NP);
+  else
+    backward_sample(dout, q, kt, vt, out, lse, dq, dkt, dvt, p, p + N, 0, N, NP, D);
+}
+
+static inline __attribute__((always_inline)) void relational_forward_sample(
+    const float *ub, float *yb, float *att, float *lse, float *scratch, const relational_weights *t,
+    const float *be, int64_t N, int64_t NP, const int64_t C, const int64_t D) {
+  float *kt = scratch, *vt = kt + D * NP, *s = vt + D * NP, *q = s + 2 * NP; /* rows of NP floats first: aligned */
+  relational_project(ub, q, kt, vt, t, N, NP, C, D);
+  attention_forward_one(q, kt, vt, att, lse, s, N, NP, D);
+  for (int64_t n = 0; n < N; ++n) { /* y = u + e(att) */
+    float acc[REL_MAX_C];
+    for (int64_t c = 0; c < C; ++c) acc[c] = ub[n * C + c] + be[c];
+    for (int64_t o = 0; o < D; ++o) {
+      const float a = att[n * D + o];
+      for (int64_t c = 0; c < C; ++c) acc[c] += a * t->wet[o * C + c];
+    }
+    for (int64_t c = 0; c < C; ++c) yb[n * C + c] = acc[c];
+  }
+}
+
+/* Scratch floats per thread, 64-byte aligned: k^T and v^T (D NP each), for the backward dk^T and dv^T too, the
+ * attention's rows (2 NP), q (N D), and for the backward dout and dq (N D each) and the three gradients of each
+ * position side by side (3 N D). */
+static int64_t relational_scratch(int64_t N, int64_t NP, int64_t D) { return 6 * N * D + 4 * D * NP + 2 * NP; }
+
+/* u, y: (B, N, C); att (B, N, D) and lse (B, N), written; wq, wk, wv (D, C), we (C, D) as PyTorch stores 1x1
+ * convolutions' weights; bq, bk, bv (D), be (C). NP >= N, a multiple of 16. Returns 0, 1 when scratch memory could
+ * not be allocated, 2 when C is over 16 or D over C. */
+int rm_relational_forward(const float *u, float *y, float *att, float *lse, const float *wq, const float *bq,
+                          const float *wk, const float *bk, const float *wv, const float *bv, const float *we,
+                          const float *be, int64_t B, int64_t N, int64_t NP, int64_t C, int64_t D, int threads) {
+  if (C > REL_MAX_C || D > C) return 2;
+  relational_weights t;
+  relational_layout(&t, wq, bq, wk, bk, wv, bv, we, C, D);
+  int failed = 0;
+#pragma omp parallel num_threads(threads) reduction(| : failed)
+  {
+    float *scratch = aligned_alloc(64, sizeof(float) * (size_t)((relational_scratch(N, NP, D) + 15) / 16 * 16));
+    failed = scratch == NULL;
+#pragma omp for schedule(static)
+    for (int64_t b = 0; b < B; ++b) {
+      if (!scratch) continue;
+      if (C == 8 && D == 4)
+        relational_forward_sample(u + b * N * 8, y + b * N * 8, att + b * N * 4, lse + b * N, scratch, &t, be, N,
+                                  NP, 8, 4);
+      else
+        relational_forward_sample(u + b * N * C, y + b * N * C, att + b * N * D, lse + b * N, scratch, &t, be, N,
+                                  NP, C, D);
+    }
+    free(scratch);
+  }
+  return failed;
+}
+
+/* The gradient sums of one block of samples: wqkv's layout [c][o] (3 D outputs), bqkv, then we's [c][o], be. */
+#define REL_SUMS (REL_MAX_C * 3 * REL_MAX_C + 3 * REL_MAX_C + REL_MAX_C * REL_MAX_C + REL_MAX_C)
+
+static inline __attribute__((always_inline)) void relational_backward_sample(
+    const float *dyb, const float *ub, const float *att, const float *lse, float *dub, float *sums, float *scratch,
+    const relational_weights *t, const float *we, int64_t N, int64_t NP, const int64_t C, const int64_t D) {
+  float *kt = scratch, *vt = kt + D * NP, *dkt = vt + D * NP, *dvt = dkt + D * NP, *p = dvt + D * NP;
+  float *q = p + 2 * NP, *dout = q + N * D, *dq = dout + N * D, *dd = dq + N * D;
+  float *swqkv = sums, *sbqkv = swqkv + REL_MAX_C * 3 * REL_MAX_C, *swe = sbqkv + 3 * REL_MAX_C;
+  float *sbe = swe + REL_MAX_C * REL_MAX_C;
+  relational_project(ub, q, kt, vt, t, N, NP, C, D);
+  /* through e: dout = we^T dy; swe[c][o] += dy[c] att[o]; sbe += dy (the sums in locals: registers) */
+  float lwe[REL_MAX_C * REL_MAX_C] = {0}, lbe[REL_MAX_C] = {0};
+  for (int64_t n = 0; n < N; ++n) {
+    float acc[REL_MAX_C] = {0};
+    for (int64_t c = 0; c < C; ++c) {
+      const float g = dyb[n * C + c];
+      lbe[c] += g;
+      for (int64_t o = 0; o < D; ++o) {
+        acc[o] += g * we[c * D + o];
+        lwe[c * D + o] += g * att[n * D + o];
+      }
+    }
+    for (int64_t o = 0; o < D; ++o) dout[n * D + o] = acc[o];
+  }
+  for (int64_t i = 0; i < C * D; ++i) swe[i] += lwe[i];
+  for (int64_t c = 0; c < C; ++c) sbe[c] += lbe[c];
+  attention_backward_one(dout, q, kt, vt, att, lse, dq, dkt, dvt, p, N, NP, D);
+  /* through q, k, v: dd[n] = (dq, dk, dv)[n] (3 D floats); du = dy + sum_o dd[o] w[o]; sbqkv += dd */
+  float lb[3 * REL_MAX_C] = {0};
+  for (int64_t n = 0; n < N; ++n) {
+    float *d = dd + n * 3 * D, acc[REL_MAX_C];
+    for (int64_t o = 0; o < D; ++o) d[o] = dq[n * D + o], d[D + o] = dkt[o * NP + n], d[2 * D + o] = dvt[o * NP + n];
+    for (int64_t o = 0; o < 3 * D; ++o) lb[o] += d[o];
+    for (int64_t c = 0; c < C; ++c) acc[c] = dyb[n * C + c];
+    for (int64_t o = 0; o < 3 * D; ++o)
+      for (int64_t c = 0; c < C; ++c) acc[c] += d[o] * t->wrows[o * C + c];
+    for (int64_t c = 0; c < C; ++c) dub[n * C + c] = acc[c];
+  }
+  for (int64_t o = 0; o < 3 * D; ++o) sbqkv[o] += lb[o];
+  for (int64_t c = 0; c < C; ++c) { /* swqkv[c][o] += sum_n u[n][c] dd[n][o] */
+    float acc[3 * REL_MAX_C] = {0};
+    for (int64_t n = 0; n < N; ++n)
+      for (int64_t o = 0; o < 3 * D; ++o) acc[o] += ub[n * C + c] * dd[n * 3 * D + o];
+    for (int64_t o = 0; o < 3 * D; ++o) swqkv[c * 3 * D + o] += acc[o];
+  }
+}
+
+/* The backward of rm_relational_forward: du (B, N, C) from dy (B, N, C), and the weight and bias gradients
+ * (dwq, dwk, dwv (D, C), dwe (C, D), dbq, dbk, dbv (D), dbe (C)), overwritten. Blocks of WGRAD_BLOCK samples are
+ * summed apart and then in order. Returns 0, 1 when scratch memory could not be allocated, 2 when C is over 16
+ * or D over C. */
+int rm_relational_backward(const float *dy, const float *u, const float *att, const float *lse, float *du,
+                           const float *wq, const float *bq, const float *wk, const float *bk, const float *wv,
+                           const float *bv, const float *we, float *dwq, float *dbq, float *dwk, float *dbk,
+                           float *dwv, float *dbv, float *dwe, float *dbe, int64_t B, int64_t N, int64_t NP,
+                           int64_t C, int64_t D, int threads) {
+  if (C > REL_MAX_C || D > C) return 2;
+  relational_weights t;
+  relational_layout(&t, wq, bq, wk, bk, wv, bv, we, C, D);
+  const int64_t blocks = (B + WGRAD_BLOCK - 1) / WGRAD_BLOCK;
+  float *part = calloc((size_t)(blocks * REL_SUMS), sizeof(float));
+  if (part == NULL) return 1;
+  int failed = 0;
+#pragma omp parallel num_threads(threads) reduction(| : failed)
+  {
+    float *scratch = aligned_alloc(64, sizeof(float) * (size_t)((relational_scratch(N, NP, D) + 15) / 16 * 16));
+    failed = scratch == NULL;
+#pragma omp for schedule(static)
+    for (int64_t k = 0; k < blocks; ++k) {
+      if (!scratch) continue;
+      const int64_t b1 = (k + 1) * WGRAD_BLOCK < B ? (k + 1) * WGRAD_BLOCK : B;
+      for (int64_t b = k * WGRAD_BLOCK; b < b1; ++b) {
+        if (C == 8 && D == 4)
+          relational_backward_sample(dy + b * N * 8, u + b * N * 8, att + b * N * 4, lse + b * N, du + b * N * 8,
+                                     part + k * REL_SUMS, scratch, &t, we, N, NP, 8, 4);
+        else
+          relational_backward_sample(dy + b * N * C, u + b * N * C, att + b * N * D, lse + b * N, du + b * N * C,
+                                     part + k * REL_SUMS, scratch, &t, we, N, NP, C, D);
+      }
+    }
+    free(scratch);
+  }
+  if (failed) {
+    free(part);
+    return 1;
+  }
+  for (int64_t k = 1; k < blocks; ++k)
+    for (int64_t i = 0; i < REL_SUMS; ++i) part[i] += part[k * REL_SUMS + i];
+  const float *sbqkv = part + REL_MAX_C * 3 * REL_MAX_C, *swe = sbqkv + 3 * REL_MAX_C;
+  const float *sbe = swe + REL_MAX_C * REL_MAX_C;
+  for (int64_t o = 0; o < D; ++o) {
+    for (int64_t c = 0; c < C; ++c) {
+      dwq[o * C + c] = part[c * 3 * D + o];
+      dwk[o * C + c] = part[c * 3 * D + D + o];
+      dwv[o * C + c] = part[c * 3 * D + 2 * D + o];
+    }
+    dbq[o] = sbqkv[o], dbk[o] = sbqkv[D + o], dbv[o] = sbqkv[2 * D + o];
+  }
+  memcpy(dwe, swe, sizeof(float) * (size_t)(C * D));
+  memcpy(dbe, sbe, sizeof(float) * (size_t)C);
+  free(part);
+  return 0;
+}

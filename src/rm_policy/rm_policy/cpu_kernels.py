@@ -141,6 +141,9 @@ def _load() -> ctypes.CDLL | None:
     lib.rm_residual_forward.argtypes = [f] * 10 + [i64] * 5 + [ctypes.c_int]
     lib.rm_residual_backward.argtypes = [f] * 14 + [i64] * 5 + [ctypes.c_int]
     lib.rm_residual_forward.restype = lib.rm_residual_backward.restype = ctypes.c_int
+    lib.rm_relational_forward.argtypes = [f] * 12 + [i64] * 5 + [ctypes.c_int]
+    lib.rm_relational_backward.argtypes = [f] * 20 + [i64] * 5 + [ctypes.c_int]
+    lib.rm_relational_forward.restype = lib.rm_relational_backward.restype = ctypes.c_int
     return lib
 
 
@@ -511,11 +514,12 @@ RESIDUAL_MAX_CHANNELS = 16
 """Channels (outer and inner) the residual block kernel handles (``RES_MAX_C`` in cpu_kernels.c)."""
 
 
-def _residual_failed(code: int) -> None:
+def _raise_for(code: int, name: str, limits: str) -> None:
+    """Raise for a block kernel's return code: 1 out of memory, 2 sizes over ``limits``."""
     if code == 1:
-        raise MemoryError("residual_block: the C kernel could not allocate its scratch memory")
+        raise MemoryError(f"{name}: the C kernel could not allocate its scratch memory")
     if code:
-        raise ValueError(f"residual_block: the kernel handles at most {RESIDUAL_MAX_CHANNELS} channels")
+        raise ValueError(f"{name}: the kernel handles {limits}")
 
 
 class _ResidualBlock(torch.autograd.Function):
@@ -528,12 +532,13 @@ class _ResidualBlock(torch.autograd.Function):
         a1 = x.new_empty(b, h, w, inner)  # (B, H, W, I) conv1(relu(x))
         a2 = x.new_empty(b, h, w, inner)  # (B, H, W, I) conv2(relu(a1))
         w1, b1, w2, b2, w3, b3 = weights
-        _residual_failed(
+        _raise_for(
             library().rm_residual_forward(
                 x.data_ptr(), y.data_ptr(), a1.data_ptr(), a2.data_ptr(),
                 w1.data_ptr(), b1.data_ptr(), w2.data_ptr(), b2.data_ptr(), w3.data_ptr(), b3.data_ptr(),
                 b, h, w, c, inner, _threads(b, x.numel() * inner),
-            )
+            ),
+            "residual_block", f"at most {RESIDUAL_MAX_CHANNELS} channels",
         )  # fmt: skip
         ctx.save_for_backward(x, a1, a2, w1, w2, w3)
         return y
@@ -548,13 +553,14 @@ class _ResidualBlock(torch.autograd.Function):
         gx = torch.empty_like(x, memory_format=torch.channels_last)
         gw1, gw2, gw3 = torch.empty_like(w1), torch.empty_like(w2), torch.empty_like(w3)
         gb1, gb2, gb3 = x.new_empty(inner), x.new_empty(inner), x.new_empty(c)
-        _residual_failed(
+        _raise_for(
             library().rm_residual_backward(
                 gy.data_ptr(), x.data_ptr(), a1.data_ptr(), a2.data_ptr(), gx.data_ptr(),
                 w1.data_ptr(), w2.data_ptr(), w3.data_ptr(),
                 gw1.data_ptr(), gb1.data_ptr(), gw2.data_ptr(), gb2.data_ptr(), gw3.data_ptr(), gb3.data_ptr(),
                 b, h, w, c, inner, _threads(b, x.numel() * inner * 9),
-            )
+            ),
+            "residual_block", f"at most {RESIDUAL_MAX_CHANNELS} channels",
         )  # fmt: skip
         return gx, gw1, gb1, gw2, gb2, gw3, gb3
 
@@ -601,3 +607,80 @@ def residual_block(
     return _ResidualBlock.apply(
         x, conv1.weight, conv1.bias, conv2.weight, conv2.bias, conv3.weight, conv3.bias
     )
+
+
+RELATIONAL_MAX_CHANNELS = 16
+"""Channels the whole relational block kernel handles (``REL_MAX_C`` in cpu_kernels.c)."""
+
+
+class _RelationalBlock(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, u, wq, bq, wk, bk, wv, bv, we, be):
+        b, c, h, w = u.shape
+        d, n = wq.shape[0], h * w
+        weights = tuple(t.detach().contiguous() for t in (wq, bq, wk, bk, wv, bv, we, be))
+        y = torch.empty_like(u, memory_format=torch.channels_last)  # (B, C, H, W)
+        att = u.new_empty(b, n, d)  # (B, N, D) the attention's output
+        lse = u.new_empty(b, n)  # (B, N) log-sum-exp of each row's logits
+        code = library().rm_relational_forward(
+            u.data_ptr(), y.data_ptr(), att.data_ptr(), lse.data_ptr(), *(t.data_ptr() for t in weights),
+            b, n, _padded(n), c, d, _threads(b, b * n * n),
+        )  # fmt: skip
+        _raise_for(code, "relational_block", f"at most {RELATIONAL_MAX_CHANNELS} channels, and D <= C")
+        ctx.save_for_backward(u, att, lse, *weights[:7])
+        return y
+
+    @staticmethod
+    def backward(ctx, dy: torch.Tensor):
+        _refuse_a_graph("relational_block")
+        u, att, lse, wq, bq, wk, bk, wv, bv, we = ctx.saved_tensors
+        b, c, h, w = u.shape
+        d, n = wq.shape[0], h * w
+        dy = dy.contiguous(memory_format=torch.channels_last)  # (B, C, H, W)
+        du = torch.empty_like(u, memory_format=torch.channels_last)
+        grads = [torch.empty_like(t) for t in (wq, bq, wk, bk, wv, bv, we)] + [u.new_empty(c)]
+        code = library().rm_relational_backward(
+            dy.data_ptr(), u.data_ptr(), att.data_ptr(), lse.data_ptr(), du.data_ptr(),
+            *(t.data_ptr() for t in (wq, bq, wk, bk, wv, bv, we)), *(g.data_ptr() for g in grads),
+            b, n, _padded(n), c, d, _threads(b, b * n * n),
+        )  # fmt: skip
+        _raise_for(code, "relational_block", f"at most {RELATIONAL_MAX_CHANNELS} channels, and D <= C")
+        return du, *grads
+
+
+def relational_block(
+    u: torch.Tensor, q: torch.nn.Conv2d, k: torch.nn.Conv2d, v: torch.nn.Conv2d, e: torch.nn.Conv2d
+) -> torch.Tensor | None:
+    """``u + e(softmax_j(q(u)_i . k(u)_j) v(u)_j)`` for a float32 channels_last ``u (B, C, H, W)`` on CPU, with 1x1
+    convolutions ``q``, ``k``, ``v`` (C -> D) and ``e`` (D -> C), by the C kernel: the projections and the skip
+    inside the attention kernel's pass over each sample. ``(B, C, H, W)`` channels_last, differentiable once. None
+    where it does not apply (another device or dtype, autocast on, another layout, more than
+    :data:`RELATIONAL_MAX_CHANNELS` channels, convolutions other than 1x1 with bias, tracing) or is not available:
+    the caller composes the layers."""
+    convs = (q, k, v, e)
+    if (
+        u.device.type != "cpu"
+        or u.dtype != torch.float32
+        or u.dim() != 4
+        or torch.is_autocast_enabled("cpu")
+        or not u.is_contiguous(memory_format=torch.channels_last)
+        or u.shape[1] > RELATIONAL_MAX_CHANNELS
+        or any(m.in_channels != u.shape[1] or m.out_channels != q.out_channels for m in (q, k, v))
+        or q.out_channels > u.shape[1]
+        or e.in_channels != q.out_channels
+        or e.out_channels != u.shape[1]
+        or any(
+            m.kernel_size != (1, 1)
+            or m.bias is None
+            or m.stride != (1, 1)
+            or m.padding != (0, 0)
+            or m.dilation != (1, 1)
+            or m.groups != 1
+            or m.weight.dtype != torch.float32
+            for m in convs
+        )
+        or _tracing()
+        or library() is None
+    ):
+        return None
+    return _RelationalBlock.apply(u, q.weight, q.bias, k.weight, k.bias, v.weight, v.bias, e.weight, e.bias)

@@ -396,6 +396,11 @@ class RelationalBlock(nn.Module):
         return _attention_map(_positions(self.q(u)), _positions(self.k(u)))  # (B, N, N)
 
     def forward(self, u: torch.Tensor) -> torch.Tensor:
+        if self.fused and not _has_hooks(self.q, self.k, self.v, self.e):
+            # the projections, the attention and the skip as one C kernel on CPU (float32, channels_last)
+            y = cpu_kernels.relational_block(u, self.q, self.k, self.v, self.e)
+            if y is not None:
+                return y  # (B, C, H, W)
         b, c, h, w = u.shape  # u: (B, C, H, W)
         n = h * w
         q = _positions(self.q(u))  # (B, N, C/2)
