@@ -13,8 +13,9 @@ padding 1: 16 x 42 x 42 -> 8 x 21 x 21): the one-pass C kernel, a spatial ``max_
 forms alternating, so the printed ratios hold on a loaded machine. The agents' stem (7x7 convolution of the uint8
 pixels) and first pool: the fused node, whose backward sums the weight gradient from the pool's winners, against
 the convolution followed by the one-pass pool (and the gradient's relative difference between the two). The
-agents' bottleneck residual blocks (8 channels with 4 inside, 4 with 8 inside, at 21 x 21, float32 channels_last):
-the C kernel against PyTorch's seven operators, to the input, weight and bias gradients.
+agents' bottleneck residual blocks (8 channels with 4 inside, 4 with 8 inside, at 21 x 21, float32 channels_last)
+and relational block (8 channels): the C kernels against the composed layers, to the input, weight and bias
+gradients.
 """
 
 from __future__ import annotations
@@ -98,7 +99,7 @@ def main(argv: list[str] | None = None) -> None:
     pools(args)
     space_channel_pools(args)
     stem_pools(args)
-    residual_blocks(args)
+    blocks(args)
 
 
 def torch_channel_pool(x: torch.Tensor) -> torch.Tensor:
@@ -226,40 +227,57 @@ def stem_pools(args: argparse.Namespace) -> None:
             )
 
 
-def residual_blocks(args: argparse.Namespace) -> None:
-    """The agents' two bottleneck residual blocks: the C kernel against the composed layers, forward and to every
+def blocks(args: argparse.Namespace) -> None:
+    """The agents' two bottleneck residual blocks and their relational block: the C kernels against the composed
+    layers (the relational block's: PyTorch's projections around the attention kernel), forward and to every
     gradient, with the largest relative difference of the values and gradients between the two."""
-    from rm_policy.nets import ResidualBlock
+    from rm_policy.nets import RelationalBlock, ResidualBlock
 
     print(
-        f"\nresidual block ReLU-1x1-ReLU-3x3-ReLU-1x1 + skip, 21x21, B={args.batch} (best of {args.repeats}, ms)"
+        f"\nthe blocks at 21x21, B={args.batch}: residual ReLU-1x1-ReLU-3x3-ReLU-1x1 + skip; relational q, k, v, "
+        f"attention, e + skip (best of {args.repeats}, ms)"
     )
     print(
-        f"{'C/inner':8s} {'form':12s} {'forward':>8s} {'fwd+bwd':>8s} {'x composed':>10s} {'max rel diff':>12s}"
+        f"{'block':14s} {'form':12s} {'forward':>8s} {'fwd+bwd':>8s} {'x composed':>10s} {'max rel diff':>12s}"
     )
+    cases = []
     for c, inner in ((8, 4), (4, 8)):
         torch.manual_seed(0)
         block = ResidualBlock(c, inner).to(memory_format=torch.channels_last)
+        convs = block.body[1], block.body[3], block.body[5]
+        cases.append(
+            (
+                f"residual {c}/{inner}",
+                c,
+                block,
+                lambda x, convs=convs: cpu_kernels.residual_block(x, *convs),
+                lambda x, block=block: x + block.body(x),
+            )
+        )
+    torch.manual_seed(0)
+    rel = RelationalBlock(8).to(memory_format=torch.channels_last)
+    convs = rel.q, rel.k, rel.v, rel.e
+    cases.append(("relational 8", 8, rel, lambda u: cpu_kernels.relational_block(u, *convs), rel.composed))
+    for label, c, block, kernel, composed in cases:
         x = torch.randn(args.batch, c, 21, 21, generator=torch.Generator().manual_seed(1))
         x = x.contiguous(memory_format=torch.channels_last).requires_grad_()
         dy = torch.randn(x.shape, generator=torch.Generator().manual_seed(2))
         dy = dy.contiguous(memory_format=torch.channels_last)
-        convs = block.body[1], block.body[3], block.body[5]
-        forms = {
-            "c-kernel": lambda x=x, convs=convs: cpu_kernels.residual_block(x, *convs),
-            "composed": lambda x=x, block=block: x + block.body(x),
-        }
+        forms = {"c-kernel": kernel, "composed": composed}
         inputs = [x, *block.parameters()]
-        results = {name: [f(), *torch.autograd.grad(f(), inputs, dy)] for name, f in forms.items()}
+        results = {name: [f(x), *torch.autograd.grad(f(x), inputs, dy)] for name, f in forms.items()}
+        # each tensor's largest difference relative to its largest entry, floored at 1e-3 of the largest entry of
+        # all (k's bias gradient is 0 up to rounding: the softmax ignores a constant added to a row's logits)
+        floor = 1e-3 * max(float(b.detach().abs().max()) for b in results["composed"])
         diff = max(
-            float((a.detach() - b.detach()).abs().max() / b.detach().abs().max())
+            float((a.detach() - b.detach()).abs().max()) / max(float(b.detach().abs().max()), floor)
             for a, b in zip(results["c-kernel"], results["composed"], strict=True)
         )
         best = {name: [float("inf"), float("inf")] for name in forms}
         for _ in range(args.repeats):
             for name, f in forms.items():
                 t0 = time.perf_counter()
-                y = f()
+                y = f(x)
                 t1 = time.perf_counter()
                 torch.autograd.grad(y, inputs, dy)
                 t2 = time.perf_counter()
@@ -267,7 +285,7 @@ def residual_blocks(args: argparse.Namespace) -> None:
                 best[name][1] = min(best[name][1], t2 - t0)
         for name, (fwd, both) in best.items():
             print(
-                f"{f'{c}/{inner}':8s} {name:12s} {1e3 * fwd:8.2f} {1e3 * both:8.2f} "
+                f"{label:14s} {name:12s} {1e3 * fwd:8.2f} {1e3 * both:8.2f} "
                 f"{best['composed'][1] / both:10.2f} {diff if name == 'c-kernel' else 0.0:12.1e}"
             )
 

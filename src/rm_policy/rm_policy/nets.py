@@ -401,6 +401,11 @@ class RelationalBlock(nn.Module):
             y = cpu_kernels.relational_block(u, self.q, self.k, self.v, self.e)
             if y is not None:
                 return y  # (B, C, H, W)
+        return self.composed(u)
+
+    def composed(self, u: torch.Tensor) -> torch.Tensor:
+        """The block from its layers: PyTorch's q, k, v, e convolutions around the attention (the attention kernel
+        where ``fused``, the explicit softmax otherwise); the same values as :meth:`forward`."""
         b, c, h, w = u.shape  # u: (B, C, H, W)
         n = h * w
         q = _positions(self.q(u))  # (B, N, C/2)
