@@ -565,6 +565,31 @@ class _ResidualBlock(torch.autograd.Function):
         return gx, gw1, gb1, gw2, gb2, gw3, gb3
 
 
+def _block_applies(x: torch.Tensor, max_channels: int, convs: tuple[torch.nn.Conv2d, ...]) -> bool:
+    """Whether a block kernel takes ``x`` and ``convs``: a float32 channels_last CPU tensor of at most
+    ``max_channels`` channels, autocast off, no tracing, and plain convolutions (float32 weights with a bias, stride
+    and dilation 1, one group, zero padding); the kernels loaded."""
+    return (
+        x.device.type == "cpu"
+        and x.dtype == torch.float32
+        and x.dim() == 4
+        and not torch.is_autocast_enabled("cpu")
+        and x.is_contiguous(memory_format=torch.channels_last)
+        and x.shape[1] <= max_channels
+        and all(
+            conv.bias is not None
+            and conv.stride == (1, 1)
+            and conv.dilation == (1, 1)
+            and conv.groups == 1
+            and conv.padding_mode == "zeros"
+            and conv.weight.dtype == torch.float32
+            for conv in convs
+        )
+        and not _tracing()
+        and library() is not None
+    )
+
+
 def residual_block(
     x: torch.Tensor, conv1: torch.nn.Conv2d, conv2: torch.nn.Conv2d, conv3: torch.nn.Conv2d
 ) -> torch.Tensor | None:
@@ -577,31 +602,15 @@ def residual_block(
     available: the caller composes the layers."""
     convs = (conv1, conv2, conv3)
     if (
-        x.device.type != "cpu"
-        or x.dtype != torch.float32
-        or x.dim() != 4
-        or torch.is_autocast_enabled("cpu")
-        or not x.is_contiguous(memory_format=torch.channels_last)
-        or x.shape[1] > RESIDUAL_MAX_CHANNELS
+        not _block_applies(x, RESIDUAL_MAX_CHANNELS, convs)
         or conv1.out_channels > RESIDUAL_MAX_CHANNELS
         or tuple(conv.kernel_size for conv in convs) != ((1, 1), (3, 3), (1, 1))
-        or conv2.padding != (1, 1)
+        or tuple(conv.padding for conv in convs) != ((0, 0), (1, 1), (0, 0))
         or conv1.in_channels != x.shape[1]
         or conv3.out_channels != x.shape[1]
         or conv2.in_channels != conv1.out_channels
         or conv2.out_channels != conv1.out_channels
         or conv3.in_channels != conv1.out_channels
-        or any(
-            conv.bias is None
-            or conv.stride != (1, 1)
-            or conv.dilation != (1, 1)
-            or conv.groups != 1
-            or conv.padding_mode != "zeros"
-            or conv.weight.dtype != torch.float32
-            for conv in convs
-        )
-        or _tracing()
-        or library() is None
     ):
         return None
     return _ResidualBlock.apply(
@@ -659,28 +668,12 @@ def relational_block(
     the caller composes the layers."""
     convs = (q, k, v, e)
     if (
-        u.device.type != "cpu"
-        or u.dtype != torch.float32
-        or u.dim() != 4
-        or torch.is_autocast_enabled("cpu")
-        or not u.is_contiguous(memory_format=torch.channels_last)
-        or u.shape[1] > RELATIONAL_MAX_CHANNELS
+        not _block_applies(u, RELATIONAL_MAX_CHANNELS, convs)
+        or any(m.kernel_size != (1, 1) or m.padding != (0, 0) for m in convs)
         or any(m.in_channels != u.shape[1] or m.out_channels != q.out_channels for m in (q, k, v))
         or q.out_channels > u.shape[1]
         or e.in_channels != q.out_channels
         or e.out_channels != u.shape[1]
-        or any(
-            m.kernel_size != (1, 1)
-            or m.bias is None
-            or m.stride != (1, 1)
-            or m.padding != (0, 0)
-            or m.dilation != (1, 1)
-            or m.groups != 1
-            or m.weight.dtype != torch.float32
-            for m in convs
-        )
-        or _tracing()
-        or library() is None
     ):
         return None
     return _RelationalBlock.apply(u, q.weight, q.bias, k.weight, k.bias, v.weight, v.bias, e.weight, e.bias)
