@@ -19,8 +19,10 @@
   winners, without the convolution's mostly-zero output gradient: 2.5x faster than the pool's backward followed by
   PyTorch's weight-gradient kernel.
 - :func:`residual_block`: the paper's pre-activation bottleneck block (ReLU, 1x1, ReLU, 3x3, ReLU, 1x1, plus the
-  skip) in one pass per sample, forward and backward, float32 channels_last: 2-3x faster forward + backward than
+  skip) in one pass per sample, forward and backward, float32 channels_last: 1.5-2x faster forward + backward than
   PyTorch's seven operators at the agents' 4 and 8 channels (``python bench/cpu_kernels.py``).
+- :func:`relational_block`: the whole relational block (the q, k, v, e projections, the attention and the skip) in
+  the attention kernel's pass over each sample, float32 channels_last.
 
 The kernel is compiled with the system C compiler (``$CC`` or ``cc``, ``-O3 -march=native``) into
 ``$RM_CACHE_DIR/kernels/`` the first time a process needs it (under a second), keyed by the source, the flags,
