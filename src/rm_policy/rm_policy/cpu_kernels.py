@@ -117,8 +117,8 @@ def _load() -> ctypes.CDLL | None:
         lib = ctypes.CDLL(str(_build(cc)))
     except (OSError, RuntimeError) as exc:
         warnings.warn(
-            f"the C kernels could not be built ({exc}); the relational blocks and channel pools use PyTorch's "
-            "operators instead, about 1.5x slower per PPO update on CPU. Install a C compiler (e.g. "
+            f"the C kernels could not be built ({exc}); the agents' blocks and pools use PyTorch's operators "
+            "instead, a PPO minibatch 2-3x slower on CPU in float32. Install a C compiler (e.g. "
             f"`apt-get install gcc`) to build them, or set {ENV}=off to silence this",
             RuntimeWarning,
             stacklevel=3,
