@@ -773,6 +773,15 @@ int rm_space_channel_pool_backward(const void *dy, void *dx, const int32_t *arg,
 /* ------------------------------------------------------------------------- convolution + pool weight gradient */
 
 #define WGRAD_BLOCK 8   /* samples per partial sum: the result does not depend on the thread count */
+
+/* The partial sums of `blocks` blocks of samples, `per` floats each, added into the first block in block order
+ * (the same bits whatever the thread count that computed them). */
+static void sum_blocks_in_order(float *part, int64_t blocks, int64_t per) {
+  for (int64_t k = 1; k < blocks; ++k) {
+    const float *src = part + k * per;
+    for (int64_t i = 0; i < per; ++i) part[i] += src[i];
+  }
+}
 #define WGRAD_ROW 32    /* floats per kernel row (KW * Ci of them used) in the partial sums: 2 AVX-512 vectors */
 #define WGRAD_MAX_KH 16 /* kernel rows handled (with AVX-512 all held in registers in one pass) */
 
@@ -901,10 +910,7 @@ int rm_conv_pool_weight_grad(const void *dy, const int32_t *arg, const uint8_t *
     free(part);
     return 1;
   }
-  for (int64_t k = 1; k < blocks; ++k) {
-    const float *src = part + k * per;
-    for (int64_t i = 0; i < per; ++i) part[i] += src[i];
-  }
+  sum_blocks_in_order(part, blocks, per);
   for (int64_t c = 0; c < Cz; ++c)
     for (int64_t kh = 0; kh < KH; ++kh)
       memcpy(dw + (c * KH + kh) * L, part + (c * KH + kh) * WGRAD_ROW, sizeof(float) * (size_t)L);
@@ -1247,8 +1253,7 @@ int rm_residual_backward(const float *gy, const float *x, const float *a1, const
     free(part);
     return 1;
   }
-  for (int64_t k = 1; k < blocks; ++k)
-    for (int64_t i = 0; i < RES_SUMS; ++i) part[i] += part[k * RES_SUMS + i];
+  sum_blocks_in_order(part, blocks, RES_SUMS);
   const float *gw2t = part + RES_MAX_C * RES_MAX_C, *sw3 = gw2t + 9 * RES_MAX_C * RES_MAX_C;
   const float *sb1 = sw3 + RES_MAX_C * RES_MAX_C, *sb2 = sb1 + RES_MAX_C, *sb3 = sb2 + RES_MAX_C;
   memcpy(gw1, part, sizeof(float) * (size_t)(I * C));
@@ -1482,8 +1487,7 @@ int rm_relational_backward(const float *dy, const float *u, const float *att, co
     free(part);
     return 1;
   }
-  for (int64_t k = 1; k < blocks; ++k)
-    for (int64_t i = 0; i < REL_SUMS; ++i) part[i] += part[k * REL_SUMS + i];
+  sum_blocks_in_order(part, blocks, REL_SUMS);
   const float *sbqkv = part + REL_MAX_C * 3 * REL_MAX_C, *swe = sbqkv + 3 * REL_MAX_C;
   const float *sbe = swe + REL_MAX_C * REL_MAX_C;
   for (int64_t o = 0; o < D; ++o) {
