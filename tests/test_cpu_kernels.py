@@ -278,7 +278,7 @@ def run_probe(tmp_path, **env: str) -> subprocess.CompletedProcess:
 PORTABLE_PROBE = (
     "import torch\n"
     "from rm_policy import cpu_kernels\n"
-    "print('avx512', cpu_kernels.library().rm_kernels_avx512())\n"
+    "print('lanes', cpu_kernels.library().rm_attention_lanes())\n"
     "worst = 0.0\n"
     "for b, n in ((3, 441), (2, 48), (3, 7)):\n"
     "    g = torch.Generator().manual_seed(n)\n"
@@ -318,11 +318,30 @@ PORTABLE_PROBE = (
 )
 
 
-def test_the_portable_kernels_match_the_references_too(tmp_path) -> None:
-    """The kernels built without AVX-512 (a compiler wrapper adds -mno-avx512f): the loops and 8-float vectors
-    every other CPU runs, for the attention, the 16-channel pool and the stem's weight gradient."""
-    wrapper = tmp_path / "cc-without-avx512"
-    wrapper.write_text(f'#!/bin/sh\nexec {os.environ.get("CC") or "cc"} "$@" -mno-avx512f\n')
+def _cpu_flags() -> set[str]:
+    with open("/proc/cpuinfo") as f:
+        line = next((line for line in f if line.startswith("flags")), "")
+    return set(line.split(":", 1)[-1].split())
+
+
+def _attention_lanes(flags: set[str]) -> int:
+    """The attention's vector width the kernels pick for a CPU with these flags."""
+    if "avx512f" in flags:
+        return 16
+    return 8 if {"avx2", "fma"} <= flags else 0
+
+
+@pytest.mark.parametrize(
+    "switched_off, removed",
+    [("-mno-avx512f", {"avx512f"}), ("-mno-avx512f -mno-avx2", {"avx512f", "avx2"})],
+    ids=["without-avx512", "without-avx2"],
+)
+def test_the_portable_kernels_match_the_references_too(tmp_path, switched_off, removed) -> None:
+    """The kernels built for a smaller CPU (a compiler wrapper switches instruction sets off): the AVX2 path and
+    the compiler's loops and vectors other CPUs run, for the attention, the 16-channel pool and the stem's weight
+    gradient."""
+    wrapper = tmp_path / "cc-smaller"
+    wrapper.write_text(f'#!/bin/sh\nexec {os.environ.get("CC") or "cc"} "$@" {switched_off}\n')
     wrapper.chmod(0o755)
     done = subprocess.run(
         [sys.executable, "-c", PORTABLE_PROBE],
@@ -332,16 +351,14 @@ def test_the_portable_kernels_match_the_references_too(tmp_path) -> None:
         timeout=120,
         check=True,
     )
-    assert "avx512 0" in done.stdout, done.stdout + done.stderr
+    assert f"lanes {_attention_lanes(_cpu_flags() - removed)}" in done.stdout, done.stdout + done.stderr
     assert float(done.stdout.split("worst")[1].split()[0]) < 1e-5, done.stdout
     assert "pools_equal True" in done.stdout, done.stdout
     assert float(done.stdout.split("stem_rel")[1]) < 1e-5, done.stdout
 
 
-def test_the_avx512_attention_is_built_where_the_cpu_has_it() -> None:
-    with open("/proc/cpuinfo") as f:
-        has = " avx512f" in f.read()
-    assert cpu_kernels.library().rm_kernels_avx512() == int(has)
+def test_the_attention_is_built_in_the_widest_vectors_the_cpu_has() -> None:
+    assert cpu_kernels.library().rm_attention_lanes() == _attention_lanes(_cpu_flags())
 
 
 def test_without_a_compiler_one_warning_names_the_fix_and_the_block_still_works(tmp_path) -> None:

@@ -6,9 +6,10 @@
  *    loop runs over the N positions instead, with k and v stored transposed (d, N), so the loops are contiguous
  *    and vectorise. The (N, N) map is never stored: the forward keeps each row's log-sum-exp and the backward
  *    recomputes the probabilities from it (as flash attention does). float32; the logits are not scaled (the
- *    paper's block has no 1/sqrt(d)). For d = 4 on a CPU with AVX-512 the loops are written with its intrinsics
- *    (a base-2 exponential of 8 vector operations instead of 16, rows padded to whole vectors): 1.7x faster
- *    forward and 2.1x backward than the compiler-vectorised loops, which every other CPU runs.
+ *    paper's block has no 1/sqrt(d)). For d = 4 on a CPU with AVX-512, or else AVX2 and FMA, the loops are
+ *    written with its intrinsics (a base-2 exponential, rows padded to whole vectors): with AVX-512 1.7x faster
+ *    forward and 2.1x backward than the compiler-vectorised loops, with AVX2 1.33x both ways; other CPUs run
+ *    the loops.
  * 2. Max-pooling over the channels of a channels_last tensor (the channel half of the paper's MaxPool3D): every
  *    pixel's C channels are contiguous, and PyTorch's pooling spends its time on the many 16-wide rows. float32
  *    or bfloat16, the first maximum of a window wins (as in PyTorch's max-pooling), NaN propagates.
@@ -250,6 +251,9 @@ static void backward4_sample(const float *dout, const float *q, const float *kt,
   }
 }
 
+#define LOG2E 1.44269504088896341f
+#define LN2 0.693147180559945309f
+
 #if defined(__AVX512F__)
 #include <immintrin.h>
 #define ATTENTION4_AVX512 1
@@ -271,9 +275,6 @@ static inline __m512 exp2_avx512(__m512 t) {
   p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.000000119e+00f));
   return _mm512_scalef_ps(p, n);
 }
-
-#define LOG2E 1.44269504088896341f
-#define LN2 0.693147180559945309f
 
 /* The lanes of the 16 positions from j that are real positions (not padding). */
 static inline __mmask16 lanes(int64_t j, int64_t N) {
@@ -410,17 +411,247 @@ static void backward4_avx512(const float *dout, const float *q, const float *kt,
 }
 #endif
 
-/* 1 where the attention's AVX-512 path was compiled in, else 0. */
-int rm_kernels_avx512(void) {
-#ifdef ATTENTION4_AVX512
-  return 1;
+#if !defined(ATTENTION4_AVX512) && defined(__AVX2__) && defined(__FMA__)
+#include <immintrin.h>
+#define ATTENTION4_AVX2 1
+
+/* D = 4 with AVX2 and FMA, the AVX-512 kernels' scheme in 8-position vectors: two query rows per pass over the
+ * positions, base-2 logits, the degree-5 polynomial of exp2_avx512; 2^n from the exponent bits, with t clamped to
+ * -126 first (2^-126, 1e-38: 0 beside the row's largest term; a NaN passes the clamp). The last, partial vector of
+ * a row is masked. */
+
+static inline __m256 exp2_avx2(__m256 t) {
+  t = _mm256_max_ps(_mm256_set1_ps(-126.0f), t); /* the second operand is returned for a NaN */
+  const __m256 n = _mm256_round_ps(t, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+  const __m256 f = _mm256_sub_ps(t, n);
+  __m256 p = _mm256_set1_ps(1.327647129e-03f);
+  p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(9.675541893e-03f));
+  p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(5.550713092e-02f));
+  p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(2.402212024e-01f));
+  p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(6.931469440e-01f));
+  p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(1.000000119e+00f));
+  const __m256i e = _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)), 23);
+  return _mm256_mul_ps(p, _mm256_castsi256_ps(e));
+}
+
+static inline float hsum_avx2(__m256 v) {
+  __m128 x = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+  x = _mm_add_ps(x, _mm_movehl_ps(x, x));
+  return _mm_cvtss_f32(_mm_add_ss(x, _mm_movehdup_ps(x)));
+}
+
+static inline float hmax_avx2(__m256 v) {
+  __m128 x = _mm_max_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+  x = _mm_max_ps(x, _mm_movehl_ps(x, x));
+  return _mm_cvtss_f32(_mm_max_ss(x, _mm_movehdup_ps(x)));
+}
+
+/* all ones in the lanes below `count` (0 <= count <= 8) */
+static inline __m256 lanes_below(int64_t count) {
+  const __m256i iota = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+  return _mm256_castsi256_ps(_mm256_cmpgt_epi32(_mm256_set1_epi32((int)count), iota));
+}
+
+#define DOT4_AVX2(a, c) \
+  _mm256_fmadd_ps(a##3, K3, _mm256_fmadd_ps(a##2, K2, _mm256_fmadd_ps(a##1, K1, _mm256_fmadd_ps(a##0, K0, c))))
+#define LOAD_K_AVX2                                                                                             \
+  const __m256 K0 = _mm256_loadu_ps(k0 + j), K1 = _mm256_loadu_ps(k1 + j), K2 = _mm256_loadu_ps(k2 + j),        \
+               K3 = _mm256_loadu_ps(k3 + j)
+#define LOAD_V_AVX2                                                                                             \
+  const __m256 V0 = _mm256_loadu_ps(v0 + j), V1 = _mm256_loadu_ps(v1 + j), V2 = _mm256_loadu_ps(v2 + j),        \
+               V3 = _mm256_loadu_ps(v3 + j)
+
+/* the forward's passes over the positions of one vector at j: logits and maxima; exponentials and sums */
+#define LOGITS_AVX2(KEEP)                                                                                       \
+  do {                                                                                                          \
+    LOAD_K_AVX2;                                                                                                \
+    const __m256 xA = DOT4_AVX2(a, zero), xB = DOT4_AVX2(c, zero);                                              \
+    _mm256_storeu_ps(sA + j, xA);                                                                               \
+    _mm256_storeu_ps(sB + j, xB);                                                                               \
+    mA = _mm256_max_ps(mA, KEEP(xA)), mB = _mm256_max_ps(mB, KEEP(xB));                                         \
+  } while (0)
+#define SUMS_AVX2(KEEP)                                                                                         \
+  do {                                                                                                          \
+    const __m256 eA = KEEP(exp2_avx2(_mm256_sub_ps(_mm256_loadu_ps(sA + j), MA)));                              \
+    const __m256 eB = KEEP(exp2_avx2(_mm256_sub_ps(_mm256_loadu_ps(sB + j), MB)));                              \
+    LOAD_V_AVX2;                                                                                                \
+    lA = _mm256_add_ps(lA, eA), lB = _mm256_add_ps(lB, eB);                                                     \
+    oA0 = _mm256_fmadd_ps(eA, V0, oA0), oA1 = _mm256_fmadd_ps(eA, V1, oA1);                                     \
+    oA2 = _mm256_fmadd_ps(eA, V2, oA2), oA3 = _mm256_fmadd_ps(eA, V3, oA3);                                     \
+    oB0 = _mm256_fmadd_ps(eB, V0, oB0), oB1 = _mm256_fmadd_ps(eB, V1, oB1);                                     \
+    oB2 = _mm256_fmadd_ps(eB, V2, oB2), oB3 = _mm256_fmadd_ps(eB, V3, oB3);                                     \
+  } while (0)
+#define ALL_LANES(x) (x)
+#define REAL_LANES_MAX(x) _mm256_blendv_ps(minus_inf, (x), tail)
+#define REAL_LANES(x) _mm256_and_ps((x), tail)
+
+static void forward4_avx2(const float *q, const float *kt, const float *vt, float *out, float *lse, float *s,
+                          int64_t b, int64_t N, int64_t NP) {
+  const float *k0 = kt + b * 4 * NP, *k1 = k0 + NP, *k2 = k1 + NP, *k3 = k2 + NP;
+  const float *v0 = vt + b * 4 * NP, *v1 = v0 + NP, *v2 = v1 + NP, *v3 = v2 + NP;
+  float *sA = s, *sB = s + NP;
+  const int64_t NF = N & ~(int64_t)7; /* positions in whole vectors */
+  const __m256 zero = _mm256_setzero_ps(), minus_inf = _mm256_set1_ps(-INFINITY), tail = lanes_below(N - NF);
+  for (int64_t i = 0; i < N; i += 2) {
+    const int pair = i + 1 < N; /* the last row of an odd N goes alone (row B repeats it, unused) */
+    const float *qA = q + (b * N + i) * 4, *qB = pair ? qA + 4 : qA;
+    const __m256 a0 = _mm256_set1_ps(qA[0] * LOG2E), a1 = _mm256_set1_ps(qA[1] * LOG2E),
+                 a2 = _mm256_set1_ps(qA[2] * LOG2E), a3 = _mm256_set1_ps(qA[3] * LOG2E);
+    const __m256 c0 = _mm256_set1_ps(qB[0] * LOG2E), c1 = _mm256_set1_ps(qB[1] * LOG2E),
+                 c2 = _mm256_set1_ps(qB[2] * LOG2E), c3 = _mm256_set1_ps(qB[3] * LOG2E);
+    __m256 mA = minus_inf, mB = minus_inf;
+    int64_t j = 0;
+    for (; j < NF; j += 8) LOGITS_AVX2(ALL_LANES);
+    if (j < N) LOGITS_AVX2(REAL_LANES_MAX);
+    const float mAs = hmax_avx2(mA), mBs = hmax_avx2(mB);
+    const __m256 MA = _mm256_set1_ps(mAs), MB = _mm256_set1_ps(mBs);
+    __m256 lA = zero, oA0 = zero, oA1 = zero, oA2 = zero, oA3 = zero;
+    __m256 lB = zero, oB0 = zero, oB1 = zero, oB2 = zero, oB3 = zero;
+    for (j = 0; j < NF; j += 8) SUMS_AVX2(ALL_LANES);
+    if (j < N) SUMS_AVX2(REAL_LANES);
+    float *oi = out + (b * N + i) * 4;
+    const float LA = hsum_avx2(lA), invA = 1.0f / LA;
+    oi[0] = hsum_avx2(oA0) * invA, oi[1] = hsum_avx2(oA1) * invA;
+    oi[2] = hsum_avx2(oA2) * invA, oi[3] = hsum_avx2(oA3) * invA;
+    lse[b * N + i] = (mAs + log2f(LA)) * LN2;
+    if (pair) {
+      const float LB = hsum_avx2(lB), invB = 1.0f / LB;
+      oi[4] = hsum_avx2(oB0) * invB, oi[5] = hsum_avx2(oB1) * invB;
+      oi[6] = hsum_avx2(oB2) * invB, oi[7] = hsum_avx2(oB3) * invB;
+      lse[b * N + i + 1] = (mBs + log2f(LB)) * LN2;
+    }
+  }
+}
+
+/* per row r of a pair: base-2 q, dout, -log2-sum-exp2, -delta, and the dq sums */
+#define ROW_AVX2(r, i)                                                                                          \
+  const float *q_##r = q + (b * N + (i)) * 4, *do_##r = dout + (b * N + (i)) * 4, *o_##r = out + (b * N + (i)) * 4; \
+  const __m256 r##0 = _mm256_set1_ps(q_##r[0] * LOG2E), r##1 = _mm256_set1_ps(q_##r[1] * LOG2E),              \
+               r##2 = _mm256_set1_ps(q_##r[2] * LOG2E), r##3 = _mm256_set1_ps(q_##r[3] * LOG2E);             \
+  const __m256 g##r##0 = _mm256_set1_ps(do_##r[0]), g##r##1 = _mm256_set1_ps(do_##r[1]),                      \
+               g##r##2 = _mm256_set1_ps(do_##r[2]), g##r##3 = _mm256_set1_ps(do_##r[3]);                      \
+  const __m256 nl##r = _mm256_set1_ps(-lse[b * N + (i)] * LOG2E);                                              \
+  const __m256 nd##r = _mm256_set1_ps(-(do_##r[0] * o_##r[0] + do_##r[1] * o_##r[1] + do_##r[2] * o_##r[2] +     \
+                                        do_##r[3] * o_##r[3]));                                                \
+  __m256 s##r##0 = zero, s##r##1 = zero, s##r##2 = zero, s##r##3 = zero
+
+/* p_ij and d logits_ij (natural units) of row r at the 8 positions from j, and its dq sums */
+#define PDS_AVX2(r, KEEP)                                                                                       \
+  const __m256 p##r = KEEP(exp2_avx2(DOT4_AVX2(r, nl##r)));                                                     \
+  const __m256 ds##r = _mm256_mul_ps(                                                                          \
+      p##r, _mm256_fmadd_ps(g##r##3, V3,                                                                        \
+                            _mm256_fmadd_ps(g##r##2, V2, _mm256_fmadd_ps(g##r##1, V1, _mm256_fmadd_ps(g##r##0, V0, nd##r))))); \
+  s##r##0 = _mm256_fmadd_ps(ds##r, K0, s##r##0), s##r##1 = _mm256_fmadd_ps(ds##r, K1, s##r##1);              \
+  s##r##2 = _mm256_fmadd_ps(ds##r, K2, s##r##2), s##r##3 = _mm256_fmadd_ps(ds##r, K3, s##r##3)
+
+/* dk_j += ds_Aj q_A + ds_Bj q_B, with the base-2 q (dk is scaled by ln 2 at the end); dv_j += p_Aj do_A + ... */
+#define UPDATE_DKV_AVX2(c)                                                                                      \
+  _mm256_storeu_ps(dk##c + j, _mm256_fmadd_ps(dsB, B##c, _mm256_fmadd_ps(dsA, A##c, _mm256_loadu_ps(dk##c + j)))); \
+  _mm256_storeu_ps(dv##c + j, _mm256_fmadd_ps(pB, gB##c, _mm256_fmadd_ps(pA, gA##c, _mm256_loadu_ps(dv##c + j))))
+
+/* one vector of positions of the backward pass; row B's terms weighted by wB (0 for a lone last row) */
+#define BACKWARD_AVX2(KEEP)                                                                                     \
+  do {                                                                                                          \
+    LOAD_K_AVX2;                                                                                                \
+    LOAD_V_AVX2;                                                                                                \
+    PDS_AVX2(A, KEEP);                                                                                          \
+    PDS_AVX2(B, KEEP);                                                                                          \
+    const __m256 dsB_ = _mm256_mul_ps(dsB, wB), pB_ = _mm256_mul_ps(pB, wB);                                    \
+    {                                                                                                           \
+      const __m256 dsB = dsB_, pB = pB_;                                                                        \
+      UPDATE_DKV_AVX2(0);                                                                                       \
+      UPDATE_DKV_AVX2(1);                                                                                       \
+      UPDATE_DKV_AVX2(2);                                                                                       \
+      UPDATE_DKV_AVX2(3);                                                                                       \
+    }                                                                                                           \
+  } while (0)
+
+static void backward4_avx2(const float *dout, const float *q, const float *kt, const float *vt, const float *out,
+                           const float *lse, float *dq, float *dkt, float *dvt, int64_t b, int64_t N, int64_t NP) {
+  const float *k0 = kt + b * 4 * NP, *k1 = k0 + NP, *k2 = k1 + NP, *k3 = k2 + NP;
+  const float *v0 = vt + b * 4 * NP, *v1 = v0 + NP, *v2 = v1 + NP, *v3 = v2 + NP;
+  float *dk0 = dkt + b * 4 * NP, *dk1 = dk0 + NP, *dk2 = dk1 + NP, *dk3 = dk2 + NP;
+  float *dv0 = dvt + b * 4 * NP, *dv1 = dv0 + NP, *dv2 = dv1 + NP, *dv3 = dv2 + NP;
+  const int64_t NF = N & ~(int64_t)7;
+  const __m256 zero = _mm256_setzero_ps(), tail = lanes_below(N - NF);
+  memset(dk0, 0, sizeof(float) * 4 * NP);
+  memset(dv0, 0, sizeof(float) * 4 * NP);
+  for (int64_t i = 0; i < N; i += 2) {
+    const int pair = i + 1 < N;
+    ROW_AVX2(A, i);
+    ROW_AVX2(B, pair ? i + 1 : i);
+    /* a lone last row: row B repeats it with a zero weight on its dk, dv terms */
+    const __m256 wB = _mm256_set1_ps(pair ? 1.0f : 0.0f);
+    int64_t j = 0;
+    for (; j < NF; j += 8) BACKWARD_AVX2(ALL_LANES);
+    if (j < N) BACKWARD_AVX2(REAL_LANES);
+    float *dqA = dq + (b * N + i) * 4;
+    dqA[0] = hsum_avx2(sA0), dqA[1] = hsum_avx2(sA1), dqA[2] = hsum_avx2(sA2), dqA[3] = hsum_avx2(sA3);
+    if (pair) {
+      float *dqB = dqA + 4;
+      dqB[0] = hsum_avx2(sB0), dqB[1] = hsum_avx2(sB1), dqB[2] = hsum_avx2(sB2), dqB[3] = hsum_avx2(sB3);
+    }
+  }
+  const __m256 ln2 = _mm256_set1_ps(LN2);
+  for (int64_t j = 0; j < 4 * NP; j += 8) _mm256_storeu_ps(dk0 + j, _mm256_mul_ps(_mm256_loadu_ps(dk0 + j), ln2));
+}
+#endif
+
+/* The attention's vector width in floats: 16 where the AVX-512 path was compiled in, 8 for the AVX2 one, 0 where
+ * the compiler vectorises the portable loops. */
+int rm_attention_lanes(void) {
+#if defined(ATTENTION4_AVX512)
+  return 16;
+#elif defined(ATTENTION4_AVX2)
+  return 8;
 #else
   return 0;
 #endif
 }
 
-/* forward_sample for every sample of the batch on `threads` threads. Returns 0, or 1 when scratch memory could
- * not be allocated. */
+/* The forward of sample b in the fastest form compiled in; s: 2 NP floats. */
+static inline void attention_forward_at(const float *q, const float *kt, const float *vt, float *out, float *lse,
+                                        float *s, int64_t b, int64_t N, int64_t NP, int64_t D) {
+#if defined(ATTENTION4_AVX512)
+  if (D == 4 && NP % 16 == 0) {
+    forward4_avx512(q, kt, vt, out, lse, s, b, N, NP);
+    return;
+  }
+#elif defined(ATTENTION4_AVX2)
+  if (D == 4 && NP % 8 == 0) {
+    forward4_avx2(q, kt, vt, out, lse, s, b, N, NP);
+    return;
+  }
+#endif
+  if (D == 4)
+    forward4_sample(q, kt, vt, out, lse, s, b, N, NP);
+  else
+    forward_sample(q, kt, vt, out, lse, s, b, N, NP, D);
+}
+
+/* The backward of sample b in the fastest form compiled in; p: 2 N floats. */
+static inline void attention_backward_at(const float *dout, const float *q, const float *kt, const float *vt,
+                                         const float *out, const float *lse, float *dq, float *dkt, float *dvt,
+                                         float *p, int64_t b, int64_t N, int64_t NP, int64_t D) {
+#if defined(ATTENTION4_AVX512)
+  if (D == 4 && NP % 16 == 0) {
+    backward4_avx512(dout, q, kt, vt, out, lse, dq, dkt, dvt, b, N, NP);
+    return;
+  }
+#elif defined(ATTENTION4_AVX2)
+  if (D == 4 && NP % 8 == 0) {
+    backward4_avx2(dout, q, kt, vt, out, lse, dq, dkt, dvt, b, N, NP);
+    return;
+  }
+#endif
+  if (D == 4)
+    backward4_sample(dout, q, kt, vt, out, lse, dq, dkt, dvt, b, N, NP);
+  else
+    backward_sample(dout, q, kt, vt, out, lse, dq, dkt, dvt, p, p + N, b, N, NP, D);
+}
+
+/* The forward of every sample of the batch on `threads` threads. Returns 0, or 1 when scratch memory could not be
+ * allocated. */
 int rm_attention_forward(const float *q, const float *kt, const float *vt, float *out, float *lse, int64_t B,
                          int64_t N, int64_t NP, int64_t D, int threads) {
   int failed = 0;
@@ -429,26 +660,15 @@ int rm_attention_forward(const float *q, const float *kt, const float *vt, float
     float *s = malloc(sizeof(float) * 2 * NP);
     failed = s == NULL;
 #pragma omp for schedule(static)
-    for (int64_t b = 0; b < B; ++b) {
-      if (!s) continue;
-#ifdef ATTENTION4_AVX512
-      if (D == 4 && NP % 16 == 0) {
-        forward4_avx512(q, kt, vt, out, lse, s, b, N, NP);
-        continue;
-      }
-#endif
-      if (D == 4)
-        forward4_sample(q, kt, vt, out, lse, s, b, N, NP);
-      else
-        forward_sample(q, kt, vt, out, lse, s, b, N, NP, D);
-    }
+    for (int64_t b = 0; b < B; ++b)
+      if (s) attention_forward_at(q, kt, vt, out, lse, s, b, N, NP, D);
     free(s);
   }
   return failed;
 }
 
-/* backward_sample for every sample of the batch on `threads` threads. Returns 0, or 1 when scratch memory could
- * not be allocated. */
+/* The backward of every sample of the batch on `threads` threads. Returns 0, or 1 when scratch memory could not
+ * be allocated. */
 int rm_attention_backward(const float *dout, const float *q, const float *kt, const float *vt, const float *out,
                           const float *lse, float *dq, float *dkt, float *dvt, int64_t B, int64_t N, int64_t NP,
                           int64_t D, int threads) {
@@ -458,19 +678,8 @@ int rm_attention_backward(const float *dout, const float *q, const float *kt, co
     float *p = malloc(sizeof(float) * 2 * N);
     failed = p == NULL;
 #pragma omp for schedule(static)
-    for (int64_t b = 0; b < B; ++b) {
-      if (!p) continue;
-#ifdef ATTENTION4_AVX512
-      if (D == 4 && NP % 16 == 0) {
-        backward4_avx512(dout, q, kt, vt, out, lse, dq, dkt, dvt, b, N, NP);
-        continue;
-      }
-#endif
-      if (D == 4)
-        backward4_sample(dout, q, kt, vt, out, lse, dq, dkt, dvt, b, N, NP);
-      else
-        backward_sample(dout, q, kt, vt, out, lse, dq, dkt, dvt, p, p + N, b, N, NP, D);
-    }
+    for (int64_t b = 0; b < B; ++b)
+      if (p) attention_backward_at(dout, q, kt, vt, out, lse, dq, dkt, dvt, p, b, N, NP, D);
     free(p);
   }
   return failed;
@@ -1320,41 +1529,12 @@ static inline __attribute__((always_inline)) void relational_project(const float
     for (int64_t n = N; n < NP; ++n) kt[o * NP + n] = 0.0f, vt[o * NP + n] = 0.0f;
 }
 
-static inline void attention_forward_one(const float *q, const float *kt, const float *vt, float *out, float *lse,
-                                         float *s, int64_t N, int64_t NP, int64_t D) {
-#ifdef ATTENTION4_AVX512
-  if (D == 4 && NP % 16 == 0) {
-    forward4_avx512(q, kt, vt, out, lse, s, 0, N, NP);
-    return;
-  }
-#endif
-  if (D == 4)
-    forward4_sample(q, kt, vt, out, lse, s, 0, N, NP);
-  else
-    forward_sample(q, kt, vt, out, lse, s, 0, N, NP, D);
-}
-
-static inline void attention_backward_one(const float *dout, const float *q, const float *kt, const float *vt,
-                                          const float *out, const float *lse, float *dq, float *dkt, float *dvt,
-                                          float *p, int64_t N, int64_t NP, int64_t D) {
-#ifdef ATTENTION4_AVX512
-  if (D == 4 && NP % 16 == 0) {
-    backward4_avx512(dout, q, kt, vt, out, lse, dq, dkt, dvt, 0, N, NP);
-    return;
-  }
-#endif
-  if (D == 4)
-    backward4_sample(dout, q, kt, vt, out, lse, dq, dkt, dvt, 0, N, NP);
-  else
-    backward_sample(dout, q, kt, vt, out, lse, dq, dkt, dvt, p, p + N, 0, N, NP, D);
-}
-
 static inline __attribute__((always_inline)) void relational_forward_sample(
     const float *ub, float *yb, float *att, float *lse, float *scratch, const relational_weights *t,
     const float *be, int64_t N, int64_t NP, const int64_t C, const int64_t D) {
   float *kt = scratch, *vt = kt + D * NP, *s = vt + D * NP, *q = s + 2 * NP; /* rows of NP floats first: aligned */
   relational_project(ub, q, kt, vt, t, N, NP, C, D);
-  attention_forward_one(q, kt, vt, att, lse, s, N, NP, D);
+  attention_forward_at(q, kt, vt, att, lse, s, 0, N, NP, D);
   for (int64_t n = 0; n < N; ++n) { /* y = u + e(att) */
     float acc[REL_MAX_C];
     for (int64_t c = 0; c < C; ++c) acc[c] = ub[n * C + c] + be[c];
@@ -1427,7 +1607,7 @@ static inline __attribute__((always_inline)) void relational_backward_sample(
   }
   for (int64_t i = 0; i < C * D; ++i) swe[i] += lwe[i];
   for (int64_t c = 0; c < C; ++c) sbe[c] += lbe[c];
-  attention_backward_one(dout, q, kt, vt, att, lse, dq, dkt, dvt, p, N, NP, D);
+  attention_backward_at(dout, q, kt, vt, att, lse, dq, dkt, dvt, p, 0, N, NP, D);
   /* through q, k, v: dd[n] = (dq, dk, dv)[n] (3 D floats); du = dy + sum_o dd[o] w[o]; sbqkv += dd */
   float lb[3 * REL_MAX_C] = {0};
   for (int64_t n = 0; n < N; ++n) {

@@ -3,7 +3,8 @@
 - :func:`small_head_attention`: the relational blocks attend over N = 441 positions with 4-channel queries.
   PyTorch's flash kernel tiles over the head dimension and spends most of its time around its tiny matrix products
   there; the C kernel loops over the positions instead (vectorised by the compiler; for 4 channels on a CPU with
-  AVX-512, written with its intrinsics) and is 4-8x faster forward + backward (``python bench/cpu_kernels.py``).
+  AVX-512, or AVX2 and FMA, written with its intrinsics) and is 4-8x faster forward + backward
+  (``python bench/cpu_kernels.py``).
   float32, single-head, unscaled (the paper's block has no 1/sqrt(d)), and, like the flash kernel, differentiable
   once: a network whose gradient is differentiated again (the reward network's gradient penalty) uses the explicit
   softmax.
@@ -130,8 +131,8 @@ def _load() -> ctypes.CDLL | None:
     lib.rm_attention_forward.restype = lib.rm_attention_backward.restype = ctypes.c_int
     lib.rm_conv_pool_weight_grad.argtypes = [f] * 5 + [i64] * 11 + [ctypes.c_int] * 2
     lib.rm_conv_pool_weight_grad.restype = ctypes.c_int
-    lib.rm_kernels_avx512.argtypes = []
-    lib.rm_kernels_avx512.restype = ctypes.c_int
+    lib.rm_attention_lanes.argtypes = []
+    lib.rm_attention_lanes.restype = ctypes.c_int
     lib.rm_channel_pool_forward.argtypes = [f] * 3 + [i64] * 6 + [ctypes.c_int] * 2
     lib.rm_channel_pool_forward.restype = None
     lib.rm_channel_pool_backward.argtypes = [f] * 3 + [i64] * 3 + [ctypes.c_int] * 2
