@@ -61,6 +61,22 @@ def test_large_logits_stay_finite_and_exact() -> None:
     assert all(torch.isfinite(g).all() for g in grads)
 
 
+@pytest.mark.parametrize("n", [441, 100, 7])
+def test_a_nan_query_gives_a_nan_row_as_the_softmax_does(n: int) -> None:
+    """A NaN in one query makes its output row NaN (every exponential path passes a NaN on); the other rows and
+    samples stay as the explicit softmax computes them."""
+    q, k, v = inputs(2, n, 4, seed=5)
+    with torch.no_grad():
+        q[0, n // 2, 1] = float("nan")
+    out = small_head_attention(q, k, v).detach()
+    ref = reference(q, k, v).detach()
+    assert torch.isnan(out[0, n // 2]).all()
+    assert torch.isnan(ref[0, n // 2]).all()
+    keep = torch.ones(2, n, dtype=torch.bool)
+    keep[0, n // 2] = False
+    torch.testing.assert_close(out[keep].double(), ref[keep], rtol=1e-5, atol=1e-6)
+
+
 def test_one_or_two_threads_give_the_same_bits() -> None:
     q, k, v = inputs(6, 49, 4, seed=4)
     threads = torch.get_num_threads()
