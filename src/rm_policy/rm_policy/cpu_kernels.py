@@ -530,7 +530,7 @@ class _ResidualBlock(torch.autograd.Function):
     def forward(ctx, x, w1, b1, w2, b2, w3, b3):
         b, c, h, w = x.shape
         inner = w1.shape[0]
-        weights = tuple(t.detach().contiguous() for t in (w1, b1, w2, b2, w3, b3))
+        weights = tuple(t.contiguous() for t in (w1, b1, w2, b2, w3, b3))
         y = torch.empty_like(x, memory_format=torch.channels_last)  # (B, C, H, W)
         a1 = x.new_empty(b, h, w, inner)  # (B, H, W, I) conv1(relu(x))
         a2 = x.new_empty(b, h, w, inner)  # (B, H, W, I) conv2(relu(a1))
@@ -630,7 +630,7 @@ class _RelationalBlock(torch.autograd.Function):
     def forward(ctx, u, wq, bq, wk, bk, wv, bv, we, be):
         b, c, h, w = u.shape
         d, n = wq.shape[0], h * w
-        weights = tuple(t.detach().contiguous() for t in (wq, bq, wk, bk, wv, bv, we, be))
+        weights = tuple(t.contiguous() for t in (wq, bq, wk, bk, wv, bv, we, be))
         y = torch.empty_like(u, memory_format=torch.channels_last)  # (B, C, H, W)
         att = u.new_empty(b, n, d)  # (B, N, D) the attention's output
         lse = u.new_empty(b, n)  # (B, N) log-sum-exp of each row's logits
