@@ -132,10 +132,19 @@ static void backward_sample(const float *dout, const float *q, const float *kt, 
 /* forward_sample for D = 4, each pass over the positions fused across the 4 channels and shared by two query
  * rows: the logits and their maxima in one pass, the exponentials, their sums and the output sums in a second;
  * s: 2N floats. */
+/* The D = 4 kernels' rows of sample b: k^T and v^T (k0..k3, v0..v3), and their gradients (dk0..dk3, dv0..dv3) */
+#define KV_ROWS4                                                                                                \
+  const float *k0 = kt + b * 4 * NP, *k1 = k0 + NP, *k2 = k1 + NP, *k3 = k2 + NP;                               \
+  const float *v0 = vt + b * 4 * NP, *v1 = v0 + NP, *v2 = v1 + NP, *v3 = v2 + NP
+#define DKV_ROWS4                                                                                               \
+  float *dk0 = dkt + b * 4 * NP, *dk1 = dk0 + NP, *dk2 = dk1 + NP, *dk3 = dk2 + NP;                             \
+  float *dv0 = dvt + b * 4 * NP, *dv1 = dv0 + NP, *dv2 = dv1 + NP, *dv3 = dv2 + NP;                             \
+  memset(dk0, 0, sizeof(float) * 4 * NP);                                                                       \
+  memset(dv0, 0, sizeof(float) * 4 * NP)
+
 static void forward4_sample(const float *q, const float *kt, const float *vt, float *out, float *lse, float *s,
                             int64_t b, int64_t N, int64_t NP) {
-  const float *k0 = kt + b * 4 * NP, *k1 = k0 + NP, *k2 = k1 + NP, *k3 = k2 + NP;
-  const float *v0 = vt + b * 4 * NP, *v1 = v0 + NP, *v2 = v1 + NP, *v3 = v2 + NP;
+  KV_ROWS4;
   float *sA = s, *sB = s + NP;
   for (int64_t i = 0; i < N; i += 2) {
     const int pair = i + 1 < N; /* the last row of an odd N goes alone (row B repeats it, unused) */
@@ -207,12 +216,8 @@ static void forward4_sample(const float *q, const float *kt, const float *vt, fl
 
 static void backward4_sample(const float *dout, const float *q, const float *kt, const float *vt, const float *out,
                              const float *lse, float *dq, float *dkt, float *dvt, int64_t b, int64_t N, int64_t NP) {
-  const float *k0 = kt + b * 4 * NP, *k1 = k0 + NP, *k2 = k1 + NP, *k3 = k2 + NP;
-  const float *v0 = vt + b * 4 * NP, *v1 = v0 + NP, *v2 = v1 + NP, *v3 = v2 + NP;
-  float *dk0 = dkt + b * 4 * NP, *dk1 = dk0 + NP, *dk2 = dk1 + NP, *dk3 = dk2 + NP;
-  float *dv0 = dvt + b * 4 * NP, *dv1 = dv0 + NP, *dv2 = dv1 + NP, *dv3 = dv2 + NP;
-  memset(dk0, 0, sizeof(float) * 4 * NP);
-  memset(dv0, 0, sizeof(float) * 4 * NP);
+  KV_ROWS4;
+  DKV_ROWS4;
   int64_t i = 0;
   for (; i + 1 < N; i += 2) {
     ROW4(A, i);
@@ -254,6 +259,67 @@ static void backward4_sample(const float *dout, const float *q, const float *kt,
 #define LOG2E 1.44269504088896341f
 #define LN2 0.693147180559945309f
 
+/* The D = 4 vector kernels' common steps, for a vector type T and its intrinsics' prefix P (_mm512 or _mm256). The
+ * loops around them name k0..k3, v0..v3, dk0..dk3, dv0..dv3 (the rows of k^T, v^T and their gradients), K0..K3
+ * and V0..V3 (their vectors at j), `zero`, b, N and j. */
+
+/* p = 2^f for |f| <= 1/2 in T vectors: a degree-5 near-minimax polynomial (relative error 2.3e-7 in float32) */
+#define EXP2_POLY5_V(T, P, p, f)                                                                                \
+  T p = P##_set1_ps(1.327647129e-03f);                                                                          \
+  p = P##_fmadd_ps(p, f, P##_set1_ps(9.675541893e-03f));                                                        \
+  p = P##_fmadd_ps(p, f, P##_set1_ps(5.550713092e-02f));                                                        \
+  p = P##_fmadd_ps(p, f, P##_set1_ps(2.402212024e-01f));                                                        \
+  p = P##_fmadd_ps(p, f, P##_set1_ps(6.931469440e-01f));                                                        \
+  p = P##_fmadd_ps(p, f, P##_set1_ps(1.000000119e+00f))
+
+/* a0 K0 + a1 K1 + a2 K2 + a3 K3 + c: a row's base-2 logits at the vector's positions (plus c), one FMA per channel */
+#define DOT4_V(P, a, c) \
+  P##_fmadd_ps(a##3, K3, P##_fmadd_ps(a##2, K2, P##_fmadd_ps(a##1, K1, P##_fmadd_ps(a##0, K0, c))))
+
+/* a row's base-2 query a0..a3 broadcast from q_row */
+#define QUERY4_V(T, P, a, q_row)                                                                                 \
+  const T a##0 = P##_set1_ps((q_row)[0] * LOG2E), a##1 = P##_set1_ps((q_row)[1] * LOG2E),                      \
+          a##2 = P##_set1_ps((q_row)[2] * LOG2E), a##3 = P##_set1_ps((q_row)[3] * LOG2E)
+
+/* per row r of a backward pair: base-2 q, dout, -log2-sum-exp2, -delta, and the dq sums */
+#define ROW4_V(T, P, r, i)                                                                                      \
+  const float *q_##r = q + (b * N + (i)) * 4, *do_##r = dout + (b * N + (i)) * 4, *o_##r = out + (b * N + (i)) * 4; \
+  QUERY4_V(T, P, r, q_##r);                                                                                     \
+  const T g##r##0 = P##_set1_ps(do_##r[0]), g##r##1 = P##_set1_ps(do_##r[1]), g##r##2 = P##_set1_ps(do_##r[2]), \
+          g##r##3 = P##_set1_ps(do_##r[3]);                                                                     \
+  const T nl##r = P##_set1_ps(-lse[b * N + (i)] * LOG2E);                                                       \
+  const T nd##r = P##_set1_ps(-(do_##r[0] * o_##r[0] + do_##r[1] * o_##r[1] + do_##r[2] * o_##r[2] +             \
+                                do_##r[3] * o_##r[3]));                                                         \
+  T s##r##0 = zero, s##r##1 = zero, s##r##2 = zero, s##r##3 = zero
+
+/* the rows i (A) and i + 1 (B) of a backward pass; a lone last row (odd N): row B repeats it with a zero weight wB
+ * on its dk, dv terms */
+#define PAIR_ROWS4_V(T, P)                                                                                      \
+  const int pair = i + 1 < N;                                                                                   \
+  ROW4_V(T, P, A, i);                                                                                           \
+  ROW4_V(T, P, B, pair ? i + 1 : i);                                                                            \
+  const T wB = P##_set1_ps(pair ? 1.0f : 0.0f)
+
+/* p_ij (KEEP zeroes the padding's lanes) and d logits_ij (natural units) of row r at the vector's positions, and its
+ * dq sums */
+#define PDS4_V(T, P, r, KEEP, EXP2)                                                                             \
+  const T p##r = KEEP(EXP2(DOT4_V(P, r, nl##r)));                                                               \
+  const T ds##r = P##_mul_ps(                                                                                   \
+      p##r, P##_fmadd_ps(g##r##3, V3, P##_fmadd_ps(g##r##2, V2, P##_fmadd_ps(g##r##1, V1, P##_fmadd_ps(g##r##0, V0, nd##r))))); \
+  s##r##0 = P##_fmadd_ps(ds##r, K0, s##r##0), s##r##1 = P##_fmadd_ps(ds##r, K1, s##r##1);                     \
+  s##r##2 = P##_fmadd_ps(ds##r, K2, s##r##2), s##r##3 = P##_fmadd_ps(ds##r, K3, s##r##3)
+
+#define STORE_DQ4_V(HSUM, r, i)                                                                                 \
+  do {                                                                                                          \
+    float *dq_ = dq + (b * N + (i)) * 4;                                                                        \
+    dq_[0] = HSUM(s##r##0), dq_[1] = HSUM(s##r##1), dq_[2] = HSUM(s##r##2), dq_[3] = HSUM(s##r##3);             \
+  } while (0)
+
+/* dk_j += ds_Aj q_A + ds_Bj q_B, with the base-2 q (dk is scaled by ln 2 at the end); dv_j += p_Aj do_A + ... */
+#define UPDATE_DKV4_V(P, c)                                                                                     \
+  P##_storeu_ps(dk##c + j, P##_fmadd_ps(dsB, B##c, P##_fmadd_ps(dsA, A##c, P##_loadu_ps(dk##c + j))));         \
+  P##_storeu_ps(dv##c + j, P##_fmadd_ps(pB, gB##c, P##_fmadd_ps(pA, gA##c, P##_loadu_ps(dv##c + j))))
+
 #if defined(__AVX512F__)
 #include <immintrin.h>
 #define ATTENTION4_AVX512 1
@@ -267,12 +333,7 @@ static void backward4_sample(const float *dout, const float *q, const float *kt,
 static inline __m512 exp2_avx512(__m512 t) {
   const __m512 n = _mm512_roundscale_ps(t, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
   const __m512 f = _mm512_sub_ps(t, n);
-  __m512 p = _mm512_set1_ps(1.327647129e-03f);
-  p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(9.675541893e-03f));
-  p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(5.550713092e-02f));
-  p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(2.402212024e-01f));
-  p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(6.931469440e-01f));
-  p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.000000119e+00f));
+  EXP2_POLY5_V(__m512, _mm512, p, f);
   return _mm512_scalef_ps(p, n);
 }
 
@@ -281,28 +342,22 @@ static inline __mmask16 lanes(int64_t j, int64_t N) {
   return j + 16 <= N ? (__mmask16)0xFFFF : (__mmask16)((1u << (N - j)) - 1u);
 }
 
-/* a0 K0 + a1 K1 + a2 K2 + a3 K3 + c: a row's base-2 logits at 16 positions (plus c), one FMA per channel */
-#define DOT4(a, c) \
-  _mm512_fmadd_ps(a##3, K3, _mm512_fmadd_ps(a##2, K2, _mm512_fmadd_ps(a##1, K1, _mm512_fmadd_ps(a##0, K0, c))))
 
 static void forward4_avx512(const float *q, const float *kt, const float *vt, float *out, float *lse, float *s,
                             int64_t b, int64_t N, int64_t NP) {
-  const float *k0 = kt + b * 4 * NP, *k1 = k0 + NP, *k2 = k1 + NP, *k3 = k2 + NP;
-  const float *v0 = vt + b * 4 * NP, *v1 = v0 + NP, *v2 = v1 + NP, *v3 = v2 + NP;
+  KV_ROWS4;
   float *sA = s, *sB = s + NP;
   const __m512 zero = _mm512_setzero_ps();
   for (int64_t i = 0; i < N; i += 2) {
     const int pair = i + 1 < N; /* the last row of an odd N goes alone (row B repeats it, unused) */
     const float *qA = q + (b * N + i) * 4, *qB = pair ? qA + 4 : qA;
-    const __m512 a0 = _mm512_set1_ps(qA[0] * LOG2E), a1 = _mm512_set1_ps(qA[1] * LOG2E),
-                 a2 = _mm512_set1_ps(qA[2] * LOG2E), a3 = _mm512_set1_ps(qA[3] * LOG2E);
-    const __m512 c0 = _mm512_set1_ps(qB[0] * LOG2E), c1 = _mm512_set1_ps(qB[1] * LOG2E),
-                 c2 = _mm512_set1_ps(qB[2] * LOG2E), c3 = _mm512_set1_ps(qB[3] * LOG2E);
+    QUERY4_V(__m512, _mm512, a, qA);
+    QUERY4_V(__m512, _mm512, c, qB);
     __m512 mA = _mm512_set1_ps(-INFINITY), mB = mA;
     for (int64_t j = 0; j < NP; j += 16) {
       const __m512 K0 = _mm512_loadu_ps(k0 + j), K1 = _mm512_loadu_ps(k1 + j), K2 = _mm512_loadu_ps(k2 + j),
                    K3 = _mm512_loadu_ps(k3 + j);
-      const __m512 xA = DOT4(a, zero), xB = DOT4(c, zero);
+      const __m512 xA = DOT4_V(_mm512, a, zero), xB = DOT4_V(_mm512, c, zero);
       _mm512_storeu_ps(sA + j, xA);
       _mm512_storeu_ps(sB + j, xB);
       const __mmask16 m = lanes(j, N);
@@ -338,73 +393,34 @@ static void forward4_avx512(const float *q, const float *kt, const float *vt, fl
   }
 }
 
-/* per row r of a pair: base-2 q, dout, -log2-sum-exp2, -delta, and the dq sums */
-#define ROW_AVX512(r, i)                                                                                        \
-  const float *q_##r = q + (b * N + (i)) * 4, *do_##r = dout + (b * N + (i)) * 4, *o_##r = out + (b * N + (i)) * 4; \
-  const __m512 r##0 = _mm512_set1_ps(q_##r[0] * LOG2E), r##1 = _mm512_set1_ps(q_##r[1] * LOG2E),              \
-               r##2 = _mm512_set1_ps(q_##r[2] * LOG2E), r##3 = _mm512_set1_ps(q_##r[3] * LOG2E);             \
-  const __m512 g##r##0 = _mm512_set1_ps(do_##r[0]), g##r##1 = _mm512_set1_ps(do_##r[1]),                      \
-               g##r##2 = _mm512_set1_ps(do_##r[2]), g##r##3 = _mm512_set1_ps(do_##r[3]);                      \
-  const __m512 nl##r = _mm512_set1_ps(-lse[b * N + (i)] * LOG2E);                                              \
-  const __m512 nd##r = _mm512_set1_ps(-(do_##r[0] * o_##r[0] + do_##r[1] * o_##r[1] + do_##r[2] * o_##r[2] +     \
-                                        do_##r[3] * o_##r[3]));                                                \
-  __m512 s##r##0 = zero, s##r##1 = zero, s##r##2 = zero, s##r##3 = zero
-
-/* p_ij and d logits_ij (natural units) of row r at the 16 positions from j, and its dq sums */
-#define PDS_AVX512(r)                                                                                           \
-  const __m512 p##r = _mm512_maskz_mov_ps(m, exp2_avx512(DOT4(r, nl##r)));                                     \
-  const __m512 ds##r = _mm512_mul_ps(                                                                          \
-      p##r, _mm512_fmadd_ps(g##r##3, V3,                                                                        \
-                            _mm512_fmadd_ps(g##r##2, V2, _mm512_fmadd_ps(g##r##1, V1, _mm512_fmadd_ps(g##r##0, V0, nd##r))))); \
-  s##r##0 = _mm512_fmadd_ps(ds##r, K0, s##r##0), s##r##1 = _mm512_fmadd_ps(ds##r, K1, s##r##1);              \
-  s##r##2 = _mm512_fmadd_ps(ds##r, K2, s##r##2), s##r##3 = _mm512_fmadd_ps(ds##r, K3, s##r##3)
-
-#define STORE_DQ_AVX512(r, i)                                                                                   \
-  do {                                                                                                          \
-    float *dq_ = dq + (b * N + (i)) * 4;                                                                        \
-    dq_[0] = _mm512_reduce_add_ps(s##r##0), dq_[1] = _mm512_reduce_add_ps(s##r##1);                           \
-    dq_[2] = _mm512_reduce_add_ps(s##r##2), dq_[3] = _mm512_reduce_add_ps(s##r##3);                           \
-  } while (0)
-
-/* dk_j += ds_Aj q_A + ds_Bj q_B, with the base-2 q (dk is scaled by ln 2 at the end); dv_j += p_Aj do_A + ... */
-#define UPDATE_DKV_AVX512(c)                                                                                    \
-  _mm512_storeu_ps(dk##c + j, _mm512_fmadd_ps(dsB, B##c, _mm512_fmadd_ps(dsA, A##c, _mm512_loadu_ps(dk##c + j)))); \
-  _mm512_storeu_ps(dv##c + j, _mm512_fmadd_ps(pB, gB##c, _mm512_fmadd_ps(pA, gA##c, _mm512_loadu_ps(dv##c + j))))
-
+/* the padding's lanes of p zeroed by the vector's mask m */
+#define MASKED_AVX512(x) _mm512_maskz_mov_ps(m, (x))
 static void backward4_avx512(const float *dout, const float *q, const float *kt, const float *vt, const float *out,
                              const float *lse, float *dq, float *dkt, float *dvt, int64_t b, int64_t N, int64_t NP) {
-  const float *k0 = kt + b * 4 * NP, *k1 = k0 + NP, *k2 = k1 + NP, *k3 = k2 + NP;
-  const float *v0 = vt + b * 4 * NP, *v1 = v0 + NP, *v2 = v1 + NP, *v3 = v2 + NP;
-  float *dk0 = dkt + b * 4 * NP, *dk1 = dk0 + NP, *dk2 = dk1 + NP, *dk3 = dk2 + NP;
-  float *dv0 = dvt + b * 4 * NP, *dv1 = dv0 + NP, *dv2 = dv1 + NP, *dv3 = dv2 + NP;
+  KV_ROWS4;
+  DKV_ROWS4;
   const __m512 zero = _mm512_setzero_ps();
-  memset(dk0, 0, sizeof(float) * 4 * NP);
-  memset(dv0, 0, sizeof(float) * 4 * NP);
   for (int64_t i = 0; i < N; i += 2) {
-    const int pair = i + 1 < N;
-    ROW_AVX512(A, i);
-    ROW_AVX512(B, pair ? i + 1 : i);
-    /* a lone last row: row B repeats it with a zero weight on its dk, dv terms */
-    const __m512 wB = _mm512_set1_ps(pair ? 1.0f : 0.0f);
+    PAIR_ROWS4_V(__m512, _mm512);
     for (int64_t j = 0; j < NP; j += 16) {
       const __mmask16 m = lanes(j, N);
       const __m512 K0 = _mm512_loadu_ps(k0 + j), K1 = _mm512_loadu_ps(k1 + j), K2 = _mm512_loadu_ps(k2 + j),
                    K3 = _mm512_loadu_ps(k3 + j);
       const __m512 V0 = _mm512_loadu_ps(v0 + j), V1 = _mm512_loadu_ps(v1 + j), V2 = _mm512_loadu_ps(v2 + j),
                    V3 = _mm512_loadu_ps(v3 + j);
-      PDS_AVX512(A);
-      PDS_AVX512(B);
+      PDS4_V(__m512, _mm512, A, MASKED_AVX512, exp2_avx512);
+      PDS4_V(__m512, _mm512, B, MASKED_AVX512, exp2_avx512);
       const __m512 dsB_ = _mm512_mul_ps(dsB, wB), pB_ = _mm512_mul_ps(pB, wB);
       {
         const __m512 dsB = dsB_, pB = pB_;
-        UPDATE_DKV_AVX512(0);
-        UPDATE_DKV_AVX512(1);
-        UPDATE_DKV_AVX512(2);
-        UPDATE_DKV_AVX512(3);
+        UPDATE_DKV4_V(_mm512, 0);
+        UPDATE_DKV4_V(_mm512, 1);
+        UPDATE_DKV4_V(_mm512, 2);
+        UPDATE_DKV4_V(_mm512, 3);
       }
     }
-    STORE_DQ_AVX512(A, i);
-    if (pair) STORE_DQ_AVX512(B, i + 1);
+    STORE_DQ4_V(_mm512_reduce_add_ps, A, i);
+    if (pair) STORE_DQ4_V(_mm512_reduce_add_ps, B, i + 1);
   }
   const __m512 ln2 = _mm512_set1_ps(LN2);
   for (int64_t j = 0; j < 4 * NP; j += 16) _mm512_storeu_ps(dk0 + j, _mm512_mul_ps(_mm512_loadu_ps(dk0 + j), ln2));
@@ -424,12 +440,7 @@ static inline __m256 exp2_avx2(__m256 t) {
   t = _mm256_max_ps(_mm256_set1_ps(-126.0f), t); /* the second operand is returned for a NaN */
   const __m256 n = _mm256_round_ps(t, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
   const __m256 f = _mm256_sub_ps(t, n);
-  __m256 p = _mm256_set1_ps(1.327647129e-03f);
-  p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(9.675541893e-03f));
-  p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(5.550713092e-02f));
-  p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(2.402212024e-01f));
-  p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(6.931469440e-01f));
-  p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(1.000000119e+00f));
+  EXP2_POLY5_V(__m256, _mm256, p, f);
   const __m256i e = _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)), 23);
   return _mm256_mul_ps(p, _mm256_castsi256_ps(e));
 }
@@ -452,8 +463,6 @@ static inline __m256 lanes_below(int64_t count) {
   return _mm256_castsi256_ps(_mm256_cmpgt_epi32(_mm256_set1_epi32((int)count), iota));
 }
 
-#define DOT4_AVX2(a, c) \
-  _mm256_fmadd_ps(a##3, K3, _mm256_fmadd_ps(a##2, K2, _mm256_fmadd_ps(a##1, K1, _mm256_fmadd_ps(a##0, K0, c))))
 #define LOAD_K_AVX2                                                                                             \
   const __m256 K0 = _mm256_loadu_ps(k0 + j), K1 = _mm256_loadu_ps(k1 + j), K2 = _mm256_loadu_ps(k2 + j),        \
                K3 = _mm256_loadu_ps(k3 + j)
@@ -465,7 +474,7 @@ static inline __m256 lanes_below(int64_t count) {
 #define LOGITS_AVX2(KEEP)                                                                                       \
   do {                                                                                                          \
     LOAD_K_AVX2;                                                                                                \
-    const __m256 xA = DOT4_AVX2(a, zero), xB = DOT4_AVX2(c, zero);                                              \
+    const __m256 xA = DOT4_V(_mm256, a, zero), xB = DOT4_V(_mm256, c, zero);                                    \
     _mm256_storeu_ps(sA + j, xA);                                                                               \
     _mm256_storeu_ps(sB + j, xB);                                                                               \
     mA = _mm256_max_ps(mA, KEEP(xA)), mB = _mm256_max_ps(mB, KEEP(xB));                                         \
@@ -487,18 +496,15 @@ static inline __m256 lanes_below(int64_t count) {
 
 static void forward4_avx2(const float *q, const float *kt, const float *vt, float *out, float *lse, float *s,
                           int64_t b, int64_t N, int64_t NP) {
-  const float *k0 = kt + b * 4 * NP, *k1 = k0 + NP, *k2 = k1 + NP, *k3 = k2 + NP;
-  const float *v0 = vt + b * 4 * NP, *v1 = v0 + NP, *v2 = v1 + NP, *v3 = v2 + NP;
+  KV_ROWS4;
   float *sA = s, *sB = s + NP;
   const int64_t NF = N & ~(int64_t)7; /* positions in whole vectors */
   const __m256 zero = _mm256_setzero_ps(), minus_inf = _mm256_set1_ps(-INFINITY), tail = lanes_below(N - NF);
   for (int64_t i = 0; i < N; i += 2) {
     const int pair = i + 1 < N; /* the last row of an odd N goes alone (row B repeats it, unused) */
     const float *qA = q + (b * N + i) * 4, *qB = pair ? qA + 4 : qA;
-    const __m256 a0 = _mm256_set1_ps(qA[0] * LOG2E), a1 = _mm256_set1_ps(qA[1] * LOG2E),
-                 a2 = _mm256_set1_ps(qA[2] * LOG2E), a3 = _mm256_set1_ps(qA[3] * LOG2E);
-    const __m256 c0 = _mm256_set1_ps(qB[0] * LOG2E), c1 = _mm256_set1_ps(qB[1] * LOG2E),
-                 c2 = _mm256_set1_ps(qB[2] * LOG2E), c3 = _mm256_set1_ps(qB[3] * LOG2E);
+    QUERY4_V(__m256, _mm256, a, qA);
+    QUERY4_V(__m256, _mm256, c, qB);
     __m256 mA = minus_inf, mB = minus_inf;
     int64_t j = 0;
     for (; j < NF; j += 8) LOGITS_AVX2(ALL_LANES);
@@ -523,74 +529,36 @@ static void forward4_avx2(const float *q, const float *kt, const float *vt, floa
   }
 }
 
-/* per row r of a pair: base-2 q, dout, -log2-sum-exp2, -delta, and the dq sums */
-#define ROW_AVX2(r, i)                                                                                          \
-  const float *q_##r = q + (b * N + (i)) * 4, *do_##r = dout + (b * N + (i)) * 4, *o_##r = out + (b * N + (i)) * 4; \
-  const __m256 r##0 = _mm256_set1_ps(q_##r[0] * LOG2E), r##1 = _mm256_set1_ps(q_##r[1] * LOG2E),              \
-               r##2 = _mm256_set1_ps(q_##r[2] * LOG2E), r##3 = _mm256_set1_ps(q_##r[3] * LOG2E);             \
-  const __m256 g##r##0 = _mm256_set1_ps(do_##r[0]), g##r##1 = _mm256_set1_ps(do_##r[1]),                      \
-               g##r##2 = _mm256_set1_ps(do_##r[2]), g##r##3 = _mm256_set1_ps(do_##r[3]);                      \
-  const __m256 nl##r = _mm256_set1_ps(-lse[b * N + (i)] * LOG2E);                                              \
-  const __m256 nd##r = _mm256_set1_ps(-(do_##r[0] * o_##r[0] + do_##r[1] * o_##r[1] + do_##r[2] * o_##r[2] +     \
-                                        do_##r[3] * o_##r[3]));                                                \
-  __m256 s##r##0 = zero, s##r##1 = zero, s##r##2 = zero, s##r##3 = zero
-
-/* p_ij and d logits_ij (natural units) of row r at the 8 positions from j, and its dq sums */
-#define PDS_AVX2(r, KEEP)                                                                                       \
-  const __m256 p##r = KEEP(exp2_avx2(DOT4_AVX2(r, nl##r)));                                                     \
-  const __m256 ds##r = _mm256_mul_ps(                                                                          \
-      p##r, _mm256_fmadd_ps(g##r##3, V3,                                                                        \
-                            _mm256_fmadd_ps(g##r##2, V2, _mm256_fmadd_ps(g##r##1, V1, _mm256_fmadd_ps(g##r##0, V0, nd##r))))); \
-  s##r##0 = _mm256_fmadd_ps(ds##r, K0, s##r##0), s##r##1 = _mm256_fmadd_ps(ds##r, K1, s##r##1);              \
-  s##r##2 = _mm256_fmadd_ps(ds##r, K2, s##r##2), s##r##3 = _mm256_fmadd_ps(ds##r, K3, s##r##3)
-
-/* dk_j += ds_Aj q_A + ds_Bj q_B, with the base-2 q (dk is scaled by ln 2 at the end); dv_j += p_Aj do_A + ... */
-#define UPDATE_DKV_AVX2(c)                                                                                      \
-  _mm256_storeu_ps(dk##c + j, _mm256_fmadd_ps(dsB, B##c, _mm256_fmadd_ps(dsA, A##c, _mm256_loadu_ps(dk##c + j)))); \
-  _mm256_storeu_ps(dv##c + j, _mm256_fmadd_ps(pB, gB##c, _mm256_fmadd_ps(pA, gA##c, _mm256_loadu_ps(dv##c + j))))
-
 /* one vector of positions of the backward pass; row B's terms weighted by wB (0 for a lone last row) */
 #define BACKWARD_AVX2(KEEP)                                                                                     \
   do {                                                                                                          \
     LOAD_K_AVX2;                                                                                                \
     LOAD_V_AVX2;                                                                                                \
-    PDS_AVX2(A, KEEP);                                                                                          \
-    PDS_AVX2(B, KEEP);                                                                                          \
+    PDS4_V(__m256, _mm256, A, KEEP, exp2_avx2);                                                                 \
+    PDS4_V(__m256, _mm256, B, KEEP, exp2_avx2);                                                                 \
     const __m256 dsB_ = _mm256_mul_ps(dsB, wB), pB_ = _mm256_mul_ps(pB, wB);                                    \
     {                                                                                                           \
       const __m256 dsB = dsB_, pB = pB_;                                                                        \
-      UPDATE_DKV_AVX2(0);                                                                                       \
-      UPDATE_DKV_AVX2(1);                                                                                       \
-      UPDATE_DKV_AVX2(2);                                                                                       \
-      UPDATE_DKV_AVX2(3);                                                                                       \
+      UPDATE_DKV4_V(_mm256, 0);                                                                               \
+      UPDATE_DKV4_V(_mm256, 1);                                                                               \
+      UPDATE_DKV4_V(_mm256, 2);                                                                               \
+      UPDATE_DKV4_V(_mm256, 3);                                                                               \
     }                                                                                                           \
   } while (0)
 
 static void backward4_avx2(const float *dout, const float *q, const float *kt, const float *vt, const float *out,
                            const float *lse, float *dq, float *dkt, float *dvt, int64_t b, int64_t N, int64_t NP) {
-  const float *k0 = kt + b * 4 * NP, *k1 = k0 + NP, *k2 = k1 + NP, *k3 = k2 + NP;
-  const float *v0 = vt + b * 4 * NP, *v1 = v0 + NP, *v2 = v1 + NP, *v3 = v2 + NP;
-  float *dk0 = dkt + b * 4 * NP, *dk1 = dk0 + NP, *dk2 = dk1 + NP, *dk3 = dk2 + NP;
-  float *dv0 = dvt + b * 4 * NP, *dv1 = dv0 + NP, *dv2 = dv1 + NP, *dv3 = dv2 + NP;
+  KV_ROWS4;
+  DKV_ROWS4;
   const int64_t NF = N & ~(int64_t)7;
   const __m256 zero = _mm256_setzero_ps(), tail = lanes_below(N - NF);
-  memset(dk0, 0, sizeof(float) * 4 * NP);
-  memset(dv0, 0, sizeof(float) * 4 * NP);
   for (int64_t i = 0; i < N; i += 2) {
-    const int pair = i + 1 < N;
-    ROW_AVX2(A, i);
-    ROW_AVX2(B, pair ? i + 1 : i);
-    /* a lone last row: row B repeats it with a zero weight on its dk, dv terms */
-    const __m256 wB = _mm256_set1_ps(pair ? 1.0f : 0.0f);
+    PAIR_ROWS4_V(__m256, _mm256);
     int64_t j = 0;
     for (; j < NF; j += 8) BACKWARD_AVX2(ALL_LANES);
     if (j < N) BACKWARD_AVX2(REAL_LANES);
-    float *dqA = dq + (b * N + i) * 4;
-    dqA[0] = hsum_avx2(sA0), dqA[1] = hsum_avx2(sA1), dqA[2] = hsum_avx2(sA2), dqA[3] = hsum_avx2(sA3);
-    if (pair) {
-      float *dqB = dqA + 4;
-      dqB[0] = hsum_avx2(sB0), dqB[1] = hsum_avx2(sB1), dqB[2] = hsum_avx2(sB2), dqB[3] = hsum_avx2(sB3);
-    }
+    STORE_DQ4_V(hsum_avx2, A, i);
+    if (pair) STORE_DQ4_V(hsum_avx2, B, i + 1);
   }
   const __m256 ln2 = _mm256_set1_ps(LN2);
   for (int64_t j = 0; j < 4 * NP; j += 8) _mm256_storeu_ps(dk0 + j, _mm256_mul_ps(_mm256_loadu_ps(dk0 + j), ln2));
