@@ -697,3 +697,61 @@ def test_a_hook_on_a_projection_sees_it_called_and_one_on_the_block_keeps_the_ke
         handle.remove()
     assert calls == [1] and seen == [1]
     torch.testing.assert_close(y, hooked, rtol=1e-5, atol=1e-5)
+
+
+def _kernel_calls():
+    """Each kernel wrapper on a small case: ``(name, a function of no arguments calling it)``."""
+    block, x = residual_case(2, 8, 4, seed=21)
+    rel, u = relational_case(2, 8, 5, 5, seed=22)
+    pixels, stem = conv_pool_case(2, 4, 20, 6, 5, 1, 2, seed=23)
+    q, k, v = inputs(2, 30, 4, seed=24)
+    z = torch.randn(2, 16, 9, 9).contiguous(memory_format=torch.channels_last).requires_grad_()
+    return [
+        ("residual_block", lambda: cpu_kernels.residual_block(x, *block.body[1::2])),
+        ("relational_block", lambda: cpu_kernels.relational_block(u, rel.q, rel.k, rel.v, rel.e)),
+        (
+            "conv_pool",
+            lambda: cpu_kernels.conv_space_channel_max_pool(pixels, stem, stem.weight, AGENTS_POOL),
+        ),
+        ("attention", lambda: small_head_attention(q, k, v)),
+        ("space_channel_pool", lambda: space_channel_max_pool(z, *AGENTS_POOL)),
+        ("channel_pool", lambda: channel_max_pool(z, 3, 2, 1)),
+    ]
+
+
+@pytest.mark.parametrize("mode", [torch.no_grad, torch.inference_mode])
+def test_without_gradients_the_kernels_give_the_same_bits_and_no_graph(monkeypatch, mode) -> None:
+    functions = [value for value in vars(cpu_kernels).values() if isinstance(value, type)]
+    functions = [
+        f for f in functions if issubclass(f, torch.autograd.Function) and f is not torch.autograd.Function
+    ]
+    nodes: list[str] = []
+    for function in functions:  # an autograd node made is counted; the kernel still runs
+        real = function.apply
+        monkeypatch.setattr(
+            function, "apply", lambda *a, real=real, f=function: nodes.append(f.__name__) or real(*a)
+        )
+    for name, call in _kernel_calls():
+        with_graph = call()
+        assert with_graph.grad_fn is not None, name
+        nodes.clear()
+        with mode():
+            alone = call()
+        assert nodes == [], name
+        assert alone is not None and alone.grad_fn is None, name
+        assert torch.equal(alone, with_graph.detach()), name
+
+
+def test_the_convolutions_checks_are_kept_per_modules_and_hold_them_weakly() -> None:
+    import gc
+    import weakref
+
+    block, x = residual_case(1, 8, 4, seed=25)
+    c1, c2, c3 = block.body[1::2]
+    assert cpu_kernels.residual_block(x, c1, c2, c3) is not None
+    assert cpu_kernels.residual_block(x, c1, c2, c2) is None  # the same first convolution, another block
+    assert cpu_kernels.residual_block(x, c1, c2, c3) is not None
+    gone = weakref.ref(c1)
+    del block, c1, c2, c3
+    gc.collect()
+    assert gone() is None

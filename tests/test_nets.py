@@ -28,6 +28,7 @@ from rm_policy.nets import (
     RelationalBlock,
     ResidualBlock,
     autocast_context,
+    gaussian_log_prob,
 )
 from rm_policy.variants import (
     ARCHS,
@@ -329,6 +330,18 @@ def test_every_reward_network_layer_stays_spectrally_normalised_after_optimiser_
 
 
 # ------------------------------------------------------------------------------------------------ heads
+def test_gaussian_log_prob_is_normal_log_prob() -> None:
+    # the action's log-probability without a distribution object: the same floats, bit for bit
+    gen = torch.Generator().manual_seed(3)
+    mean = torch.randn(64, 6, generator=gen) * 3
+    std = torch.rand(64, 6, generator=gen) * 2 + 1e-3
+    value = torch.randn(64, 6, generator=gen) * 5
+    expected = torch.distributions.Normal(mean, std).log_prob(value)
+    assert torch.equal(gaussian_log_prob(mean, std, value), expected)
+    assert torch.equal(
+        gaussian_log_prob(mean[:1].double(), std[:1].double(), value[:1].double()),
+        torch.distributions.Normal(mean[:1].double(), std[:1].double()).log_prob(value[:1].double()),
+    )
 
 
 def test_actor_gaussian_head() -> None:

@@ -45,6 +45,7 @@ import subprocess
 import tempfile
 import threading
 import warnings
+import weakref
 from pathlib import Path
 
 import torch
@@ -199,6 +200,23 @@ def _tracing() -> bool:
     return torch._C._is_torch_function_mode_enabled() or _get_current_dispatch_mode() is not None
 
 
+class _NoGraph:
+    """The context a kernel's forward gets where no gradient is recorded: what it saves for a backward is
+    dropped."""
+
+    def save_for_backward(self, *tensors: torch.Tensor) -> None:
+        pass
+
+
+def _apply(function: type[torch.autograd.Function], *args):
+    """``function.apply(*args)`` while gradients are recorded; under ``no_grad`` or ``inference_mode`` the forward
+    alone, the same kernel call without the autograd node: 20-30 us less per call, most of a batch-1 block's
+    cost outside its kernel (an action takes seven such calls)."""
+    if torch.is_grad_enabled():
+        return function.apply(*args)
+    return function.forward(_NoGraph(), *args)
+
+
 class _SmallHeadAttention(torch.autograd.Function):
     @staticmethod
     def forward(ctx, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
@@ -235,7 +253,7 @@ def small_head_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> t
     dispatch mode traces the operators (FLOP counters see the standard attention operator instead)."""
     if q.device.type != "cpu" or q.dtype != torch.float32 or _tracing() or library() is None:
         return None
-    return _SmallHeadAttention.apply(q, k, v)
+    return _apply(_SmallHeadAttention, q, k, v)
 
 
 def _refuse_a_graph(name: str) -> None:
@@ -310,7 +328,7 @@ def channel_max_pool(x: torch.Tensor, kernel: int, stride: int, pad: int) -> tor
         or library() is None
     ):
         return None
-    return _ChannelMaxPool.apply(x, int(kernel), int(stride), int(pad))
+    return _apply(_ChannelMaxPool, x, int(kernel), int(stride), int(pad))
 
 
 POOL_MAX_CHANNELS = 256
@@ -406,8 +424,8 @@ def space_channel_max_pool(
         or library() is None
     ):
         return None
-    return _SpaceChannelMaxPool.apply(
-        x, tuple(map(int, kernel)), tuple(map(int, stride)), tuple(map(int, padding))
+    return _apply(
+        _SpaceChannelMaxPool, x, tuple(map(int, kernel)), tuple(map(int, stride)), tuple(map(int, padding))
     )
 
 
@@ -502,7 +520,8 @@ def conv_space_channel_max_pool(
     dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else torch.float32
     x = x.contiguous(memory_format=torch.channels_last)
     with torch.autocast("cpu", enabled=False):
-        return _ConvSpaceChannelMaxPool.apply(
+        return _apply(
+            _ConvSpaceChannelMaxPool,
             x,
             weight,
             conv.bias,
@@ -568,10 +587,9 @@ class _ResidualBlock(torch.autograd.Function):
         return gx, gw1, gb1, gw2, gb2, gw3, gb3
 
 
-def _block_applies(x: torch.Tensor, max_channels: int, convs: tuple[torch.nn.Conv2d, ...]) -> bool:
-    """Whether a block kernel takes ``x`` and ``convs``: a float32 channels_last CPU tensor of at most
-    ``max_channels`` channels, autocast off, no tracing, and plain convolutions (float32 weights with a bias, stride
-    and dilation 1, one group, zero padding); the kernels loaded."""
+def _input_applies(x: torch.Tensor, max_channels: int) -> bool:
+    """Whether a block kernel takes ``x``: a float32 channels_last CPU tensor of at most ``max_channels`` channels,
+    autocast off, no tracing; the kernels loaded."""
     return (
         x.device.type == "cpu"
         and x.dtype == torch.float32
@@ -579,17 +597,52 @@ def _block_applies(x: torch.Tensor, max_channels: int, convs: tuple[torch.nn.Con
         and not torch.is_autocast_enabled("cpu")
         and x.is_contiguous(memory_format=torch.channels_last)
         and x.shape[1] <= max_channels
-        and all(
-            conv.bias is not None
-            and conv.stride == (1, 1)
-            and conv.dilation == (1, 1)
-            and conv.groups == 1
-            and conv.padding_mode == "zeros"
-            and conv.weight.dtype == torch.float32
-            for conv in convs
-        )
         and not _tracing()
         and library() is not None
+    )
+
+
+def _plain(conv: torch.nn.Conv2d) -> bool:
+    """A convolution a block kernel computes: with a bias, stride and dilation 1, one group, zero padding."""
+    return (
+        conv.bias is not None
+        and conv.stride == (1, 1)
+        and conv.dilation == (1, 1)
+        and conv.groups == 1
+        and conv.padding_mode == "zeros"
+    )
+
+
+_fits: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _convs_fit(fit, convs: tuple[torch.nn.Conv2d, ...]) -> bool:
+    """``fit(*convs)``, the kernel's checks of its convolutions' shapes, memoised for these very modules (held
+    weakly): they are fixed when a network is built, and checking them anew took 10-20 us of a 30 us batch-1
+    block."""
+    entry = _fits.get(convs[0])
+    if entry is not None and entry[0] is fit and all(r() is c for r, c in zip(entry[1], convs[1:])):
+        return entry[2]
+    verdict = bool(fit(*convs))
+    _fits[convs[0]] = (fit, tuple(weakref.ref(c) for c in convs[1:]), verdict)
+    return verdict
+
+
+def _float32(*tensors: torch.Tensor) -> bool:
+    return all(t.dtype == torch.float32 for t in tensors)
+
+
+def _residual_convs_fit(conv1: torch.nn.Conv2d, conv2: torch.nn.Conv2d, conv3: torch.nn.Conv2d) -> bool:
+    """The residual kernel's bottleneck: plain 1x1 (C -> I), 3x3 of padding 1 (I -> I), 1x1 (I -> C), I and C at
+    most :data:`RESIDUAL_MAX_CHANNELS`."""
+    inner = conv1.out_channels
+    return (
+        all(_plain(conv) for conv in (conv1, conv2, conv3))
+        and inner <= RESIDUAL_MAX_CHANNELS
+        and (conv1.kernel_size, conv2.kernel_size, conv3.kernel_size) == ((1, 1), (3, 3), (1, 1))
+        and (conv1.padding, conv2.padding, conv3.padding) == ((0, 0), (1, 1), (0, 0))
+        and conv3.out_channels == conv1.in_channels
+        and conv2.in_channels == conv2.out_channels == conv3.in_channels == inner
     )
 
 
@@ -603,22 +656,14 @@ def residual_block(
     (another device or dtype, autocast on, another layout or kernel shape, more than :data:`RESIDUAL_MAX_CHANNELS`
     channels, a convolution without bias or of other stride, padding, dilation or groups, tracing) or is not
     available: the caller composes the layers."""
-    convs = (conv1, conv2, conv3)
     if (
-        not _block_applies(x, RESIDUAL_MAX_CHANNELS, convs)
-        or conv1.out_channels > RESIDUAL_MAX_CHANNELS
-        or tuple(conv.kernel_size for conv in convs) != ((1, 1), (3, 3), (1, 1))
-        or tuple(conv.padding for conv in convs) != ((0, 0), (1, 1), (0, 0))
+        not _input_applies(x, RESIDUAL_MAX_CHANNELS)
         or conv1.in_channels != x.shape[1]
-        or conv3.out_channels != x.shape[1]
-        or conv2.in_channels != conv1.out_channels
-        or conv2.out_channels != conv1.out_channels
-        or conv3.in_channels != conv1.out_channels
+        or not _convs_fit(_residual_convs_fit, (conv1, conv2, conv3))
     ):
         return None
-    return _ResidualBlock.apply(
-        x, conv1.weight, conv1.bias, conv2.weight, conv2.bias, conv3.weight, conv3.bias
-    )
+    params = (conv1.weight, conv1.bias, conv2.weight, conv2.bias, conv3.weight, conv3.bias)
+    return _apply(_ResidualBlock, x, *params) if _float32(*params) else None
 
 
 RELATIONAL_MAX_CHANNELS = 16
@@ -660,6 +705,20 @@ class _RelationalBlock(torch.autograd.Function):
         return du, *grads
 
 
+def _relational_convs_fit(
+    q: torch.nn.Conv2d, k: torch.nn.Conv2d, v: torch.nn.Conv2d, e: torch.nn.Conv2d
+) -> bool:
+    """The relational kernel's projections: plain 1x1 convolutions q, k, v (C -> D) and e (D -> C), D <= C."""
+    c, d = q.in_channels, q.out_channels
+    return (
+        all(_plain(m) and m.kernel_size == (1, 1) and m.padding == (0, 0) for m in (q, k, v, e))
+        and all(m.in_channels == c and m.out_channels == d for m in (k, v))
+        and d <= c
+        and e.in_channels == d
+        and e.out_channels == c
+    )
+
+
 def relational_block(
     u: torch.Tensor, q: torch.nn.Conv2d, k: torch.nn.Conv2d, v: torch.nn.Conv2d, e: torch.nn.Conv2d
 ) -> torch.Tensor | None:
@@ -669,14 +728,11 @@ def relational_block(
     where it does not apply (another device or dtype, autocast on, another layout, more than
     :data:`RELATIONAL_MAX_CHANNELS` channels, convolutions other than 1x1 with bias, tracing) or is not available:
     the caller composes the layers."""
-    convs = (q, k, v, e)
     if (
-        not _block_applies(u, RELATIONAL_MAX_CHANNELS, convs)
-        or any(m.kernel_size != (1, 1) or m.padding != (0, 0) for m in convs)
-        or any(m.in_channels != u.shape[1] or m.out_channels != q.out_channels for m in (q, k, v))
-        or q.out_channels > u.shape[1]
-        or e.in_channels != q.out_channels
-        or e.out_channels != u.shape[1]
+        not _input_applies(u, RELATIONAL_MAX_CHANNELS)
+        or q.in_channels != u.shape[1]
+        or not _convs_fit(_relational_convs_fit, (q, k, v, e))
     ):
         return None
-    return _RelationalBlock.apply(u, q.weight, q.bias, k.weight, k.bias, v.weight, v.bias, e.weight, e.bias)
+    params = (q.weight, q.bias, k.weight, k.bias, v.weight, v.bias, e.weight, e.bias)
+    return _apply(_RelationalBlock, u, *params) if _float32(*params) else None

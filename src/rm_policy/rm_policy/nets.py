@@ -199,8 +199,15 @@ class Actor(nn.Module):
                     f"Actor.act: noise of shape {tuple(noise.shape)}, expected {tuple(mean.shape)}"
                 )
             action = mean + std * noise.to(mean.dtype)
-        logp = torch.distributions.Normal(mean, std).log_prob(action).sum(-1)
-        return action, logp
+        return action, gaussian_log_prob(mean, std, action).sum(-1)
+
+
+def gaussian_log_prob(mean: torch.Tensor, std: torch.Tensor, value: torch.Tensor) -> torch.Tensor:
+    """``log N(value; mean, std^2)`` elementwise: the floats ``torch.distributions.Normal(mean, std).log_prob(value)``
+    gives, by the same operations, without building the distribution and checking its arguments (about 0.1 ms of a
+    batch-1 action here)."""
+    var = std**2
+    return -((value - mean) ** 2) / (2 * var) - std.log() - math.log(math.sqrt(2 * math.pi))
 
 
 class Critic(nn.Module):
@@ -352,11 +359,13 @@ class ResidualBlock(nn.Module):
         for i, k in enumerate(kernel_sizes):
             layers += [nn.ReLU(), nn.Conv2d(widths[i], widths[i + 1], k, stride=1, padding=k // 2)]
         self.body = ortho_init(nn.Sequential(*layers), HIDDEN_GAIN)
+        self._bottleneck = tuple(self.body[1::2]) if self.kernel_sizes == (1, 3, 1) else None
+        """The bottleneck's three convolutions (a plain tuple: not registered twice), for the C kernel."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.kernel_sizes == (1, 3, 1) and not _has_hooks(*self.body):
+        if self._bottleneck is not None and not _has_hooks(*self.body):
             # the bottleneck's seven operators as one C kernel on CPU (float32, channels_last), None elsewhere
-            y = cpu_kernels.residual_block(x, self.body[1], self.body[3], self.body[5])
+            y = cpu_kernels.residual_block(x, *self._bottleneck)
             if y is not None:
                 return y  # (B, C, H, W)
         return x + self.body(x)  # (B, C, H, W)
