@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
+from worktree import REPO, pythonpath, worktree
 
 from rm_discriminator.core.config import LearnerConfig, PPOConfig
 from rm_discriminator.core.learner import Learner, Rollout, StackSampler
@@ -51,8 +52,6 @@ from rm_policy.nets import native_bf16
 
 MODES = {"fp32": (False, "fp32"), "bf16": (False, "bf16"), "cl+bf16": (True, "bf16"), "cl": (True, "fp32")}
 """Mode name -> (channels_last, LearnerConfig.precision)."""
-REPO = Path(__file__).resolve().parents[1]
-PACKAGES = ("rm_msgs_py", "rm_sim", "rm_policy", "rm_discriminator")
 ACTION_DIM = 3  # Hopper-v5
 
 
@@ -268,8 +267,8 @@ def measure(args: argparse.Namespace, modes: list[str]) -> dict:
     }
 
 
-def _run_json(src: Path, script: Path, argv: list[str]) -> dict:
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(str(src / p) for p in PACKAGES))
+def _run_json(tree: Path, script: Path, argv: list[str]) -> dict:
+    env = dict(os.environ, PYTHONPATH=pythonpath(tree))
     out = subprocess.run(
         [sys.executable, str(script), *argv, "--json"], env=env, check=True, capture_output=True, text=True
     )
@@ -280,27 +279,18 @@ def compare_with_rev(args: argparse.Namespace, modes: list[str]) -> None:
     """Alternate processes of REV's bench and this one's; print old / current per variant and mode."""
     common = ["--variants", args.variants, "--modes", ",".join(modes), "--threads", str(args.threads)]
     common += ["--c-max", str(args.c_max), "--d-max", str(args.d_max), "--k", str(args.k), "--no-bf16-check"]
-    with tempfile.TemporaryDirectory() as tmp:
-        tree = Path(tmp) / "baseline"
-        subprocess.run(
-            ["git", "-C", str(REPO), "worktree", "add", "--detach", str(tree), args.baseline_rev],
-            check=True,
-            capture_output=True,
-        )
-        try:
-            best: dict[tuple[str, str, str], float] = {}
-            phases: dict[tuple[str, str, str], dict[str, float]] = {}
-            for r in range(args.repeats):
-                for label, src in (("old", tree), ("new", REPO)):
-                    res = _run_json(src / "src", src / "bench" / "learner.py", common + ["--repeats", "1"])
-                    for row in res["rows"]:
-                        key = (label, row["variant"], row["mode"])
-                        if row["seconds_per_iteration"] < best.get(key, float("inf")):
-                            best[key] = row["seconds_per_iteration"]
-                            phases[key] = row.get("phases", {})  # older revisions print none
-                    print(f"  round {r + 1}: {label} done", file=sys.stderr, flush=True)
-        finally:
-            subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(tree)], check=False)
+    with worktree(args.baseline_rev) as tree:
+        best: dict[tuple[str, str, str], float] = {}
+        phases: dict[tuple[str, str, str], dict[str, float]] = {}
+        for r in range(args.repeats):
+            for label, src in (("old", tree), ("new", REPO)):
+                res = _run_json(src, src / "bench" / "learner.py", common + ["--repeats", "1"])
+                for row in res["rows"]:
+                    key = (label, row["variant"], row["mode"])
+                    if row["seconds_per_iteration"] < best.get(key, float("inf")):
+                        best[key] = row["seconds_per_iteration"]
+                        phases[key] = row.get("phases", {})  # older revisions print none
+                print(f"  round {r + 1}: {label} done", file=sys.stderr, flush=True)
     print(
         f"side by side with {args.baseline_rev} (best of {args.repeats} alternating processes, s/iteration):"
     )

@@ -36,6 +36,7 @@ so both sides are measured on this machine in one run.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
@@ -46,6 +47,8 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+
+from worktree import pythonpath, worktree
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -76,15 +79,22 @@ def parse() -> argparse.Namespace:
     p.add_argument("--default-run", action="store_true", help="measure the default python run_system.py")
     p.add_argument("--steps", type=int, default=20_480, help="--default-run: training budget")
     p.add_argument("--baseline-rev", default="", help="--default-run: also measure git revision REV first")
-    return p.parse_args()
+    args = p.parse_args()
+    if args.default_run and args.steps < 4 * DEFAULT_ROLLOUT:
+        p.error(
+            f"--steps {args.steps}: a default run of fewer than 4 iterations ({4 * DEFAULT_ROLLOUT} steps) leaves no "
+            "iteration to time after the first; expected --steps >= 4096"
+        )
+    return args
 
 
-PACKAGES = ("rm_msgs_py", "rm_sim", "rm_policy", "rm_discriminator")
+DEFAULT_ROLLOUT = 1024
+"""Steps per iteration of the default run (its c_max)."""
 
 
 def tree_env(tree: Path) -> dict:
     """The environment that makes the project's interpreter import the packages of checkout ``tree``."""
-    return dict(os.environ, PYTHONPATH=os.pathsep.join(str(tree / "src" / p) for p in PACKAGES))
+    return dict(os.environ, PYTHONPATH=pythonpath(tree))
 
 
 def default_run(tree: Path, steps: int, out: Path) -> dict:
@@ -161,36 +171,27 @@ def learner_alone(tree: Path) -> dict:
 
 def main_default_run(args) -> int:
     sides = []
-    with tempfile.TemporaryDirectory(prefix="rm_bench_") as tmp_name:
+    with tempfile.TemporaryDirectory(prefix="rm_bench_") as tmp_name, contextlib.ExitStack() as stack:
         tmp = Path(tmp_name)
         trees = [("current", REPO)]
         if args.baseline_rev:
-            old = tmp / "baseline"
-            subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(old), args.baseline_rev],
-                           check=True, capture_output=True)  # fmt: skip
-            trees.insert(0, (args.baseline_rev, old))
-        try:
-            for label, tree in trees:
-                row = {"code": label, **default_run(tree, args.steps, tmp / f"run_{len(sides)}")}
-                alone = learner_alone(tree)
-                row["learner_alone_steps_per_s"] = alone["env_steps_per_s"]
-                row["in_system_over_alone"] = (
-                    row["learner_steps_per_s_in_system"] / row["learner_alone_steps_per_s"]
-                )
-                # an older checkout's bench may report no phases: no update comparison for it
-                row["update_s_alone"] = update_seconds(alone["phases"]) if "phases" in alone else None
-                row["update_alone_over_in_system"] = (
-                    row["update_s_alone"] / row["update_s_in_system"]
-                    if row["update_s_alone"] and row["update_s_in_system"]  # an old run's metrics: no phases
-                    else None
-                )
-                sides.append(row)
-                print(f"{label}: {row}", file=sys.stderr, flush=True)
-        finally:
-            if args.baseline_rev:
-                subprocess.run(
-                    ["git", "-C", str(REPO), "worktree", "remove", "--force", str(tmp / "baseline")]
-                )
+            trees.insert(0, (args.baseline_rev, stack.enter_context(worktree(args.baseline_rev))))
+        for label, tree in trees:
+            row = {"code": label, **default_run(tree, args.steps, tmp / f"run_{len(sides)}")}
+            alone = learner_alone(tree)
+            row["learner_alone_steps_per_s"] = alone["env_steps_per_s"]
+            row["in_system_over_alone"] = (
+                row["learner_steps_per_s_in_system"] / row["learner_alone_steps_per_s"]
+            )
+            # an older checkout's bench may report no phases: no update comparison for it
+            row["update_s_alone"] = update_seconds(alone["phases"]) if "phases" in alone else None
+            row["update_alone_over_in_system"] = (
+                row["update_s_alone"] / row["update_s_in_system"]
+                if row["update_s_alone"] and row["update_s_in_system"]  # an old run's metrics: no phases
+                else None
+            )
+            sides.append(row)
+            print(f"{label}: {row}", file=sys.stderr, flush=True)
     if args.json:
         print(json.dumps(sides, indent=1))
         return 0

@@ -325,12 +325,14 @@ PORTABLE_PROBE = (
     "x = x.contiguous(memory_format=torch.channels_last)\n"
     "conv = torch.nn.Conv2d(4, 16, 7, 2, 3).to(memory_format=torch.channels_last)\n"
     "y = cpu_kernels.conv_space_channel_max_pool(x, conv, conv.weight, pool)\n"
-    "ref = F.max_pool3d(F.conv2d(x.float(), conv.weight, conv.bias, 2, 3).unsqueeze(1), *pool).squeeze(1)\n"
-    "same = same and torch.equal(y, ref)\n"
+    "w64 = conv.weight.double()\n"
+    "ref = F.max_pool3d(F.conv2d(x.double(), w64, conv.bias.double(), 2, 3).unsqueeze(1), *pool).squeeze(1)\n"
+    "y_rel = float((y.double() - ref).abs().max() / ref.abs().max())\n"
     "dy = torch.relu(torch.randn(ref.shape, generator=g))\n"
     "got = torch.autograd.grad(y, conv.weight, dy)[0]\n"
-    "want = torch.autograd.grad(ref, conv.weight, dy)[0]\n"
-    "print('pools_equal', same, 'stem_rel', float((got - want).abs().max() / want.abs().max()))\n"
+    "want = torch.autograd.grad(ref, w64, dy.double())[0]\n"
+    "rel = float((got.double() - want).abs().max() / want.abs().max())\n"
+    "print('pools_equal', same, 'stem_rel', max(y_rel, rel))\n"
 )
 
 
@@ -427,14 +429,20 @@ def test_conv_pool_equals_the_convolution_then_max_pool3d(b, ci, h, cz, k, strid
     x, conv = conv_pool_case(b, ci, h, cz, k, stride, padding, seed=h)
     y = cpu_kernels.conv_space_channel_max_pool(x, conv, conv.weight, pool)
     assert y is not None and y.is_contiguous(memory_format=torch.channels_last)
-    z = F.conv2d(
-        x.float(), conv.weight, conv.bias, stride, padding
-    )  # the same kernel: the same z, the same winners
-    ref = F.max_pool3d(z.unsqueeze(1), *pool).squeeze(1)
-    assert torch.equal(y, ref)
+    if cz == cpu_kernels.STEM_CHANNELS:  # the kernel's own convolution: against float64, to its rounding
+        w64, b64 = conv.weight.double(), conv.bias.double()
+        z = F.conv2d(x.double(), w64, b64, stride, padding)
+        ref = F.max_pool3d(z.unsqueeze(1), *pool).squeeze(1)
+        torch.testing.assert_close(y, ref.float(), rtol=2e-6, atol=2e-5)
+        params = (w64, b64)
+    else:  # PyTorch's convolution, then the pool: the same z, the same winners
+        z = F.conv2d(x.float(), conv.weight, conv.bias, stride, padding)
+        ref = F.max_pool3d(z.unsqueeze(1), *pool).squeeze(1)
+        assert torch.equal(y, ref)
+        params = (conv.weight, conv.bias)
     dy = torch.relu(torch.randn(ref.shape, generator=torch.Generator().manual_seed(1)))  # half of it zero
     got = torch.autograd.grad(y, (conv.weight, conv.bias), dy)
-    want = torch.autograd.grad(ref, (conv.weight, conv.bias), dy)
+    want = [g.float() for g in torch.autograd.grad(ref, params, dy.to(ref.dtype))]
     for name, g, w in zip(("weight", "bias"), got, want, strict=True):
         assert g.dtype == torch.float32 and g.shape == w.shape, name
         torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-4, msg=lambda m, name=name: f"d{name}: {m}")
@@ -463,15 +471,15 @@ def test_conv_pool_under_bf16_autocast_sums_the_gradient_in_float32() -> None:
 def test_conv_pool_gives_the_same_bits_on_one_or_two_threads() -> None:
     x, conv = conv_pool_case(20, 4, 84, 16, 7, 2, 3, seed=6)  # 20 samples: three partial-sum blocks
     threads = torch.get_num_threads()
-    grads = []
+    results = []
     try:
         for t in (1, 2):
             torch.set_num_threads(t)
             y = cpu_kernels.conv_space_channel_max_pool(x, conv, conv.weight, AGENTS_POOL)
-            grads.append(torch.autograd.grad(y.sum(), (conv.weight, conv.bias)))
+            results.append((y, *torch.autograd.grad(y.sum(), (conv.weight, conv.bias))))
     finally:
         torch.set_num_threads(threads)
-    assert all(torch.equal(a, b) for a, b in zip(*grads, strict=True))
+    assert all(torch.equal(a, b) for a, b in zip(*results, strict=True))
 
 
 def test_conv_pool_leaves_other_inputs_and_layers_to_the_caller() -> None:
@@ -514,7 +522,10 @@ def test_the_agents_stack_uses_it_with_the_same_values_and_gradients(monkeypatch
     out_fused, g_fused = run(True)
     assert calls, "AgentStack did not take the fused convolution + pool"
     out_plain, g_plain = run(False)
-    assert torch.equal(out_fused, out_plain)
+    if bf16:  # PyTorch's bf16 convolution in both
+        assert torch.equal(out_fused, out_plain)
+    else:  # the kernel's own float32 convolution: another order of the same sums
+        torch.testing.assert_close(out_fused, out_plain, rtol=1e-5, atol=1e-5)
     for (name, _), a, b in zip(stack.named_parameters(), g_fused, g_plain, strict=True):
         if name.startswith("convs.0.") and bf16:  # float32 sums against bf16-rounded ones
             assert F.cosine_similarity(a.flatten(), b.flatten(), dim=0) > 0.9999, name

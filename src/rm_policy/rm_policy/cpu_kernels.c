@@ -1029,6 +1029,16 @@ static inline __attribute__((always_inline)) void wgrad_sample(float *acc, float
     channel_patches((f32xP *)(acc + c * KH * WGRAD_ROW), xf, g + e0, off + e0, count[c] - e0, row_stride, KH);
 }
 
+/* One sample's uint8 pixels (H, W, Ci) as floats into the interior of a zero-bordered (H + 2p, W + 2p, Ci) image. */
+static inline void pixels_as_floats(float *xf, const uint8_t *xb, int64_t H, int64_t W, int64_t Ci, int64_t p) {
+  const int64_t Wp = W + 2 * p;
+  for (int64_t h = 0; h < H; ++h) {
+    float *row = xf + ((h + p) * Wp + p) * Ci;
+#pragma omp simd
+    for (int64_t t = 0; t < W * Ci; ++t) row[t] = (float)xb[h * W * Ci + t];
+  }
+}
+
 /* The weight and bias gradients of z = conv(x, W) + b (kernel KH x KW, stride s, padding p on both axes)
  * followed by a max-pool whose winners are arg (per pool output, the position (h * Wz + w) * Cz + c in z), from
  * the pool's output gradient dy, without forming z's gradient (zero but at the winners): dw[c, kh, kw, ci] =
@@ -1064,12 +1074,7 @@ int rm_conv_pool_weight_grad(const void *dy, const int32_t *arg, const uint8_t *
       float *acc = part + k * per, *bacc = acc + Cz * KH * WGRAD_ROW;
       const int64_t b1 = (k + 1) * WGRAD_BLOCK < B ? (k + 1) * WGRAD_BLOCK : B;
       for (int64_t b = k * WGRAD_BLOCK; b < b1; ++b) {
-        const uint8_t *xb = x + b * H * W * Ci;
-        for (int64_t h = 0; h < H; ++h) {
-          float *row = xf + ((h + p) * Wp + p) * Ci;
-#pragma omp simd
-          for (int64_t t = 0; t < W * Ci; ++t) row[t] = (float)xb[h * W * Ci + t];
-        }
+        pixels_as_floats(xf, x + b * H * W * Ci, H, W, Ci, p);
         const int64_t at = b * n_out;
         float *tg = g + n_out;
         int32_t *ta = off + n_out;
@@ -1094,6 +1099,81 @@ int rm_conv_pool_weight_grad(const void *dy, const int32_t *arg, const uint8_t *
   memcpy(db, part + Cz * KH * WGRAD_ROW, sizeof(float) * (size_t)Cz);
   free(part);
   return 0;
+}
+
+/* ------------------------------------------------------------------- the stem's convolution and pool, forward */
+
+#define STEM_BLOCK 6      /* output pixels of a row computed together (their 16 channels held in registers) */
+#define STEM_MAX_TAPS 512 /* KH * KW * Ci handled */
+
+/* z[n] (16 channels each) of n consecutive output pixels of one row: bias + the sum over the taps (ky, kx, ci),
+ * in that order, of pixel x tap weight. row: the padded image at the first pixel's window, its top-left tap. */
+static inline __attribute__((always_inline)) void stem_pixels(float *z, const float *row, const f32xP *wt,
+                                                                const f32xP *bias, int64_t rowstride, int64_t KH,
+                                                                int64_t L, int64_t step, const int n) {
+  f32xP acc[STEM_BLOCK][PARTS];
+  for (int q = 0; q < n; ++q)
+    for (int k = 0; k < PARTS; ++k) acc[q][k] = bias[k];
+  for (int64_t ky = 0; ky < KH; ++ky) {
+    const float *x = row + ky * rowstride;
+    const f32xP *w = wt + ky * L * PARTS;
+    for (int64_t t = 0; t < L; ++t) { /* t = kx * Ci + ci: contiguous in the padded image */
+      for (int q = 0; q < n; ++q) {
+        const float v = x[q * step + t];
+        for (int k = 0; k < PARTS; ++k) acc[q][k] += v * w[t * PARTS + k];
+      }
+    }
+  }
+  for (int q = 0; q < n; ++q) memcpy(z + q * 16, acc[q], sizeof(acc[q]));
+}
+
+/* y, arg = the (channel, space) pool of conv(x, w, bias) for 16 output channels, float32, one sample at a time:
+ * its convolution (Hz, Wz, 16) is computed into a per-thread buffer that stays in the cache and pooled from there,
+ * with space_channel_pool_row16's winners (arg: the index (h * Wz + w) * 16 + c within the sample, as
+ * rm_space_channel_pool_forward gives). x: (B, H, W, Ci) uint8; w: (16, Ci, KH, KW) float32 (PyTorch's order);
+ * stride s, padding p. Each output is a sum in a fixed order: the same bits on any number of threads. Returns 0,
+ * 1 when memory could not be allocated, 2 when KH * KW * Ci > STEM_MAX_TAPS. */
+int rm_conv_pool_forward(const uint8_t *x, const float *w, const float *bias, float *y, int32_t *arg, int64_t B,
+                         int64_t H, int64_t W, int64_t Ci, int64_t KH, int64_t KW, int64_t s, int64_t p,
+                         int64_t Hz, int64_t Wz, int64_t Ho, int64_t Wo, int64_t Co, int64_t kh, int64_t kw,
+                         int64_t sh, int64_t sw, int64_t ph, int64_t pw, int64_t kc, int64_t sc, int64_t pc,
+                         int threads) {
+  const int64_t L = KW * Ci, taps = KH * L;
+  if (taps > STEM_MAX_TAPS) return 2;
+  f32xP wt[STEM_MAX_TAPS * PARTS], b16[PARTS]; /* the weights as (KH, KW, Ci) taps of 16 channels */
+  for (int64_t ky = 0; ky < KH; ++ky)
+    for (int64_t kx = 0; kx < KW; ++kx)
+      for (int64_t ci = 0; ci < Ci; ++ci)
+        for (int64_t co = 0; co < 16; ++co)
+          wt[((ky * KW + kx) * Ci + ci) * PARTS + co / LANES][co % LANES] = w[((co * Ci + ci) * KH + ky) * KW + kx];
+  for (int64_t co = 0; co < 16; ++co) b16[co / LANES][co % LANES] = bias[co];
+  const int64_t Wp = W + 2 * p, img = (H + 2 * p) * Wp * Ci, per_out = Ho * Wo * Co;
+  int failed = 0;
+#pragma omp parallel num_threads(threads) reduction(| : failed)
+  {
+    float *xf = calloc((size_t)img, sizeof(float)); /* the border stays zero */
+    float *z = aligned_alloc(64, sizeof(float) * (size_t)((Hz * Wz * 16 + 15) / 16 * 16));
+    failed = xf == NULL || z == NULL;
+#pragma omp for schedule(static)
+    for (int64_t b = 0; b < B; ++b) {
+      if (failed) continue;
+      pixels_as_floats(xf, x + b * H * W * Ci, H, W, Ci, p);
+      for (int64_t oh = 0; oh < Hz; ++oh) {
+        const float *row = xf + oh * s * Wp * Ci;
+        float *zr = z + oh * Wz * 16;
+        int64_t ow = 0;
+        for (; ow + STEM_BLOCK <= Wz; ow += STEM_BLOCK)
+          stem_pixels(zr + ow * 16, row + ow * s * Ci, wt, b16, Wp * Ci, KH, L, s * Ci, STEM_BLOCK);
+        for (; ow < Wz; ++ow) stem_pixels(zr + ow * 16, row + ow * s * Ci, wt, b16, Wp * Ci, KH, L, s * Ci, 1);
+      }
+      for (int64_t r = 0; r < Ho * Wo; ++r)
+        space_channel_pool_row16(z, y + b * per_out, arg + b * per_out, r, Hz, Wz, Ho, Wo, Co, kh, kw, sh, sw, ph,
+                                 pw, kc, sc, pc, 0);
+    }
+    free(xf);
+    free(z);
+  }
+  return failed ? 1 : 0;
 }
 
 /* ------------------------------------------------------------------------------ pre-activation residual block */

@@ -132,6 +132,8 @@ def _load() -> ctypes.CDLL | None:
     lib.rm_attention_forward.restype = lib.rm_attention_backward.restype = ctypes.c_int
     lib.rm_conv_pool_weight_grad.argtypes = [f] * 5 + [i64] * 11 + [ctypes.c_int] * 2
     lib.rm_conv_pool_weight_grad.restype = ctypes.c_int
+    lib.rm_conv_pool_forward.argtypes = [f] * 5 + [i64] * 22 + [ctypes.c_int]
+    lib.rm_conv_pool_forward.restype = ctypes.c_int
     lib.rm_attention_lanes.argtypes = []
     lib.rm_attention_lanes.restype = ctypes.c_int
     lib.rm_channel_pool_forward.argtypes = [f] * 3 + [i64] * 6 + [ctypes.c_int] * 2
@@ -435,16 +437,52 @@ WGRAD_MAX_KERNEL_ROWS = 16
 """Kernel rows (kernel height) it handles (``WGRAD_MAX_KH`` in cpu_kernels.c)."""
 
 
+STEM_CHANNELS = 16
+"""Output channels of the convolutions whose float32 forward the convolution + pool kernel computes itself (the
+agents' 7x7 stem): one pass per sample, the convolution's output kept in the cache for the pool."""
+STEM_MAX_TAPS = 512
+"""Kernel taps (KH x KW x input channels) it handles (``STEM_MAX_TAPS`` in cpu_kernels.c)."""
+
+
+def _stem_forward(
+    x, weight, bias, stride: int, padding: int, pool: tuple
+) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """The C forward of the convolution + pool for 16 float32 output channels: ``(y (B, C', H', W') channels_last,
+    arg (B, H', W', C') int32, Wz)``, ``arg`` as :func:`_space_channel_pool_forward` gives it."""
+    b, ci, h, w = x.shape
+    _, _, kh, kw = weight.shape
+    hz, wz = (h + 2 * padding - kh) // stride + 1, (w + 2 * padding - kw) // stride + 1
+    (kc, pkh, pkw), (sc, sh, sw), (pc, ph, pw) = pool
+    c_out = (STEM_CHANNELS + 2 * pc - kc) // sc + 1
+    h_out, w_out = (hz + 2 * ph - pkh) // sh + 1, (wz + 2 * pw - pkw) // sw + 1
+    y = torch.empty((b, c_out, h_out, w_out), dtype=torch.float32, memory_format=torch.channels_last)
+    arg = torch.empty((b, h_out, w_out, c_out), dtype=torch.int32)
+    weight, bias = weight.contiguous(), bias.contiguous()  # (16, Ci, KH, KW), (16,)
+    _raise_for(
+        library().rm_conv_pool_forward(
+            x.data_ptr(), weight.data_ptr(), bias.data_ptr(), y.data_ptr(), arg.data_ptr(),
+            b, h, w, ci, kh, kw, stride, padding, hz, wz, h_out, w_out, c_out, pkh, pkw, sh, sw, ph, pw, kc, sc, pc,
+            _threads(b, b * hz * wz * STEM_CHANNELS),
+        ),
+        "conv_space_channel_max_pool", f"at most {STEM_MAX_TAPS} taps",
+    )  # fmt: skip
+    return y, arg, wz
+
+
 class _ConvSpaceChannelMaxPool(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, weight, bias, stride, padding, pool, dtype):
-        # (B, Ci, H, W) uint8 pixels, channels_last -> the convolution in dtype (PyTorch's kernel) -> the pool
-        b = bias.to(dtype) if bias is not None else None
-        z = F.conv2d(x.to(dtype), weight.to(dtype), b, stride, padding)  # (B, Cz, Hz, Wz)
-        z = z.contiguous(memory_format=torch.channels_last)
-        y, arg = _space_channel_pool_forward(z, *pool)  # arg: each output's winner's position in z
+        # (B, Ci, H, W) uint8 pixels, channels_last -> the convolution in dtype -> the pool
+        if dtype == torch.float32 and weight.shape[0] == STEM_CHANNELS and bias is not None:
+            y, arg, z_width = _stem_forward(x, weight, bias, stride, padding, pool)  # one pass per sample
+        else:  # PyTorch's convolution, then the pool
+            b = bias.to(dtype) if bias is not None else None
+            z = F.conv2d(x.to(dtype), weight.to(dtype), b, stride, padding)  # (B, Cz, Hz, Wz)
+            z = z.contiguous(memory_format=torch.channels_last)
+            y, arg = _space_channel_pool_forward(z, *pool)  # arg: each output's winner's position in z
+            z_width = z.shape[3]
         ctx.save_for_backward(x, arg)
-        ctx.conv = (tuple(weight.shape), stride, padding, z.shape[3], bias is not None)
+        ctx.conv = (tuple(weight.shape), stride, padding, z_width, bias is not None)
         return y  # (B, C', H', W') channels_last
 
     @staticmethod

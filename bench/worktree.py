@@ -1,0 +1,41 @@
+"""The code of another git revision beside this checkout, for benchmarks that time both in one run."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+PACKAGES = ("rm_msgs_py", "rm_sim", "rm_policy", "rm_discriminator")
+"""The project's packages, each under ``src/<name>/`` of a checkout."""
+
+
+@contextmanager
+def worktree(rev: str) -> Iterator[Path]:
+    """A temporary detached ``git worktree`` of revision ``rev``, removed afterwards. SystemExit when ``rev`` is not
+    a commit of this repository."""
+    found = subprocess.run(
+        ["git", "-C", str(REPO), "rev-parse", "--verify", f"{rev}^{{commit}}"], capture_output=True, text=True
+    )
+    if found.returncode != 0:
+        raise SystemExit(f"unknown --baseline-rev {rev!r}: expected a commit of {REPO} (git log --oneline)")
+    with tempfile.TemporaryDirectory(prefix="rm_baseline_") as tmp:
+        tree = Path(tmp) / "baseline"
+        subprocess.run(
+            ["git", "-C", str(REPO), "worktree", "add", "--detach", str(tree), found.stdout.strip()],
+            check=True,
+            capture_output=True,
+        )
+        try:
+            yield tree
+        finally:
+            subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(tree)], check=False)
+
+
+def pythonpath(tree: Path) -> str:
+    """PYTHONPATH that imports the project's packages from checkout ``tree``."""
+    return os.pathsep.join(str(tree / "src" / p) for p in PACKAGES)
