@@ -27,7 +27,9 @@ per iteration takes longer in the system than alone on two free cores by design;
 the update itself, the phases until the new policy's weights are published (what the next rollout waits for), in
 the system against the same phases alone, and the seconds per iteration.
 ``--baseline-rev REV`` runs the same for the code of git revision REV (a temporary git worktree) right before,
-so both sides are measured on this machine in one run.
+so both sides are measured on this machine in one run; ``--rounds N`` alternates the two N times and compares
+their medians (a shared machine's speed drifts over minutes). The wall-clock includes each run's start-up, the
+seconds per iteration do not.
 
     python bench/system_throughput.py                       # InvertedPendulum-v5, baseline, small rollouts
     python bench/system_throughput.py --env Hopper-v5 --variant rm-nl-nl --c-max 1024 --iterations 4
@@ -79,7 +81,15 @@ def parse() -> argparse.Namespace:
     p.add_argument("--default-run", action="store_true", help="measure the default python run_system.py")
     p.add_argument("--steps", type=int, default=20_480, help="--default-run: training budget")
     p.add_argument("--baseline-rev", default="", help="--default-run: also measure git revision REV first")
+    p.add_argument(
+        "--rounds",
+        type=int,
+        default=1,
+        help="--default-run with --baseline-rev: alternate REV and the checkout N times",
+    )
     args = p.parse_args()
+    if args.rounds < 1:
+        p.error(f"--rounds {args.rounds}: expected a number of alternations >= 1")
     if args.default_run and args.steps < 4 * DEFAULT_ROLLOUT:
         p.error(
             f"--steps {args.steps}: a default run of fewer than 4 iterations ({4 * DEFAULT_ROLLOUT} steps) leaves no "
@@ -176,7 +186,7 @@ def main_default_run(args) -> int:
         trees = [("current", REPO)]
         if args.baseline_rev:
             trees.insert(0, (args.baseline_rev, stack.enter_context(worktree(args.baseline_rev))))
-        for label, tree in trees:
+        for label, tree in [side for _ in range(args.rounds) for side in trees]:
             row = {"code": label, **default_run(tree, args.steps, tmp / f"run_{len(sides)}")}
             alone = learner_alone(tree)
             row["learner_alone_steps_per_s"] = alone["env_steps_per_s"]
@@ -216,8 +226,16 @@ def main_default_run(args) -> int:
         "update = the phases until the new weights are published (values, disc, rewards, gae, ppo); critic = the "
         "value network's steps, beside the next rollout where the code defers them"
     )
-    if len(sides) == 2:
-        print(f"wall-clock {sides[0]['wall_s'] / sides[1]['wall_s']:.2f}x shorter than {sides[0]['code']}")
+    if args.baseline_rev:  # the median over the rounds of each side: the machine's speed drifts between runs
+        old, new = ([r for r in sides if r["code"] == code] for code in (args.baseline_rev, "current"))
+        wall, per_iter = (
+            statistics.median(r[key] for r in old) / statistics.median(r[key] for r in new)
+            for key in ("wall_s", "seconds_per_iteration")
+        )
+        print(
+            f"against {args.baseline_rev} (medians of {len(new)} round(s)): wall-clock {wall:.2f}x shorter, "
+            f"{per_iter:.2f}x per iteration"
+        )
     return 0
 
 

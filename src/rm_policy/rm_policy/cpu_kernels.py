@@ -16,9 +16,10 @@
   spatial ``max_pool2d`` followed by the channel pool, whose backward fills and scatters the large input gradient
   twice (``python bench/cpu_kernels.py``).
 - :func:`conv_space_channel_max_pool`: a convolution of uint8 pixels followed by that pool (the agents' 7x7 stem and
-  first pool), whose backward gives the weight and bias gradients straight from the pool's output gradient and
-  winners, without the convolution's mostly-zero output gradient: 2.5x faster than the pool's backward followed by
-  PyTorch's weight-gradient kernel.
+  first pool). In float32 at 16 output channels the forward is one pass per sample (the convolution kept in the
+  cache for the pool: 1.8x oneDNN's convolution then the pool); the backward gives the weight and bias gradients
+  straight from the pool's output gradient and winners, without the convolution's mostly-zero output gradient:
+  2.5x faster than the pool's backward followed by PyTorch's weight-gradient kernel.
 - :func:`residual_block`: the paper's pre-activation bottleneck block (ReLU, 1x1, ReLU, 3x3, ReLU, 1x1, plus the
   skip) in one pass per sample, forward and backward, float32 channels_last: 1.5-2x faster forward + backward than
   PyTorch's seven operators at the agents' 4 and 8 channels (``python bench/cpu_kernels.py``).
@@ -532,7 +533,8 @@ def conv_space_channel_max_pool(
     ``conv.weight / 255``). Its backward gives the weight and bias gradients straight from the pool's output
     gradient and winners, in float32: the convolution's output gradient (zero but at one position in 8 for the
     agents' pool) is never formed, and pixels get no gradient. The convolution runs in the autocast dtype where
-    autocast is on, else in float32. None where it does not apply (another device or input dtype, a non-square
+    autocast is on (PyTorch's), else in float32 (the kernel's own for :data:`STEM_CHANNELS` output channels with a
+    bias, PyTorch's otherwise). None where it does not apply (another device or input dtype, a non-square
     stride or padding, dilation or groups, a kernel row over :data:`WGRAD_MAX_ROW` floats or more than
     :data:`WGRAD_MAX_KERNEL_ROWS` rows, tracing, the kernels unavailable): the caller composes the two layers."""
     cz, ci, kh, kw = weight.shape
