@@ -421,16 +421,9 @@ def conv_pool_case(b, ci, h, cz, k, stride, padding, seed):
     ("b", "ci", "h", "cz", "k", "stride", "padding", "pool"),
     [
         (3, 4, 84, 16, 7, 2, 3, AGENTS_POOL),  # the agents' stem (the kernel's fixed-size path)
-        (
-            2,
-            3,
-            23,
-            16,
-            5,
-            1,
-            2,
-            AGENTS_POOL,
-        ),  # the stem kernel's own convolution: rows of 23, a partial block
+        # the stem kernel's own convolution on rows of 23 (a partial block), then with another channel window
+        (2, 3, 23, 16, 5, 1, 2, AGENTS_POOL),
+        (2, 4, 19, 16, 3, 2, 1, ((2, 3, 3), (1, 2, 2), (0, 1, 1))),
         (2, 3, 20, 6, 5, 1, 2, AGENTS_POOL),
         (2, 2, 17, 5, 3, 2, 0, ((2, 3, 3), (1, 2, 2), (0, 1, 1))),
     ],
