@@ -16,8 +16,10 @@ PACKAGES = ("rm_msgs_py", "rm_sim", "rm_policy", "rm_discriminator")
 
 @contextmanager
 def worktree(rev: str) -> Iterator[Path]:
-    """A temporary detached ``git worktree`` of revision ``rev``, removed afterwards. SystemExit when ``rev`` is not
-    a commit of this repository."""
+    """A temporary detached ``git worktree`` of revision ``rev``, removed afterwards, running in this checkout's
+    ``.venv`` (a link: ``run_system.py`` would otherwise set up an environment of its own in the worktree first, a
+    minute or two counted in the old code's wall-clock). SystemExit when ``rev`` is not a commit of this
+    repository."""
     found = subprocess.run(
         ["git", "-C", str(REPO), "rev-parse", "--verify", f"{rev}^{{commit}}"], capture_output=True, text=True
     )
@@ -31,6 +33,8 @@ def worktree(rev: str) -> Iterator[Path]:
             capture_output=True,
         )
         try:
+            if (REPO / ".venv").exists():
+                (tree / ".venv").symlink_to((REPO / ".venv").resolve())
             yield tree
         finally:
             subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(tree)], check=False)
