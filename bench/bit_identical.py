@@ -30,9 +30,7 @@ from pathlib import Path
 import yaml
 from safetensors import safe_open
 from safetensors.numpy import load_file
-
-REPO = Path(__file__).resolve().parents[1]
-PACKAGES = ("rm_msgs_py", "rm_sim", "rm_policy", "rm_discriminator")
+from worktree import REPO, pythonpath, worktree
 
 PROTOCOL_COUNTERS = (
     "charts/duplicate_actions",
@@ -87,7 +85,7 @@ def skipped(key: str) -> bool:
 
 def env_for(checkout: Path) -> dict[str, str]:
     env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(str(checkout / "src" / p) for p in PACKAGES)
+    env["PYTHONPATH"] = pythonpath(checkout)
     env["PYTHONHASHSEED"] = "0"
     return env
 
@@ -196,40 +194,31 @@ def main(argv: list[str] | None = None) -> int:
 
     if not (REPO / ".venv").exists():
         raise SystemExit("bit_identical: no .venv in the checkout; run ./setup.sh first")
-    rev = subprocess.run(["git", "rev-parse", "--verify", f"{args.baseline_rev}^{{commit}}"], cwd=REPO,
-                         capture_output=True, text=True)  # fmt: skip
-    if rev.returncode != 0:
-        raise SystemExit(f"bit_identical: unknown --baseline-rev {args.baseline_rev!r}: {rev.stderr.strip()}")
-    sha = rev.stdout.strip()
     tmp = Path(tempfile.mkdtemp(prefix="bit_identical-"))
-    base = tmp / "baseline"
     try:
-        subprocess.run(["git", "worktree", "add", "--detach", str(base), sha], cwd=REPO, check=True,
-                       capture_output=True)  # fmt: skip
-        # the baseline uses this checkout's environment as it is: a link is never set up or changed by run_system.py
-        (base / ".venv").symlink_to((REPO / ".venv").resolve())
-        demos = tmp / "demos"
-        run([sys.executable, "-m", "rm_sim.demos", "record", "--env", SETTINGS["env"], "--episodes", "2",
-             "--expert", "random", "--seed", "0", "--out", str(demos), "--no-progress"],
-            base, tmp / "demos.log", timeout=300)  # fmt: skip
-        config = tmp / "run.yaml"
-        config.write_text(yaml.safe_dump({**SETTINGS, "demos": str(demos)}))
-        print(f"bit_identical: baseline {sha[:10]} vs the checkout {REPO}", flush=True)
-        make_run(base, config, tmp / "run_baseline")
-        make_run(REPO, config, tmp / "run_now")
-        got = rows(tmp / "run_now")
-        diffs = compare_metrics(rows(tmp / "run_baseline"), got)
-        n_rows, n_fields = len(got), sum(1 for r in got for k in r if not skipped(k))
-        n_tensors = len(load_file(str(final_checkpoint(tmp / "run_now"))))
-        repairs = {
-            name: [{k: r.get(k) for k in PROTOCOL_COUNTERS} for r in rows(tmp / f"run_{name}")]
-            for name in ("baseline", "now")
-        }
-        diffs += compare_checkpoints(
-            final_checkpoint(tmp / "run_baseline"), final_checkpoint(tmp / "run_now")
-        )
+        # the baseline runs in this checkout's environment as it is (a link): run_system.py never sets one up there
+        with worktree(args.baseline_rev) as base:
+            demos = tmp / "demos"
+            run([sys.executable, "-m", "rm_sim.demos", "record", "--env", SETTINGS["env"], "--episodes", "2",
+                 "--expert", "random", "--seed", "0", "--out", str(demos), "--no-progress"],
+                base, tmp / "demos.log", timeout=300)  # fmt: skip
+            config = tmp / "run.yaml"
+            config.write_text(yaml.safe_dump({**SETTINGS, "demos": str(demos)}))
+            print(f"bit_identical: baseline {args.baseline_rev} vs the checkout {REPO}", flush=True)
+            make_run(base, config, tmp / "run_baseline")
+            make_run(REPO, config, tmp / "run_now")
+            got = rows(tmp / "run_now")
+            diffs = compare_metrics(rows(tmp / "run_baseline"), got)
+            n_rows, n_fields = len(got), sum(1 for r in got for k in r if not skipped(k))
+            n_tensors = len(load_file(str(final_checkpoint(tmp / "run_now"))))
+            repairs = {
+                name: [{k: r.get(k) for k in PROTOCOL_COUNTERS} for r in rows(tmp / f"run_{name}")]
+                for name in ("baseline", "now")
+            }
+            diffs += compare_checkpoints(
+                final_checkpoint(tmp / "run_baseline"), final_checkpoint(tmp / "run_now")
+            )
     finally:
-        subprocess.run(["git", "worktree", "remove", "--force", str(base)], cwd=REPO, capture_output=True)
         if args.keep:
             print(f"bit_identical: kept {tmp}")
         else:
