@@ -8,8 +8,9 @@
  *    recomputes the probabilities from it (as flash attention does). float32; the logits are not scaled (the
  *    paper's block has no 1/sqrt(d)). For d = 4 on a CPU with AVX-512, or else AVX2 and FMA, the loops are
  *    written with its intrinsics (a base-2 exponential, rows padded to whole vectors): with AVX-512 1.7x faster
- *    forward and 2.1x backward than the compiler-vectorised loops, with AVX2 1.33x both ways; other CPUs run
- *    the loops.
+ *    forward and 2.1x backward than the compiler-vectorised loops, with AVX2 1.33x forward; the AVX2 backward,
+ *    whose 16 registers cannot hold two rows' constants and sums, goes by blocks of rows through small matrix
+ *    products instead (1.25x faster than the two-row form). Other CPUs run the loops.
  * 2. Max-pooling over the channels of a channels_last tensor (the channel half of the paper's MaxPool3D): every
  *    pixel's C channels are contiguous, and PyTorch's pooling spends its time on the many 16-wide rows. float32
  *    or bfloat16, the first maximum of a window wins (as in PyTorch's max-pooling), NaN propagates.
@@ -255,6 +256,11 @@ static void backward4_sample(const float *dout, const float *q, const float *kt,
     STORE_DQ4(A, i);
   }
 }
+
+#define BWD_ROWS 8 /* query rows per block of the AVX2 backward */
+
+/* Floats of scratch the backward of one sample needs (P and DS of a block of rows, or the portable loops' 2 N) */
+static inline int64_t attention_backward_scratch(int64_t NP) { return 2 * BWD_ROWS * NP; }
 
 #define LOG2E 1.44269504088896341f
 #define LN2 0.693147180559945309f
@@ -529,39 +535,96 @@ static void forward4_avx2(const float *q, const float *kt, const float *vt, floa
   }
 }
 
-/* one vector of positions of the backward pass; row B's terms weighted by wB (0 for a lone last row) */
-#define BACKWARD_AVX2(KEEP)                                                                                     \
+/* acc[c][j, j + 16) += sum_r X[r][j, j + 16) W[r][c] over a block's `rows` rows (X's rows NP floats apart, W's 4),
+ * the 8 sums in registers: the backward's dk and dv */
+#define OUTER16_AVX2(acc, W, X)                                                                                 \
+  do {                                                                                                          \
+    __m256 s[4][2];                                                                                             \
+    for (int c = 0; c < 4; ++c)                                                                                 \
+      for (int v = 0; v < 2; ++v) s[c][v] = _mm256_loadu_ps(acc + c * NP + j + 8 * v);                          \
+    for (int64_t r = 0; r < rows; ++r) {                                                                        \
+      __m256 x0 = _mm256_loadu_ps(X + r * NP + j), x1 = _mm256_loadu_ps(X + r * NP + j + 8);                    \
+      __asm__("" : "+x"(x0), "+x"(x1)); /* in registers, not reloaded by each of their 4 products */           \
+      for (int c = 0; c < 4; ++c) {                                                                             \
+        const __m256 w = _mm256_broadcast_ss(W + r * 4 + c);                                                    \
+        s[c][0] = _mm256_fmadd_ps(x0, w, s[c][0]), s[c][1] = _mm256_fmadd_ps(x1, w, s[c][1]);                   \
+      }                                                                                                         \
+    }                                                                                                           \
+    for (int c = 0; c < 4; ++c)                                                                                 \
+      for (int v = 0; v < 2; ++v) _mm256_storeu_ps(acc + c * NP + j + 8 * v, s[c][v]);                          \
+  } while (0)
+
+/* The backward of sample b by blocks of BWD_ROWS query rows. First, row by row, the probabilities p_ij and the
+ * logits' gradients ds_ij = p_ij (dout_i . v_j - delta_i) over the positions into the block's rows P and DS
+ * (NP floats each; the padding's lanes zero). Then the block's three gradients as small matrix products of P
+ * and DS: dq_i = sum_j ds_ij k_j (two rows at a time, k read once for both), dk_j += sum_i ds_ij q_i and
+ * dv_j += sum_i p_ij dout_i (16 positions at a time, their 8 sums in registers over the block's rows). Each
+ * product keeps its operands in registers, where one pass computing all of them would reload them from memory.
+ * scratch: 2 BWD_ROWS NP floats. */
+static void backward4_avx2(const float *dout, const float *q, const float *kt, const float *vt, const float *out,
+                           const float *lse, float *dq, float *dkt, float *dvt, float *scratch, int64_t b, int64_t N,
+                           int64_t NP) {
+  KV_ROWS4;
+  float *dk0 = dkt + b * 4 * NP, *dv0 = dvt + b * 4 * NP;
+  memset(dk0, 0, sizeof(float) * 4 * NP);
+  memset(dv0, 0, sizeof(float) * 4 * NP);
+  const int64_t NF = N & ~(int64_t)7;
+  const __m256 zero = _mm256_setzero_ps(), tail = lanes_below(N - NF);
+  float *P = scratch, *DS = scratch + BWD_ROWS * NP;
+  for (int64_t i0 = 0; i0 < N; i0 += BWD_ROWS) {
+    const int64_t rows = N - i0 < BWD_ROWS ? N - i0 : BWD_ROWS;
+    for (int64_t r = 0; r < rows; ++r) {
+      const int64_t i = i0 + r;
+      float *Pr = P + r * NP, *DSr = DS + r * NP;
+      const float *qi = q + (b * N + i) * 4, *gi = dout + (b * N + i) * 4, *oi = out + (b * N + i) * 4;
+      QUERY4_V(__m256, _mm256, a, qi);
+      const __m256 g0 = _mm256_set1_ps(gi[0]), g1 = _mm256_set1_ps(gi[1]), g2 = _mm256_set1_ps(gi[2]),
+                   g3 = _mm256_set1_ps(gi[3]);
+      const __m256 nl = _mm256_set1_ps(-lse[b * N + i] * LOG2E);
+      const __m256 nd = _mm256_set1_ps(-(gi[0] * oi[0] + gi[1] * oi[1] + gi[2] * oi[2] + gi[3] * oi[3]));
+      int64_t j = 0;
+#define PROBS_AVX2(KEEP)                                                                                        \
   do {                                                                                                          \
     LOAD_K_AVX2;                                                                                                \
     LOAD_V_AVX2;                                                                                                \
-    PDS4_V(__m256, _mm256, A, KEEP, exp2_avx2);                                                                 \
-    PDS4_V(__m256, _mm256, B, KEEP, exp2_avx2);                                                                 \
-    const __m256 dsB_ = _mm256_mul_ps(dsB, wB), pB_ = _mm256_mul_ps(pB, wB);                                    \
-    {                                                                                                           \
-      const __m256 dsB = dsB_, pB = pB_;                                                                        \
-      UPDATE_DKV4_V(_mm256, 0);                                                                               \
-      UPDATE_DKV4_V(_mm256, 1);                                                                               \
-      UPDATE_DKV4_V(_mm256, 2);                                                                               \
-      UPDATE_DKV4_V(_mm256, 3);                                                                               \
-    }                                                                                                           \
+    const __m256 p = KEEP(exp2_avx2(DOT4_V(_mm256, a, nl)));                                                    \
+    const __m256 dp = /* dout_i . v_j - delta_i */                                                              \
+        _mm256_fmadd_ps(g3, V3, _mm256_fmadd_ps(g2, V2, _mm256_fmadd_ps(g1, V1, _mm256_fmadd_ps(g0, V0, nd))));  \
+    _mm256_storeu_ps(Pr + j, p);                                                                                \
+    _mm256_storeu_ps(DSr + j, _mm256_mul_ps(p, dp));                                                            \
   } while (0)
-
-static void backward4_avx2(const float *dout, const float *q, const float *kt, const float *vt, const float *out,
-                           const float *lse, float *dq, float *dkt, float *dvt, int64_t b, int64_t N, int64_t NP) {
-  KV_ROWS4;
-  DKV_ROWS4;
-  const int64_t NF = N & ~(int64_t)7;
-  const __m256 zero = _mm256_setzero_ps(), tail = lanes_below(N - NF);
-  for (int64_t i = 0; i < N; i += 2) {
-    PAIR_ROWS4_V(__m256, _mm256);
-    int64_t j = 0;
-    for (; j < NF; j += 8) BACKWARD_AVX2(ALL_LANES);
-    if (j < N) BACKWARD_AVX2(REAL_LANES);
-    STORE_DQ4_V(hsum_avx2, A, i);
-    if (pair) STORE_DQ4_V(hsum_avx2, B, i + 1);
+      for (; j < NF; j += 8) PROBS_AVX2(ALL_LANES);
+      if (j < N) {
+        PROBS_AVX2(REAL_LANES);
+        j += 8;
+      }
+      for (; j < NP; j += 8) _mm256_storeu_ps(Pr + j, zero), _mm256_storeu_ps(DSr + j, zero);
+#undef PROBS_AVX2
+    }
+    /* dq of the block's rows, two at a time */
+    for (int64_t r = 0; r < rows; r += 2) {
+      const float *da = DS + r * NP, *db = r + 1 < rows ? da + NP : da;
+      __m256 a0 = zero, a1 = zero, a2 = zero, a3 = zero, c0 = zero, c1 = zero, c2 = zero, c3 = zero;
+      for (int64_t j = 0; j < NP; j += 8) {
+        LOAD_K_AVX2;
+        const __m256 x = _mm256_loadu_ps(da + j), y = _mm256_loadu_ps(db + j);
+        a0 = _mm256_fmadd_ps(x, K0, a0), a1 = _mm256_fmadd_ps(x, K1, a1);
+        a2 = _mm256_fmadd_ps(x, K2, a2), a3 = _mm256_fmadd_ps(x, K3, a3);
+        c0 = _mm256_fmadd_ps(y, K0, c0), c1 = _mm256_fmadd_ps(y, K1, c1);
+        c2 = _mm256_fmadd_ps(y, K2, c2), c3 = _mm256_fmadd_ps(y, K3, c3);
+      }
+      float *dqa = dq + (b * N + i0 + r) * 4;
+      dqa[0] = hsum_avx2(a0), dqa[1] = hsum_avx2(a1), dqa[2] = hsum_avx2(a2), dqa[3] = hsum_avx2(a3);
+      if (r + 1 < rows)
+        dqa[4] = hsum_avx2(c0), dqa[5] = hsum_avx2(c1), dqa[6] = hsum_avx2(c2), dqa[7] = hsum_avx2(c3);
+    }
+    /* dk += Q^T DS and dv += G^T P over the block's rows, 16 positions at a time */
+    const float *qb = q + (b * N + i0) * 4, *gb = dout + (b * N + i0) * 4;
+    for (int64_t j = 0; j < NP; j += 16) {
+      OUTER16_AVX2(dk0, qb, DS);
+      OUTER16_AVX2(dv0, gb, P);
+    }
   }
-  const __m256 ln2 = _mm256_set1_ps(LN2);
-  for (int64_t j = 0; j < 4 * NP; j += 8) _mm256_storeu_ps(dk0 + j, _mm256_mul_ps(_mm256_loadu_ps(dk0 + j), ln2));
 }
 #endif
 
@@ -597,7 +660,8 @@ static inline void attention_forward_at(const float *q, const float *kt, const f
     forward_sample(q, kt, vt, out, lse, s, b, N, NP, D);
 }
 
-/* The backward of sample b in the fastest form compiled in; p: 2 N floats. */
+/* The backward of sample b in the fastest form compiled in; p: attention_backward_scratch(NP) floats, 32-byte
+ * aligned. */
 static inline void attention_backward_at(const float *dout, const float *q, const float *kt, const float *vt,
                                          const float *out, const float *lse, float *dq, float *dkt, float *dvt,
                                          float *p, int64_t b, int64_t N, int64_t NP, int64_t D) {
@@ -607,8 +671,8 @@ static inline void attention_backward_at(const float *dout, const float *q, cons
     return;
   }
 #elif defined(ATTENTION4_AVX2)
-  if (D == 4 && NP % 8 == 0) {
-    backward4_avx2(dout, q, kt, vt, out, lse, dq, dkt, dvt, b, N, NP);
+  if (D == 4 && NP % 16 == 0) {
+    backward4_avx2(dout, q, kt, vt, out, lse, dq, dkt, dvt, p, b, N, NP);
     return;
   }
 #endif
@@ -625,7 +689,7 @@ int rm_attention_forward(const float *q, const float *kt, const float *vt, float
   int failed = 0;
 #pragma omp parallel num_threads(threads) reduction(| : failed)
   {
-    float *s = malloc(sizeof(float) * 2 * NP);
+    float *s = aligned_alloc(64, sizeof(float) * 2 * NP);
     failed = s == NULL;
 #pragma omp for schedule(static)
     for (int64_t b = 0; b < B; ++b)
@@ -643,7 +707,7 @@ int rm_attention_backward(const float *dout, const float *q, const float *kt, co
   int failed = 0;
 #pragma omp parallel num_threads(threads) reduction(| : failed)
   {
-    float *p = malloc(sizeof(float) * 2 * N);
+    float *p = aligned_alloc(64, sizeof(float) * (size_t)attention_backward_scratch(NP));
     failed = p == NULL;
 #pragma omp for schedule(static)
     for (int64_t b = 0; b < B; ++b)
@@ -1580,7 +1644,8 @@ static inline __attribute__((always_inline)) void relational_project(const float
 static inline __attribute__((always_inline)) void relational_forward_sample(
     const float *ub, float *yb, float *att, float *lse, float *scratch, const relational_weights *t,
     const float *be, int64_t N, int64_t NP, const int64_t C, const int64_t D) {
-  float *kt = scratch, *vt = kt + D * NP, *s = vt + D * NP, *q = s + 2 * NP; /* rows of NP floats first: aligned */
+  /* rows of NP floats first: aligned */
+  float *kt = scratch, *vt = kt + D * NP, *s = vt + D * NP, *q = s + attention_backward_scratch(NP);
   relational_project(ub, q, kt, vt, t, N, NP, C, D);
   attention_forward_at(q, kt, vt, att, lse, s, 0, N, NP, D);
   for (int64_t n = 0; n < N; ++n) { /* y = u + e(att) */
@@ -1595,9 +1660,11 @@ static inline __attribute__((always_inline)) void relational_forward_sample(
 }
 
 /* Scratch floats per thread, 64-byte aligned: k^T and v^T (D NP each), for the backward dk^T and dv^T too, the
- * attention's rows (2 NP), q (N D), and for the backward dout and dq (N D each) and the three gradients of each
- * position side by side (3 N D). */
-static int64_t relational_scratch(int64_t N, int64_t NP, int64_t D) { return 6 * N * D + 4 * D * NP + 2 * NP; }
+ * attention's own scratch (attention_backward_scratch(NP), which the forward's 2 NP fit in), q (N D), and for the
+ * backward dout and dq (N D each) and the three gradients of each position side by side (3 N D). */
+static int64_t relational_scratch(int64_t N, int64_t NP, int64_t D) {
+  return 6 * N * D + 4 * D * NP + attention_backward_scratch(NP);
+}
 
 /* u, y: (B, N, C); att (B, N, D) and lse (B, N), written; wq, wk, wv (D, C), we (C, D) as PyTorch stores 1x1
  * convolutions' weights; bq, bk, bv (D), be (C). NP >= N, a multiple of 16. Returns 0, 1 when scratch memory could
@@ -1635,7 +1702,7 @@ static inline __attribute__((always_inline)) void relational_backward_sample(
     const float *dyb, const float *ub, const float *att, const float *lse, float *dub, float *sums, float *scratch,
     const relational_weights *t, const float *we, int64_t N, int64_t NP, const int64_t C, const int64_t D) {
   float *kt = scratch, *vt = kt + D * NP, *dkt = vt + D * NP, *dvt = dkt + D * NP, *p = dvt + D * NP;
-  float *q = p + 2 * NP, *dout = q + N * D, *dq = dout + N * D, *dd = dq + N * D;
+  float *q = p + attention_backward_scratch(NP), *dout = q + N * D, *dq = dout + N * D, *dd = dq + N * D;
   float *swqkv = sums, *sbqkv = swqkv + REL_MAX_C * 3 * REL_MAX_C, *swe = sbqkv + 3 * REL_MAX_C;
   float *sbe = swe + REL_MAX_C * REL_MAX_C;
   relational_project(ub, q, kt, vt, t, N, NP, C, D);
