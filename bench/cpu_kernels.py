@@ -16,15 +16,24 @@ the convolution followed by the one-pass pool (and the gradient's relative diffe
 agents' bottleneck residual blocks (8 channels with 4 inside, 4 with 8 inside, at 21 x 21, float32 channels_last)
 and relational block (8 channels): the C kernels against the composed layers, to the input, weight and bias
 gradients.
+
+``--baseline-rev REV`` instead times the kernels of git revision REV against the current ones in one process
+(REV's ``cpu_kernels.c`` built with the current flags, the two builds alternating in every repeat): the attention,
+the relational block, and a value-network step of the Non-Local agent (forward and backward, B = ``--batch``),
+each with its speed-up and the largest relative difference of the values and gradients between the builds.
 """
 
 from __future__ import annotations
 
 import argparse
+import subprocess
+import tempfile
 import time
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
+from worktree import REPO
 
 from rm_msgs_py.runtime import keep_freed_memory
 from rm_policy import cpu_kernels
@@ -53,11 +62,15 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--dim", type=int, default=4)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--repeats", type=int, default=10)
+    p.add_argument("--baseline-rev", default=None, help="compare with the kernels of this git revision")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     keep_freed_memory()  # as a Learner does: a new tensor reuses freed pages instead of faulting fresh ones in
     if cpu_kernels.library() is None:
         raise SystemExit("attention_kernels: the C kernel could not be built here (see the warning above)")
+    if args.baseline_rev is not None:
+        versus(args, baseline_build(args.baseline_rev))
+        return
     forms = {"c-kernel": cpu_kernels.small_head_attention, "sdpa-flash": flash, "explicit": explicit}
     g = torch.Generator().manual_seed(0)
     q, k, v = (
@@ -288,6 +301,86 @@ def blocks(args: argparse.Namespace) -> None:
                 f"{label:14s} {name:12s} {1e3 * fwd:8.2f} {1e3 * both:8.2f} "
                 f"{best['composed'][1] / both:10.2f} {diff if name == 'c-kernel' else 0.0:12.1e}"
             )
+
+
+def baseline_build(rev: str):
+    """The kernels of git revision ``rev`` (its cpu_kernels.c, built with the current flags and declarations)."""
+    path = "src/rm_policy/rm_policy/cpu_kernels.c"
+    shown = subprocess.run(["git", "-C", str(REPO), "show", f"{rev}:{path}"], capture_output=True, text=True)
+    if shown.returncode != 0:
+        raise SystemExit(f"--baseline-rev {rev}: git show {rev}:{path} failed: {shown.stderr.strip()}")
+    with tempfile.TemporaryDirectory() as tmp:
+        source = Path(tmp) / "cpu_kernels.c"
+        source.write_text(shown.stdout)
+        try:
+            return cpu_kernels.build_other(source)
+        except (RuntimeError, OSError, AttributeError) as exc:
+            raise SystemExit(
+                f"--baseline-rev {rev}: its kernels cannot be loaded with the current declarations ({exc}); "
+                "pick a revision whose cpu_kernels.c has the same kernel signatures"
+            ) from exc
+
+
+def versus(args: argparse.Namespace, old) -> None:
+    """The current kernels against ``old``'s at the agents' sizes, alternating in each repeat."""
+    from rm_policy.nets import RelationalBlock
+    from rm_policy.variants import build_critic
+
+    g = torch.Generator().manual_seed(0)
+    qkv = [torch.randn(args.batch, args.positions, args.dim, generator=g).requires_grad_() for _ in range(3)]
+    torch.manual_seed(0)
+    rel = RelationalBlock(8).to(memory_format=torch.channels_last)
+    convs = rel.q, rel.k, rel.v, rel.e
+    u = torch.randn(args.batch, 8, 21, 21, generator=g).contiguous(memory_format=torch.channels_last)
+    u.requires_grad_()
+    critic = build_critic("rm-nl-nl", 4).to(memory_format=torch.channels_last)
+    pixels = torch.randint(0, 256, (args.batch, 4, 84, 84), dtype=torch.uint8, generator=g)
+    pixels = pixels.contiguous(memory_format=torch.channels_last)
+    cases = {
+        f"attention B={args.batch} N={args.positions} d={args.dim}": (
+            lambda: cpu_kernels.small_head_attention(*qkv),
+            qkv,
+        ),
+        f"relational block B={args.batch} 8x21x21": (
+            lambda: cpu_kernels.relational_block(u, *convs),
+            [u, *rel.parameters()],
+        ),
+        f"value network rm-nl-nl B={args.batch}": (lambda: critic(pixels), list(critic.parameters())),
+    }
+    builds = {"old": old, "new": cpu_kernels.library()}
+    print(
+        f"the kernels of {args.baseline_rev} (old) against the current ones (new), threads={args.threads}, "
+        f"best of {args.repeats} alternating repeats (ms)"
+    )
+    print(
+        f"{'case':36s} {'old fwd':>8s} {'new fwd':>8s} {'old f+b':>8s} {'new f+b':>8s} {'f+b x':>6s} {'max rel diff':>12s}"
+    )
+    for label, (forward, inputs) in cases.items():
+        results = {}
+        for name, lib in builds.items():
+            with cpu_kernels.using(lib):
+                y = forward()
+                results[name] = [y, *torch.autograd.grad(y, inputs, torch.ones_like(y))]
+        floor = 1e-3 * max(float(t.detach().abs().max()) for t in results["old"])
+        diff = max(
+            float((a.detach() - b.detach()).abs().max()) / max(float(b.detach().abs().max()), floor)
+            for a, b in zip(results["new"], results["old"], strict=True)
+        )
+        best = {name: [float("inf"), float("inf")] for name in builds}
+        for _ in range(args.repeats):
+            for name, lib in builds.items():
+                with cpu_kernels.using(lib):
+                    t0 = time.perf_counter()
+                    y = forward()
+                    t1 = time.perf_counter()
+                    torch.autograd.grad(y, inputs, torch.ones_like(y))
+                    t2 = time.perf_counter()
+                best[name][0] = min(best[name][0], t1 - t0)
+                best[name][1] = min(best[name][1], t2 - t0)
+        (of, ob), (nf, nb) = best["old"], best["new"]
+        print(
+            f"{label:36s} {1e3 * of:8.2f} {1e3 * nf:8.2f} {1e3 * ob:8.2f} {1e3 * nb:8.2f} {ob / nb:6.2f} {diff:12.1e}"
+        )
 
 
 if __name__ == "__main__":

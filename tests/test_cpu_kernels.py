@@ -769,3 +769,18 @@ def test_the_convolutions_checks_are_kept_per_modules_and_hold_them_weakly() -> 
     del block, c1, c2, c3
     gc.collect()
     assert gone() is None
+
+
+def test_another_build_runs_inside_using_and_the_current_one_after_it() -> None:
+    """A benchmark's second build of the kernels (here of the same source) computes the same values inside
+    ``using``, and the module's own build is back afterwards."""
+    current = cpu_kernels.library()
+    other = cpu_kernels.build_other(cpu_kernels.SOURCE)
+    assert other is not current
+    q, k, v = inputs(2, 49, 4, seed=6)
+    want = small_head_attention(q, k, v)
+    with cpu_kernels.using(other):
+        assert cpu_kernels.library() is other
+        got = small_head_attention(q, k, v)
+    assert cpu_kernels.library() is current
+    assert torch.equal(got, want)

@@ -36,6 +36,7 @@ operators share one thread pool.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import hashlib
 import math
@@ -47,6 +48,7 @@ import tempfile
 import threading
 import warnings
 import weakref
+from collections.abc import Iterator
 from pathlib import Path
 
 import torch
@@ -85,11 +87,11 @@ def _cpu_fingerprint() -> str:
     return platform.machine() + " " + flags
 
 
-def _build(cc: str) -> Path:
-    """Compile the kernel into the cache (atomically: another process may build the same file) and return it."""
+def _build(cc: str, source: Path = SOURCE) -> Path:
+    """Compile ``source`` into the cache (atomically: another process may build the same file) and return it."""
     version = subprocess.run([cc, "--version"], capture_output=True, text=True, check=False).stdout
     key = hashlib.sha256(
-        "\0".join([SOURCE.read_text(), " ".join(CFLAGS), version, _cpu_fingerprint()]).encode()
+        "\0".join([source.read_text(), " ".join(CFLAGS), version, _cpu_fingerprint()]).encode()
     ).hexdigest()[:16]
     out = cache_root() / "kernels" / f"cpu_kernels-{key}.so"
     if out.exists():
@@ -99,7 +101,7 @@ def _build(cc: str) -> Path:
     os.close(fd)
     try:
         done = subprocess.run(
-            [cc, *CFLAGS, "-o", tmp, str(SOURCE), "-lm"], capture_output=True, text=True, check=False
+            [cc, *CFLAGS, "-o", tmp, str(source), "-lm"], capture_output=True, text=True, check=False
         )
         if done.returncode != 0:
             raise RuntimeError(f"{cc} failed: {done.stderr.strip()[-400:]}")
@@ -110,14 +112,18 @@ def _build(cc: str) -> Path:
     return out
 
 
+def _compiler() -> str:
+    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        raise RuntimeError("no C compiler found (cc, gcc, or $CC)")
+    return cc
+
+
 def _load() -> ctypes.CDLL | None:
     if os.environ.get(ENV, "auto") == "off":
         return None
-    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
     try:
-        if cc is None:
-            raise RuntimeError("no C compiler found (cc, gcc, or $CC)")
-        lib = ctypes.CDLL(str(_build(cc)))
+        lib = _declared(ctypes.CDLL(str(_build(_compiler()))))
     except (OSError, RuntimeError) as exc:
         warnings.warn(
             f"the C kernels could not be built ({exc}); the agents' blocks and pools use PyTorch's operators "
@@ -127,6 +133,11 @@ def _load() -> ctypes.CDLL | None:
             stacklevel=3,
         )
         return None
+    return lib
+
+
+def _declared(lib: ctypes.CDLL) -> ctypes.CDLL:
+    """``lib`` with the argument and result types of every kernel set."""
     f, i64 = ctypes.c_void_p, ctypes.c_int64
     lib.rm_attention_forward.argtypes = [f] * 5 + [i64] * 4 + [ctypes.c_int]
     lib.rm_attention_backward.argtypes = [f] * 9 + [i64] * 4 + [ctypes.c_int]
@@ -160,6 +171,27 @@ def library() -> ctypes.CDLL | None:
         if "lib" not in _state:
             _state["lib"] = _load()
         return _state["lib"]  # type: ignore[return-value]
+
+
+def build_other(source: Path) -> ctypes.CDLL:
+    """The kernels compiled from another copy of ``cpu_kernels.c`` (a benchmark's older revision), with this
+    module's flags and declarations; RuntimeError when it does not compile, AttributeError when it lacks a kernel
+    this module declares."""
+    return _declared(ctypes.CDLL(str(_build(_compiler(), Path(source)))))
+
+
+@contextlib.contextmanager
+def using(lib: ctypes.CDLL) -> Iterator[None]:
+    """Inside the ``with``, this module's functions run ``lib``'s kernels (a benchmark comparing two builds in
+    one process; not thread-safe against other callers)."""
+    current = library()
+    with _lock:
+        _state["lib"] = lib
+    try:
+        yield
+    finally:
+        with _lock:
+            _state["lib"] = current
 
 
 GRAIN = 32768
