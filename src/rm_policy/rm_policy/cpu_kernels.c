@@ -1645,7 +1645,7 @@ static inline __attribute__((always_inline)) void relational_forward_sample(
     const float *ub, float *yb, float *att, float *lse, float *scratch, const relational_weights *t,
     const float *be, int64_t N, int64_t NP, const int64_t C, const int64_t D) {
   /* rows of NP floats first: aligned */
-  float *kt = scratch, *vt = kt + D * NP, *s = vt + D * NP, *q = s + attention_backward_scratch(NP);
+  float *kt = scratch, *vt = kt + D * NP, *s = vt + D * NP, *q = s + 2 * NP;
   relational_project(ub, q, kt, vt, t, N, NP, C, D);
   attention_forward_at(q, kt, vt, att, lse, s, 0, N, NP, D);
   for (int64_t n = 0; n < N; ++n) { /* y = u + e(att) */
@@ -1659,11 +1659,12 @@ static inline __attribute__((always_inline)) void relational_forward_sample(
   }
 }
 
-/* Scratch floats per thread, 64-byte aligned: k^T and v^T (D NP each), for the backward dk^T and dv^T too, the
- * attention's own scratch (attention_backward_scratch(NP), which the forward's 2 NP fit in), q (N D), and for the
- * backward dout and dq (N D each) and the three gradients of each position side by side (3 N D). */
-static int64_t relational_scratch(int64_t N, int64_t NP, int64_t D) {
-  return 6 * N * D + 4 * D * NP + attention_backward_scratch(NP);
+/* Scratch floats per thread, 64-byte aligned. The forward's: k^T and v^T (D NP each), the attention's rows (2 NP)
+ * and q (N D). The backward's: k^T, v^T, dk^T and dv^T (D NP each), the attention's backward scratch, q, dout and
+ * dq (N D each), and the three gradients of each position side by side (3 N D). */
+static int64_t relational_forward_scratch(int64_t N, int64_t NP, int64_t D) { return 2 * D * NP + 2 * NP + N * D; }
+static int64_t relational_backward_scratch(int64_t N, int64_t NP, int64_t D) {
+  return 4 * D * NP + attention_backward_scratch(NP) + 6 * N * D;
 }
 
 /* u, y: (B, N, C); att (B, N, D) and lse (B, N), written; wq, wk, wv (D, C), we (C, D) as PyTorch stores 1x1
@@ -1678,7 +1679,7 @@ int rm_relational_forward(const float *u, float *y, float *att, float *lse, cons
   int failed = 0;
 #pragma omp parallel num_threads(threads) reduction(| : failed)
   {
-    float *scratch = aligned_alloc(64, sizeof(float) * (size_t)((relational_scratch(N, NP, D) + 15) / 16 * 16));
+    float *scratch = aligned_alloc(64, sizeof(float) * (size_t)((relational_forward_scratch(N, NP, D) + 15) / 16 * 16));
     failed = scratch == NULL;
 #pragma omp for schedule(static)
     for (int64_t b = 0; b < B; ++b) {
@@ -1761,7 +1762,8 @@ int rm_relational_backward(const float *dy, const float *u, const float *att, co
   int failed = 0;
 #pragma omp parallel num_threads(threads) reduction(| : failed)
   {
-    float *scratch = aligned_alloc(64, sizeof(float) * (size_t)((relational_scratch(N, NP, D) + 15) / 16 * 16));
+    const int64_t floats = (relational_backward_scratch(N, NP, D) + 15) / 16 * 16;
+    float *scratch = aligned_alloc(64, sizeof(float) * (size_t)floats);
     failed = scratch == NULL;
 #pragma omp for schedule(static)
     for (int64_t k = 0; k < blocks; ++k) {
