@@ -240,6 +240,17 @@ def stem_pools(args: argparse.Namespace) -> None:
             )
 
 
+def largest_relative_difference(got: list[torch.Tensor], want: list[torch.Tensor]) -> float:
+    """The largest difference of paired tensors relative to the reference's largest entry, that floored at 1e-3 of
+    the largest entry of all (k's bias gradient is 0 up to rounding: the softmax ignores a constant added to a
+    row's logits)."""
+    floor = 1e-3 * max(float(b.detach().abs().max()) for b in want)
+    return max(
+        float((a.detach() - b.detach()).abs().max()) / max(float(b.detach().abs().max()), floor)
+        for a, b in zip(got, want, strict=True)
+    )
+
+
 def blocks(args: argparse.Namespace) -> None:
     """The agents' two bottleneck residual blocks and their relational block: the C kernels against the composed
     layers (the relational block's: PyTorch's projections around the attention kernel), forward and to every
@@ -279,13 +290,7 @@ def blocks(args: argparse.Namespace) -> None:
         forms = {"c-kernel": kernel, "composed": composed}
         inputs = [x, *block.parameters()]
         results = {name: [f(x), *torch.autograd.grad(f(x), inputs, dy)] for name, f in forms.items()}
-        # each tensor's largest difference relative to its largest entry, floored at 1e-3 of the largest entry of
-        # all (k's bias gradient is 0 up to rounding: the softmax ignores a constant added to a row's logits)
-        floor = 1e-3 * max(float(b.detach().abs().max()) for b in results["composed"])
-        diff = max(
-            float((a.detach() - b.detach()).abs().max()) / max(float(b.detach().abs().max()), floor)
-            for a, b in zip(results["c-kernel"], results["composed"], strict=True)
-        )
+        diff = largest_relative_difference(results["c-kernel"], results["composed"])
         best = {name: [float("inf"), float("inf")] for name in forms}
         for _ in range(args.repeats):
             for name, f in forms.items():
@@ -361,11 +366,7 @@ def versus(args: argparse.Namespace, old) -> None:
             with cpu_kernels.using(lib):
                 y = forward()
                 results[name] = [y, *torch.autograd.grad(y, inputs, torch.ones_like(y))]
-        floor = 1e-3 * max(float(t.detach().abs().max()) for t in results["old"])
-        diff = max(
-            float((a.detach() - b.detach()).abs().max()) / max(float(b.detach().abs().max()), floor)
-            for a, b in zip(results["new"], results["old"], strict=True)
-        )
+        diff = largest_relative_difference(results["new"], results["old"])
         best = {name: [float("inf"), float("inf")] for name in builds}
         for _ in range(args.repeats):
             for name, lib in builds.items():
