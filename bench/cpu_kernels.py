@@ -33,7 +33,7 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
-from worktree import REPO
+from worktree import REPO, commit
 
 from rm_msgs_py.runtime import keep_freed_memory
 from rm_policy import cpu_kernels
@@ -311,9 +311,11 @@ def blocks(args: argparse.Namespace) -> None:
 def baseline_build(rev: str):
     """The kernels of git revision ``rev`` (its cpu_kernels.c, built with the current flags and declarations)."""
     path = "src/rm_policy/rm_policy/cpu_kernels.c"
-    shown = subprocess.run(["git", "-C", str(REPO), "show", f"{rev}:{path}"], capture_output=True, text=True)
+    shown = subprocess.run(
+        ["git", "-C", str(REPO), "show", f"{commit(rev)}:{path}"], capture_output=True, text=True
+    )
     if shown.returncode != 0:
-        raise SystemExit(f"--baseline-rev {rev}: git show {rev}:{path} failed: {shown.stderr.strip()}")
+        raise SystemExit(f"--baseline-rev {rev}: it has no {path} ({shown.stderr.strip()})")
     with tempfile.TemporaryDirectory() as tmp:
         source = Path(tmp) / "cpu_kernels.c"
         source.write_text(shown.stdout)

@@ -14,21 +14,27 @@ PACKAGES = ("rm_msgs_py", "rm_sim", "rm_policy", "rm_discriminator")
 """The project's packages, each under ``src/<name>/`` of a checkout."""
 
 
+def commit(rev: str) -> str:
+    """The commit hash of revision ``rev``; SystemExit when it is not a commit of this repository."""
+    found = subprocess.run(
+        ["git", "-C", str(REPO), "rev-parse", "--verify", f"{rev}^{{commit}}"], capture_output=True, text=True
+    )
+    if found.returncode != 0:
+        raise SystemExit(f"unknown --baseline-rev {rev!r}: expected a commit of {REPO} (git log --oneline)")
+    return found.stdout.strip()
+
+
 @contextmanager
 def worktree(rev: str) -> Iterator[Path]:
     """A temporary detached ``git worktree`` of revision ``rev``, removed afterwards, running in this checkout's
     ``.venv`` (a link: ``run_system.py`` would otherwise set up an environment of its own in the worktree first, a
     minute or two counted in the old code's wall-clock). SystemExit when ``rev`` is not a commit of this
     repository."""
-    found = subprocess.run(
-        ["git", "-C", str(REPO), "rev-parse", "--verify", f"{rev}^{{commit}}"], capture_output=True, text=True
-    )
-    if found.returncode != 0:
-        raise SystemExit(f"unknown --baseline-rev {rev!r}: expected a commit of {REPO} (git log --oneline)")
+    sha = commit(rev)
     with tempfile.TemporaryDirectory(prefix="rm_baseline_") as tmp:
         tree = Path(tmp) / "baseline"
         subprocess.run(
-            ["git", "-C", str(REPO), "worktree", "add", "--detach", str(tree), found.stdout.strip()],
+            ["git", "-C", str(REPO), "worktree", "add", "--detach", str(tree), sha],
             check=True,
             capture_output=True,
         )
