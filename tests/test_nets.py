@@ -11,6 +11,7 @@ import sys
 import pytest
 import torch
 from torch import nn
+from torch.nn.utils import parametrize
 
 from rm_discriminator.core.reward_net import Discriminator, build_discriminator
 from rm_discriminator.experiments import arch_table
@@ -177,6 +178,44 @@ def test_relational_block_matches_equation_3() -> None:
             mixed = sum(w[j] * v[b, :, j] for j in range(12))
             out[b, :, i] = emb(block.e, mixed[None, :, None])[0, :, 0] + flat[b, :, i]
     torch.testing.assert_close(block(u), out.view_as(u), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_the_explicit_block_by_matrix_products_equals_its_layers_to_the_second_derivative(
+    channels_last,
+) -> None:
+    """The reward network's block (fused=False) computes its 1x1 convolutions as matrix products over the
+    positions' channels: the values, the input gradient and the gradient penalty's gradient of that input gradient
+    are those of the block's own convolution layers (``composed``)."""
+    torch.manual_seed(3)
+    block = RelationalBlock(8, spectral_norm=True, fused=False).double().eval()  # the same weights for both
+    u = torch.randn(2, 8, 5, 6, dtype=torch.float64)
+    if channels_last:
+        u = u.contiguous(memory_format=torch.channels_last)
+    u.requires_grad_(True)
+    results = []
+    for form in (block.forward, block.composed):
+        block.zero_grad(set_to_none=True)
+        with parametrize.cached():
+            y = form(u)
+            (gu,) = torch.autograd.grad((y * y).sum(), u, create_graph=True)  # (B, C, H, W)
+            gu.norm().backward()
+        results.append([y.detach(), gu.detach()] + [p.grad.clone() for p in block.parameters()])
+    assert len(results[0]) == 2 + 8  # 4 weights (spectral norm's originals) and 4 biases
+    for ours, layers in zip(*results):
+        torch.testing.assert_close(ours, layers, rtol=1e-10, atol=1e-12)
+
+
+def test_a_hook_on_a_projection_of_the_explicit_block_sees_it_called() -> None:
+    torch.manual_seed(4)
+    block, seen = RelationalBlock(8, fused=False), []
+    u = torch.randn(2, 8, 4, 4)
+    plain = block(u)
+    handle = block.e.register_forward_hook(lambda *a: seen.append(1))
+    hooked = block(u)
+    handle.remove()
+    assert seen == [1]
+    torch.testing.assert_close(hooked, plain, rtol=1e-5, atol=1e-6)
 
 
 def test_relational_block_is_permutation_equivariant() -> None:

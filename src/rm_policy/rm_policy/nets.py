@@ -405,36 +405,56 @@ class RelationalBlock(nn.Module):
         return _attention_map(_positions(self.q(u)), _positions(self.k(u)))  # (B, N, N)
 
     def forward(self, u: torch.Tensor) -> torch.Tensor:
-        if self.fused and not _has_hooks(self.q, self.k, self.v, self.e):
+        if _has_hooks(self.q, self.k, self.v, self.e):
+            return self.composed(u)  # the hooks see their convolutions called
+        if self.fused:
             # the projections, the attention and the skip as one C kernel on CPU (float32, channels_last)
             y = cpu_kernels.relational_block(u, self.q, self.k, self.v, self.e)
             if y is not None:
                 return y  # (B, C, H, W)
-        return self.composed(u)
+        return self.by_products(u)
 
     def composed(self, u: torch.Tensor) -> torch.Tensor:
         """The block from its layers: PyTorch's q, k, v, e convolutions around the attention (the attention kernel
         where ``fused``, the explicit softmax otherwise); the same values as :meth:`forward`."""
         b, c, h, w = u.shape  # u: (B, C, H, W)
-        n = h * w
-        q = _positions(self.q(u))  # (B, N, C/2)
-        k = _positions(self.k(u))  # (B, N, C/2)
-        v = _positions(self.v(u))  # (B, N, C/2)
-        if self.fused:
-            mixed = _fused_attention(q, k, v)  # (B, N, C/2)
-        else:
-            chunk = b if u.device.type != "cpu" else max(1, ATTENTION_CHUNK_BYTES // (4 * n * n))
-            parts = [
-                torch.bmm(
-                    _attention_map(q[i : i + chunk], k[i : i + chunk]), v[i : i + chunk]
-                )  # (b', N, C/2)
-                for i in range(0, b, chunk)
-            ]
-            # mixed[:, i] = sum_j attn[i, j] v_j; attn @ v keeps every (b', N, N) map in its own layout forward
-            # and backward (v^T @ attn^T made autograd copy a transposed map per backward)
-            mixed = parts[0] if len(parts) == 1 else torch.cat(parts)  # (B, N, C/2)
+        mixed = self._mix(_positions(self.q(u)), _positions(self.k(u)), _positions(self.v(u)))  # (B, N, C/2)
         mixed = mixed.reshape(b, h, w, self.inner).permute(0, 3, 1, 2)  # (B, C/2, H, W), channels_last layout
         return self.e(mixed) + u  # (B, C, H, W)
+
+    def by_products(self, u: torch.Tensor) -> torch.Tensor:
+        """The block with its 1x1 convolutions as matrix products over the channels of each position: the values
+        of :meth:`composed`, on the channels_last layout without a copy. Its gradient of an input gradient takes
+        matrix products too, where a 1x1 ``nn.Conv2d``'s is a convolution with a kernel as large as the image."""
+        b, c, h, w = u.shape  # u: (B, C, H, W)
+        n = h * w
+        rows = u.permute(0, 2, 3, 1)  # (B, H, W, C): a view of a channels_last u
+        q = _pointwise(self.q, rows).reshape(b, n, self.inner)  # (B, N, C/2)
+        k = _pointwise(self.k, rows).reshape(b, n, self.inner)  # (B, N, C/2)
+        v = _pointwise(self.v, rows).reshape(b, n, self.inner)  # (B, N, C/2)
+        mixed = self._mix(q, k, v)  # (B, N, C/2)
+        return _pointwise(self.e, mixed).reshape(b, h, w, c).permute(0, 3, 1, 2) + u  # (B, C, H, W)
+
+    def _mix(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """``sum_j softmax_j(q_i . k_j) v_j`` for ``q, k, v (B, N, C/2)``: the fused kernel where ``fused``, the
+        explicit softmax (in batch chunks on CPU) otherwise. ``(B, N, C/2)``."""
+        if self.fused:
+            return _fused_attention(q, k, v)  # (B, N, C/2)
+        b, n = q.shape[0], q.shape[1]
+        chunk = b if q.device.type != "cpu" else max(1, ATTENTION_CHUNK_BYTES // (4 * n * n))
+        parts = [
+            torch.bmm(_attention_map(q[i : i + chunk], k[i : i + chunk]), v[i : i + chunk])  # (b', N, C/2)
+            for i in range(0, b, chunk)
+        ]
+        # mixed[:, i] = sum_j attn[i, j] v_j; attn @ v keeps every (b', N, N) map in its own layout forward and
+        # backward (v^T @ attn^T made autograd copy a transposed map per backward)
+        return parts[0] if len(parts) == 1 else torch.cat(parts)  # (B, N, C/2)
+
+
+def _pointwise(conv: nn.Conv2d, rows: torch.Tensor) -> torch.Tensor:
+    """A 1x1 convolution ``conv`` of ``rows (..., C_in)``, one row per position: ``(..., C_out)``."""
+    weight = conv.weight  # (C_out, C_in, 1, 1), spectrally normalised where conv is
+    return F.linear(rows, weight.reshape(weight.shape[0], weight.shape[1]), conv.bias)
 
 
 def _positions(x: torch.Tensor) -> torch.Tensor:
