@@ -18,8 +18,8 @@ and relational block (8 channels): the C kernels against the composed layers, to
 gradients.
 
 ``--baseline-rev REV`` instead times the kernels of git revision REV against the current ones in one process
-(REV's ``cpu_kernels.c`` built with the current flags, the two builds alternating in every repeat): the attention,
-the relational block, and a value-network step of the Non-Local agent (forward and backward, B = ``--batch``),
+(REV's ``cpu_kernels.c`` built with the current flags, the two builds alternating in every repeat): the two
+residual blocks, the attention, the relational block, and a value-network step of the Non-Local agent (forward and backward, B = ``--batch``),
 each with its speed-up and the largest relative difference of the values and gradients between the builds.
 """
 
@@ -330,10 +330,16 @@ def baseline_build(rev: str):
 
 def versus(args: argparse.Namespace, old) -> None:
     """The current kernels against ``old``'s at the agents' sizes, alternating in each repeat."""
-    from rm_policy.nets import RelationalBlock
+    from rm_policy.nets import RelationalBlock, ResidualBlock
     from rm_policy.variants import build_critic
 
     g = torch.Generator().manual_seed(0)
+    residual = {}
+    for c, inner in ((8, 4), (4, 8)):
+        torch.manual_seed(0)
+        block = ResidualBlock(c, inner).to(memory_format=torch.channels_last)
+        x = torch.randn(args.batch, c, 21, 21, generator=g).contiguous(memory_format=torch.channels_last)
+        residual[c, inner] = (block, x.requires_grad_())
     qkv = [torch.randn(args.batch, args.positions, args.dim, generator=g).requires_grad_() for _ in range(3)]
     torch.manual_seed(0)
     rel = RelationalBlock(8).to(memory_format=torch.channels_last)
@@ -344,6 +350,13 @@ def versus(args: argparse.Namespace, old) -> None:
     pixels = torch.randint(0, 256, (args.batch, 4, 84, 84), dtype=torch.uint8, generator=g)
     pixels = pixels.contiguous(memory_format=torch.channels_last)
     cases = {
+        f"residual block B={args.batch} {c}/{inner}x21x21": (
+            lambda block=block, x=x: cpu_kernels.residual_block(x, *block.body[1::2]),
+            [x, *block.parameters()],
+        )
+        for (c, inner), (block, x) in residual.items()
+    }
+    cases |= {
         f"attention B={args.batch} N={args.positions} d={args.dim}": (
             lambda: cpu_kernels.small_head_attention(*qkv),
             qkv,

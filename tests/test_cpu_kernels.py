@@ -333,6 +333,19 @@ PORTABLE_PROBE = (
     "want = torch.autograd.grad(ref, w64, dy.double())[0]\n"
     "rel = float((got.double() - want).abs().max() / want.abs().max())\n"
     "print('pools_equal', same, 'stem_rel', max(y_rel, rel))\n"
+    "from rm_policy.nets import ResidualBlock\n"
+    "res = 0.0\n"
+    "for c, inner, size in ((8, 4, (21, 21)), (4, 8, (21, 21)), (8, 4, (2, 3)), (4, 8, (3, 2))):\n"
+    "    torch.manual_seed(c)\n"
+    "    block = ResidualBlock(c, inner).to(memory_format=torch.channels_last)\n"
+    "    x = torch.randn(2, c, *size).contiguous(memory_format=torch.channels_last).requires_grad_()\n"
+    "    y = cpu_kernels.residual_block(x, *block.body[1::2])\n"
+    "    got = [y, *torch.autograd.grad(y.square().sum(), [x, *block.parameters()])]\n"
+    "    ref = x + block.body(x)\n"
+    "    want = [ref, *torch.autograd.grad(ref.square().sum(), [x, *block.parameters()])]\n"
+    "    for a, r in zip(got, want):\n"
+    "        res = max(res, float((a - r).abs().max() / r.abs().max()))\n"
+    "print('residual_rel', res)\n"
 )
 
 
@@ -356,8 +369,8 @@ def _attention_lanes(flags: set[str]) -> int:
 )
 def test_the_portable_kernels_match_the_references_too(tmp_path, switched_off, removed) -> None:
     """The kernels built for a smaller CPU (a compiler wrapper switches instruction sets off): the AVX2 path and
-    the compiler's loops and vectors other CPUs run, for the attention, the 16-channel pool and the stem's weight
-    gradient."""
+    the compiler's loops and vectors other CPUs run, for the attention, the 16-channel pool, the stem's weight
+    gradient and the residual blocks."""
     wrapper = tmp_path / "cc-smaller"
     wrapper.write_text(f'#!/bin/sh\nexec {os.environ.get("CC") or "cc"} "$@" {switched_off}\n')
     wrapper.chmod(0o755)
@@ -372,7 +385,8 @@ def test_the_portable_kernels_match_the_references_too(tmp_path, switched_off, r
     assert f"lanes {_attention_lanes(_cpu_flags() - removed)}" in done.stdout, done.stdout + done.stderr
     assert float(done.stdout.split("worst")[1].split()[0]) < 1e-5, done.stdout
     assert "pools_equal True" in done.stdout, done.stdout
-    assert float(done.stdout.split("stem_rel")[1]) < 1e-5, done.stdout
+    assert float(done.stdout.split("stem_rel")[1].split()[0]) < 1e-5, done.stdout
+    assert float(done.stdout.split("residual_rel")[1]) < 1e-4, done.stdout
 
 
 def test_the_attention_is_built_in_the_widest_vectors_the_cpu_has() -> None:
@@ -536,13 +550,15 @@ def test_the_agents_stack_uses_it_with_the_same_values_and_gradients(monkeypatch
             torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5, msg=lambda m, name=name: f"{name}: {m}")
 
 
-def residual_case(b: int, c: int, inner: int, seed: int) -> tuple[ResidualBlock, torch.Tensor]:
+def residual_case(
+    b: int, c: int, inner: int, seed: int, size: tuple[int, int] = (21, 21)
+) -> tuple[ResidualBlock, torch.Tensor]:
     """A bottleneck block with random biases (zero at initialisation) and a channels_last input."""
     torch.manual_seed(seed)
     block = ResidualBlock(c, inner).to(memory_format=torch.channels_last)
     for conv in block.body[1::2]:
         torch.nn.init.normal_(conv.bias)
-    x = torch.randn(b, c, 21, 21).contiguous(memory_format=torch.channels_last).requires_grad_()
+    x = torch.randn(b, c, *size).contiguous(memory_format=torch.channels_last).requires_grad_()
     return block, x
 
 
@@ -550,11 +566,28 @@ def composed(block: ResidualBlock, x: torch.Tensor) -> torch.Tensor:
     return x + block.body(x)
 
 
-@pytest.mark.parametrize(("b", "c", "inner"), [(1, 8, 4), (10, 8, 4), (3, 4, 8), (2, 5, 3)])
-def test_residual_block_equals_the_composed_layers_in_float64(b, c, inner) -> None:
-    """The agents' two sizes (C, I) = (8, 4) and (4, 8), in vectors, and another, in loops: the values and every
-    gradient (input, weights, biases) against the seven PyTorch operators in float64."""
-    block, x = residual_case(b, c, inner, seed=c * inner)
+@pytest.mark.parametrize(
+    ("b", "c", "inner", "size"),
+    [
+        (1, 8, 4, (21, 21)),
+        (10, 8, 4, (21, 21)),
+        (3, 4, 8, (21, 21)),
+        (2, 5, 3, (21, 21)),
+        (2, 8, 4, (4, 6)),
+        (2, 4, 8, (4, 6)),
+        (2, 8, 4, (3, 1)),
+        (2, 4, 8, (1, 3)),
+        (4, 8, 4, (1, 1)),
+        (4, 4, 8, (1, 1)),
+        (3, 8, 4, (5, 2)),
+        (3, 4, 8, (2, 5)),
+    ],
+)
+def test_residual_block_equals_the_composed_layers_in_float64(b, c, inner, size) -> None:
+    """The agents' two sizes (C, I) = (8, 4) and (4, 8), in vectors (two pixels of a row at a time: rows of odd
+    and even width, one pixel, one column), and another, in loops: the values and every gradient (input, weights,
+    biases) against the seven PyTorch operators in float64."""
+    block, x = residual_case(b, c, inner, seed=c * inner + size[1], size=size)
     convs = block.body[1], block.body[3], block.body[5]
     params = list(block.parameters())
     gy = torch.randn(x.shape).contiguous(memory_format=torch.channels_last)
@@ -570,7 +603,7 @@ def test_residual_block_equals_the_composed_layers_in_float64(b, c, inner) -> No
     for name, a, r in zip(names, got, want, strict=True):
         assert a.shape == r.shape, name
         a, r = a.detach().double(), r.detach()
-        assert float((a - r).abs().max() / r.abs().max()) < 1e-5, name
+        assert float((a - r).abs().max() / r.abs().max().clamp_min(1e-30)) < 1e-5, name
 
 
 def test_residual_block_propagates_nan_as_the_relus_do() -> None:

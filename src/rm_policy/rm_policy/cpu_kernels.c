@@ -1430,10 +1430,384 @@ static inline __attribute__((always_inline)) void residual_forward_sample(
     STOREV(gb2, sb2);                                                                                             \
   }
 
+#define RES_SLACK 16 /* floats after each bordered scratch image (read, not used, by the AVX2 kernels) */
+#if defined(__AVX2__) && defined(__FMA__)
+#include <immintrin.h>
+#define RESIDUAL_AVX2 1
+
+/* The agents' two blocks with AVX2 and FMA intrinsics (the vector kernels above leave half of each 8-float
+ * register empty where a pixel has 4 channels, and the compiler's reassociation splits their FMAs into
+ * multiplications and additions). Where a pixel has I = 4 or C = 4 channels, two pixels share one register,
+ * [pixel n | pixel n + 1], and a channel's value is spread over its pixel's half by an in-lane permute; where it
+ * has 8, a channel's value is broadcast to the whole register. Sums run in several chains (the FMA's latency).
+ * Two horizontally adjacent pixels are computed together; the odd last one of a row computes a second, unused
+ * pixel from the zero border and the next row's first values, which the scratch rows are padded for
+ * (RES_SLACK). */
+#define SPLAT4(v, i) _mm256_permute_ps((v), (i) * 0x55) /* element i of each half in all 4 lanes of that half */
+#define LOW2(v) _mm256_permute2f128_ps((v), (v), 0x00)    /* the low half in both halves */
+#define HIGH2(v) _mm256_permute2f128_ps((v), (v), 0x11)   /* the high half in both halves */
+#define LOWS(a, b) _mm256_permute2f128_ps((a), (b), 0x20)  /* [low half of a | low half of b] */
+#define HIGHS(a, b) _mm256_permute2f128_ps((a), (b), 0x31) /* [high half of a | high half of b] */
+
+static inline __m256 relu8(__m256 v) { return _mm256_max_ps(_mm256_setzero_ps(), v); } /* a NaN is kept */
+static inline __m256 pass8(__m256 g, __m256 a) { /* g where a > 0 (or a NaN), else 0, as PyTorch's ReLU */
+  return _mm256_andnot_ps(_mm256_cmp_ps(a, _mm256_setzero_ps(), _CMP_LE_OQ), g);
+}
+static inline __m256 twice4(const float *p) { return _mm256_broadcast_ps((const __m128 *)p); }
+static inline __m256 low4(const float *p) { return _mm256_set_m128(_mm_setzero_ps(), _mm_loadu_ps(p)); }
+static inline __m256 pair_or_low(const float *p, int pair) { return pair ? _mm256_loadu_ps(p) : low4(p); }
+static inline void store_pair(float *p, __m256 v, int pair) {
+  if (pair)
+    _mm256_storeu_ps(p, v);
+  else
+    _mm_storeu_ps(p, _mm256_castps256_ps128(v));
+}
+static inline void store_halves(float *lo, float *hi, __m256 v) {
+  _mm_storeu_ps(lo, _mm256_castps256_ps128(v));
+  _mm_storeu_ps(hi, _mm256_extractf128_ps(v, 1));
+}
+static inline void add_halves(float *p, __m256 v) { /* p[0..3] += low half + high half */
+  _mm_storeu_ps(p, _mm_add_ps(_mm_loadu_ps(p), _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1))));
+}
+static inline void add8(float *p, __m256 v) { _mm256_storeu_ps(p, _mm256_add_ps(_mm256_loadu_ps(p), v)); }
+/* acc[i] += (element i of each half of v) * w[i], i < 4 */
+#define FMA_SPLAT4(acc, v, w)                                                                                   \
+  do {                                                                                                          \
+    acc[0] = _mm256_fmadd_ps(SPLAT4(v, 0), (w)[0], acc[0]);                                                     \
+    acc[1] = _mm256_fmadd_ps(SPLAT4(v, 1), (w)[1], acc[1]);                                                     \
+    acc[2] = _mm256_fmadd_ps(SPLAT4(v, 2), (w)[2], acc[2]);                                                     \
+    acc[3] = _mm256_fmadd_ps(SPLAT4(v, 3), (w)[3], acc[3]);                                                     \
+  } while (0)
+static inline __m256 sum4(const __m256 *s) {
+  return _mm256_add_ps(_mm256_add_ps(s[0], s[1]), _mm256_add_ps(s[2], s[3]));
+}
+/* the position of pixel (h, w) in a bordered image of rows W + 2 wide, in floats of `ch` channels */
+#define AT(h, w, ch) (((h) + 1) * (W + 2) + (w) + 1) * (ch)
+
+/* C = 8, I = 4: [pixel w | pixel w + 1] of the inner 4 channels in one register. */
+static void residual84_forward(const float *x, float *y, float *a1, float *a2, float *rp,
+                                    const residual_weights *t, const float *b1, const float *b2, const float *b3,
+                                    int64_t H, int64_t W) {
+  enum { C = 8, I = 4 };
+  const int64_t N = H * W;
+  __m256 w1[C], w2[9 * I], w3[I];
+  for (int c = 0; c < C; ++c) w1[c] = twice4(t->w1t + c * I);
+  for (int k = 0; k < 9 * I; ++k) w2[k] = twice4(t->w2t + k * I);
+  for (int j = 0; j < I; ++j) w3[j] = _mm256_loadu_ps(t->w3t + j * C);
+  const __m256 bias1 = twice4(b1), bias2 = twice4(b2), bias3 = _mm256_loadu_ps(b3), zero = _mm256_setzero_ps();
+  /* a1 = conv1(relu(x)), two pixels of the flat image at a time; relu(a1) into the bordered rp */
+  for (int64_t n = 0, h = 0, w = 0; n < N; n += 2) {
+    const int pair = n + 1 < N;
+    const __m256 x0 = relu8(_mm256_loadu_ps(x + n * C)), x1 = pair ? relu8(_mm256_loadu_ps(x + n * C + C)) : zero;
+    const __m256 lo = LOWS(x0, x1), hi = HIGHS(x0, x1); /* channels 0-3, 4-7 of [n | n + 1] */
+    __m256 s[4] = {bias1, zero, zero, zero}, s2[4] = {zero, zero, zero, zero};
+    FMA_SPLAT4(s, lo, w1);
+    FMA_SPLAT4(s2, hi, w1 + 4);
+    const __m256 acc = _mm256_add_ps(sum4(s), sum4(s2)), r = relu8(acc);
+    store_pair(a1 + n * I, acc, pair);
+    _mm_storeu_ps(rp + AT(h, w, I), _mm256_castps256_ps128(r));
+    if (++w == W) w = 0, ++h;
+    if (pair) {
+      _mm_storeu_ps(rp + AT(h, w, I), _mm256_extractf128_ps(r, 1));
+      if (++w == W) w = 0, ++h;
+    }
+  }
+  /* a2 = conv2(relu(a1)); y = x + conv3(relu(a2)), pixels w and w + 1 of a row */
+  for (int64_t h = 0; h < H; ++h)
+    for (int64_t w = 0; w < W; w += 2) {
+      const int pair = w + 1 < W;
+      const int64_t n = h * W + w;
+      __m256 s[4] = {bias2, zero, zero, zero};
+      for (int dh = 0; dh < 3; ++dh)
+        for (int dw = 0; dw < 3; ++dw) {
+          const __m256 r = _mm256_loadu_ps(rp + AT(h + dh - 1, w + dw - 1, I)); /* pixels w + dw - 1, w + dw */
+          FMA_SPLAT4(s, r, w2 + (dh * 3 + dw) * I);
+        }
+      const __m256 acc = sum4(s), r2 = relu8(acc);
+      store_pair(a2 + n * I, acc, pair);
+      for (int p = 0; p <= pair; ++p) {
+        const __m256 r = p ? HIGH2(r2) : LOW2(r2);
+        __m256 o[4] = {_mm256_add_ps(_mm256_loadu_ps(x + (n + p) * C), bias3), zero, zero, zero};
+        o[0] = _mm256_fmadd_ps(SPLAT4(r, 0), w3[0], o[0]);
+        o[1] = _mm256_fmadd_ps(SPLAT4(r, 1), w3[1], o[1]);
+        o[2] = _mm256_fmadd_ps(SPLAT4(r, 2), w3[2], o[2]);
+        o[3] = _mm256_fmadd_ps(SPLAT4(r, 3), w3[3], o[3]);
+        _mm256_storeu_ps(y + (n + p) * C, sum4(o));
+      }
+    }
+}
+
+static void residual84_backward(const float *gy, const float *x, const float *a1, const float *a2, float *gx,
+                                     float *s, float *rp, float *g2p, const float *w1, const float *w2,
+                                     const float *w3, int64_t H, int64_t W) {
+  enum { C = 8, I = 4 };
+  const int64_t N = H * W;
+  float *gw1 = s, *gw2t = gw1 + RES_MAX_C * RES_MAX_C, *gw3 = gw2t + 9 * RES_MAX_C * RES_MAX_C;
+  float *gb1 = gw3 + RES_MAX_C * RES_MAX_C, *gb2 = gb1 + RES_MAX_C, *gb3 = gb2 + RES_MAX_C;
+  const __m256 zero = _mm256_setzero_ps();
+  __m256 w3c[C], w2s[9 * I], w1r[I];
+  for (int c = 0; c < C; ++c) w3c[c] = twice4(w3 + c * I); /* w3[c][j] */
+  for (int k = 0; k < 9; ++k)                              /* w2s[k][j][i] = w2[j][i][k] */
+    for (int j = 0; j < I; ++j) {
+      float col[4];
+      for (int i = 0; i < I; ++i) col[i] = w2[(j * I + i) * 9 + k];
+      w2s[k * I + j] = twice4(col);
+    }
+  for (int i = 0; i < I; ++i) w1r[i] = _mm256_loadu_ps(w1 + i * C); /* w1[i][c] */
+  /* through conv3: g2 = relu'(a2) (w3^T gy) into the bordered g2p; gw3[c] += gy[c] relu(a2); gb3 += gy */
+  {
+    __m256 sw3[C], sb3 = zero;
+    for (int c = 0; c < C; ++c) sw3[c] = zero;
+    for (int64_t n = 0, h = 0, w = 0; n < N; n += 2) {
+      const int pair = n + 1 < N;
+      const __m256 g0 = _mm256_loadu_ps(gy + n * C), g1 = pair ? _mm256_loadu_ps(gy + n * C + C) : zero;
+      const __m256 a = pair_or_low(a2 + n * I, pair), r = relu8(a);
+      const __m256 lo = LOWS(g0, g1), hi = HIGHS(g0, g1);
+      __m256 acc[4] = {zero, zero, zero, zero}, acc2[4] = {zero, zero, zero, zero};
+      FMA_SPLAT4(acc, lo, w3c);
+      FMA_SPLAT4(acc2, hi, w3c + 4);
+#define SW3(c)                                                                                                  \
+  sw3[c] = _mm256_fmadd_ps(SPLAT4(lo, c), r, sw3[c]), sw3[c + 4] = _mm256_fmadd_ps(SPLAT4(hi, c), r, sw3[c + 4])
+      SW3(0), SW3(1), SW3(2), SW3(3);
+#undef SW3
+      sb3 = _mm256_add_ps(sb3, _mm256_add_ps(g0, g1));
+      const __m256 g2 = pass8(_mm256_add_ps(sum4(acc), sum4(acc2)), a);
+      _mm_storeu_ps(g2p + AT(h, w, I), _mm256_castps256_ps128(g2));
+      if (++w == W) w = 0, ++h;
+      if (pair) {
+        _mm_storeu_ps(g2p + AT(h, w, I), _mm256_extractf128_ps(g2, 1));
+        if (++w == W) w = 0, ++h;
+      }
+    }
+    for (int c = 0; c < C; ++c) add_halves(gw3 + c * I, sw3[c]);
+    add8(gb3, sb3);
+  }
+  /* through conv2, the weights: gw2t[k][i] += relu(a1)[n + k][i] g2[n], a tap at a time. The odd last pixel's
+   * partner has g2 = 0 (the border). */
+  relu_bordered(rp, a1, H, W, I);
+  for (int dh = 0; dh < 3; ++dh)
+    for (int dw = 0; dw < 3; ++dw) {
+      __m256 acc[4] = {zero, zero, zero, zero};
+      for (int64_t h = 0; h < H; ++h)
+        for (int64_t w = 0; w < W; w += 2) {
+          const __m256 g = _mm256_loadu_ps(g2p + AT(h, w, I)), r = _mm256_loadu_ps(rp + AT(h + dh - 1, w + dw - 1, I));
+          acc[0] = _mm256_fmadd_ps(SPLAT4(r, 0), g, acc[0]);
+          acc[1] = _mm256_fmadd_ps(SPLAT4(r, 1), g, acc[1]);
+          acc[2] = _mm256_fmadd_ps(SPLAT4(r, 2), g, acc[2]);
+          acc[3] = _mm256_fmadd_ps(SPLAT4(r, 3), g, acc[3]);
+        }
+      for (int i = 0; i < I; ++i) add_halves(gw2t + ((dh * 3 + dw) * I + i) * I, acc[i]);
+    }
+  /* through conv2 to its input, gathered: g1 = relu'(a1) sum_k w2s[k]^T g2[n - k]; then through conv1:
+   * gx = gy + relu'(x) (w1^T g1); gw1[i] += g1[i] relu(x); gb1 += g1; gb2 += g2 */
+  __m256 sb1 = zero, sb2 = zero, sw1[I];
+  for (int i = 0; i < I; ++i) sw1[i] = zero;
+  for (int64_t h = 0; h < H; ++h)
+    for (int64_t w = 0; w < W; w += 2) {
+      const int pair = w + 1 < W;
+      const int64_t n = h * W + w;
+      __m256 acc[4] = {zero, zero, zero, zero};
+      for (int dh = 0; dh < 3; ++dh)
+        for (int dw = 0; dw < 3; ++dw) {
+          const __m256 g = _mm256_loadu_ps(g2p + AT(h + 1 - dh, w + 1 - dw, I));
+          FMA_SPLAT4(acc, g, w2s + (dh * 3 + dw) * I);
+        }
+      sb2 = _mm256_add_ps(sb2, _mm256_loadu_ps(g2p + AT(h, w, I))); /* the partner of an odd last pixel: 0 */
+      const __m256 g1 = pass8(sum4(acc), pair_or_low(a1 + n * I, pair)); /* no partner: 0 */
+      sb1 = _mm256_add_ps(sb1, g1);
+      for (int p = 0; p <= pair; ++p) {
+        const __m256 g = p ? HIGH2(g1) : LOW2(g1), xn = _mm256_loadu_ps(x + (n + p) * C), r = relu8(xn);
+        __m256 back[4] = {zero, zero, zero, zero};
+        FMA_SPLAT4(back, g, w1r);
+        sw1[0] = _mm256_fmadd_ps(SPLAT4(g, 0), r, sw1[0]);
+        sw1[1] = _mm256_fmadd_ps(SPLAT4(g, 1), r, sw1[1]);
+        sw1[2] = _mm256_fmadd_ps(SPLAT4(g, 2), r, sw1[2]);
+        sw1[3] = _mm256_fmadd_ps(SPLAT4(g, 3), r, sw1[3]);
+        _mm256_storeu_ps(gx + (n + p) * C, _mm256_add_ps(_mm256_loadu_ps(gy + (n + p) * C), pass8(sum4(back), xn)));
+      }
+    }
+  for (int i = 0; i < I; ++i) add8(gw1 + i * C, sw1[i]);
+  add_halves(gb1, sb1);
+  add_halves(gb2, sb2);
+}
+
+/* C = 4, I = 8: a pixel's inner channels fill a register; its 4 outer channels share one with its neighbour's. */
+/* s0[i % 4] += p[i] w[i] (p[i] broadcast from memory) and s1[i % 4] += v[i] w[i] (v[i] spread by permutes),
+ * i < 8: two pixels' sums, each weight loaded once for both (the empty asm keeps it in its register, where the
+ * compiler would make it a memory operand of both FMAs); half the values from the load port, half from the
+ * shuffle units. */
+#define FMA_PAIR8_STEP(s0, s1, p, half, i, j, w)                                                                \
+  do {                                                                                                          \
+    __m256 w_ = (w)[i];                                                                                         \
+    __asm__("" : "+x"(w_));                                                                                     \
+    s0[j] = _mm256_fmadd_ps(_mm256_broadcast_ss((p) + (i)), w_, s0[j]);                                         \
+    s1[j] = _mm256_fmadd_ps(SPLAT4(half, j), w_, s1[j]);                                                        \
+  } while (0)
+#define FMA_PAIR8(s0, s1, p, v, w)                                                                              \
+  do {                                                                                                          \
+    const __m256 lo_ = LOW2(v), hi_ = HIGH2(v);                                                                 \
+    FMA_PAIR8_STEP(s0, s1, p, lo_, 0, 0, w);                                                                    \
+    FMA_PAIR8_STEP(s0, s1, p, lo_, 1, 1, w);                                                                    \
+    FMA_PAIR8_STEP(s0, s1, p, lo_, 2, 2, w);                                                                    \
+    FMA_PAIR8_STEP(s0, s1, p, lo_, 3, 3, w);                                                                    \
+    FMA_PAIR8_STEP(s0, s1, p, hi_, 4, 0, w);                                                                    \
+    FMA_PAIR8_STEP(s0, s1, p, hi_, 5, 1, w);                                                                    \
+    FMA_PAIR8_STEP(s0, s1, p, hi_, 6, 2, w);                                                                    \
+    FMA_PAIR8_STEP(s0, s1, p, hi_, 7, 3, w);                                                                    \
+  } while (0)
+
+static void residual48_forward(const float *x, float *y, float *a1, float *a2, float *rp,
+                                    const residual_weights *t, const float *b1, const float *b2, const float *b3,
+                                    int64_t H, int64_t W) {
+  enum { C = 4, I = 8 };
+  const int64_t N = H * W;
+  __m256 w1[C], w2[9 * I], w3[I];
+  for (int c = 0; c < C; ++c) w1[c] = _mm256_loadu_ps(t->w1t + c * I);
+  for (int k = 0; k < 9 * I; ++k) w2[k] = _mm256_loadu_ps(t->w2t + k * I);
+  for (int j = 0; j < I; ++j) w3[j] = twice4(t->w3t + j * C);
+  const __m256 bias1 = _mm256_loadu_ps(b1), bias2 = _mm256_loadu_ps(b2), bias3 = twice4(b3);
+  const __m256 zero = _mm256_setzero_ps();
+  /* a1 = conv1(relu(x)), two pixels of the flat image at a time; relu(a1) into the bordered rp */
+  for (int64_t n = 0, h = 0, w = 0; n < N; n += 2) {
+    const int pair = n + 1 < N;
+    const __m256 r = relu8(pair_or_low(x + n * C, pair)); /* [x_n | x_n+1] */
+    for (int p = 0; p <= pair; ++p) {
+      const __m256 v = p ? HIGH2(r) : LOW2(r);
+      __m256 s[4] = {bias1, zero, zero, zero};
+      FMA_SPLAT4(s, v, w1);
+      const __m256 acc = sum4(s);
+      _mm256_storeu_ps(a1 + (n + p) * I, acc);
+      _mm256_storeu_ps(rp + AT(h, w, I), relu8(acc));
+      if (++w == W) w = 0, ++h;
+    }
+  }
+  /* a2 = conv2(relu(a1)); y = x + conv3(relu(a2)), pixels w and w + 1 of a row */
+  for (int64_t h = 0; h < H; ++h)
+    for (int64_t w = 0; w < W; w += 2) {
+      const int pair = w + 1 < W;
+      const int64_t n = h * W + w;
+      __m256 s0[4] = {bias2, zero, zero, zero}, s1[4] = {bias2, zero, zero, zero};
+      for (int dh = 0; dh < 3; ++dh)
+        for (int dw = 0; dw < 3; ++dw) {
+          const float *r = rp + AT(h + dh - 1, w + dw - 1, I); /* pixel w + dw - 1, then its right neighbour */
+          const __m256 *wk = w2 + (dh * 3 + dw) * I;
+          FMA_PAIR8(s0, s1, r, _mm256_loadu_ps(r + I), wk);
+        }
+      const __m256 acc0 = sum4(s0), acc1 = sum4(s1);
+      _mm256_storeu_ps(a2 + n * I, acc0);
+      if (pair) _mm256_storeu_ps(a2 + n * I + I, acc1);
+      const __m256 r0 = relu8(acc0), r1 = relu8(acc1), lo = LOWS(r0, r1), hi = HIGHS(r0, r1);
+      __m256 o[4] = {_mm256_add_ps(pair_or_low(x + n * C, pair), bias3), zero, zero, zero};
+      FMA_SPLAT4(o, lo, w3);
+      FMA_SPLAT4(o, hi, w3 + 4);
+      store_pair(y + n * C, sum4(o), pair);
+    }
+}
+
+static void residual48_backward(const float *gy, const float *x, const float *a1, const float *a2, float *gx,
+                                     float *s, float *rp, float *g2p, const float *w1, const float *w2,
+                                     const float *w3, int64_t H, int64_t W) {
+  enum { C = 4, I = 8 };
+  const int64_t N = H * W;
+  float *gw1 = s, *gw2t = gw1 + RES_MAX_C * RES_MAX_C, *gw3 = gw2t + 9 * RES_MAX_C * RES_MAX_C;
+  float *gb1 = gw3 + RES_MAX_C * RES_MAX_C, *gb2 = gb1 + RES_MAX_C, *gb3 = gb2 + RES_MAX_C;
+  const __m256 zero = _mm256_setzero_ps();
+  __m256 w3r[C], w2s[9 * I], w1c[I];
+  for (int c = 0; c < C; ++c) w3r[c] = _mm256_loadu_ps(w3 + c * I); /* w3[c][j] */
+  for (int k = 0; k < 9; ++k)                                       /* w2s[k][j][i] = w2[j][i][k] */
+    for (int j = 0; j < I; ++j) {
+      float col[8];
+      for (int i = 0; i < I; ++i) col[i] = w2[(j * I + i) * 9 + k];
+      w2s[k * I + j] = _mm256_loadu_ps(col);
+    }
+  for (int i = 0; i < I; ++i) w1c[i] = twice4(w1 + i * C); /* w1[i][c] */
+  /* through conv3: g2 = relu'(a2) (w3^T gy) into the bordered g2p; gw3[c] += gy[c] relu(a2); gb3 += gy */
+  {
+    __m256 sw3[C], sb3 = zero;
+    for (int c = 0; c < C; ++c) sw3[c] = zero;
+    for (int64_t n = 0, h = 0, w = 0; n < N; n += 2) {
+      const int pair = n + 1 < N;
+      const __m256 g = pair_or_low(gy + n * C, pair); /* [gy_n | gy_n+1] */
+      sb3 = _mm256_add_ps(sb3, g);
+      for (int p = 0; p <= pair; ++p) {
+        const __m256 v = p ? HIGH2(g) : LOW2(g), a = _mm256_loadu_ps(a2 + (n + p) * I), r = relu8(a);
+        __m256 acc[4] = {zero, zero, zero, zero};
+        FMA_SPLAT4(acc, v, w3r);
+        sw3[0] = _mm256_fmadd_ps(SPLAT4(v, 0), r, sw3[0]);
+        sw3[1] = _mm256_fmadd_ps(SPLAT4(v, 1), r, sw3[1]);
+        sw3[2] = _mm256_fmadd_ps(SPLAT4(v, 2), r, sw3[2]);
+        sw3[3] = _mm256_fmadd_ps(SPLAT4(v, 3), r, sw3[3]);
+        _mm256_storeu_ps(g2p + AT(h, w, I), pass8(sum4(acc), a));
+        if (++w == W) w = 0, ++h;
+      }
+    }
+    for (int c = 0; c < C; ++c) add8(gw3 + c * I, sw3[c]);
+    add_halves(gb3, sb3);
+  }
+  /* through conv2, the weights: gw2t[k][i] += relu(a1)[n + k][i] g2[n], a tap at a time */
+  relu_bordered(rp, a1, H, W, I);
+  for (int dh = 0; dh < 3; ++dh)
+    for (int dw = 0; dw < 3; ++dw) {
+      __m256 acc[I];
+      for (int i = 0; i < I; ++i) acc[i] = zero;
+      for (int64_t h = 0; h < H; ++h)
+        for (int64_t w = 0; w < W; ++w) {
+          const __m256 g = _mm256_loadu_ps(g2p + AT(h, w, I));
+          const __m256 r = _mm256_loadu_ps(rp + AT(h + dh - 1, w + dw - 1, I)), lo = LOW2(r);
+          const float *rs = rp + AT(h + dh - 1, w + dw - 1, I);
+          acc[0] = _mm256_fmadd_ps(SPLAT4(lo, 0), g, acc[0]);
+          acc[1] = _mm256_fmadd_ps(SPLAT4(lo, 1), g, acc[1]);
+          acc[2] = _mm256_fmadd_ps(SPLAT4(lo, 2), g, acc[2]);
+          acc[3] = _mm256_fmadd_ps(SPLAT4(lo, 3), g, acc[3]);
+          acc[4] = _mm256_fmadd_ps(_mm256_broadcast_ss(rs + 4), g, acc[4]);
+          acc[5] = _mm256_fmadd_ps(_mm256_broadcast_ss(rs + 5), g, acc[5]);
+          acc[6] = _mm256_fmadd_ps(_mm256_broadcast_ss(rs + 6), g, acc[6]);
+          acc[7] = _mm256_fmadd_ps(_mm256_broadcast_ss(rs + 7), g, acc[7]);
+        }
+      for (int i = 0; i < I; ++i) add8(gw2t + ((dh * 3 + dw) * I + i) * I, acc[i]);
+    }
+  /* through conv2 to its input, gathered: g1 = relu'(a1) sum_k w2s[k]^T g2[n - k]; then through conv1:
+   * gx = gy + relu'(x) (w1^T g1); gw1[i] += g1[i] relu(x); gb1 += g1; gb2 += g2 */
+  __m256 sb1 = zero, sb2 = zero, sw1[I];
+  for (int i = 0; i < I; ++i) sw1[i] = zero;
+  for (int64_t h = 0; h < H; ++h)
+    for (int64_t w = 0; w < W; w += 2) {
+      const int pair = w + 1 < W;
+      const int64_t n = h * W + w;
+      __m256 s0[4] = {zero, zero, zero, zero}, s1[4] = {zero, zero, zero, zero};
+      for (int dh = 0; dh < 3; ++dh)
+        for (int dw = 0; dw < 3; ++dw) {
+          const float *g = g2p + AT(h + 1 - dh, w + 1 - dw, I); /* pixel w + 1 - dw, then its right neighbour */
+          const __m256 *wk = w2s + (dh * 3 + dw) * I;
+          FMA_PAIR8(s0, s1, g, _mm256_loadu_ps(g + I), wk);
+        }
+      const __m256 g1a = pass8(sum4(s0), _mm256_loadu_ps(a1 + n * I));
+      const __m256 g1b = pair ? pass8(sum4(s1), _mm256_loadu_ps(a1 + n * I + I)) : zero;
+      sb1 = _mm256_add_ps(sb1, _mm256_add_ps(g1a, g1b));
+      sb2 = _mm256_add_ps(sb2, _mm256_add_ps(_mm256_loadu_ps(g2p + AT(h, w, I)),
+                                             _mm256_loadu_ps(g2p + AT(h, w, I) + I))); /* no partner: the border */
+      const __m256 xn = pair_or_low(x + n * C, pair), r = relu8(xn), lo = LOWS(g1a, g1b), hi = HIGHS(g1a, g1b);
+      __m256 back[4] = {zero, zero, zero, zero};
+      FMA_SPLAT4(back, lo, w1c);
+      FMA_SPLAT4(back, hi, w1c + 4);
+#define SW1(i)                                                                                                  \
+  sw1[i] = _mm256_fmadd_ps(SPLAT4(lo, i), r, sw1[i]), sw1[i + 4] = _mm256_fmadd_ps(SPLAT4(hi, i), r, sw1[i + 4])
+      SW1(0), SW1(1), SW1(2), SW1(3);
+#undef SW1
+      store_pair(gx + n * C, _mm256_add_ps(pair_or_low(gy + n * C, pair), pass8(sum4(back), xn)), pair);
+    }
+  for (int i = 0; i < I; ++i) add_halves(gw1 + i * C, sw1[i]);
+  add8(gb1, sb1);
+  add8(gb2, sb2);
+}
+#endif
+
+#ifndef RESIDUAL_AVX2
 typedef float f32x4 __attribute__((vector_size(16)));
 typedef int32_t i32x4 __attribute__((vector_size(16)));
 RESIDUAL_VECTOR_KERNELS(residual84, 8, 4, f32x8, i32x8, f32x4, i32x4)
 RESIDUAL_VECTOR_KERNELS(residual48, 4, 8, f32x4, i32x4, f32x8, i32x8)
+#endif
 
 /* x, y: (B, H, W, C); a1, a2: (B, H, W, I), written; w1 (I, C), w2 (I, I, 3, 3), w3 (C, I) as PyTorch stores the
  * convolutions' weights; b1 (I), b2 (I), b3 (C). Returns 0, 1 when scratch memory could not be allocated, 2 when
@@ -1448,7 +1822,7 @@ int rm_residual_forward(const float *x, float *y, float *a1, float *a2, const fl
   int failed = 0;
 #pragma omp parallel num_threads(threads) reduction(| : failed)
   {
-    float *rp = calloc((size_t)padded, sizeof(float));
+    float *rp = calloc((size_t)(padded + RES_SLACK), sizeof(float));
     failed = rp == NULL;
 #pragma omp for schedule(static)
     for (int64_t b = 0; b < B; ++b) {
@@ -1550,12 +1924,12 @@ int rm_residual_backward(const float *gy, const float *x, const float *a1, const
   int failed = 0;
 #pragma omp parallel num_threads(threads) reduction(| : failed)
   {
-    float *rp = calloc((size_t)(2 * padded + N * I), sizeof(float)); /* rp, gp, g2 */
+    float *rp = calloc((size_t)(2 * (padded + RES_SLACK) + N * I), sizeof(float)); /* rp, gp, g2 */
     failed = rp == NULL;
 #pragma omp for schedule(static)
     for (int64_t k = 0; k < blocks; ++k) {
       if (!rp) continue;
-      float *s = part + k * RES_SUMS, *gp = rp + padded, *g2 = gp + padded;
+      float *s = part + k * RES_SUMS, *gp = rp + padded + RES_SLACK, *g2 = gp + padded + RES_SLACK;
       const int64_t b1 = (k + 1) * WGRAD_BLOCK < B ? (k + 1) * WGRAD_BLOCK : B;
       for (int64_t b = k * WGRAD_BLOCK; b < b1; ++b) {
         const float *gyb = gy + b * N * C, *xb = x + b * N * C, *a1b = a1 + b * N * I, *a2b = a2 + b * N * I;
