@@ -817,3 +817,63 @@ def test_another_build_runs_inside_using_and_the_current_one_after_it() -> None:
         got = small_head_attention(q, k, v)
     assert cpu_kernels.library() is current
     assert torch.equal(got, want)
+
+
+# --------------------------------------------------------------- the input gradient of a 4x4 stride-2 convolution
+
+
+def _input_grad_case(b, o, h, w, seed):
+    g = torch.Generator().manual_seed(seed)
+    gz = torch.randn(b, o, h // 2, w // 2, generator=g).contiguous(memory_format=torch.channels_last)
+    weight = torch.randn(o, 4, 4, 4, generator=g)
+    return gz, weight
+
+
+def _pytorch_input_grad(gz, weight, shape):
+    """PyTorch's input gradient in float64 (NCHW: oneDNN takes no float64)."""
+    x = torch.empty(shape, dtype=torch.float64)
+    return torch.ops.aten.convolution_backward(
+        gz.double().contiguous(), x, weight.double(), None, [2, 2], [1, 1], [1, 1], False, [0, 0], 1,
+        [True, False, False],
+    )[0]  # fmt: skip
+
+
+@pytest.mark.parametrize(("b", "o", "h", "w"), [(3, 16, 84, 84), (2, 3, 6, 10), (1, 64, 4, 2), (5, 1, 2, 2)])
+def test_the_4x4_stride_2_input_gradient_equals_pytorchs(b, o, h, w) -> None:
+    gz, weight = _input_grad_case(b, o, h, w, seed=o)
+    got = cpu_kernels.conv_input_grad(gz, weight, (b, 4, h, w), [2, 2], [1, 1], [1, 1], 1)
+    assert got is not None and got.is_contiguous(memory_format=torch.channels_last)
+    want = _pytorch_input_grad(gz, weight, (b, 4, h, w))
+    assert float((got.double() - want).abs().max() / want.abs().max()) < 1e-5
+
+
+def test_the_4x4_stride_2_input_gradient_leaves_other_convolutions_to_pytorch() -> None:
+    gz, weight = _input_grad_case(2, 16, 12, 12, seed=0)
+    conv = ([2, 2], [1, 1], [1, 1], 1)
+    assert cpu_kernels.conv_input_grad(gz, weight, (2, 4, 12, 12), *conv) is not None
+    assert cpu_kernels.conv_input_grad(gz, weight, (2, 4, 13, 12), *conv) is None  # odd size
+    assert cpu_kernels.conv_input_grad(gz, weight, (2, 4, 12, 12), [1, 1], [1, 1], [1, 1], 1) is None
+    assert cpu_kernels.conv_input_grad(gz, weight, (2, 4, 12, 12), [2, 2], [0, 0], [1, 1], 1) is None
+    assert cpu_kernels.conv_input_grad(gz.contiguous(), weight, (2, 4, 12, 12), *conv) is None  # NCHW
+    assert cpu_kernels.conv_input_grad(gz.double(), weight.double(), (2, 4, 12, 12), *conv) is None
+    three = torch.randn(16, 3, 4, 4)
+    assert cpu_kernels.conv_input_grad(gz, three, (2, 3, 12, 12), *conv) is None  # 3 input channels
+    wide, wide_w = _input_grad_case(1, 65, 4, 4, seed=1)
+    assert cpu_kernels.conv_input_grad(wide, wide_w, (1, 4, 4, 4), *conv) is None  # over 64 output channels
+
+
+def test_the_gradient_penalty_takes_the_input_gradient_kernel_on_channels_last_stacks(monkeypatch) -> None:
+    from rm_discriminator.core.gail import gradient_penalty
+    from rm_discriminator.core.reward_net import Discriminator
+
+    calls = []
+    real = cpu_kernels.conv_input_grad
+    monkeypatch.setattr(
+        cpu_kernels, "conv_input_grad", lambda *a: calls.append(real(*a) is not None) or real(*a)
+    )
+    torch.manual_seed(0)
+    disc = Discriminator(4, relational=False).to(memory_format=torch.channels_last)
+    stacks = torch.randint(0, 256, (2, 3, 4, 84, 84), dtype=torch.uint8).contiguous()
+    agent, expert = (s.contiguous(memory_format=torch.channels_last) for s in stacks)
+    gradient_penalty(disc, expert, agent, generator=torch.Generator().manual_seed(1))
+    assert calls[-1] is True and calls.count(True) == 1  # the first layer's; the others are not 4-channel

@@ -15,6 +15,15 @@ SHAPES = [  # (in, out, kernel, stride, padding, input hw, bias)
     (3, 4, 4, 2, 1, 9, True),  # the reward network's convs, an odd size (output_padding)
     (2, 3, 3, 1, 0, 6, False),
     (4, 2, 1, 1, 0, 5, True),
+    (
+        4,
+        16,
+        4,
+        2,
+        1,
+        10,
+        True,
+    ),  # the first layer on 4-frame stacks: channels_last, its input gradient by a C kernel
 ]
 
 
@@ -82,14 +91,21 @@ def test_string_padding_is_refused_with_the_fix():
 
 
 @pytest.mark.parametrize("relational,spectral_norm", [(False, False), (False, True), (True, True)])
-def test_discriminator_gradient_penalty_step_equals_plain_convolutions(relational, spectral_norm):
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_discriminator_gradient_penalty_step_equals_plain_convolutions(
+    relational, spectral_norm, channels_last
+):
     torch.manual_seed(0)
     disc = Discriminator(4, relational=relational, spectral_norm=spectral_norm)
+    if channels_last:
+        disc = disc.to(memory_format=torch.channels_last)
     assert sum(isinstance(m, TwiceDifferentiableConv2d) for m in disc.convs) == 5
     ref = with_builtin_double_backward(disc)
     g = torch.Generator().manual_seed(1)
     agent = torch.randint(0, 256, (6, 4, 84, 84), generator=g, dtype=torch.uint8)
     expert = torch.randint(0, 256, (6, 4, 84, 84), generator=g, dtype=torch.uint8)
+    if channels_last:
+        agent, expert = (t.contiguous(memory_format=torch.channels_last) for t in (agent, expert))
     grads = []
     for net in (disc, ref):
         with parametrize.cached():

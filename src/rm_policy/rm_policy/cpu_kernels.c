@@ -22,7 +22,10 @@
  *    position in 8, is never formed.
  * 5. The pre-activation bottleneck residual block (1x1, 3x3, 1x1 convolutions, each after a ReLU, plus the skip),
  *    forward and backward, float32 channels_last: one sample at a time through all seven operators while it is in
- *    the cache, with the agents' channel counts (8 and 4) in vectors.
+ *    the cache, with the agents' channel counts (8 and 4) in vectors (with AVX2, two pixels per register where a
+ *    pixel has 4 channels).
+ * 6. The input gradient of the reward network's first convolution (4x4, stride 2, 4 input channels), which its
+ *    gradient penalty needs: each output-gradient pixel's products added to the input patch it came from.
  *
  * The samples (rows) are split over `threads` OpenMP threads: the library is linked against the OpenMP runtime
  * PyTorch has loaded (libgomp.so.1), so both share one thread pool; one sample's gradient sums stay on one thread
@@ -2173,4 +2176,70 @@ int rm_relational_backward(const float *dy, const float *u, const float *att, co
   memcpy(dbe, sbe, sizeof(float) * (size_t)C);
   free(part);
   return 0;
+}
+
+/* ------------------------------------------------- the input gradient of a 4x4, stride-2 convolution of 4 channels */
+
+/* dx (B, H, W, 4) channels_last: the input gradient of a convolution with 4 input channels, a 4x4 kernel, stride 2
+ * and padding 1 (the reward network's first layer on stacks of 4 grey frames), from its output gradient gz
+ * (B, H / 2, W / 2, O) channels_last and its weight w (O, 4, 4, 4) as PyTorch stores it; H and W even. oneDNN
+ * computes it as a strided deconvolution with 4 output channels, at a small fraction of the machine's speed.
+ * Here each output-gradient pixel adds its O values times the weight to the 4x4 patch of the input it was
+ * computed from: a row of that patch is 4 pixels of 4 channels, 16 contiguous floats of dx, so the 64 sums of a
+ * pixel are 4 x 16 vector lanes and every product is an FMA of a broadcast gradient value and a weight row. A
+ * sample's sums go into a zero-bordered scratch image of (H + 2) x (W + 2) pixels (the padding's rows and
+ * columns receive sums that are dropped), then into dx. Returns 0, or 1 when scratch memory could not be
+ * allocated. */
+#define CONV4_MAX_O 64 /* output channels handled */
+int rm_conv4s2_input_grad(const float *gz, const float *w, float *dx, int64_t B, int64_t H, int64_t W, int64_t O,
+                          int threads) {
+  if (O > CONV4_MAX_O) return 2;
+  const int64_t Ho = H / 2, Wo = W / 2, Wp = W + 2, padded = (H + 2) * Wp * 4;
+  float wt[CONV4_MAX_O * 64] __attribute__((aligned(64))); /* wt[o][ky][kx * 4 + c] = w[o][c][ky][kx] */
+  for (int64_t o = 0; o < O; ++o)
+    for (int64_t c = 0; c < 4; ++c)
+      for (int64_t ky = 0; ky < 4; ++ky)
+        for (int64_t kx = 0; kx < 4; ++kx) wt[o * 64 + ky * 16 + kx * 4 + c] = w[((o * 4 + c) * 4 + ky) * 4 + kx];
+  int failed = 0;
+#pragma omp parallel num_threads(threads) reduction(| : failed)
+  {
+    float *xp = aligned_alloc(64, sizeof(float) * (size_t)((padded + 15) / 16 * 16));
+    failed = xp == NULL;
+#pragma omp for schedule(static)
+    for (int64_t b = 0; b < B; ++b) {
+      if (!xp) continue;
+      memset(xp, 0, sizeof(float) * (size_t)padded);
+      for (int64_t y = 0; y < Ho; ++y)
+        for (int64_t x = 0; x < Wo; ++x) {
+          const float *g = gz + ((b * Ho + y) * Wo + x) * O;
+          float *patch = xp + (2 * y * Wp + 2 * x) * 4; /* the padded image's pixel (2y, 2x) = dx's (2y - 1, 2x - 1) */
+#ifdef RESIDUAL_AVX2
+          __m256 acc[8]; /* the patch: 4 rows of 4 pixels x 4 channels */
+          for (int t = 0; t < 8; ++t) acc[t] = _mm256_setzero_ps();
+          for (int64_t o = 0; o < O; ++o) {
+            const __m256 go = _mm256_broadcast_ss(g + o);
+            const float *wo = wt + o * 64;
+            for (int t = 0; t < 8; ++t) acc[t] = _mm256_fmadd_ps(go, _mm256_load_ps(wo + 8 * t), acc[t]);
+          }
+          for (int ky = 0; ky < 4; ++ky)
+            for (int t = 0; t < 2; ++t) {
+              float *d = patch + ky * Wp * 4 + 8 * t;
+              _mm256_storeu_ps(d, _mm256_add_ps(_mm256_loadu_ps(d), acc[2 * ky + t]));
+            }
+#else
+          float acc[64] = {0}; /* the patch: 4 rows of 4 pixels x 4 channels */
+          for (int64_t o = 0; o < O; ++o) {
+            const float go = g[o], *wo = wt + o * 64;
+            for (int t = 0; t < 64; ++t) acc[t] += go * wo[t];
+          }
+          for (int ky = 0; ky < 4; ++ky)
+            for (int t = 0; t < 16; ++t) patch[ky * Wp * 4 + t] += acc[ky * 16 + t];
+#endif
+        }
+      for (int64_t r = 0; r < H; ++r)
+        memcpy(dx + (b * H + r) * W * 4, xp + ((r + 1) * Wp + 1) * 4, sizeof(float) * (size_t)(W * 4));
+    }
+    free(xp);
+  }
+  return failed;
 }

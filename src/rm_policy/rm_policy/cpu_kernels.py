@@ -162,6 +162,9 @@ def _declared(lib: ctypes.CDLL) -> ctypes.CDLL:
     lib.rm_relational_forward.argtypes = [f] * 12 + [i64] * 5 + [ctypes.c_int]
     lib.rm_relational_backward.argtypes = [f] * 20 + [i64] * 5 + [ctypes.c_int]
     lib.rm_relational_forward.restype = lib.rm_relational_backward.restype = ctypes.c_int
+    if hasattr(lib, "rm_conv4s2_input_grad"):  # (a benchmark's older build may not have it)
+        lib.rm_conv4s2_input_grad.argtypes = [f] * 3 + [i64] * 4 + [ctypes.c_int]
+        lib.rm_conv4s2_input_grad.restype = ctypes.c_int
     return lib
 
 
@@ -808,3 +811,53 @@ def relational_block(
         return None
     params = (q.weight, q.bias, k.weight, k.bias, v.weight, v.bias, e.weight, e.bias)
     return _apply(_RelationalBlock, u, *params) if _float32(*params) else None
+
+
+CONV4_MAX_OUT_CHANNELS = 64
+"""Output channels the 4x4 stride-2 input-gradient kernel handles (``CONV4_MAX_O`` in cpu_kernels.c)."""
+
+
+def conv_input_grad(
+    gz: torch.Tensor,
+    weight: torch.Tensor,
+    input_shape: tuple[int, ...],
+    stride: list[int],
+    padding: list[int],
+    dilation: list[int],
+    groups: int,
+) -> torch.Tensor | None:
+    """The input gradient ``(B, 4, H, W)`` (channels_last) of a convolution of 4 input channels with a 4x4 kernel,
+    stride 2 and padding 1 (the reward network's first layer on 4-frame stacks), from its float32 channels_last
+    output gradient ``gz (B, O, H / 2, W / 2)`` and its ``weight (O, 4, 4, 4)``, by the C kernel; ``H``, ``W``
+    even. Not itself differentiable: a custom autograd Function's forward calls it. None where it does not apply
+    (another convolution, dtype, device or layout, more than :data:`CONV4_MAX_OUT_CHANNELS` output channels,
+    tracing) or is not available: the caller takes PyTorch's kernel."""
+    lib = library()
+    b, o = gz.shape[0], gz.shape[1]
+    if not (
+        lib is not None
+        and hasattr(lib, "rm_conv4s2_input_grad")
+        and (list(stride), list(padding), list(dilation), groups) == ([2, 2], [1, 1], [1, 1], 1)
+        and gz.device.type == "cpu"
+        and gz.dtype == weight.dtype == torch.float32
+        and gz.dim() == 4
+        and gz.is_contiguous(memory_format=torch.channels_last)
+        and tuple(weight.shape) == (o, 4, 4, 4)
+        and o <= CONV4_MAX_OUT_CHANNELS
+        and len(input_shape) == 4
+        and input_shape[0] == b
+        and input_shape[1] == 4
+        and input_shape[2] % 2 == 0
+        and input_shape[3] % 2 == 0
+        and tuple(gz.shape[2:]) == (input_shape[2] // 2, input_shape[3] // 2)
+        and not _tracing()
+    ):
+        return None
+    h, w = input_shape[2], input_shape[3]
+    weight = weight.contiguous()
+    gx = torch.empty((b, 4, h, w), dtype=gz.dtype, memory_format=torch.channels_last)
+    code = lib.rm_conv4s2_input_grad(
+        gz.data_ptr(), weight.data_ptr(), gx.data_ptr(), b, h, w, o, _threads(b, gx.numel() * o)
+    )
+    _raise_for(code, "conv_input_grad", f"at most {CONV4_MAX_OUT_CHANNELS} output channels")
+    return gx

@@ -8,7 +8,9 @@ backward of a convolution (``_convolution_double_backward``) computes the second
 batch-and-channel-swapped tensors with a kernel as large as the image (42x42 for the first layer), which oneDNN
 runs at a small fraction of the machine's speed and with layout copies. :class:`TwiceDifferentiableConv2d` is an
 ``nn.Conv2d`` that computes the same values with the two ordinary kernels; spectral normalisation and every
-other parametrisation of its weight work as for ``nn.Conv2d``.
+other parametrisation of its weight work as for ``nn.Conv2d``. The input gradient of the reward network's first
+layer (4 input channels, 4x4, stride 2), which oneDNN computes at a small fraction of the machine's speed, is
+rm_policy.cpu_kernels' C kernel on CPU.
 """
 
 from __future__ import annotations
@@ -19,6 +21,8 @@ import functools
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from rm_policy import cpu_kernels
 
 _aten = torch.ops.aten
 
@@ -49,6 +53,9 @@ class _InputGrad(torch.autograd.Function):
     def forward(ctx, gz, weight, input_shape, stride, padding, dilation, groups):
         ctx.save_for_backward(gz, weight)
         ctx.conv = (stride, padding, dilation, groups)
+        gx = cpu_kernels.conv_input_grad(gz, weight, input_shape, stride, padding, dilation, groups)
+        if gx is not None:  # the first layer on 4-frame stacks, on CPU: oneDNN's 4-channel kernel is slow
+            return gx
         fmt = (
             torch.channels_last
             if gz.is_contiguous(memory_format=torch.channels_last)
