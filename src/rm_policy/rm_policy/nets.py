@@ -381,7 +381,8 @@ class RelationalBlock(nn.Module):
     ``fused=True`` computes the attention with ``scaled_dot_product_attention`` (a flash-attention kernel: the
     ``(N, N)`` map is never stored), in float32 also under autocast. That kernel's backward is not differentiable,
     so a network whose gradient is differentiated again (the reward network's gradient penalty) uses
-    ``fused=False``: the explicit softmax, computed in batch chunks on CPU.
+    ``fused=False``: the explicit softmax, computed in batch chunks on CPU, with the 1x1 convolutions as matrix
+    products (:meth:`by_products`). A forward hook on q, k, v or e makes the block call its layers (:meth:`composed`).
     """
 
     def __init__(self, channels: int, spectral_norm: bool = False, fused: bool = True):

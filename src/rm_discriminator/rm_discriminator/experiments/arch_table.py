@@ -176,10 +176,8 @@ def measure(module: nn.Module, in_channels: int) -> Measure:
             is_bottleneck = 1 in sub.kernel_sizes
             hooks.append(sub.register_forward_pre_hook(lambda *_a, b=is_bottleneck: stack.append(b)))
             hooks.append(sub.register_forward_hook(lambda *_a: [stack.pop(), None][1]))  # must return None
-        if isinstance(
-            sub, RelationalBlock
-        ):  # its 1x1 projections counted as the convolutions they are (a hook
-            # on one of them makes the block call its layers)
+        if isinstance(sub, RelationalBlock):
+            # its 1x1 projections counted as the convolutions they are: a hook on one makes the block call its layers
             hooks.append(sub.q.register_forward_hook(lambda *_a: None))
         if isinstance(sub, ChannelSpacePool):  # one 3D max-pool in the paper's count, however it is computed
             hooks.append(sub.register_forward_pre_hook(lambda _mod, args: _enter_pool(m, pools, args[0])))
