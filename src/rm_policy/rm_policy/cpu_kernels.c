@@ -1254,6 +1254,12 @@ int rm_conv_pool_forward(const uint8_t *x, const float *w, const float *bias, fl
 
 #define RES_MAX_C 16 /* channels (C and I) handled */
 
+/* The weight and bias gradients' partial sums of a block of samples, RES_SUMS floats at s, in the loops' orders:
+ * gw1[i][c], gw2t[t][i][j], gw3[c][j], then gb1, gb2, gb3. */
+#define RESIDUAL_SUM_POINTERS(s)                                                                                \
+  float *gw1 = (s), *gw2t = gw1 + RES_MAX_C * RES_MAX_C, *gw3 = gw2t + 9 * RES_MAX_C * RES_MAX_C;               \
+  float *gb1 = gw3 + RES_MAX_C * RES_MAX_C, *gb2 = gb1 + RES_MAX_C, *gb3 = gb2 + RES_MAX_C
+
 /* The weights in the orders the loops read (every inner loop runs over output channels):
  * w1t[c][i] = w1[i][c], w2t[t][i][j] = w2[j][i][t] (t = 3 dh + dw), w3t[j][c] = w3[c][j]. */
 typedef struct {
@@ -1267,6 +1273,13 @@ static void residual_transpose(residual_weights *t, const float *w1, const float
   for (int64_t j = 0; j < I; ++j)
     for (int64_t i = 0; i < I; ++i)
       for (int64_t k = 0; k < 9; ++k) t->w2t[(k * I + i) * I + j] = w2[(j * I + i) * 9 + k];
+}
+
+/* w2s[k][j][i] = w2[j][i][k] (the 3x3 weights by tap, then output channel) for the input gradient's gather */
+static inline void residual_w2_by_output(float *w2s, const float *w2, int64_t I) {
+  for (int64_t k = 0; k < 9; ++k)
+    for (int64_t j = 0; j < I; ++j)
+      for (int64_t i = 0; i < I; ++i) w2s[(k * I + j) * I + i] = w2[(j * I + i) * 9 + k];
 }
 
 /* relu(a) (a NaN kept, as PyTorch's ReLU does) of one sample (H, W, I) into the interior of rp ((H + 2), (W + 2), I), whose border is zero */
@@ -1364,14 +1377,13 @@ static inline __attribute__((always_inline)) void residual_forward_sample(
                               float *s, float *rp, float *g2p, const float *w1, const float *w2, const float *w3,  \
                               int64_t H, int64_t W) {                                                             \
     const int64_t N = H * W, Wp = W + 2;                                                                          \
-    float *gw1 = s, *gw2t = gw1 + RES_MAX_C * RES_MAX_C, *gw3 = gw2t + 9 * RES_MAX_C * RES_MAX_C;                 \
-    float *gb1 = gw3 + RES_MAX_C * RES_MAX_C, *gb2 = gb1 + RES_MAX_C, *gb3 = gb2 + RES_MAX_C;                     \
+    RESIDUAL_SUM_POINTERS(s);                                                                                     \
     VI w3r[C], w2s[9 * I];                                                                                        \
     VC w1r[I];                                                                                                    \
     for (int64_t c = 0; c < C; ++c) w3r[c] = LOADV(VI, w3 + c * I);                                              \
-    for (int64_t k = 0; k < 9; ++k) /* w2s[k][j][i] = w2[j][i][k] */                                            \
-      for (int64_t j = 0; j < I; ++j)                                                                             \
-        for (int64_t i = 0; i < I; ++i) w2s[k * I + j][i] = w2[(j * I + i) * 9 + k];                             \
+    float by_output[9 * I * I];                                                                                   \
+    residual_w2_by_output(by_output, w2, I);                                                                      \
+    for (int64_t k = 0; k < 9 * I; ++k) w2s[k] = LOADV(VI, by_output + k * I);                                   \
     for (int64_t i = 0; i < I; ++i) w1r[i] = LOADV(VC, w1 + i * C);                                              \
     /* through conv3: g2 = relu'(a2) (w3^T gy), into the bordered g2p; gw3[c] += gy[c] relu(a2); gb3 += gy */    \
     {                                                                                                             \
@@ -1489,8 +1501,8 @@ static inline __m256 sum4(const __m256 *s) {
 
 /* C = 8, I = 4: [pixel w | pixel w + 1] of the inner 4 channels in one register. */
 static void residual84_forward(const float *x, float *y, float *a1, float *a2, float *rp,
-                                    const residual_weights *t, const float *b1, const float *b2, const float *b3,
-                                    int64_t H, int64_t W) {
+                               const residual_weights *t, const float *b1, const float *b2, const float *b3,
+                               int64_t H, int64_t W) {
   enum { C = 8, I = 4 };
   const int64_t N = H * W;
   __m256 w1[C], w2[9 * I], w3[I];
@@ -1541,21 +1553,17 @@ static void residual84_forward(const float *x, float *y, float *a1, float *a2, f
 }
 
 static void residual84_backward(const float *gy, const float *x, const float *a1, const float *a2, float *gx,
-                                     float *s, float *rp, float *g2p, const float *w1, const float *w2,
-                                     const float *w3, int64_t H, int64_t W) {
+                                float *s, float *rp, float *g2p, const float *w1, const float *w2,
+                                const float *w3, int64_t H, int64_t W) {
   enum { C = 8, I = 4 };
   const int64_t N = H * W;
-  float *gw1 = s, *gw2t = gw1 + RES_MAX_C * RES_MAX_C, *gw3 = gw2t + 9 * RES_MAX_C * RES_MAX_C;
-  float *gb1 = gw3 + RES_MAX_C * RES_MAX_C, *gb2 = gb1 + RES_MAX_C, *gb3 = gb2 + RES_MAX_C;
+  RESIDUAL_SUM_POINTERS(s);
   const __m256 zero = _mm256_setzero_ps();
   __m256 w3c[C], w2s[9 * I], w1r[I];
+  float by_output[9 * I * I];
+  residual_w2_by_output(by_output, w2, I);
   for (int c = 0; c < C; ++c) w3c[c] = twice4(w3 + c * I); /* w3[c][j] */
-  for (int k = 0; k < 9; ++k)                              /* w2s[k][j][i] = w2[j][i][k] */
-    for (int j = 0; j < I; ++j) {
-      float col[4];
-      for (int i = 0; i < I; ++i) col[i] = w2[(j * I + i) * 9 + k];
-      w2s[k * I + j] = twice4(col);
-    }
+  for (int k = 0; k < 9 * I; ++k) w2s[k] = twice4(by_output + k * I);
   for (int i = 0; i < I; ++i) w1r[i] = _mm256_loadu_ps(w1 + i * C); /* w1[i][c] */
   /* through conv3: g2 = relu'(a2) (w3^T gy) into the bordered g2p; gw3[c] += gy[c] relu(a2); gb3 += gy */
   {
@@ -1660,8 +1668,8 @@ static void residual84_backward(const float *gy, const float *x, const float *a1
   } while (0)
 
 static void residual48_forward(const float *x, float *y, float *a1, float *a2, float *rp,
-                                    const residual_weights *t, const float *b1, const float *b2, const float *b3,
-                                    int64_t H, int64_t W) {
+                               const residual_weights *t, const float *b1, const float *b2, const float *b3,
+                               int64_t H, int64_t W) {
   enum { C = 4, I = 8 };
   const int64_t N = H * W;
   __m256 w1[C], w2[9 * I], w3[I];
@@ -1708,21 +1716,17 @@ static void residual48_forward(const float *x, float *y, float *a1, float *a2, f
 }
 
 static void residual48_backward(const float *gy, const float *x, const float *a1, const float *a2, float *gx,
-                                     float *s, float *rp, float *g2p, const float *w1, const float *w2,
-                                     const float *w3, int64_t H, int64_t W) {
+                                float *s, float *rp, float *g2p, const float *w1, const float *w2,
+                                const float *w3, int64_t H, int64_t W) {
   enum { C = 4, I = 8 };
   const int64_t N = H * W;
-  float *gw1 = s, *gw2t = gw1 + RES_MAX_C * RES_MAX_C, *gw3 = gw2t + 9 * RES_MAX_C * RES_MAX_C;
-  float *gb1 = gw3 + RES_MAX_C * RES_MAX_C, *gb2 = gb1 + RES_MAX_C, *gb3 = gb2 + RES_MAX_C;
+  RESIDUAL_SUM_POINTERS(s);
   const __m256 zero = _mm256_setzero_ps();
   __m256 w3r[C], w2s[9 * I], w1c[I];
+  float by_output[9 * I * I];
+  residual_w2_by_output(by_output, w2, I);
   for (int c = 0; c < C; ++c) w3r[c] = _mm256_loadu_ps(w3 + c * I); /* w3[c][j] */
-  for (int k = 0; k < 9; ++k)                                       /* w2s[k][j][i] = w2[j][i][k] */
-    for (int j = 0; j < I; ++j) {
-      float col[8];
-      for (int i = 0; i < I; ++i) col[i] = w2[(j * I + i) * 9 + k];
-      w2s[k * I + j] = _mm256_loadu_ps(col);
-    }
+  for (int k = 0; k < 9 * I; ++k) w2s[k] = _mm256_loadu_ps(by_output + k * I);
   for (int i = 0; i < I; ++i) w1c[i] = twice4(w1 + i * C); /* w1[i][c] */
   /* through conv3: g2 = relu'(a2) (w3^T gy) into the bordered g2p; gw3[c] += gy[c] relu(a2); gb3 += gy */
   {
@@ -1855,8 +1859,7 @@ static inline __attribute__((always_inline)) void residual_backward_sample(
     float *g2, const residual_weights *t, const float *w1, const float *w3, int64_t H, int64_t W, const int64_t C,
     const int64_t I) {
   const int64_t N = H * W, Wp = W + 2;
-  float *gw1 = s, *gw2t = gw1 + RES_MAX_C * RES_MAX_C, *gw3 = gw2t + 9 * RES_MAX_C * RES_MAX_C;
-  float *gb1 = gw3 + RES_MAX_C * RES_MAX_C, *gb2 = gb1 + RES_MAX_C, *gb3 = gb2 + RES_MAX_C;
+  RESIDUAL_SUM_POINTERS(s);
   /* through conv3: g2 = relu'(a2) * (w3^T gy); gw3[c][j] += gy[c] relu(a2)[j]; gb3 += gy */
   for (int64_t n = 0; n < N; ++n) {
     const float *gyn = gy + n * C, *a2n = a2 + n * I;
