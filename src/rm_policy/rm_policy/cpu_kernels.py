@@ -833,6 +833,8 @@ def conv_input_grad(
     (another convolution, dtype, device or layout, more than :data:`CONV4_MAX_OUT_CHANNELS` output channels,
     tracing) or is not available: the caller takes PyTorch's kernel."""
     lib = library()
+    if gz.dim() != 4 or len(input_shape) != 4:
+        return None
     b, o = gz.shape[0], gz.shape[1]
     if not (
         lib is not None
@@ -840,11 +842,9 @@ def conv_input_grad(
         and (list(stride), list(padding), list(dilation), groups) == ([2, 2], [1, 1], [1, 1], 1)
         and gz.device.type == "cpu"
         and gz.dtype == weight.dtype == torch.float32
-        and gz.dim() == 4
         and gz.is_contiguous(memory_format=torch.channels_last)
         and tuple(weight.shape) == (o, 4, 4, 4)
         and o <= CONV4_MAX_OUT_CHANNELS
-        and len(input_shape) == 4
         and input_shape[0] == b
         and input_shape[1] == 4
         and input_shape[2] % 2 == 0
