@@ -19,8 +19,9 @@ gradients.
 
 ``--baseline-rev REV`` instead times the kernels of git revision REV against the current ones in one process
 (REV's ``cpu_kernels.c`` built with the current flags, the two builds alternating in every repeat): the two
-residual blocks, the attention, the relational block, and a value-network step of the Non-Local agent (forward and backward, B = ``--batch``),
-each with its speed-up and the largest relative difference of the values and gradients between the builds.
+residual blocks, the attention, the relational block, and a value-network step of the Non-Local agent (forward
+and backward, B = ``--batch``), each with its speed-up and the largest relative difference of the values and
+gradients between the builds.
 """
 
 from __future__ import annotations
