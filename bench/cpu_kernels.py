@@ -15,7 +15,8 @@ pixels) and first pool: the fused node, whose backward sums the weight gradient 
 the convolution followed by the one-pass pool (and the gradient's relative difference between the two). The
 agents' bottleneck residual blocks (8 channels with 4 inside, 4 with 8 inside, at 21 x 21, float32 channels_last)
 and relational block (8 channels): the C kernels against the composed layers, to the input, weight and bias
-gradients.
+gradients. The input gradient of the reward network's first convolution (4-frame stacks: 4 input channels, 4x4,
+stride 2): the C kernel against oneDNN's.
 
 ``--baseline-rev REV`` instead times the kernels of git revision REV against the current ones in one process
 (REV's ``cpu_kernels.c`` built with the current flags, the two builds alternating in every repeat): the two
@@ -114,6 +115,7 @@ def main(argv: list[str] | None = None) -> None:
     space_channel_pools(args)
     stem_pools(args)
     blocks(args)
+    first_input_gradient(args)
 
 
 def torch_channel_pool(x: torch.Tensor) -> torch.Tensor:
@@ -307,6 +309,39 @@ def blocks(args: argparse.Namespace) -> None:
                 f"{label:14s} {name:12s} {1e3 * fwd:8.2f} {1e3 * both:8.2f} "
                 f"{best['composed'][1] / both:10.2f} {diff if name == 'c-kernel' else 0.0:12.1e}"
             )
+
+
+def first_input_gradient(args: argparse.Namespace) -> None:
+    """The input gradient of the reward network's first convolution (4 -> 16 channels, 4x4, stride 2, 84x84,
+    channels_last): the C kernel against oneDNN's, with the largest relative difference between the two."""
+    g = torch.Generator().manual_seed(3)
+    gz = torch.randn(args.batch, 16, 42, 42, generator=g).contiguous(memory_format=torch.channels_last)
+    weight = torch.randn(16, 4, 4, 4, generator=g)
+    shape = (args.batch, 4, 84, 84)
+    x = torch.empty(shape).contiguous(memory_format=torch.channels_last)  # read for its shape and layout
+    conv = ([2, 2], [1, 1], [1, 1], 1)
+    forms = {
+        "c-kernel": lambda: cpu_kernels.conv_input_grad(gz, weight, shape, *conv),
+        "oneDNN": lambda: torch.ops.aten.convolution_backward(
+            gz, x, weight, None, *conv[:3], False, [0, 0], 1, [True, False, False]
+        )[0],
+    }
+    diff = largest_relative_difference([forms["c-kernel"]()], [forms["oneDNN"]()])
+    best = {name: float("inf") for name in forms}
+    for _ in range(args.repeats):
+        for name, f in forms.items():
+            t0 = time.perf_counter()
+            f()
+            best[name] = min(best[name], time.perf_counter() - t0)
+    print(
+        f"\nthe reward network's first input gradient, 16 -> 4 channels, 4x4 stride 2, 84x84, B={args.batch}, "
+        f"channels_last (best of {args.repeats}, ms)"
+    )
+    print(f"{'form':12s} {'ms':>8s} {'x oneDNN':>9s} {'max rel diff':>12s}")
+    for name, t in best.items():
+        print(
+            f"{name:12s} {1e3 * t:8.2f} {best['oneDNN'] / t:9.2f} {diff if name == 'c-kernel' else 0.0:12.1e}"
+        )
 
 
 def baseline_build(rev: str):
