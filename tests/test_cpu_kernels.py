@@ -346,6 +346,12 @@ PORTABLE_PROBE = (
     "    for a, r in zip(got, want):\n"
     "        res = max(res, float((a - r).abs().max() / r.abs().max()))\n"
     "print('residual_rel', res)\n"
+    "gz = torch.randn(2, 16, 5, 6).contiguous(memory_format=torch.channels_last)\n"
+    "wt = torch.randn(16, 4, 4, 4)\n"
+    "got = cpu_kernels.conv_input_grad(gz, wt, (2, 4, 10, 12), [2, 2], [1, 1], [1, 1], 1)\n"
+    "want = torch.ops.aten.convolution_backward(gz.double().contiguous(), torch.empty(2, 4, 10, 12, "
+    "dtype=torch.float64), wt.double(), None, [2, 2], [1, 1], [1, 1], False, [0, 0], 1, [True, False, False])[0]\n"
+    "print('input_grad_rel', float((got.double() - want).abs().max() / want.abs().max()))\n"
 )
 
 
@@ -370,7 +376,7 @@ def _attention_lanes(flags: set[str]) -> int:
 def test_the_portable_kernels_match_the_references_too(tmp_path, switched_off, removed) -> None:
     """The kernels built for a smaller CPU (a compiler wrapper switches instruction sets off): the AVX2 path and
     the compiler's loops and vectors other CPUs run, for the attention, the 16-channel pool, the stem's weight
-    gradient and the residual blocks."""
+    gradient, the residual blocks and the reward network's first input gradient."""
     wrapper = tmp_path / "cc-smaller"
     wrapper.write_text(f'#!/bin/sh\nexec {os.environ.get("CC") or "cc"} "$@" {switched_off}\n')
     wrapper.chmod(0o755)
@@ -386,7 +392,8 @@ def test_the_portable_kernels_match_the_references_too(tmp_path, switched_off, r
     assert float(done.stdout.split("worst")[1].split()[0]) < 1e-5, done.stdout
     assert "pools_equal True" in done.stdout, done.stdout
     assert float(done.stdout.split("stem_rel")[1].split()[0]) < 1e-5, done.stdout
-    assert float(done.stdout.split("residual_rel")[1]) < 1e-4, done.stdout
+    assert float(done.stdout.split("residual_rel")[1].split()[0]) < 1e-4, done.stdout
+    assert float(done.stdout.split("input_grad_rel")[1]) < 1e-5, done.stdout
 
 
 def test_the_attention_is_built_in_the_widest_vectors_the_cpu_has() -> None:

@@ -2191,8 +2191,8 @@ int rm_relational_backward(const float *dy, const float *u, const float *att, co
  * computed from: a row of that patch is 4 pixels of 4 channels, 16 contiguous floats of dx, so the 64 sums of a
  * pixel are 4 x 16 vector lanes and every product is an FMA of a broadcast gradient value and a weight row. A
  * sample's sums go into a zero-bordered scratch image of (H + 2) x (W + 2) pixels (the padding's rows and
- * columns receive sums that are dropped), then into dx. Returns 0, or 1 when scratch memory could not be
- * allocated. */
+ * columns receive sums that are dropped), then into dx. Returns 0, 1 when scratch memory could not be
+ * allocated, 2 when O is over CONV4_MAX_O. */
 #define CONV4_MAX_O 64 /* output channels handled */
 int rm_conv4s2_input_grad(const float *gz, const float *w, float *dx, int64_t B, int64_t H, int64_t W, int64_t O,
                           int threads) {
@@ -2216,7 +2216,7 @@ int rm_conv4s2_input_grad(const float *gz, const float *w, float *dx, int64_t B,
         for (int64_t x = 0; x < Wo; ++x) {
           const float *g = gz + ((b * Ho + y) * Wo + x) * O;
           float *patch = xp + (2 * y * Wp + 2 * x) * 4; /* the padded image's pixel (2y, 2x) = dx's (2y - 1, 2x - 1) */
-#ifdef RESIDUAL_AVX2
+#if defined(__AVX2__) && defined(__FMA__) /* immintrin.h included above */
           __m256 acc[8]; /* the patch: 4 rows of 4 pixels x 4 channels */
           for (int t = 0; t < 8; ++t) acc[t] = _mm256_setzero_ps();
           for (int64_t o = 0; o < O; ++o) {
