@@ -149,6 +149,8 @@ LAZY_IMPORTS: dict[str, tuple[str, ...]] = {
         "rm_msgs_py.convert.diagnostic_to_stats", "matplotlib", "matplotlib.pyplot", "rm_sim.demos.errors.DemoError",
     ),
     "rm_discriminator.system.multihost": ("torch.distributed.TCPStore",),
+    # the default demonstrations' cache is looked up without torch; the expert comes in only to record them
+    "rm_discriminator.experts.record": ("rm_discriminator.experts.trainer.load_expert",),
     # one accessor per heavy dependency, so that the simulator and the commands' --help stay light
     "rm_msgs_py.convert": ("cv2", "torch", "safetensors.SafetensorError", "safetensors.torch"),
     "rm_msgs_py.run_folder": ("safetensors.SafetensorError", "safetensors.torch"),

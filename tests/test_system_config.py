@@ -6,6 +6,7 @@ The options are generated from the dataclasses, so a field added to any config i
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import typing
@@ -301,3 +302,25 @@ def test_help_imports_neither_torch_nor_rclpy():
         and "--sim.action-timeout-s" in res.stdout
     )
     assert res.stdout.strip().splitlines()[-1] == "heavy: []"
+
+
+def test_checks_before_the_nodes_start_import_no_torch(demos, tmp_path):
+    """run_system.py's checks before it starts the nodes (the cached default demonstrations, the devices, the
+    renderer) leave torch out: its import would delay every node's start by seconds."""
+    code = (
+        "import shutil, sys\n"
+        "from rm_discriminator.system.orchestrator import make_plan, preflight\n"
+        "from rm_sim.demos.defaults import default_demos_path\n"
+        f"shutil.copytree({str(demos)!r}, default_demos_path('InvertedPendulum-v5', 1))\n"
+        f"plan, _ = make_plan(['--env', 'InvertedPendulum-v5', '--num-demos', '4', '--out', {str(tmp_path / 'run')!r}])\n"
+        "preflight(plan)\n"
+        "print('demos:', plan.workers[0]['learner'].demos)\n"
+        "print('torch:', 'torch' in sys.modules)\n"
+    )
+    env = {**os.environ, "RM_CACHE_DIR": str(tmp_path / "cache")}
+    res = subprocess.run(
+        [sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True, timeout=120
+    )
+    assert res.returncode == 0, res.stderr
+    assert f"demos: {tmp_path / 'cache'}" in res.stdout
+    assert res.stdout.strip().splitlines()[-1] == "torch: False"

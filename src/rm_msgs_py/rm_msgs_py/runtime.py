@@ -54,15 +54,21 @@ def set_random_seed(seed: int) -> np.random.Generator:
     return np.random.default_rng(seed)
 
 
-def resolve_device(name: str) -> Any:
-    """``auto`` -> CUDA when present, else CPU; ``cuda`` without a GPU fails with the fix."""
-    torch = _torch()
+def check_device(name: str) -> None:
+    """A device name :func:`resolve_device` accepts here (``cuda`` without a GPU fails with the fix); torch is
+    imported only to look for a GPU, for ``cuda``."""
     if name not in DEVICES:
         raise ConfigError(f"invalid device {name!r}: expected one of {', '.join(DEVICES)}")
+    if name == "cuda" and not _torch().cuda.is_available():
+        raise ConfigError("invalid device 'cuda': no CUDA device is available here; use --device auto or cpu")
+
+
+def resolve_device(name: str) -> Any:
+    """``auto`` -> CUDA when present, else CPU; ``cuda`` without a GPU fails with the fix."""
+    check_device(name)
+    torch = _torch()
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise ConfigError("invalid device 'cuda': no CUDA device is available here; use --device auto or cpu")
     return torch.device(name)
 
 

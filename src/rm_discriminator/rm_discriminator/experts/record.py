@@ -12,7 +12,6 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from rm_discriminator.experts.trainer import load_expert
 from rm_msgs_py.config import parse_args
 from rm_sim.demos.cli import run_command, wrote
 from rm_sim.demos.defaults import DEFAULT_EPISODES, DEFAULT_SEED, cached_demos, default_demos_path
@@ -27,6 +26,8 @@ def record_demos(cfg: RecordConfig) -> DemoInfo:
     """Record ``cfg`` with its expert: the shipped one, a trained folder, or random actions."""
     if cfg.expert == "random":
         return record(cfg)
+    from rm_discriminator.experts.trainer import load_expert  # torch: only when recording with an expert
+
     directory = None if cfg.expert == "shipped" else cfg.expert
     try:
         policy = load_expert(cfg.env, directory)

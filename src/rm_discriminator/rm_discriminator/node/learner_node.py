@@ -196,7 +196,7 @@ class LearnerNode(Node):
             self.create_timer(1.0 / cfg.attention_hz, self._on_attention_timer)
         self.get_logger().info(
             f"learner {cfg.variant} k={cfg.k} c_max={cfg.c_max} on {self.learner.device}: version {self.version}, "
-            f"step {self.global_step}/{cfg.steps}; demos {self.demo_path} ({len(self.demos)} stacked states)"
+            f"step {self.global_step}/{cfg.steps}"
         )
 
     # ------------------------------------------------------------------ construction
@@ -213,7 +213,9 @@ class LearnerNode(Node):
             cfg.worker, cfg.world_size, device=device, timeout_s=cfg.collective_timeout_s
         )
         self.learner = Learner(cfg.algo, self.action_dim, ppo=cfg.ppo, group=self.group)
-        self.demos = self._load_demos()
+        # the demonstrations are read by the training loop, while the first rollout is collected with the
+        # weights published below (read here, they would hold back its start by a second or more)
+        self.demos: DemoDataset | None = None
         self.version = 0
         self.global_step = 0
         self.started = time.monotonic()
@@ -282,8 +284,8 @@ class LearnerNode(Node):
                     snapshot(x)
                 pub.publish(inputs, stack[0], 0, stamp_ns, frame_id)
 
-    def _load_demos(self):
-
+    def _load_demos(self) -> DemoDataset:
+        """The expert's stacked states (a DemoError for an unusable folder or configuration)."""
         cfg = self.config
         path = (
             default_demos(cfg.env_id, cfg.colors) if cfg.demos == "default" else Path(cfg.demos).expanduser()
@@ -509,6 +511,9 @@ class LearnerNode(Node):
         spent or a stop is asked for (:meth:`shutdown`, or SIGINT / SIGTERM through run_node)."""
 
         cfg = self.config
+        if self.demos is None:
+            self.demos = self._load_demos()
+            self.get_logger().info(f"demos {self.demo_path} ({len(self.demos)} stacked states)")
         chunk = VALUE_CHUNK if cfg.values_during_collection else 0
         while True:
             with self._wake:
@@ -536,15 +541,20 @@ class LearnerNode(Node):
                 self.version = self.learner.iteration
                 self.global_step = self.learner.env_steps * cfg.world_size
                 self.buffer.set_version(self.version)
-                self._training = False
+                done = self.global_step >= cfg.steps
+                self._training = done  # after the last update no rollout is awaited: no stall to look for
                 self._mark_progress()
-            self.publish_weights()  # the next rollout starts now
+            if not done:
+                self.publish_weights()  # the next rollout starts now
             try:
-                # the critic's steps while it is collected, on one core: the policy and simulator use the other
-                metrics.update(self.learner.finish_update(threads=1))
+                # the critic's steps while that rollout is collected, on one core (the policy and simulator use
+                # the other); after the last update no rollout follows, and they take every core
+                metrics.update(self.learner.finish_update(threads=None if done else 1))
                 metrics = distributed.mean_metrics(metrics)
             except Exception as exc:
                 self._update_failed(exc)
+            if done:
+                self.publish_weights()
             if self._attention is not None:
                 self._refresh_attention()
             metrics.pop("charts/env_reward_mean", None)  # true rewards are not sent to the learner: always 0
@@ -553,7 +563,6 @@ class LearnerNode(Node):
             self._publish_metrics("learner", row)
             if self.metrics_log is not None:  # each worker in its own folder
                 self.metrics_log.append(row)
-            done = self.global_step >= cfg.steps
             if self.learner.iteration % cfg.checkpoint_every == 0 or done:
                 self.save_checkpoint()
             else:
@@ -580,7 +589,8 @@ class LearnerNode(Node):
         if self._thread is not None and threading.current_thread() is not self._thread:
             self._thread.join(timeout=600)
         try:
-            self.save_checkpoint()
+            if self.demos is not None:  # else the training loop never started (or its demonstrations failed)
+                self.save_checkpoint()
         finally:
             if self.metrics_log is not None:
                 self.metrics_log.close()

@@ -78,7 +78,7 @@ from rm_msgs_py.config import (
 )
 from rm_msgs_py.errors import ConfigError
 from rm_msgs_py.run_folder import CHECKPOINT_GLOB
-from rm_msgs_py.runtime import EXIT_CONFIG, free_domain_id, resolve_device, ros_environment
+from rm_msgs_py.runtime import EXIT_CONFIG, check_device, free_domain_id, ros_environment
 from rm_msgs_py.topics import Topics
 
 NODE_MODULES = {
@@ -89,8 +89,9 @@ NODE_MODULES = {
 """Role -> module whose ``main()`` runs that node."""
 START_ORDER = ("learner", "sim", "policy")
 """The learner first (it publishes the latched initial weights), then the simulator, then the policy."""
-STOP_ORDER = ("learner", "policy", "sim")
-"""The learner first (final checkpoint while the others still run), then the policy, then the simulator."""
+STOP_ORDER = (("learner",), ("policy", "sim"))
+"""Stages of a stop: the learners first (their final checkpoint while the others still run), then the policies and
+simulators together (neither keeps anything)."""
 
 RESUME_OVERRIDES = (
     "steps",
@@ -353,7 +354,7 @@ def check_devices(plan: Plan) -> None:
         for role in ("policy", "learner"):
             device = getattr(group[role], "device", "auto")
             try:
-                resolve_device(device)
+                check_device(device)
             except ConfigError as exc:
                 hint = ""
                 if plan.resuming:
@@ -631,13 +632,13 @@ class Supervisor:
             )
 
     def stop_all(self, force: threading.Event | None = None) -> None:
-        """SIGINT to the learners, then the policies, then the simulators, each waited for; ``force`` (a second
+        """SIGINT to the learners, then to the policies and simulators, each stage waited for; ``force`` (a second
         Ctrl-C) kills whatever is still running at once."""
-        for role in STOP_ORDER:
-            group = [p for p in self.procs if p.role == role and p.alive]
+        for roles in STOP_ORDER:
+            group = [p for p in self.procs if p.role in roles and p.alive]
             for p in group:
                 p.signal(signal.SIGINT)
-            timeout = self.plan.run.stop_timeout_s if role == "learner" else 15.0
+            timeout = self.plan.run.stop_timeout_s if "learner" in roles else 15.0
             deadline = time.monotonic() + timeout
             while any(p.alive for p in group) and time.monotonic() < deadline:
                 if force is not None and force.is_set():
