@@ -1,4 +1,5 @@
-"""rm_msgs_py.runtime: run_node with a main loop (a real rclpy node in its own process); keep_freed_memory."""
+"""rm_msgs_py.runtime: run_node with a main loop (a real rclpy node in its own process); exit_process;
+keep_freed_memory."""
 
 from __future__ import annotations
 
@@ -60,6 +61,27 @@ def test_run_node_main_loop_runs_on_the_main_thread_and_stops_cleanly(spawn, mod
     assert "shutdown" in out, out
     if mode == "callback-error":
         assert "ValueError: a callback failed" in out, out
+
+
+EXIT_PROBE = """
+import atexit, logging, sys
+from rm_msgs_py.runtime import exit_process
+
+atexit.register(lambda: print("atexit ran", flush=True))
+logging.basicConfig(stream=sys.stderr)
+logging.getLogger("probe").warning("a logged line")
+print("the last line, unflushed", end="")
+exit_process(int(sys.argv[1]))
+"""
+
+
+def test_exit_process_keeps_the_status_and_what_was_printed_and_skips_the_teardown() -> None:
+    """The status is kept, printed and logged text reaches the pipes (the print above sits in Python's buffer
+    when exit_process is called), and the interpreter's teardown (here an atexit handler) does not run."""
+    res = subprocess.run([sys.executable, "-c", EXIT_PROBE, "3"], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 3, res.stderr
+    assert res.stdout == "the last line, unflushed", res.stdout
+    assert "a logged line" in res.stderr, res.stderr
 
 
 FREED_MEMORY_PROBE = """

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ctypes
+import logging
 import os
 import random
 import signal
@@ -11,7 +12,7 @@ import textwrap
 import threading
 from collections.abc import Callable, Sequence
 from contextlib import contextmanager
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 
@@ -308,3 +309,18 @@ def run_node(
             failure, flush=True
         )  # after the shutdown's own output: the last line, which run_system.py shows
     return code
+
+
+def exit_process(code: int) -> NoReturn:
+    """End this process with status ``code`` now, after :func:`run_node` has returned it: standard output, standard
+    error and Python's logging flushed, the interpreter's own teardown skipped. run_system.py starts every node
+    this way: by then the node has closed its files and written its last checkpoint, and the teardown (collecting
+    every object, unregistering torch's operators) took 1-2 s of a learner's exit. ``atexit`` handlers do not
+    run."""
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # closed, or a pipe nobody reads any more
+            pass
+    os._exit(code)

@@ -530,7 +530,8 @@ def make_processes(
             cmd = [
                 sys.executable,
                 "-c",
-                f"from {NODE_MODULES[role]} import main; raise SystemExit(main())",
+                f"from {NODE_MODULES[role]} import main; from rm_msgs_py.runtime import exit_process; "
+                "exit_process(main())",
                 "--ros-args",
                 "--params-file",
                 str(params[(role, w)]),
