@@ -29,7 +29,8 @@ the system against the same phases alone, and the seconds per iteration.
 ``--baseline-rev REV`` runs the same for the code of git revision REV (a temporary git worktree) right before,
 so both sides are measured on this machine in one run; ``--rounds N`` alternates the two N times and compares
 their medians (a shared machine's speed drifts over minutes). The wall-clock includes each run's start-up, the
-seconds per iteration do not.
+seconds per iteration do not; ``outside`` is the rest: the wall-clock less the iterations at their median length
+(the start-up, the first rollout, which has no update beside it, the last update and the stop).
 
     python bench/system_throughput.py                       # InvertedPendulum-v5, baseline, small rollouts
     python bench/system_throughput.py --env Hopper-v5 --variant rm-nl-nl --c-max 1024 --iterations 4
@@ -127,11 +128,14 @@ def default_run(tree: Path, steps: int, out: Path) -> dict:
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     inside = [r["charts/learner_steps_per_s"] for r in rows[1:]]  # the first update pays warm-up costs
     walls = [r["charts/wall_time_s"] for r in rows]
+    per_iteration = statistics.median(b - a for a, b in zip(walls[1:], walls[2:]))
     return {
         "wall_s": wall,
+        # start-up, the first rollout (nothing to overlap with yet), the last update's critic, the stop and plot
+        "outside_iterations_s": wall - len(rows) * per_iteration,
         "cpu_percent": 100.0 * cpu / wall,
         "learner_steps_per_s_in_system": statistics.median(inside),
-        "seconds_per_iteration": statistics.median(b - a for a, b in zip(walls[1:], walls[2:])),
+        "seconds_per_iteration": per_iteration,
         "update_s_in_system": statistics.median(update_seconds(r) for r in rows[1:]),
         "critic_s_in_system": statistics.median(r.get("time/ppo_critic_s", 0.0) for r in rows[1:]),
         "stale_transitions": max(r.get("charts/stale_transitions", 0) for r in rows),
@@ -208,7 +212,7 @@ def main_default_run(args) -> int:
     print(f"default run (python run_system.py --steps {args.steps}), {os.cpu_count()} CPUs:")
     print(
         f"{'code':10} {'wall':>8} {'CPU':>6} {'learner in system':>18} {'alone':>7} {'ratio':>6} {'stale':>6} "
-        f"{'s/iter':>7} {'update in system':>17} {'alone':>6} {'ratio':>6} {'critic':>7}"
+        f"{'s/iter':>7} {'update in system':>17} {'alone':>6} {'ratio':>6} {'critic':>7} {'outside':>8}"
     )
     for r in sides:
         print(
@@ -220,11 +224,12 @@ def main_default_run(args) -> int:
                 if r["update_alone_over_in_system"]
                 else f"{'-':>6} {'-':>6}"
             )
-            + f" {r['critic_s_in_system']:6.2f}s"
+            + f" {r['critic_s_in_system']:6.2f}s {r['outside_iterations_s']:7.1f}s"
         )
     print(
         "update = the phases until the new weights are published (values, disc, rewards, gae, ppo); critic = the "
-        "value network's steps, beside the next rollout where the code defers them"
+        "value network's steps, beside the next rollout where the code defers them; outside = wall - iterations x "
+        "s/iter: start-up, the first rollout, the last update and the stop"
     )
     if args.baseline_rev:  # the median over the rounds of each side: the machine's speed drifts between runs
         old, new = ([r for r in sides if r["code"] == code] for code in (args.baseline_rev, "current"))
