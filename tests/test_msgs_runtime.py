@@ -3,6 +3,7 @@ keep_freed_memory."""
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
@@ -78,7 +79,12 @@ exit_process(int(sys.argv[1]))
 def test_exit_process_keeps_the_status_and_what_was_printed_and_skips_the_teardown() -> None:
     """The status is kept, printed and logged text reaches the pipes (the print above sits in Python's buffer
     when exit_process is called), and the interpreter's teardown (here an atexit handler) does not run."""
-    res = subprocess.run([sys.executable, "-c", EXIT_PROBE, "3"], capture_output=True, text=True, timeout=60)
+    env = {
+        k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"
+    }  # print buffers: the flush must keep it
+    res = subprocess.run(
+        [sys.executable, "-c", EXIT_PROBE, "3"], env=env, capture_output=True, text=True, timeout=60
+    )
     assert res.returncode == 3, res.stderr
     assert res.stdout == "the last line, unflushed", res.stdout
     assert "a logged line" in res.stderr, res.stderr
