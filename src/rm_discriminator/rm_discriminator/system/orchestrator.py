@@ -555,10 +555,9 @@ class NodeConfigFailure(RuntimeError):
 class Supervisor:
     """Starts the node processes, restarts dead ones, detects crash loops and stops everything in order."""
 
-    def __init__(self, plan: Plan, procs: list[NodeProcess], status_path: Path) -> None:
+    def __init__(self, plan: Plan, procs: list[NodeProcess]) -> None:
         self.plan = plan
         self.procs = procs
-        self.status_path = status_path
         self.restarts = collections.Counter()
 
     def start_all(self) -> None:
@@ -573,29 +572,27 @@ class Supervisor:
         pids = {p.label: p.popen.pid for p in self.procs if p.popen is not None}
         run_folder.atomic_write(self.plan.run_dir / run_folder.PIDS, json.dumps(pids, indent=1))
 
-    def learner_done(self) -> bool:
-        try:
-            return bool(json.loads(self.status_path.read_text()).get("done"))
-        except (OSError, ValueError):
-            return False
+    def learner_finished(self, p: NodeProcess) -> bool:
+        """Whether learner ``p`` exited with status 0 after spending the budget: its own worker's status.json says
+        done (the learners of one run finish the same iteration, but one may exit before another has written its
+        status)."""
+        return p.poll() == 0 and _status_done(worker_status_path(self.plan, p.worker))
 
     def check(self) -> bool:
         """One supervision pass. True when the run has finished (the learner of worker 0 spent the budget)."""
         now = time.monotonic()
         learners = [p for p in self.procs if p.role == "learner"]
-        if all(p.poll() == 0 for p in learners) and self.learner_done():
+        if all(self.learner_finished(p) for p in learners):
             return True
         dead = [p for p in self.procs if p.popen is not None and p.poll() is not None]
         for p in dead:
             if p.poll() == EXIT_CONFIG:  # its configuration or data: restarting cannot help
                 raise NodeConfigFailure(p)
         for p in dead:
-            if p.role == "learner" and p.poll() == 0 and self.learner_done():
+            if p.role == "learner" and self.learner_finished(p):
                 continue  # finished its budget; waiting for the other learners
             self._record_death(p, now)
-        restart_learners = any(
-            p.role == "learner" for p in dead if not (p.poll() == 0 and self.learner_done())
-        )
+        restart_learners = any(p.role == "learner" for p in dead if not self.learner_finished(p))
         for p in dead:
             if p.role != "learner":
                 print(f"\nrun_system: {p.label} exited with code {p.poll()}; restarting it", flush=True)
@@ -907,7 +904,7 @@ def supervise(plan: Plan, params: dict[tuple[str, int], Path], domain_id: int, h
             print(f"run_system: worker {w} topics: " + ", ".join(topics.values()), flush=True)
         procs = make_processes(plan, params, env, hosts.ifname if hosts else None)
         status_path = first_status_path(plan)
-        sup = Supervisor(plan, procs, status_path)
+        sup = Supervisor(plan, procs)
         initial = run_folder.status_step(status_path)
         monitor = Monitor(plan.run.first_worker)
         progress = Progress(plan.run.steps, plan.run.progress, initial=min(initial, plan.run.steps))
@@ -988,12 +985,24 @@ def check_hosts(hosts, sup: Supervisor) -> None:
         f"{p.label} (exit code {p.poll()})"
         for p in sup.procs
         if p.role == "learner" and p.popen is not None and p.poll() is not None
-        and not (p.poll() == 0 and sup.learner_done())
+        and not sup.learner_finished(p)
     ]  # fmt: skip
     hosts.check(dead[0] if dead else None)
 
 
+def worker_status_path(plan: Plan, worker: int) -> Path:
+    """status.json of this host's learner of worker ``worker``."""
+    learner = next(group["learner"] for group in plan.workers if group["learner"].worker == worker)
+    return (Path(learner.out_dir) if learner.out_dir else plan.run_dir) / run_folder.STATUS
+
+
 def first_status_path(plan: Plan) -> Path:
     """status.json of this host's first worker (the run's own one on host 0)."""
-    out = plan.workers[0]["learner"].out_dir
-    return (Path(out) if out else plan.run_dir) / run_folder.STATUS
+    return worker_status_path(plan, plan.workers[0]["learner"].worker)
+
+
+def _status_done(path: Path) -> bool:
+    try:
+        return bool(json.loads(path.read_text()).get("done"))
+    except (OSError, ValueError):
+        return False
