@@ -579,7 +579,7 @@ class Supervisor:
         return p.poll() == 0 and _status_done(worker_status_path(self.plan, p.worker))
 
     def check(self) -> bool:
-        """One supervision pass. True when the run has finished (the learner of worker 0 spent the budget)."""
+        """One supervision pass. True when the run has finished (every learner here spent the budget and exited)."""
         now = time.monotonic()
         learners = [p for p in self.procs if p.role == "learner"]
         if all(self.learner_finished(p) for p in learners):
