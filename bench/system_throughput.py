@@ -41,6 +41,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import signal
 import statistics
@@ -138,6 +139,8 @@ def default_run(tree: Path, steps: int, out: Path) -> dict:
         "seconds_per_iteration": per_iteration,
         "update_s_in_system": statistics.median(update_seconds(r) for r in rows[1:]),
         "critic_s_in_system": statistics.median(r.get("time/ppo_critic_s", 0.0) for r in rows[1:]),
+        # the simulator and policy's own time per rollout, where the learner records it (nan before)
+        "collect_s_in_system": statistics.median(r.get("time/collect_s", math.nan) for r in rows[1:]),
         "stale_transitions": max(r.get("charts/stale_transitions", 0) for r in rows),
         "iterations": len(rows),
     }
@@ -212,7 +215,8 @@ def main_default_run(args) -> int:
     print(f"default run (python run_system.py --steps {args.steps}), {os.cpu_count()} CPUs:")
     print(
         f"{'code':10} {'wall':>8} {'CPU':>6} {'learner in system':>18} {'alone':>7} {'ratio':>6} {'stale':>6} "
-        f"{'s/iter':>7} {'update in system':>17} {'alone':>6} {'ratio':>6} {'critic':>7} {'outside':>8}"
+        f"{'s/iter':>7} {'update in system':>17} {'alone':>6} {'ratio':>6} {'critic':>7} {'collect':>8} "
+        f"{'outside':>8}"
     )
     for r in sides:
         print(
@@ -224,11 +228,12 @@ def main_default_run(args) -> int:
                 if r["update_alone_over_in_system"]
                 else f"{'-':>6} {'-':>6}"
             )
-            + f" {r['critic_s_in_system']:6.2f}s {r['outside_iterations_s']:7.1f}s"
+            + f" {r['critic_s_in_system']:6.2f}s {r['collect_s_in_system']:7.2f}s {r['outside_iterations_s']:7.1f}s"
         )
     print(
         "update = the phases until the new weights are published (values, disc, rewards, gae, ppo); critic = the "
-        "value network's steps, beside the next rollout where the code defers them; outside = wall - iterations x "
+        "value network's steps, beside the next rollout where the code defers them; collect = from the weights' "
+        "publishing to the rollout's last transition (the simulator and policy); outside = wall - iterations x "
         "s/iter: start-up, the first rollout, the last update and the stop"
     )
     if args.baseline_rev:  # the median over the rounds of each side: the machine's speed drifts between runs

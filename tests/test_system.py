@@ -233,6 +233,8 @@ def test_run_recovers_from_kill9_then_resumes_at_the_same_step(tmp_path, ros_env
     assert [r["charts/global_step"] for r in got] == [32 * i for i in range(1, 9)]
     for key in ("disc/accuracy", "losses/disc_bce", "ppo/policy_loss", "reward/mean", "charts/steps_per_s"):
         assert key in got[-1]
+    for row in got:  # how long each rollout took to collect, and then waited for the learner
+        assert row["time/collect_s"] > 0 and row["time/rollout_wait_s"] >= 0, row
     assert (run_dir / "metrics.csv").read_text().count("\n") == 9
     assert list((run_dir / "checkpoints").glob("iter_0000008.safetensors"))
     assert list((run_dir / "tensorboard").iterdir())

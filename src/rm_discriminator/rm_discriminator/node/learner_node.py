@@ -170,6 +170,8 @@ class LearnerNode(Node):
         self._stop = False
         self._training = False
         self._ready_to_learn = False
+        self._ready_at: float | None = None
+        """When the rollout being collected became complete (None until it is)."""
         self.returns: deque[float] = deque(maxlen=10)
         self.lengths: deque[int] = deque(maxlen=10)
         self.episodes_seen = 0
@@ -421,6 +423,8 @@ class LearnerNode(Node):
         if self.buffer.ready_counts() != before:
             self._mark_progress()
         if self.buffer.ready:
+            if self._ready_at is None:
+                self._ready_at = time.monotonic()
             self._wake.notify_all()
 
     def _on_episode(self, msg) -> None:
@@ -528,6 +532,7 @@ class LearnerNode(Node):
                         continue
                     rollout = self.buffer.pop_rollout()
                     self._training = True
+                    rollout_times = self._rollout_times()
             if valuing:
                 values = self.learner.values(self.learner.to_device(stacks))  # outside the lock: frames go on
                 with self._wake:
@@ -537,6 +542,7 @@ class LearnerNode(Node):
                 metrics = self.learner.update(rollout, self.demos, defer_critic=cfg.critic_during_collection)
             except Exception as exc:  # a broken update must not leave a silently idle learner
                 self._update_failed(exc)
+            metrics.update(rollout_times)
             with self._wake:
                 self.version = self.learner.iteration
                 self.global_step = self.learner.env_steps * cfg.world_size
@@ -575,6 +581,15 @@ class LearnerNode(Node):
                 # races with the executor building its wait set (RCLError, exit status 1: a needless restart)
                 request_stop()
                 return
+
+    def _rollout_times(self) -> dict[str, float]:
+        """``time/collect_s`` (the weights' publishing -> the rollout's last transition: the simulator and policy)
+        and ``time/rollout_wait_s`` (how long the complete rollout waited for the training loop: the value
+        network's steps or V(s_t) still running), for the rollout just taken."""
+        now = time.monotonic()
+        ready = self._ready_at if self._ready_at is not None else now
+        self._ready_at = None
+        return {"time/collect_s": ready - self._weights_at, "time/rollout_wait_s": now - ready}
 
     def _update_failed(self, exc: Exception) -> None:
         self.get_logger().fatal(f"learner update failed: {type(exc).__name__}: {exc}")
