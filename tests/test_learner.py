@@ -174,6 +174,50 @@ def test_a_deferred_critic_update_gives_the_same_parameters_and_metrics():
     assert torch.equal(flat_params(a), flat_params(b))
 
 
+def test_critic_steps_on_their_thread_beside_the_next_update_give_the_same_numbers():
+    """start_critic takes the deferred critic steps on a thread of their own while the next update's discriminator
+    steps run; that update waits for them (wait_for_values) before its values: the same parameters and metrics as
+    finishing them first on the training thread with one torch thread."""
+    rollouts, sampler = [random_rollout(1), random_rollout(5)], random_sampler(2)
+    a = Learner(tiny_config(seed=3), ACTION_DIM, tiny_ppo())
+    b = Learner(tiny_config(seed=3), ACTION_DIM, tiny_ppo())
+    with pytest.raises(RuntimeError, match=r"no critic steps left; call update\(\.\.\., defer_critic=True\)"):
+        b.start_critic()
+    threads = torch.get_num_threads()
+
+    def flat_values(learner: Learner, rollout: Rollout) -> np.ndarray:
+        t_len, n = rollout.obs.shape[:2]
+        obs = learner.to_device(rollout.obs.reshape(t_len * n, *rollout.obs.shape[2:]))
+        return learner.values(obs).view(t_len, n).numpy()
+
+    ma = a.update(rollouts[0], sampler, defer_critic=True)
+    ma.update(a.finish_update(threads=1))
+    mb = b.update(rollouts[0], sampler, defer_critic=True)
+    future = b.start_critic()
+    assert torch.get_num_threads() == threads  # the training thread keeps its own
+
+    def wait_for_values() -> np.ndarray:
+        mb.update(b.finish_update())
+        assert future.done() and not b.critic_running
+        return flat_values(b, rollouts[1])
+
+    ma2 = a.update(
+        dataclasses.replace(rollouts[1], values=flat_values(a, rollouts[1])), sampler, defer_critic=True
+    )
+    ma2.update(a.finish_update(threads=1))
+    mb2 = b.update(rollouts[1], sampler, defer_critic=True, wait_for_values=wait_for_values)
+    b.start_critic()
+    mb2.update(b.finish_update())
+    assert b.finish_update() == {}
+    assert torch.equal(flat_params(a), flat_params(b))
+    timing = ("charts/learner", "time/")
+    for got, want in ((mb, ma), (mb2, ma2)):
+        assert {k: v for k, v in got.items() if not k.startswith(timing)} == {
+            k: v for k, v in want.items() if not k.startswith(timing)
+        }
+    assert "time/critic_wait_s" in mb2 and "time/critic_wait_s" not in ma2
+
+
 def test_values_given_by_the_collector_give_the_same_update():
     rollout, sampler = random_rollout(1), random_sampler(2)
     a = Learner(tiny_config(seed=3), ACTION_DIM, tiny_ppo())

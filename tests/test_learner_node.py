@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rm_discriminator.core.rollout_buffer import RolloutBuffer
+from rm_discriminator.core.rollout_buffer import RolloutBuffer, fill_missing_values
 from rm_msgs_py.errors import ConfigError
 
 SHAPE = (1, 2, 2)
@@ -85,6 +85,51 @@ def test_values_computed_during_collection_come_with_the_rollout():
     np.testing.assert_array_equal(buf.pop_rollout().values, [[4.0], [5.0]])
     with pytest.raises(ValueError):
         buf.set_values(refs, np.array([1.0]))  # one value per transition
+
+
+def test_values_completed_after_the_rollout_come_in_the_chunks_of_the_collection():
+    """A rollout valued partly during collection and completed by fill_missing_values gets the values in the same
+    passes (the same states together) as one valued entirely by the buffer once complete."""
+
+    def filled(buf: RolloutBuffer) -> None:
+        for e in range(2):
+            for t in range(6):
+                buf.add_frame(e, 0, t, "running", frame(10 * e + t))
+                if t < 5:
+                    buf.add_action(e, 0, t, 0, -1.0, np.array([0.1]))
+
+    def value_fn(passes: list):
+        def fn(stacks: np.ndarray) -> np.ndarray:
+            passes.append([stack_values(s)[-1] for s in stacks])
+            return np.array([s[-1, 0, 0] for s in stacks], np.float32)
+
+        return fn
+
+    by_buffer: list = []
+    buf = RolloutBuffer(num_envs=2, k=2, frame_shape=SHAPE, action_dim=1, steps_per_env=5)
+    filled(buf)
+    while True:
+        refs, stacks = buf.unvalued(3)
+        if not refs:
+            break
+        buf.set_values(refs, value_fn(by_buffer)(stacks))
+    whole = buf.pop_rollout()
+
+    completed: list = []
+    buf = RolloutBuffer(num_envs=2, k=2, frame_shape=SHAPE, action_dim=1, steps_per_env=5)
+    filled(buf)
+    refs, stacks = buf.unvalued(3)  # the first pass during collection, then the critic was busy
+    buf.set_values(refs, value_fn(completed)(stacks))
+    partial = buf.pop_rollout(partial_values=True)
+    assert np.isnan(partial.values).sum() == 7 and not np.isnan(partial.values[:3, 0]).any()
+    values = fill_missing_values(partial.values, partial.obs, value_fn(completed), 3)
+    assert completed == by_buffer == [[0, 1, 2], [3, 4, 10], [11, 12, 13], [14]]
+    np.testing.assert_array_equal(values, whole.values)
+    assert np.isnan(partial.values).sum() == 7  # the rollout's own array is left as it was
+
+    buf = RolloutBuffer(num_envs=2, k=2, frame_shape=SHAPE, action_dim=1, steps_per_env=5)
+    filled(buf)
+    assert buf.pop_rollout(partial_values=True).values is None  # none known: the update computes them all
 
 
 def test_stale_versions_are_discarded_and_counted():

@@ -29,7 +29,8 @@ from __future__ import annotations
 import contextlib
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -231,6 +232,10 @@ class Learner:
         )
         self._deferred_critic: tuple[list, int, float] | None = None
         """The critic's PPO steps left by ``update(..., defer_critic=True)``, for :meth:`finish_update`."""
+        self._critic_thread: ThreadPoolExecutor | None = None
+        """The thread :meth:`start_critic` runs those steps on (made at its first call, one torch thread)."""
+        self._critic_future: Future | None = None
+        """The steps running there, until :meth:`finish_update` collects their metrics."""
         self.iteration = 0
         """Algorithm-1 iterations done."""
         self.env_steps = 0
@@ -334,17 +339,27 @@ class Learner:
         return stats
 
     def update(
-        self, rollout: Rollout, expert_sampler: ExpertSampler | None = None, defer_critic: bool = False
+        self,
+        rollout: Rollout,
+        expert_sampler: ExpertSampler | None = None,
+        defer_critic: bool = False,
+        wait_for_values: Callable[[], np.ndarray] | None = None,
     ) -> dict[str, float]:
         """One Algorithm-1 iteration on ``rollout``; returns namespaced metrics (``disc/``, ``losses/``,
         ``reward/``, ``ppo/``, ``charts/``).
 
         ``defer_critic``: return once the policy is updated and leave the value network's PPO steps to
-        :meth:`finish_update` (its metrics come from there). The next rollout needs only the new policy, so a
-        caller can publish it first and update the critic while that rollout is collected: the same steps as
-        without deferring, in the same order.
+        :meth:`finish_update` or :meth:`start_critic` (their metrics come from there). The next rollout needs
+        only the new policy, so a caller can publish it first and update the critic while that rollout is
+        collected: the same steps as without deferring, in the same order.
+
+        ``wait_for_values``: called once the first round's rewards are computed, it returns ``V(s_t)`` of the
+        rollout, ``(T, N)`` (in place of ``rollout.values``): the discriminator's updates need no value network,
+        so the previous iteration's critic steps (:meth:`start_critic`) may still be running until then, and
+        the caller finishes them and the values inside this call. The same numbers as values given up front.
         """
-        self.finish_update()  # a deferred critic update always comes before the next iteration
+        if wait_for_values is None:
+            self.finish_update()  # a deferred critic update always comes before the next iteration
         cfg = self.config
         if rollout.obs.shape[2] != cfg.in_channels:
             raise ValueError(
@@ -373,12 +388,13 @@ class Learner:
         truncated = torch.as_tensor(rollout.truncated, dtype=torch.bool, device=self.device)  # (T, N)
 
         clock = PhaseClock()
-        # V(s_t) (given by the collector, or computed here), and V(s_{t+1}): equal to V(s_{t+1} = obs[t+1]) inside
-        # an episode, so the critic only runs on next_obs where the episode was truncated or at the last step of
-        # the rollout (terminal: no bootstrap)
-        with clock("values"):
-            if rollout.values is not None:
-                values = torch.as_tensor(rollout.values, dtype=torch.float32, device=self.device)
+
+        def rollout_values(given: np.ndarray | None) -> tuple[torch.Tensor, torch.Tensor]:
+            # V(s_t) (given by the collector, or computed here), and V(s_{t+1}): equal to V(s_{t+1} = obs[t+1])
+            # inside an episode, so the critic only runs on next_obs where the episode was truncated or at the
+            # last step of the rollout (terminal: no bootstrap)
+            if given is not None:
+                values = torch.as_tensor(given, dtype=torch.float32, device=self.device)
                 values = values.contiguous()  # (T, N): views of it below
             else:
                 values = self.values(obs).view(t_len, n_envs)
@@ -389,7 +405,12 @@ class Learner:
             flat_need = need.view(-1).nonzero().squeeze(-1)
             if flat_need.numel():
                 next_values.view(-1)[flat_need] = self.values(next_obs[flat_need])
-            next_values = torch.where(terminated, torch.zeros_like(next_values), next_values)
+            return values, torch.where(terminated, torch.zeros_like(next_values), next_values)
+
+        values = next_values = None
+        if wait_for_values is None:
+            with clock("values"):
+                values, next_values = rollout_values(rollout.values)
 
         g_max = self.g_max_for(m)
         progress = min(1.0, (self.env_steps + m) / cfg.total_steps)
@@ -420,6 +441,11 @@ class Learner:
                 rewards = torch.as_tensor(rollout.env_rewards, dtype=torch.float32, device=self.device)
             else:
                 rewards = torch.full((t_len, n_envs), cfg.constant_reward, device=self.device)
+            if values is None:  # the caller's critic steps and values, after the first round's rewards
+                with clock("critic_wait"):
+                    given = wait_for_values()
+                with clock("values"):
+                    values, next_values = rollout_values(given)
             with clock("gae"):
                 advantages, returns = compute_gae(
                     normalize(rewards) if cfg.standardize_rewards else rewards,
@@ -464,7 +490,8 @@ class Learner:
         metrics["charts/env_reward_mean"] = float(env_r.mean())
         self.iteration += 1
         self.env_steps += m
-        elapsed = time.perf_counter() - start
+        # the learner's own work: waiting for the caller's critic steps (wait_for_values) is theirs
+        elapsed = time.perf_counter() - start - clock.seconds.get("critic_wait", 0.0)
         metrics["charts/iteration"] = float(self.iteration)
         metrics["charts/env_steps"] = float(self.env_steps)
         metrics["charts/learner_seconds"] = elapsed
@@ -481,22 +508,59 @@ class Learner:
         (``ppo/value_loss``, ``ppo/grad_norm_critic``, ``ppo/explained_variance``, ``time/ppo_critic_s``, and
         ``charts/learner_seconds`` / ``charts/learner_steps_per_s`` of the whole iteration); ``{}`` when
         nothing is left. ``threads``: torch's intra-op threads for these steps (restored after), e.g. 1 while
-        the other cores collect the next rollout."""
+        the other cores collect the next rollout. Steps handed to :meth:`start_critic` are waited for."""
+        if self._critic_future is not None:
+            future, self._critic_future = self._critic_future, None
+            return future.result()
         if self._deferred_critic is None:
             return {}
-        critic_work, m, elapsed = self._deferred_critic
-        self._deferred_critic = None
-        start = time.perf_counter()
-        sums: dict[str, float] = {}
         before = torch.get_num_threads()
         if threads is not None and self.device.type == "cpu":
             torch.set_num_threads(threads)
         try:
-            for batch, minibatches, grad_hook in critic_work:
-                for k_, v_ in self.ppo.update_critic(batch, minibatches, grad_hook).items():
-                    sums[k_] = sums.get(k_, 0.0) + v_
+            return self._critic_steps(*self._take_deferred())
         finally:
             torch.set_num_threads(before)
+
+    def start_critic(self) -> Future:
+        """Start the value network's PPO steps that ``update(..., defer_critic=True)`` left on a thread of their
+        own, with one torch thread, and return at once: the caller's thread is free for what needs no value
+        network (collecting the next rollout, the next discriminator updates). :meth:`finish_update` waits for
+        them and gives their metrics; the returned future is done when they are (``add_done_callback`` to be
+        woken). The same steps as :meth:`finish_update` with ``threads=1``. Only for a single learner: the
+        steps of several learners average their gradients, and that collective must not run beside another."""
+        if self._deferred_critic is None:
+            raise RuntimeError(
+                "Learner.start_critic: no critic steps left; call update(..., defer_critic=True)"
+            )
+        if self.group.world_size > 1:
+            raise RuntimeError(
+                f"Learner.start_critic: {self.group.world_size} learners average the critic's gradients with a "
+                "collective; take its steps with finish_update() on the training thread instead"
+            )
+        if self._critic_thread is None:
+            self._critic_thread = ThreadPoolExecutor(
+                1, thread_name_prefix="critic", initializer=torch.set_num_threads, initargs=(1,)
+            )
+        self._critic_future = self._critic_thread.submit(self._critic_steps, *self._take_deferred())
+        return self._critic_future
+
+    @property
+    def critic_running(self) -> bool:
+        """Whether steps handed to :meth:`start_critic` are still running."""
+        return self._critic_future is not None and not self._critic_future.done()
+
+    def _take_deferred(self) -> tuple[list, int, float]:
+        work, self._deferred_critic = self._deferred_critic, None
+        assert work is not None
+        return work
+
+    def _critic_steps(self, critic_work: list, m: int, elapsed: float) -> dict[str, float]:
+        start = time.perf_counter()
+        sums: dict[str, float] = {}
+        for batch, minibatches, grad_hook in critic_work:
+            for k_, v_ in self.ppo.update_critic(batch, minibatches, grad_hook).items():
+                sums[k_] = sums.get(k_, 0.0) + v_
         seconds = time.perf_counter() - start
         metrics = {k_: v_ / len(critic_work) for k_, v_ in sums.items()}
         metrics["time/ppo_critic_s"] = seconds

@@ -34,6 +34,7 @@ environments to reset.
 from __future__ import annotations
 
 from collections import OrderedDict, deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -276,8 +277,10 @@ class RolloutBuffer:
         for tr, v in zip(refs, np.asarray(values, dtype=np.float32).reshape(-1), strict=True):
             tr.value = float(v)
 
-    def pop_rollout(self):
-        """The next Rollout (T = steps_per_env per env), gathered from the ring; None when not ready."""
+    def pop_rollout(self, partial_values: bool = False):
+        """The next Rollout (T = steps_per_env per env), gathered from the ring; None when not ready. Its
+        ``values`` are the :meth:`set_values` ones when every transition has one, else None; ``partial_values``:
+        NaN where a transition has none (for a caller that completes them), None only when none has one."""
 
         if not self.ready:
             return None
@@ -301,6 +304,26 @@ class RolloutBuffer:
         env_rewards = np.zeros((t_len, n), dtype=np.float32)  # the imitation learner never sees true rewards
         arrays = [obs, next_obs, actions, log_probs, terminated, truncated, env_rewards]
         values = None
-        if all(tr.value is not None for row in trs for tr in row):
-            values = np.ascontiguousarray(np.array([[tr.value for tr in row] for row in trs], np.float32).T)
+        known = [[tr.value is not None for tr in row] for row in trs]
+        if all(map(all, known)) or (partial_values and any(map(any, known))):
+            values = np.array(
+                [[np.nan if tr.value is None else tr.value for tr in row] for row in trs], np.float32
+            )
+            values = np.ascontiguousarray(values.T)
         return Rollout(*(np.ascontiguousarray(a) for a in arrays), values=values)
+
+
+def fill_missing_values(
+    values: np.ndarray, obs: np.ndarray, value_fn: Callable[[np.ndarray], np.ndarray], chunk: int
+) -> np.ndarray:
+    """``values`` ``(T, N)`` with its NaN entries replaced by ``value_fn`` of the rollout's stacked states ``obs``
+    ``(T, N, C*k, H, W)``, in the chunks :meth:`RolloutBuffer.unvalued` gives once a rollout is complete:
+    environment by environment in time order, ``chunk`` states at a time. A network's value of one state can
+    depend in its last bits on the other states of its pass, so a rollout valued partly during collection and
+    partly here gets the same numbers as one valued entirely during collection (one environment)."""
+    values = np.array(values, dtype=np.float32)  # a copy
+    envs, steps = np.nonzero(np.isnan(values.T))  # environment by environment, in time order
+    for i in range(0, len(envs), chunk):
+        e, t = envs[i : i + chunk], steps[i : i + chunk]
+        values[t, e] = np.asarray(value_fn(obs[t, e]), dtype=np.float32).reshape(-1)
+    return values

@@ -78,6 +78,10 @@ class LearnerNodeConfig:
     """Publish the new policy as soon as its PPO steps are done and take the critic's PPO steps, on one torch
     thread, while the next rollout is collected (the same steps in the same order: the rollout needs only the
     policy); off: both before publishing."""
+    critic_thread: bool = True
+    """Take those critic steps on a thread of their own (a single learner), so that a rollout complete before
+    them does not wait: the next discriminator updates start beside them, and the update takes the critic's
+    values once they are done (the same numbers); off: the training thread takes them, and the rollout waits."""
     attention_hz: float = 0.0
     """Publish the value and reward networks' attention maps on /rm/w{worker}/attention/<net>/<block> at this rate
     (Hz), on env 0's latest stacked state; 0 = off."""

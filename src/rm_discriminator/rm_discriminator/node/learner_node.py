@@ -50,7 +50,7 @@ from torch.utils.tensorboard import SummaryWriter
 from rm_discriminator.core import distributed
 from rm_discriminator.core.checkpoint import CheckpointError, restore_learner, save_learner
 from rm_discriminator.core.learner import Learner
-from rm_discriminator.core.rollout_buffer import RolloutBuffer
+from rm_discriminator.core.rollout_buffer import RolloutBuffer, fill_missing_values
 from rm_discriminator.experts.record import default_demos
 from rm_discriminator.node.config import LearnerNodeConfig
 from rm_msgs_py import qos, run_folder
@@ -519,27 +519,42 @@ class LearnerNode(Node):
             self.demos = self._load_demos()
             self.get_logger().info(f"demos {self.demo_path} ({len(self.demos)} stacked states)")
         chunk = VALUE_CHUNK if cfg.values_during_collection else 0
+        # the critic's steps on their own thread (a single learner: several exchange gradients in a collective)
+        critic_thread = cfg.critic_during_collection and cfg.critic_thread and cfg.world_size == 1
         while True:
             with self._wake:
                 if self._stop or stop_requested():
-                    return
-                refs, stacks = self.buffer.unvalued(chunk) if chunk else ([], None)
+                    break
+                critic_running = self.learner.critic_running
+                # V(s_t) needs the critic of this rollout's update: not before its steps are done
+                refs, stacks = self.buffer.unvalued(chunk) if chunk and not critic_running else ([], None)
                 # a chunk of V(s_t) is worth a critic pass once it is full, or when it completes the rollout
                 valuing = bool(refs) and (len(refs) == chunk or self.buffer.ready)
-                if not valuing:
-                    if not self.buffer.ready:
+                ending = self._pending is not None and not critic_running
+                if not (valuing or ending):
+                    # a complete rollout goes to the next update beside the critic's steps, unless the iteration
+                    # they belong to must be checkpointed first (a checkpoint holds whole iterations)
+                    if not self.buffer.ready or (self._pending is not None and self._checkpoint_due()):
                         self._wake.wait(0.2)
                         continue
-                    rollout = self.buffer.pop_rollout()
+                    rollout = self.buffer.pop_rollout(partial_values=True)
                     self._training = True
                     rollout_times = self._rollout_times()
+            if ending:
+                self._end_pending()
+                continue
             if valuing:
                 values = self.learner.values(self.learner.to_device(stacks))  # outside the lock: frames go on
                 with self._wake:
                     self.buffer.set_values(refs, values.cpu().numpy())
                 continue
+            wait = None
+            if self._pending is not None:  # the critic's steps still run: they end inside the update
+                wait = functools.partial(self._values_after_critic, rollout)
             try:
-                metrics = self.learner.update(rollout, self.demos, defer_critic=cfg.critic_during_collection)
+                metrics = self.learner.update(
+                    rollout, self.demos, defer_critic=cfg.critic_during_collection, wait_for_values=wait
+                )
             except Exception as exc:  # a broken update must not leave a silently idle learner
                 self._update_failed(exc)
             metrics.update(rollout_times)
@@ -550,30 +565,10 @@ class LearnerNode(Node):
                 done = self.global_step >= cfg.steps
                 self._training = done  # after the last update no rollout is awaited: no stall to look for
                 self._mark_progress()
-            if not done:
-                self.publish_weights()  # the next rollout starts now
-            try:
-                # the critic's steps while that rollout is collected, on one core (the policy and simulator use
-                # the other); after the last update no rollout follows, and they take every core
-                metrics.update(self.learner.finish_update(threads=None if done else 1))
-                metrics = distributed.mean_metrics(metrics)
-            except Exception as exc:
-                self._update_failed(exc)
-            if done:
+            if done:  # no rollout follows: the critic's steps take every core, then the final weights go out
+                metrics.update(self._finish_critic(threads=None))
                 self.publish_weights()
-            if self._attention is not None:
-                self._refresh_attention()
-            metrics.pop("charts/env_reward_mean", None)  # true rewards are not sent to the learner: always 0
-            self._last_metrics = dict(metrics)
-            row = {**metrics, **self._chart_values(), "charts/wall_time_s": time.time()}
-            self._publish_metrics("learner", row)
-            if self.metrics_log is not None:  # each worker in its own folder
-                self.metrics_log.append(row)
-            if self.learner.iteration % cfg.checkpoint_every == 0 or done:
-                self.save_checkpoint()
-            else:
-                self._write_status(done=False)
-            if done:
+                self._end_iteration(metrics)
                 self.get_logger().info(f"budget of {cfg.steps} steps spent: stopping")
                 with self._wake:
                     self._stop = True
@@ -581,15 +576,81 @@ class LearnerNode(Node):
                 # races with the executor building its wait set (RCLError, exit status 1: a needless restart)
                 request_stop()
                 return
+            self.publish_weights()  # the next rollout starts now
+            if critic_thread:
+                self._pending = metrics
+                self.learner.start_critic().add_done_callback(self._wake_training)
+            else:
+                # the critic's steps while that rollout is collected, on one core (the policy and simulator use
+                # the other)
+                metrics.update(self._finish_critic(threads=1 if cfg.critic_during_collection else None))
+                self._end_iteration(metrics)
+        if (
+            self._pending is not None
+        ):  # stopped while the critic's steps ran: their iteration is recorded whole
+            self._end_pending()
+
+    _pending: dict[str, float] | None = None
+    """The last update's metrics while its critic steps run on the learner's critic thread."""
+
+    def _wake_training(self, _future=None) -> None:
+        with self._wake:
+            self._wake.notify_all()
+
+    def _checkpoint_due(self) -> bool:
+        return self.learner.iteration % self.config.checkpoint_every == 0
 
     def _rollout_times(self) -> dict[str, float]:
-        """``time/collect_s`` (the weights' publishing -> the rollout's last transition: the simulator and policy)
-        and ``time/rollout_wait_s`` (how long the complete rollout waited for the training loop: the value
-        network's steps or V(s_t) still running), for the rollout just taken."""
+        """``time/collect_s`` (weights published -> the rollout's last transition) and ``time/rollout_wait_s``
+        (how long the complete rollout waited for the training loop), for the rollout just taken."""
         now = time.monotonic()
         ready = self._ready_at if self._ready_at is not None else now
         self._ready_at = None
         return {"time/collect_s": ready - self._weights_at, "time/rollout_wait_s": now - ready}
+
+    def _finish_critic(self, threads: int | None = None) -> dict[str, float]:
+        try:
+            return self.learner.finish_update(threads=threads)
+        except Exception as exc:
+            self._update_failed(exc)
+
+    def _values_after_critic(self, rollout) -> np.ndarray | None:
+        """``wait_for_values`` of an update that started beside the critic's steps: wait for them, record their
+        iteration, and give V(s_t) of ``rollout`` with the missing ones computed as the collection would have."""
+        self._end_pending()
+        if not self.config.values_during_collection:
+            return None  # the update computes them all
+        known = rollout.values if rollout.values is not None else np.full(rollout.log_probs.shape, np.nan)
+        return fill_missing_values(
+            known,
+            rollout.obs,
+            lambda stacks: self.learner.values(self.learner.to_device(stacks)).cpu().numpy(),
+            VALUE_CHUNK,
+        )
+
+    def _end_pending(self) -> None:
+        """Wait for the critic's steps on the critic thread, and end their iteration."""
+        metrics = self._pending
+        assert metrics is not None
+        metrics.update(self._finish_critic())
+        self._end_iteration(metrics)
+
+    def _end_iteration(self, metrics: dict[str, float]) -> None:
+        """An iteration is whole (its critic steps done): its metrics row, and its checkpoint when due."""
+        self._pending = None
+        metrics = distributed.mean_metrics(metrics)
+        if self._attention is not None:
+            self._refresh_attention()
+        metrics.pop("charts/env_reward_mean", None)  # true rewards are not sent to the learner: always 0
+        self._last_metrics = dict(metrics)
+        row = {**metrics, **self._chart_values(), "charts/wall_time_s": time.time()}
+        self._publish_metrics("learner", row)
+        if self.metrics_log is not None:  # each worker in its own folder
+            self.metrics_log.append(row)
+        if self._checkpoint_due() or self.global_step >= self.config.steps:
+            self.save_checkpoint()
+        else:
+            self._write_status(done=False)
 
     def _update_failed(self, exc: Exception) -> None:
         self.get_logger().fatal(f"learner update failed: {type(exc).__name__}: {exc}")

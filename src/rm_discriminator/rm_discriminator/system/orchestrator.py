@@ -107,6 +107,7 @@ RESUME_OVERRIDES = (
     "sim.executor",
     "policy.executor",
     "learner.executor",
+    "learner.critic_thread",
 )
 """Options a resumed run may change: none of them changes the learned state (a checkpoint loads on any device;
 attention maps are only drawn for a viewer; a multi-host run may get new addresses; threads and executors only
