@@ -172,6 +172,8 @@ class LearnerNode(Node):
         self._ready_to_learn = False
         self._ready_at: float | None = None
         """When the rollout being collected became complete (None until it is)."""
+        self._pending: dict[str, float] | None = None
+        """The last update's metrics while its critic steps run on the learner's critic thread."""
         self.returns: deque[float] = deque(maxlen=10)
         self.lengths: deque[int] = deque(maxlen=10)
         self.episodes_seen = 0
@@ -585,13 +587,9 @@ class LearnerNode(Node):
                 # the other)
                 metrics.update(self._finish_critic(threads=1 if cfg.critic_during_collection else None))
                 self._end_iteration(metrics)
-        if (
-            self._pending is not None
-        ):  # stopped while the critic's steps ran: their iteration is recorded whole
+        # stopped while the critic's steps ran: their iteration is recorded whole
+        if self._pending is not None:
             self._end_pending()
-
-    _pending: dict[str, float] | None = None
-    """The last update's metrics while its critic steps run on the learner's critic thread."""
 
     def _wake_training(self, _future=None) -> None:
         with self._wake:

@@ -1003,7 +1003,4 @@ def first_status_path(plan: Plan) -> Path:
 
 
 def _status_done(path: Path) -> bool:
-    try:
-        return bool(json.loads(path.read_text()).get("done"))
-    except (OSError, ValueError):
-        return False
+    return bool((run_folder.read_status(path) or {}).get("done"))
