@@ -331,3 +331,9 @@ def test_deploy_configuration_errors_are_clear(ros_env, checkpoint):
         env=ros_env, cwd=REPO, capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert proc.returncode == 2 and "image_transport" in proc.stdout and "compressed" in proc.stdout
+    proc = subprocess.run(
+        [sys.executable, "-m", "rm_policy.deploy", "--ros-args", "-p", f"checkpoint:={checkpoint}", "-p",
+         "executor:=asyncio"],
+        env=ros_env, cwd=REPO, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert proc.returncode == 2 and "executor" in proc.stdout and "events" in proc.stdout, proc.stdout

@@ -189,6 +189,8 @@ class DeployConfig:
     """Torch device for inference: auto (CUDA when present), cpu or cuda."""
     torch_threads: int = 1
     """CPU threads for inference (torch.set_num_threads); 0 leaves torch's default."""
+    executor: str = "events"
+    """rclpy executor of the node: events (rclpy.experimental's EventsExecutor, the fastest), single or multi."""
     seed: int = 0
     """Seed of the action noise (deterministic False)."""
 
@@ -212,6 +214,7 @@ class DeployConfig:
         check_range("max_delta", self.max_delta, 0.0)
         check_choice("device", self.device, ("auto", "cpu", "cuda"))
         check_range("torch_threads", self.torch_threads, 0, 256)
+        check_choice("executor", self.executor, EXECUTORS)
         check_range("seed", self.seed, 0)
 
     @property

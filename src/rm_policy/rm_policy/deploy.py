@@ -191,7 +191,9 @@ def main(args=None) -> int:
     """Console script ``rm_deploy`` / ``python -m rm_policy.deploy``: run the deployed policy until SIGINT/SIGTERM
     (``--help``: its ROS parameters)."""
     exit_on_help(DeployConfig, args, "rm_deploy")
-    return run_node(DeployNode, args, on_shutdown=lambda node: node.stop())
+    return run_node(
+        DeployNode, args, executor=lambda node: node.config.executor, on_shutdown=lambda node: node.stop()
+    )
 
 
 if __name__ == "__main__":
