@@ -302,6 +302,24 @@ def test_run_recovers_from_kill9_then_resumes_at_the_same_step(tmp_path, ros_env
     assert not children_alive(json.loads((run_dir / "pids.json").read_text()))
 
 
+@pytest.mark.parametrize("spin_s", [0.0, 0.5])
+def test_the_progress_monitor_closes_without_aborting_the_exit(ros_env, spin_s):
+    """run_system.py's progress monitor closed just before the process exits (a run that fails at start): the
+    process ends with run_system's own status, not an abort from rclpy's teardown."""
+    code = (
+        "import sys, time\n"
+        "from rm_discriminator.system.orchestrator import Monitor\n"
+        "monitor = Monitor(0)\n"
+        f"time.sleep({spin_s})\n"
+        "monitor.close()\n"
+        "sys.exit(2)\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], env=ros_env, cwd=REPO, capture_output=True, text=True,
+                         timeout=60)  # fmt: skip
+    assert res.returncode == 2, res.stdout + res.stderr
+    assert "terminate called" not in res.stderr
+
+
 def rewrite_checkpoint_device(path: Path, device: str) -> None:
     """Rewrite the device field of a checkpoint's learner configuration (as if it had been made on ``device``)."""
     from safetensors.torch import load_file

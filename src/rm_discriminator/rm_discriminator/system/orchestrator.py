@@ -701,11 +701,15 @@ class Monitor:
             return dict(self.latest)
 
     def close(self) -> None:
+        """Stop spinning, wait for the spin thread, then destroy the node and the context: a node destroyed under
+        a spinning executor, or a process that exits while the thread is still in rclpy, aborts in C++
+        ("terminate called without an active exception") instead of exiting with run_system's status."""
         try:
             self._executor.shutdown(timeout_sec=1.0)
+            self._thread.join(timeout=5.0)
             self._node.destroy_node()
             self._context.try_shutdown()
-        except Exception:  # noqa: BLE001
+        except Exception:  # noqa: BLE001 - the run has ended; a failing teardown must not change its status
             pass
 
 
