@@ -37,7 +37,7 @@ import threading
 import time
 from collections import deque
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 import torch
@@ -650,7 +650,7 @@ class LearnerNode(Node):
         else:
             self._write_status(done=False)
 
-    def _update_failed(self, exc: Exception) -> None:
+    def _update_failed(self, exc: Exception) -> NoReturn:
         self.get_logger().fatal(f"learner update failed: {type(exc).__name__}: {exc}")
         self._training = False
         os._exit(1)  # the supervisor restarts the learner from its last checkpoint
